@@ -1,0 +1,252 @@
+"""Command line: ``python -m core fit|sample|extract|presets|evaluate``.
+
+User errors print one line and exit 2; an unexpected failure prints one line, keeps the
+traceback in a log file, and exits 1. With ``fit --events`` stdout carries only JSON lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import TextIO
+
+from .errors import Cancelled, UserError
+
+EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
+
+
+def _load_input(spec: str):
+    from .mesh import load_mesh
+    from .shapes import builtin_mesh, is_builtin
+
+    return builtin_mesh(spec) if is_builtin(spec) else load_mesh(spec)
+
+
+def _default_out(spec: str) -> Path:
+    """A fresh folder per fit, so nothing earlier is overwritten."""
+    stem = spec.removeprefix("builtin:") if spec.startswith("builtin:") else Path(spec).stem
+    base = Path("out") / f"fit-{stem}"
+    candidate, n = base, 1
+    while candidate.exists():
+        n += 1
+        candidate = base.with_name(f"{base.name}-{n}")
+    return candidate
+
+
+def _stdin_cancel_flag() -> Callable[[], bool]:
+    """Cancel when the parent writes "cancel" or closes our stdin (it went away).
+
+    Reading stdin works the same on every platform, unlike signals. EOF only counts when
+    stdin is a pipe: a worker started with no stdin at all must not stop at once.
+    """
+    flag = threading.Event()
+    stream = sys.stdin
+    try:
+        is_pipe = stream is not None and not stream.isatty() and _is_pipe(stream)
+    except (OSError, ValueError):
+        is_pipe = False
+
+    def watch() -> None:
+        for line in stream:
+            if line.strip() == "cancel":
+                break
+        else:
+            if not is_pipe:
+                return
+        flag.set()
+
+    if stream is not None:
+        threading.Thread(target=watch, name="cancel-watch", daemon=True).start()
+    return flag.is_set
+
+
+def _is_pipe(stream: TextIO) -> bool:
+    import stat
+
+    return stat.S_ISFIFO(os.fstat(stream.fileno()).st_mode)
+
+
+def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .pipeline import check_output_dir, run_fit
+    from .schedule import load_preset
+
+    schedule = load_preset(args.preset)
+    mesh = _load_input(args.mesh)
+    out_dir = Path(args.out) if args.out else _default_out(args.mesh)
+    check_output_dir(out_dir, args.overwrite)
+    from .device import resolve_device
+
+    resolve_device(args.device)  # fail before any folder is made
+    cancel = _stdin_cancel_flag() if args.events else None
+    for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
+                         precision=args.precision, resolution=args.resolution,
+                         stage_resolution=args.stage_resolution, cancel=cancel):
+        emit(event)
+    return EXIT_OK
+
+
+def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    import dataclasses
+    import time
+
+    from .samples import sample_sdf, save_samples
+    from .schedule import SamplingSettings
+
+    mesh = _load_input(args.mesh)
+    if args.points < 100:
+        raise UserError(f"--points must be at least 100 (got {args.points})")
+    settings = dataclasses.replace(SamplingSettings(), points=args.points)
+    t0 = time.perf_counter()
+    samples = sample_sdf(mesh, settings, args.seed)
+    save_samples(args.out, samples)
+    print(f"{len(samples.sdf):,} samples in {time.perf_counter() - t0:.2f}s → {args.out}",
+          file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .device import resolve_device
+    from .extraction import extract_surface
+    from .modelfile import load_model
+    from .network import sdf_field
+    from .ply import write_ply
+
+    if not 8 <= args.resolution <= 1024:
+        raise UserError(f"--resolution must be 8..1024 (got {args.resolution})")
+    device = resolve_device(args.device)
+    model = load_model(args.model, device)
+    surface = extract_surface(sdf_field(model.net, model.active_layers, device),
+                              args.resolution, device=device)
+    if surface is None:
+        raise UserError(f"{args.model}: the field has no surface (no zero crossing)")
+    write_ply(args.out, model.normalization.from_unit(surface.vertices), surface.faces)
+    print(f"{len(surface.faces):,} faces at {args.resolution}^3 → {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .schedule import list_presets, load_preset, schedule_to_dict
+
+    if args.action == "show":
+        if not args.name:
+            raise UserError("presets show needs a preset name or file")
+        data = schedule_to_dict(load_preset(args.name))
+        if args.json:
+            print(json.dumps(data, indent=2))
+        else:
+            print(f"{data['name']}: {data['description']}")
+            print("stage  steps  layers  fade-in  epsilon  lambda")
+            for k, stage in enumerate(data["stages"], 1):
+                print(f"{k:>5}  {stage['steps']:>5}  {stage['layers']:>6}  "
+                      f"{'yes' if stage['fade_in'] else '':>7}  {stage['epsilon']:>7g}  "
+                      f"{stage['lambda']:>6g}")
+        return EXIT_OK
+    for preset in list_presets():
+        kind = "" if preset["builtin"] else " (user)"
+        print(f"{preset['name']:<10}{kind} {preset['description']}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m core",
+                                     description="Curriculum DeepSDF on one mesh.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    fit = sub.add_parser("fit", help="fit a mesh stage by stage")
+    fit.add_argument("mesh", help="OBJ/PLY/STL/OFF/GLB file, or builtin:torus|sphere|box|capsule")
+    fit.add_argument("--preset", default="paper", help="preset name or TOML file")
+    fit.add_argument("--out", help="output folder (default: a new out/fit-<name>)")
+    fit.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    fit.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
+                     help="number format for training (default: the preset's, auto)")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--resolution", type=int, help="final mesh resolution (default: preset)")
+    fit.add_argument("--stage-resolution", type=int, help="per-stage mesh resolution")
+    fit.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
+    fit.add_argument("--events", action="store_true", help="JSON lines on stdout, nothing else")
+    fit.set_defaults(run=cmd_fit)
+
+    sample = sub.add_parser("sample", help="write SDF training samples of a mesh as .npz")
+    sample.add_argument("mesh")
+    sample.add_argument("--points", type=int, default=500_000)
+    sample.add_argument("--seed", type=int, default=0)
+    sample.add_argument("--out", required=True)
+    sample.set_defaults(run=cmd_sample)
+
+    extract = sub.add_parser("extract", help="mesh a saved model again")
+    extract.add_argument("model")
+    extract.add_argument("--resolution", type=int, default=256)
+    extract.add_argument("--device", default="auto")
+    extract.add_argument("--out", required=True)
+    extract.set_defaults(run=cmd_extract)
+
+    presets = sub.add_parser("presets", help="list presets, or show one resolved")
+    presets.add_argument("action", nargs="?", choices=("list", "show"), default="list")
+    presets.add_argument("name", nargs="?")
+    presets.add_argument("--json", action="store_true")
+    presets.set_defaults(run=cmd_presets)
+
+    return parser
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    events = getattr(args, "events", False)
+    real_stdout = sys.stdout
+    if events:
+        # Libraries that print would corrupt the event stream; send them to stderr.
+        sys.stdout = sys.stderr
+
+        def emit(event: dict) -> None:
+            real_stdout.write(json.dumps(event) + "\n")
+            real_stdout.flush()
+    else:
+        from .progress import ProgressBar
+
+        emit = ProgressBar().show
+
+    def fail(kind: str, message: str, code: int) -> int:
+        if events:
+            emit({"event": "error", "kind": kind, "message": message})
+        print(f"error: {message}", file=sys.stderr)
+        return code
+
+    try:
+        return args.run(args, emit)
+    except UserError as exc:
+        return fail("user", _one_line(exc), EXIT_USER)
+    except (Cancelled, KeyboardInterrupt):
+        if events:
+            emit({"event": "cancelled"})
+            return EXIT_OK
+        print("cancelled", file=sys.stderr)
+        return 130
+    except MemoryError:
+        return fail("memory", "out of memory: try a smaller [training] batch or fewer "
+                    "[sampling] points", EXIT_INTERNAL)
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        return fail("io", f"{where}{exc.strerror or _one_line(exc)}", EXIT_INTERNAL)
+    except Exception as exc:
+        if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
+            return fail("memory", f"out of memory on the device: {_one_line(exc)[:200]}",
+                        EXIT_INTERNAL)
+        fd, log = tempfile.mkstemp(prefix="curriculum-sdf-error-", suffix=".log")
+        with os.fdopen(fd, "w") as f:
+            traceback.print_exc(file=f)
+        return fail("internal", f"internal error: {_one_line(exc)[:300]} (details: {log})",
+                    EXIT_INTERNAL)
+    finally:
+        sys.stdout = real_stdout

@@ -1,0 +1,10 @@
+class UserError(Exception):
+    """A problem with what the user gave us (a file, a preset, an option).
+
+    The command line prints its message on one line and exits with status 2; everything
+    else that escapes is a bug and is reported as an internal error.
+    """
+
+
+class Cancelled(Exception):
+    """The user asked to stop; raised between training steps."""

@@ -1,0 +1,96 @@
+"""The input mesh: load it from a file, check it, and keep only what a signed distance needs."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+
+READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+
+# Below this thickness relative to its size a mesh encloses no volume, so "inside" is undefined.
+_FLAT_RATIO = 1e-6
+
+
+@dataclass(frozen=True)
+class Mesh:
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (F, 3) int64
+
+    @property
+    def triangles(self) -> np.ndarray:
+        return self.vertices[self.faces]
+
+
+def load_mesh(path: str | os.PathLike) -> Mesh:
+    """Read OBJ, PLY, STL, OFF or glTF/GLB (scenes are merged with their transforms)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    if path.suffix.lower() not in READABLE_SUFFIXES:
+        raise UserError(
+            f"{path}: unsupported mesh format {path.suffix!r} (use {', '.join(READABLE_SUFFIXES)})"
+        )
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise UserError(f"{path}: cannot read mesh ({_one_line(exc)})") from None
+    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
+    return check_mesh(vertices, faces, str(path))
+
+
+def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> Mesh:
+    """Validate a triangle mesh and drop what carries no surface.
+
+    Degenerate faces and unreferenced vertices are dropped (they are common in real scenes
+    and harmless); everything that leaves no surface with an inside is a UserError.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise UserError(f"{name}: the mesh has no vertices")
+    if faces.size == 0:
+        raise UserError(
+            f"{name}: the mesh has no faces (only points or loose edges); "
+            "a signed distance needs a surface"
+        )
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise UserError(f"{name}: faces must be triangles (got shape {faces.shape})")
+    faces = faces.astype(np.int64)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise UserError(f"{name}: face indices out of range (0..{len(vertices) - 1})")
+    used = np.unique(faces)
+    if not np.isfinite(vertices[used]).all():
+        bad = int((~np.isfinite(vertices[used]).all(axis=1)).sum())
+        raise UserError(f"{name}: {bad} vertices have NaN or infinite coordinates")
+
+    lo, hi = vertices[used].min(axis=0), vertices[used].max(axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    if size == 0.0:
+        raise UserError(f"{name}: all vertices are at one point")
+    tri = vertices[faces]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    keep = area2 > (1e-12 * size) ** 2
+    if not keep.any():
+        raise UserError(f"{name}: every face has zero area")
+    if (hi - lo).min() <= _FLAT_RATIO * size:
+        raise UserError(
+            f"{name}: the mesh is flat and encloses no volume, so it has no inside; "
+            "give it thickness (e.g. a Solidify modifier)"
+        )
+    faces = faces[keep]
+    # Compact so that loose vertices do not stretch the normalisation box.
+    used, inverse = np.unique(faces, return_inverse=True)
+    return Mesh(vertices=vertices[used].copy(), faces=inverse.reshape(-1, 3).astype(np.int64))
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text[:200]

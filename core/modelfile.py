@@ -1,0 +1,69 @@
+"""The saved fit: weights, resolved schedule and normalisation in one ``model.pt``.
+
+Only tensors, strings and numbers are stored, so loading uses
+``torch.load(weights_only=True)``: a crafted file cannot run code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .errors import UserError
+from .fileutil import atomic_path
+from .network import SDFNetwork
+from .samples import Normalization
+from .schedule import Schedule, schedule_from_dict, schedule_to_dict
+
+FORMAT = "curriculum-sdf-model/1"
+
+
+@dataclass
+class SavedModel:
+    net: SDFNetwork
+    schedule: Schedule
+    normalization: Normalization
+    active_layers: int
+
+
+def save_model(path: str | os.PathLike, net: SDFNetwork, schedule: Schedule,
+               normalization: Normalization, active_layers: int) -> None:
+    payload = {
+        "format": FORMAT,
+        "schedule": json.dumps(schedule_to_dict(schedule)),
+        "center": torch.as_tensor(np.asarray(normalization.center, dtype=np.float64)),
+        "scale": float(normalization.scale),
+        "active_layers": int(active_layers),
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> SavedModel:
+    if not os.path.isfile(path):
+        raise UserError(f"{path}: no such file")
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"{path}: not a Curriculum SDF model ({first_line[:160]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise UserError(f"{path}: not a Curriculum SDF model (format {FORMAT!r} expected)")
+    try:
+        schedule = schedule_from_dict(json.loads(payload["schedule"]), source=str(path))
+        net = SDFNetwork(schedule.network)
+        net.load_state_dict(payload["state_dict"])
+        normalization = Normalization(center=payload["center"].cpu().numpy(),
+                                      scale=float(payload["scale"]))
+        active = int(payload["active_layers"])
+    except (KeyError, TypeError, RuntimeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: damaged Curriculum SDF model ({type(exc).__name__})") from None
+    net.to(device).eval()
+    return SavedModel(net=net, schedule=schedule, normalization=normalization,
+                      active_layers=active)

@@ -1,0 +1,73 @@
+"""The DeepSDF decoder, grown layer by layer with a residual fade-in.
+
+All ``depth`` hidden layers exist from the start; a forward pass uses the first
+``active_layers`` of them and the shared output layer. Inactive layers are outside the
+graph, so they get no gradient and their Adam state starts when they first take part,
+as in the official code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import nn
+from torch.nn.utils.parametrizations import weight_norm
+
+from .device import autocast
+from .schedule import NetworkSettings
+
+
+class SDFNetwork(nn.Module):
+    def __init__(self, settings: NetworkSettings) -> None:
+        super().__init__()
+        self.settings = settings
+        width, depth, skip = settings.width, settings.depth, settings.skip_layer
+        in_dim = 3 + settings.latent_size
+        self.in_dim = in_dim
+        # One shape needs no latent code; with latent_size > 0 it is a learned input.
+        self.latent = (nn.Parameter(torch.randn(settings.latent_size) * 0.01)
+                       if settings.latent_size else None)
+        hidden = []
+        for i in range(depth):
+            fan_in = in_dim if i == 0 else width
+            # The layer before the skip leaves room for the input concatenated after it,
+            # so every hidden layer is `width` wide (DeepSDF's layout).
+            fan_out = width - in_dim if skip and i + 1 == skip else width
+            layer = nn.Linear(fan_in, fan_out)
+            hidden.append(weight_norm(layer) if settings.weight_norm else layer)
+        self.hidden = nn.ModuleList(hidden)
+        self.output = nn.Linear(width, 1)
+        self.dropout = nn.Dropout(settings.dropout)
+
+    def forward(self, xyz: torch.Tensor, active_layers: int | None = None,
+                alpha: float = 1.0) -> torch.Tensor:
+        """SDF at ``xyz`` (M, 3); with ``alpha < 1`` the last active layer is fading in."""
+        active = self.settings.depth if active_layers is None else active_layers
+        inputs = xyz
+        if self.latent is not None:
+            inputs = torch.cat([self.latent.to(xyz.dtype).expand(len(xyz), -1), xyz], dim=1)
+        x = inputs
+        skip = self.settings.skip_layer
+        for i in range(active):
+            if skip and i == skip:
+                x = torch.cat([x, inputs], dim=1)
+            y = self.hidden[i](x)
+            if i == active - 1 and alpha < 1.0:
+                # x is already a ReLU output, so at alpha = 0 this layer is the identity and
+                # the grown network computes exactly what the smaller one did.
+                y = (1.0 - alpha) * x + alpha * y
+            x = self.dropout(torch.relu(y))
+        return torch.tanh(self.output(x)).squeeze(1)
+
+
+def sdf_field(net: SDFNetwork, layers: int, device: torch.device,
+              precision: str = "fp32") -> Callable[[torch.Tensor], torch.Tensor]:
+    """``net`` as a plain SDF of points (M, 3) → (M,), in eval mode, for extraction."""
+    net.eval()
+
+    def sdf(points: torch.Tensor) -> torch.Tensor:
+        with torch.inference_mode(), autocast(device, precision):
+            return net(points, layers).float()
+
+    return sdf

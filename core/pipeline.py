@@ -1,0 +1,126 @@
+"""One fit, end to end: samples → stages → a mesh and metrics per stage → files.
+
+Both front doors (the command line and, through it, the Blender add-on) run exactly this.
+Every file is written atomically, and ``report.json`` is rewritten after each stage with
+a ``status``, so an interrupted fit leaves a consistent folder that says how far it got.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from .errors import Cancelled, UserError
+from .extraction import extract_surface
+from .fileutil import write_json
+from .mesh import Mesh
+from .metrics import surface_metrics
+from .modelfile import save_model
+from .ply import write_ply
+from .samples import Normalization, sample_sdf
+from .schedule import Schedule, schedule_to_dict
+from .trainer import Trainer
+
+
+def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
+    """Refuse to mix a new fit into an earlier one's folder."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"{out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+        raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
+                        "choose another --out or pass --overwrite")
+
+
+def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
+            seed: int = 0, precision: str | None = None, resolution: int | None = None,
+            stage_resolution: int | None = None,
+            cancel: Callable[[], bool] | None = None) -> Iterator[dict]:
+    """Yield the event stream of one fit (see the README's protocol section)."""
+    started = time.perf_counter()
+    out_dir = Path(out_dir).resolve()
+    stage_res = stage_resolution or schedule.extraction.resolution
+    final_res = resolution or schedule.extraction.final_resolution
+    for name, value in (("resolution", final_res), ("stage resolution", stage_res)):
+        if not 8 <= value <= 1024:
+            raise UserError(f"{name} must be 8..1024 (got {value})")
+    trainer_args = {"device": device, "seed": seed, "precision": precision}
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report: dict = {"status": "running", "preset": schedule.name, "device": device,
+                    "precision": None, "seed": seed, "samples": None, "sampling_seconds": None,
+                    "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
+                    "final": None}
+    yield {"event": "started", "preset": schedule.name, "device": device,
+           "stages": len(schedule.stages), "total_steps": schedule.total_steps,
+           "out_dir": str(out_dir)}
+    try:
+        t0 = time.perf_counter()
+        samples = sample_sdf(mesh, schedule.sampling, seed)
+        report["samples"] = len(samples.sdf)
+        report["sampling_seconds"] = time.perf_counter() - t0
+        yield {"event": "sampled", "samples": report["samples"],
+               "seconds": report["sampling_seconds"]}
+        norm = samples.normalization
+        reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
+        trainer = Trainer(samples, schedule, **trainer_args)
+        report["device"], report["precision"] = str(trainer.device), trainer.precision
+        write_json(out_dir / "report.json", report)
+
+        for event in trainer.run(cancel):
+            if event["event"] != "stage_trained":
+                yield event
+                continue
+            k = event["stage"]
+            stage = schedule.stages[k - 1]
+            row = {"index": k, "steps": stage.steps, "layers": stage.layers,
+                   "fade_in": stage.fade_in, "epsilon": stage.epsilon, "lambda": stage.lam,
+                   "loss": event["loss"], "train_seconds": event["train_seconds"],
+                   "points_per_second": event["points_per_second"]}
+            row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply", seed)
+            report["stages"].append(row)
+            write_json(out_dir / "report.json", report)
+            yield {"event": "stage_finished", "stage": k, "stages": len(schedule.stages),
+                   "no_surface": row["mesh"] is None,
+                   **row, "mesh": _abs(out_dir, row["mesh"])}
+
+        final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
+        save_model(out_dir / "model.pt", trainer.net, schedule, norm, trainer.active_layers)
+        report["final"] = final
+        report["status"] = "complete"
+        report["total_seconds"] = time.perf_counter() - started
+        write_json(out_dir / "report.json", report)
+        yield {"event": "finished", "out_dir": str(out_dir),
+               "report": str(out_dir / "report.json"), "model": str(out_dir / "model.pt"),
+               "final_mesh": _abs(out_dir, final["mesh"]), "no_surface": final["mesh"] is None,
+               "total_seconds": report["total_seconds"], "final": final}
+    except BaseException as exc:
+        stopped = isinstance(exc, Cancelled | KeyboardInterrupt)
+        report["status"] = "cancelled" if stopped else "failed"
+        report["total_seconds"] = time.perf_counter() - started
+        try:
+            write_json(out_dir / "report.json", report)
+        except OSError:
+            pass  # the folder itself may be what failed; the original error matters more
+        raise
+
+
+def _abs(out_dir: Path, name: str | None) -> str | None:
+    return str(out_dir / name) if name else None
+
+
+def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normalization,
+             path: Path, seed: int) -> dict:
+    """Mesh the current field, write it in the input's coordinates, and measure it."""
+    t0 = time.perf_counter()
+    surface = extract_surface(trainer.field(), resolution, device=trainer.device)
+    seconds = time.perf_counter() - t0
+    row = {"resolution": resolution, "extract_seconds": seconds, "vertices": 0, "faces": 0,
+           "chamfer_x1e3": None, "mesh_accuracy": None, "emd": None, "mesh": None}
+    if surface is None:
+        return row
+    write_ply(path, norm.from_unit(surface.vertices), surface.faces)
+    metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
+    row |= {"vertices": len(surface.vertices), "faces": len(surface.faces), "mesh": path.name,
+            **{key: float(value) for key, value in metrics.items()}}
+    return row

@@ -1,0 +1,50 @@
+"""A one-line progress bar on stderr for people at a terminal (not used with --events)."""
+
+from __future__ import annotations
+
+import sys
+from typing import TextIO
+
+
+def format_seconds(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    minutes, seconds = divmod(seconds, 60)
+    return f"{minutes}m{seconds:02d}s" if minutes else f"{seconds}s"
+
+
+class ProgressBar:
+    def __init__(self, stream: TextIO = sys.stderr, width: int = 24) -> None:
+        self.stream, self.width = stream, width
+        self.live = stream.isatty()
+        self._open = False
+
+    def _line(self, text: str) -> None:
+        if self._open:
+            self.stream.write("\r\033[K" if self.live else "\n")
+        self.stream.write(text + "\n")
+        self._open = False
+        self.stream.flush()
+
+    def show(self, event: dict) -> None:
+        kind = event["event"]
+        if kind == "sampled":
+            self._line(f"sampled {event['samples']:,} points in {event['seconds']:.1f}s")
+        elif kind == "progress" and self.live:
+            done = event["done_steps"] / max(1, event["total_steps"])
+            filled = int(done * self.width)
+            bar = "#" * filled + "-" * (self.width - filled)
+            self.stream.write(
+                f"\r[{bar}] stage {event['stage']} step {event['step']}/{event['steps']} "
+                f"loss {event['loss']:.5f} {format_seconds(event['eta_seconds'])} left\033[K")
+            self.stream.flush()
+            self._open = True
+        elif kind == "stage_finished":
+            chamfer = event["chamfer_x1e3"]
+            quality = "no surface" if chamfer is None else f"chamfer x1e3 {chamfer:.4f}"
+            self._line(f"stage {event['stage']}/{event['stages']}: {event['layers']} layers, "
+                       f"eps {event['epsilon']:g}, lambda {event['lambda']:g}, "
+                       f"loss {event['loss']:.5f}, {quality} "
+                       f"({event['train_seconds']:.1f}s train, "
+                       f"{event['points_per_second']:,.0f} points/s)")
+        elif kind == "finished":
+            self._line(f"done in {format_seconds(event['total_seconds'])}: {event['out_dir']}")

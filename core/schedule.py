@@ -1,0 +1,316 @@
+"""Curriculum schedules: presets as TOML data, resolved onto defaults and validated.
+
+A preset file holds ``[[stages]]`` tables plus optional ``[network]``, ``[training]``,
+``[sampling]`` and ``[extraction]`` tables; every key it leaves out takes the default below.
+Errors name the file, the stage and the field, since a user editing TOML needs all three.
+Torch-free: the Blender add-on reads presets with this module inside Blender.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import UserError
+
+BUILTIN_DIR = Path(__file__).resolve().parent.parent / "presets"
+WEIGHT_DIRECTIONS = ("up", "keep", "down")
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@dataclass(frozen=True)
+class Stage:
+    steps: int
+    layers: int
+    fade_in: bool = False
+    epsilon: float = 0.0
+    lam: float = 0.0
+
+
+@dataclass(frozen=True)
+class NetworkSettings:
+    width: int = 512
+    depth: int = 8
+    skip_layer: int = 4  # hidden layer whose input gets xyz again; 0 disables
+    dropout: float = 0.2
+    weight_norm: bool = True
+    latent_size: int = 0
+
+
+@dataclass(frozen=True)
+class TrainingSettings:
+    batch: int = 16384
+    lr: float = 5e-4
+    lr_decay: float = 0.5
+    lr_decay_every: int = 500
+    delta: float = 0.1
+    hard: str = "up"
+    semi_hard: str = "up"
+    easy: str = "down"
+    balance: bool = True  # half positive, half negative samples per batch, as DeepSDF
+    precision: str = "auto"
+
+
+@dataclass(frozen=True)
+class SamplingSettings:
+    points: int = 500_000
+    near_std: tuple[float, ...] = (0.0707, 0.0224)
+    uniform_fraction: float = 0.06
+
+
+@dataclass(frozen=True)
+class ExtractionSettings:
+    resolution: int = 128  # stage meshes
+    final_resolution: int = 256
+
+
+@dataclass(frozen=True)
+class Schedule:
+    name: str
+    stages: tuple[Stage, ...]
+    network: NetworkSettings = field(default_factory=NetworkSettings)
+    training: TrainingSettings = field(default_factory=TrainingSettings)
+    sampling: SamplingSettings = field(default_factory=SamplingSettings)
+    extraction: ExtractionSettings = field(default_factory=ExtractionSettings)
+    description: str = ""
+    source: str = ""
+
+    @property
+    def total_steps(self) -> int:
+        return sum(stage.steps for stage in self.stages)
+
+
+_SECTIONS = {
+    "network": NetworkSettings,
+    "training": TrainingSettings,
+    "sampling": SamplingSettings,
+    "extraction": ExtractionSettings,
+}
+# TOML key → dataclass field, where Python reserves the natural name.
+_STAGE_KEYS = {"steps": "steps", "layers": "layers", "fade_in": "fade_in", "epsilon": "epsilon",
+               "lambda": "lam"}
+
+
+def user_preset_dir() -> Path | None:
+    """Where user presets live when set by the caller (the add-on sets it); None otherwise."""
+    value = os.environ.get("CURRICULUM_SDF_USER_PRESETS")
+    return Path(value) if value else None
+
+
+def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, Any]]:
+    """Built-in presets, then user presets: name, path, description, builtin."""
+    found = []
+    user = Path(user_dir) if user_dir else user_preset_dir()
+    for folder, builtin in ((BUILTIN_DIR, True), (user, False)):
+        if folder is None or not folder.is_dir():
+            continue
+        for path in sorted(folder.glob("*.toml")):
+            try:
+                description = load_preset(path).description
+            except UserError as exc:
+                description = f"(invalid: {exc})"
+            found.append({"name": path.stem, "path": str(path), "description": description,
+                          "builtin": builtin})
+    return found
+
+
+def resolve_preset_path(name_or_path: str | os.PathLike,
+                        user_dir: str | os.PathLike | None = None) -> Path:
+    text = str(name_or_path)
+    candidate = Path(text)
+    if text.endswith(".toml") or os.sep in text or "/" in text:
+        if not candidate.is_file():
+            raise UserError(f"preset file {text}: no such file")
+        return candidate
+    user = Path(user_dir) if user_dir else user_preset_dir()
+    for folder in (user, BUILTIN_DIR):
+        if folder is not None and (folder / f"{text}.toml").is_file():
+            return folder / f"{text}.toml"
+    names = ", ".join(p["name"] for p in list_presets(user_dir))
+    raise UserError(f"unknown preset {text!r} (available: {names})")
+
+
+def load_preset(name_or_path: str | os.PathLike,
+                user_dir: str | os.PathLike | None = None) -> Schedule:
+    """Load a built-in or user preset by name, or any TOML file by path."""
+    path = resolve_preset_path(name_or_path, user_dir)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read preset ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{path}: not valid TOML ({exc})") from None
+    return schedule_from_dict(data, source=str(path), default_name=path.stem)
+
+
+def schedule_from_dict(data: dict[str, Any], source: str = "preset",
+                       default_name: str = "custom") -> Schedule:
+    """Build and validate a Schedule from parsed TOML (or the JSON of ``schedule_to_dict``)."""
+    where = source
+    allowed = {"name", "description", "stages", *_SECTIONS}
+    _reject_unknown(data, allowed, where)
+    name = data.get("name", default_name)
+    description = data.get("description", "")
+    if not isinstance(name, str) or not isinstance(description, str):
+        raise UserError(f"{where}: name and description must be strings")
+    sections = {key: _section(data.get(key, {}), cls, f"{where}: [{key}]")
+                for key, cls in _SECTIONS.items()}
+    raw_stages = data.get("stages")
+    if not isinstance(raw_stages, list) or not raw_stages:
+        raise UserError(f"{where}: needs at least one [[stages]] table")
+    stages = tuple(_stage(raw, f"{where}: stage {k}") for k, raw in enumerate(raw_stages, 1))
+    schedule = Schedule(name=name, stages=stages, description=description, source=source,
+                        **sections)
+    _validate(schedule, where)
+    return schedule
+
+
+def schedule_to_dict(schedule: Schedule) -> dict[str, Any]:
+    """The fully resolved schedule as plain data (TOML/JSON keys, stages as a list)."""
+    out: dict[str, Any] = {"name": schedule.name, "description": schedule.description}
+    for key in _SECTIONS:
+        section = dataclasses.asdict(getattr(schedule, key))
+        out[key] = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}
+    out["stages"] = [
+        {toml_key: getattr(stage, attr) for toml_key, attr in _STAGE_KEYS.items()}
+        for stage in schedule.stages
+    ]
+    return out
+
+
+def replace_settings(schedule: Schedule, section: str, **changes: Any) -> Schedule:
+    """A copy with some settings of one section changed, validated like a file."""
+    data = schedule_to_dict(schedule)
+    data[section].update(changes)
+    return schedule_from_dict(data, source=schedule.source or schedule.name,
+                              default_name=schedule.name)
+
+
+def _reject_unknown(data: dict[str, Any], allowed: set[str], where: str) -> None:
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise UserError(
+            f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})"
+        )
+
+
+_KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a number", str: "a string",
+               tuple: "a list of numbers"}
+
+
+def _coerce(value: Any, default: Any, where: str) -> Any:
+    """Check a TOML value against the type of its default; ints are accepted for floats."""
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    elif isinstance(default, tuple):
+        ok = isinstance(value, list | tuple) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        value = tuple(float(v) for v in value) if ok else value
+    else:  # pragma: no cover - every default above has one of those types
+        ok = False
+    if not ok:
+        raise UserError(f"{where}: must be {_KIND_NAMES[type(default)]} (got {value!r})")
+    return value
+
+
+def _section(raw: Any, cls: type, where: str) -> Any:
+    if not isinstance(raw, dict):
+        raise UserError(f"{where}: must be a table")
+    defaults = cls()
+    names = {f.name for f in dataclasses.fields(cls)}
+    _reject_unknown(raw, names, where)
+    values = {key: _coerce(value, getattr(defaults, key), f"{where} {key}")
+              for key, value in raw.items()}
+    return dataclasses.replace(defaults, **values)
+
+
+def _stage(raw: Any, where: str) -> Stage:
+    if not isinstance(raw, dict):
+        raise UserError(f"{where}: must be a table")
+    _reject_unknown(raw, set(_STAGE_KEYS), where)
+    for required in ("steps", "layers"):
+        if required not in raw:
+            raise UserError(f"{where}: missing {required!r}")
+    template = Stage(steps=0, layers=0)
+    values = {attr: _coerce(raw[key], getattr(template, attr), f"{where}: {key}")
+              for key, attr in _STAGE_KEYS.items() if key in raw}
+    return Stage(**values)
+
+
+def _check(ok: bool, where: str, message: str) -> None:
+    if not ok:
+        raise UserError(f"{where}: {message}")
+
+
+def _validate(s: Schedule, where: str) -> None:
+    net, train, samp, ext = s.network, s.training, s.sampling, s.extraction
+    _check(8 <= net.width <= 4096, f"{where}: [network] width",
+           f"must be 8..4096 (got {net.width})")
+    _check(1 <= net.depth <= 32, f"{where}: [network] depth", f"must be 1..32 (got {net.depth})")
+    _check(0 <= net.skip_layer < net.depth,
+           f"{where}: [network] skip_layer",
+           f"must be 0 (off) or below depth {net.depth} (got {net.skip_layer})")
+    _check(net.width > 3 + net.latent_size, f"{where}: [network] width",
+           "must be larger than 3 + latent_size (the skip layer concatenates the input)")
+    _check(0.0 <= net.dropout < 1.0, f"{where}: [network] dropout",
+           f"must be in [0, 1) (got {net.dropout})")
+    _check(0 <= net.latent_size <= 1024, f"{where}: [network] latent_size",
+           f"must be 0..1024 (got {net.latent_size})")
+    _check(1 <= train.batch <= 1 << 22, f"{where}: [training] batch",
+           f"must be 1..{1 << 22} (got {train.batch})")
+    _check(train.lr > 0, f"{where}: [training] lr", f"must be > 0 (got {train.lr})")
+    _check(0 < train.lr_decay <= 1, f"{where}: [training] lr_decay",
+           f"must be in (0, 1] (got {train.lr_decay})")
+    _check(train.lr_decay_every >= 1, f"{where}: [training] lr_decay_every",
+           f"must be >= 1 (got {train.lr_decay_every})")
+    _check(train.delta > 0, f"{where}: [training] delta", f"must be > 0 (got {train.delta})")
+    for key in ("hard", "semi_hard", "easy"):
+        value = getattr(train, key)
+        _check(value in WEIGHT_DIRECTIONS, f"{where}: [training] {key}",
+               f"must be one of {', '.join(WEIGHT_DIRECTIONS)} (got {value!r})")
+    _check(train.precision in PRECISIONS, f"{where}: [training] precision",
+           f"must be one of {', '.join(PRECISIONS)} (got {train.precision!r})")
+    _check(100 <= samp.points <= 50_000_000, f"{where}: [sampling] points",
+           f"must be 100..50000000 (got {samp.points})")
+    _check(len(samp.near_std) >= 1 and all(0 < v <= 1 for v in samp.near_std),
+           f"{where}: [sampling] near_std", f"must be 1+ numbers in (0, 1] (got {samp.near_std})")
+    _check(0 <= samp.uniform_fraction < 1, f"{where}: [sampling] uniform_fraction",
+           f"must be in [0, 1) (got {samp.uniform_fraction})")
+    for key in ("resolution", "final_resolution"):
+        value = getattr(ext, key)
+        _check(8 <= value <= 1024, f"{where}: [extraction] {key}", f"must be 8..1024 (got {value})")
+
+    previous = None
+    for k, stage in enumerate(s.stages, 1):
+        at = f"{where}: stage {k}"
+        _check(stage.steps >= 1, f"{at}: steps", f"must be at least 1 (got {stage.steps})")
+        _check(1 <= stage.layers <= net.depth, f"{at}: layers",
+               f"must be 1..{net.depth} ([network] depth) (got {stage.layers})")
+        if net.skip_layer:
+            _check(stage.layers > net.skip_layer, f"{at}: layers",
+                   f"must be above [network] skip_layer = {net.skip_layer}, where the input is "
+                   f"concatenated again (got {stage.layers})")
+        _check(stage.epsilon >= 0, f"{at}: epsilon", f"must be >= 0 (got {stage.epsilon})")
+        _check(stage.epsilon < train.delta, f"{at}: epsilon",
+               f"must be below the clamp delta {train.delta} or nothing is learned "
+               f"(got {stage.epsilon})")
+        _check(0 <= stage.lam < 1, f"{at}: lambda", f"must be in [0, 1) (got {stage.lam})")
+        if previous is not None:
+            _check(stage.layers >= previous.layers, f"{at}: layers",
+                   f"the network cannot shrink ({previous.layers} → {stage.layers})")
+        if stage.fade_in:
+            grows_by_one = previous is not None and stage.layers == previous.layers + 1
+            _check(grows_by_one, f"{at}: fade_in",
+                   "a fade-in needs exactly one new layer over the previous stage")
+        previous = stage

@@ -1,0 +1,109 @@
+"""Train the network through a schedule's stages, reporting through events.
+
+The trainer only trains: it yields plain-dict events (``stage_started``, ``progress``, and
+the internal ``stage_trained``), and between stages the caller can read the current field
+with :meth:`Trainer.field` (the pipeline extracts a mesh there).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+
+import torch
+
+from .device import autocast, resolve_device, resolve_precision
+from .errors import Cancelled
+from .loss import curriculum_loss
+from .network import SDFNetwork, sdf_field
+from .samples import SampleSet
+from .schedule import Schedule
+
+PROGRESS_INTERVAL_S = 0.2
+
+
+class Trainer:
+    def __init__(self, samples: SampleSet, schedule: Schedule, *, device: str = "auto",
+                 seed: int = 0, precision: str | None = None) -> None:
+        self.schedule = schedule
+        self.device = resolve_device(device)
+        self.precision = resolve_precision(precision or schedule.training.precision, self.device)
+        torch.manual_seed(seed)
+        self.net = SDFNetwork(schedule.network).to(self.device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=schedule.training.lr)
+        # The sample set lives on the device once; each step gathers only its batch.
+        self.points = torch.as_tensor(samples.points, device=self.device)
+        self.sdf = torch.as_tensor(samples.sdf, device=self.device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        positive = self.sdf >= 0
+        self.positive = torch.nonzero(positive).squeeze(1)
+        self.negative = torch.nonzero(~positive).squeeze(1)
+        self.active_layers = schedule.stages[0].layers
+        self.done_steps = 0
+
+    def _batch_indices(self) -> torch.Tensor:
+        batch = self.schedule.training.batch
+        if self.schedule.training.balance and len(self.positive) and len(self.negative):
+            half = batch // 2
+            pick_pos = torch.randint(len(self.positive), (batch - half,), device=self.device,
+                                     generator=self.generator)
+            pick_neg = torch.randint(len(self.negative), (half,), device=self.device,
+                                     generator=self.generator)
+            return torch.cat([self.positive[pick_pos], self.negative[pick_neg]])
+        return torch.randint(len(self.sdf), (batch,), device=self.device,
+                             generator=self.generator)
+
+    def _learning_rate(self) -> float:
+        t = self.schedule.training
+        return t.lr * t.lr_decay ** (self.done_steps // t.lr_decay_every)
+
+    def run(self, cancel: Callable[[], bool] | None = None) -> Iterator[dict]:
+        t = self.schedule.training
+        stages = self.schedule.stages
+        total = self.schedule.total_steps
+        started = time.perf_counter()
+        for k, stage in enumerate(stages, 1):
+            yield {"event": "stage_started", "stage": k, "stages": len(stages),
+                   "steps": stage.steps, "layers": stage.layers, "fade_in": stage.fade_in,
+                   "epsilon": stage.epsilon, "lambda": stage.lam}
+            self.active_layers = stage.layers
+            self.net.train()
+            recent: deque[float] = deque(maxlen=max(1, min(20, stage.steps // 10 or 1)))
+            stage_start = time.perf_counter()
+            last_report = 0.0
+            for step in range(stage.steps):
+                if cancel is not None and cancel():
+                    raise Cancelled
+                # alpha reaches 1 on the stage's last step, so the stage ends with a plain layer.
+                alpha = (step + 1) / stage.steps if stage.fade_in else 1.0
+                for group in self.optimizer.param_groups:
+                    group["lr"] = self._learning_rate()
+                idx = self._batch_indices()
+                with autocast(self.device, self.precision):
+                    pred = self.net(self.points[idx], stage.layers, alpha)
+                loss = curriculum_loss(pred, self.sdf[idx], epsilon=stage.epsilon, lam=stage.lam,
+                                       delta=t.delta, hard=t.hard, semi_hard=t.semi_hard,
+                                       easy=t.easy)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                self.done_steps += 1
+                now = time.perf_counter()
+                last = step == stage.steps - 1
+                if last or step == 0 or now - last_report >= PROGRESS_INTERVAL_S:
+                    recent.append(float(loss))  # a device sync: only as often as we report
+                    last_report = now
+                    elapsed = now - started
+                    yield {"event": "progress", "stage": k, "step": step + 1,
+                           "steps": stage.steps, "done_steps": self.done_steps,
+                           "total_steps": total, "loss": recent[-1],
+                           "points_per_second": t.batch * (step + 1) / (now - stage_start),
+                           "eta_seconds": elapsed / self.done_steps * (total - self.done_steps)}
+            seconds = time.perf_counter() - stage_start
+            yield {"event": "stage_trained", "stage": k, "loss": sum(recent) / len(recent),
+                   "train_seconds": seconds, "points_per_second": t.batch * stage.steps / seconds}
+
+    def field(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The current network as an SDF of points in the normalised frame."""
+        return sdf_field(self.net, self.active_layers, self.device, self.precision)

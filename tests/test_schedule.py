@@ -1,0 +1,106 @@
+"""Presets: the built-ins load, `paper` is Table 1, and malformed files say what is wrong."""
+
+import pytest
+
+from core.errors import UserError
+from core.schedule import list_presets, load_preset, schedule_to_dict
+
+TABLE_1 = [  # steps, layers, fade-in (residual), epsilon, lambda
+    (200, 5, False, 0.025, 0.0), (200, 6, True, 0.01, 0.1), (200, 6, False, 0.01, 0.1),
+    (200, 7, True, 0.0025, 0.2), (200, 7, False, 0.0025, 0.2), (200, 8, True, 0.0, 0.5),
+    (800, 8, False, 0.0, 0.5),
+]
+
+
+def stages(schedule):
+    return [(s.steps, s.layers, s.fade_in, s.epsilon, s.lam) for s in schedule.stages]
+
+
+def test_builtins_all_load():
+    names = {p["name"] for p in list_presets() if p["builtin"]}
+    assert {"paper", "deepsdf", "sur", "sur_wo", "sam", "preview"} <= names
+    for name in names:
+        assert load_preset(name).total_steps > 0
+
+
+def test_paper_is_table_1():
+    paper = load_preset("paper")
+    assert stages(paper) == TABLE_1
+    assert (paper.network.width, paper.network.depth, paper.network.skip_layer) == (512, 8, 4)
+    assert paper.network.dropout == 0.2 and paper.network.weight_norm
+    assert paper.training.batch == 16384 and paper.training.delta == 0.1
+    assert (paper.training.hard, paper.training.semi_hard, paper.training.easy) == (
+        "up", "up", "down")
+    assert paper.sampling.points == 500_000
+
+
+def test_baseline_and_ablations():
+    base = load_preset("deepsdf")
+    assert base.total_steps == 2000
+    assert all(s.layers == 8 and s.epsilon == 0 and s.lam == 0 for s in base.stages)
+    sur = load_preset("sur")
+    assert [s[:3] + (s[3],) for s in stages(sur)] == [t[:4] for t in TABLE_1]
+    assert all(s.lam == 0 for s in sur.stages)
+    assert all(s.layers == 8 for s in load_preset("sur_wo").stages)
+    sam = load_preset("sam")
+    assert [s.lam for s in sam.stages] == [t[4] for t in TABLE_1]
+    assert all(s.epsilon == 0 for s in sam.stages)
+
+
+def test_preview_is_coarse_to_fine():
+    preview = load_preset("preview")
+    assert len(preview.stages) >= 4
+    eps = [s.epsilon for s in preview.stages]
+    assert eps == sorted(eps, reverse=True) and eps[-1] == 0
+
+
+def test_partial_file_takes_defaults(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text("[training]\nbatch = 1024\n[[stages]]\nsteps = 3\nlayers = 8\n")
+    s = load_preset(path)
+    assert s.name == "mine" and s.training.batch == 1024
+    assert s.training.lr == 5e-4 and s.network.width == 512
+    assert s.stages[0].epsilon == 0.0 and not s.stages[0].fade_in
+
+
+def test_resolved_dict_round_trip():
+    data = schedule_to_dict(load_preset("paper"))
+    assert [set(st) for st in data["stages"]] == [
+        {"steps", "layers", "fade_in", "epsilon", "lambda"}] * 7
+
+
+@pytest.mark.parametrize("body, message", [
+    ("[[stages]]\nsteps = 10\nlayers = 8\nepsilon = -0.1\n", "stage 1: epsilon: must be >= 0"),
+    ("[[stages]]\nsteps = 10\nlayers = 8\nlambda = 1.0\n", "stage 1: lambda: must be in [0, 1)"),
+    ("[[stages]]\nsteps = 10\nlayers = 8\n[[stages]]\nsteps = 10\nlayers = 7\n",
+     "stage 2: layers: the network cannot shrink"),
+    ("[[stages]]\nsteps = 10\nlayers = 6\nfade_in = true\n", "stage 1: fade_in"),
+    ("[[stages]]\nsteps = 10\nlayers = 6\n[[stages]]\nsteps = 10\nlayers = 6\nfade_in = true\n",
+     "stage 2: fade_in: a fade-in needs exactly one new layer"),
+    ("[[stages]]\nsteps = 0\nlayers = 8\n", "stage 1: steps: must be at least 1"),
+    ("[[stages]]\nsteps = 10\nlayers = 8\nepslion = 0.1\n", "stage 1: unknown key 'epslion'"),
+    ("[[stages]]\nsteps = 10\nlayers = 9\n", "stage 1: layers: must be 1..8"),
+    ("[[stages]]\nsteps = 10\nlayers = 3\n", "stage 1: layers: must be above [network] skip"),
+    ("[[stages]]\nsteps = 10\n", "stage 1: missing 'layers'"),
+    ("[[stages]]\nsteps = 'ten'\nlayers = 8\n", "stage 1: steps: must be a whole number"),
+    ("[network]\nwidht = 3\n[[stages]]\nsteps = 1\nlayers = 8\n", "[network]: unknown key 'widht'"),
+    ("[training]\nbatch = 0\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] batch: must be"),
+    ("[training]\neasy = 'sideways'\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] easy"),
+    ("[sampling]\nnear_std = [0.1, -1]\n[[stages]]\nsteps = 1\nlayers = 8\n",
+     "[sampling] near_std"),
+    ("stages = []\n", "needs at least one [[stages]]"),
+    ("[[stages]\n", "not valid TOML"),
+    ("colour = 'red'\n[[stages]]\nsteps = 1\nlayers = 8\n", "unknown key 'colour'"),
+])
+def test_malformed_presets_name_file_stage_and_field(tmp_path, body, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    with pytest.raises(UserError) as err:
+        load_preset(path)
+    assert str(path) in str(err.value)
+    assert message in str(err.value)
+
+
+def test_unknown_preset_name_lists_choices():
+    with pytest.raises(UserError, match="unknown preset 'papr'.*paper"):
+        load_preset("papr")
