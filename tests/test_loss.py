@@ -19,7 +19,8 @@ def test_sgn_of_zero_is_plus_one():
 
 def test_every_sample_class():
     hard, semi, easy = sample_classes(F, S)
-    got = ["hard" if h else "semi" if s else "easy" for h, s, e in zip(hard, semi, easy)]
+    got = ["hard" if h else "semi" if s else "easy"
+           for h, s in zip(hard, semi, strict=True)]
     assert got == CLASSES
     assert not (hard & semi).any() and not (hard & easy).any() and not (semi & easy).any()
 
@@ -44,7 +45,7 @@ def test_boundary_cases_follow_eq6():
 ])
 def test_strategies(strategy, expected):
     w = sample_weights(F, S, 0.2, *strategy)
-    by_class = dict(zip(CLASSES, w.tolist()))
+    by_class = dict(zip(CLASSES, w.tolist(), strict=True))
     assert [by_class["hard"], by_class["semi"], by_class["easy"]] == pytest.approx(expected)
 
 
