@@ -15,14 +15,18 @@ import threading
 import traceback
 from collections.abc import Callable
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from .errors import Cancelled, UserError
+
+if TYPE_CHECKING:
+    from .mesh import Mesh
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
 
 
-def _load_input(spec: str):
+def load_input(spec: str) -> Mesh:
+    """A mesh file or ``builtin:NAME``."""
     from .mesh import load_mesh
     from .shapes import builtin_mesh, is_builtin
 
@@ -78,7 +82,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .schedule import load_preset
 
     schedule = load_preset(args.preset)
-    mesh = _load_input(args.mesh)
+    mesh = load_input(args.mesh)
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
     check_output_dir(out_dir, args.overwrite)
     from .device import resolve_device
@@ -99,7 +103,7 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .samples import sample_sdf, save_samples
     from .schedule import SamplingSettings
 
-    mesh = _load_input(args.mesh)
+    mesh = load_input(args.mesh)
     if args.points < 100:
         raise UserError(f"--points must be at least 100 (got {args.points})")
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
@@ -193,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     presets.add_argument("--json", action="store_true")
     presets.set_defaults(run=cmd_presets)
 
+    from .evaluate import add_parser as add_evaluate
+
+    add_evaluate(sub)
     return parser
 
 

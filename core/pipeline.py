@@ -11,6 +11,8 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
+
 from .errors import Cancelled, UserError
 from .extraction import extract_surface
 from .fileutil import write_json
@@ -18,9 +20,11 @@ from .mesh import Mesh
 from .metrics import surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
-from .samples import Normalization, sample_sdf
+from .samples import Normalization, SampleSet, sample_sdf
 from .schedule import Schedule, schedule_to_dict
 from .trainer import Trainer
+
+LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
 
 
 def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
@@ -35,8 +39,13 @@ def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
 def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
             seed: int = 0, precision: str | None = None, resolution: int | None = None,
             stage_resolution: int | None = None,
-            cancel: Callable[[], bool] | None = None) -> Iterator[dict]:
-    """Yield the event stream of one fit (see the README's protocol section)."""
+            cancel: Callable[[], bool] | None = None,
+            samples: SampleSet | None = None) -> Iterator[dict]:
+    """Yield the event stream of one fit (see the README's protocol section).
+
+    ``samples`` lets a caller reuse one sample set across fits (evaluations compare presets
+    on the same data); by default the mesh is sampled with the preset's settings.
+    """
     started = time.perf_counter()
     out_dir = Path(out_dir).resolve()
     stage_res = stage_resolution or schedule.extraction.resolution
@@ -56,7 +65,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
            "out_dir": str(out_dir)}
     try:
         t0 = time.perf_counter()
-        samples = sample_sdf(mesh, schedule.sampling, seed)
+        if samples is None:
+            samples = sample_sdf(mesh, schedule.sampling, seed)
         report["samples"] = len(samples.sdf)
         report["sampling_seconds"] = time.perf_counter() - t0
         yield {"event": "sampled", "samples": report["samples"],
@@ -76,13 +86,15 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             row = {"index": k, "steps": stage.steps, "layers": stage.layers,
                    "fade_in": stage.fade_in, "epsilon": stage.epsilon, "lambda": stage.lam,
                    "loss": event["loss"], "train_seconds": event["train_seconds"],
-                   "points_per_second": event["points_per_second"]}
+                   "points_per_second": event["points_per_second"],
+                   "loss_curve": _downsample(event["losses"], LOSS_CURVE_POINTS)}
             row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply", seed)
             report["stages"].append(row)
             write_json(out_dir / "report.json", report)
+            public = {key: value for key, value in row.items() if key != "loss_curve"}
             yield {"event": "stage_finished", "stage": k, "stages": len(schedule.stages),
                    "no_surface": row["mesh"] is None,
-                   **row, "mesh": _abs(out_dir, row["mesh"])}
+                   **public, "mesh": _abs(out_dir, row["mesh"])}
 
         final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
         save_model(out_dir / "model.pt", trainer.net, schedule, norm, trainer.active_layers)
@@ -103,6 +115,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         except OSError:
             pass  # the folder itself may be what failed; the original error matters more
         raise
+
+
+def _downsample(values: list[float], n: int) -> list[float]:
+    """At most ``n`` points of a loss history, each the mean of its span."""
+    if len(values) <= n:
+        return values
+    spans = np.array_split(np.asarray(values), n)
+    return [float(span.mean()) for span in spans]
 
 
 def _abs(out_dir: Path, name: str | None) -> str | None:

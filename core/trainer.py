@@ -8,7 +8,6 @@ with :meth:`Trainer.field` (the pipeline extracts a mesh there).
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable, Iterator
 
 import torch
@@ -69,7 +68,8 @@ class Trainer:
                    "epsilon": stage.epsilon, "lambda": stage.lam}
             self.active_layers = stage.layers
             self.net.train()
-            recent: deque[float] = deque(maxlen=max(1, min(20, stage.steps // 10 or 1)))
+            # Losses stay on the device until the stage ends: no sync per step on a GPU.
+            losses = torch.empty(stage.steps, device=self.device)
             stage_start = time.perf_counter()
             last_report = 0.0
             for step in range(stage.steps):
@@ -88,21 +88,24 @@ class Trainer:
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
+                losses[step] = loss.detach()
                 self.done_steps += 1
                 now = time.perf_counter()
                 last = step == stage.steps - 1
                 if last or step == 0 or now - last_report >= PROGRESS_INTERVAL_S:
-                    recent.append(float(loss))  # a device sync: only as often as we report
                     last_report = now
                     elapsed = now - started
                     yield {"event": "progress", "stage": k, "step": step + 1,
                            "steps": stage.steps, "done_steps": self.done_steps,
-                           "total_steps": total, "loss": recent[-1],
+                           "total_steps": total, "loss": float(loss),
                            "points_per_second": t.batch * (step + 1) / (now - stage_start),
                            "eta_seconds": elapsed / self.done_steps * (total - self.done_steps)}
             seconds = time.perf_counter() - stage_start
-            yield {"event": "stage_trained", "stage": k, "loss": sum(recent) / len(recent),
-                   "train_seconds": seconds, "points_per_second": t.batch * stage.steps / seconds}
+            history = losses.cpu()
+            tail = history[-max(1, stage.steps // 10):]  # the stage's loss: its last tenth
+            yield {"event": "stage_trained", "stage": k, "loss": float(tail.mean()),
+                   "losses": history.tolist(), "train_seconds": seconds,
+                   "points_per_second": t.batch * stage.steps / seconds}
 
     def field(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """The current network as an SDF of points in the normalised frame."""

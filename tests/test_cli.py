@@ -1,0 +1,150 @@
+"""The command line as a user meets it: outputs, the event stream, and every error path."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from core.ply import read_ply
+
+from .helpers import TINY, run_cli
+
+
+def one_line_error(result, status=2):
+    assert result.returncode == status, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.stderr
+    return lines[0]
+
+
+def test_presets_list_and_show():
+    listing = run_cli("presets")
+    assert listing.returncode == 0
+    for name in ("paper", "deepsdf", "sur", "sur_wo", "sam", "preview"):
+        assert name in listing.stdout
+    shown = run_cli("presets", "show", "paper", "--json")
+    data = json.loads(shown.stdout)
+    assert len(data["stages"]) == 7
+    assert set(data["stages"][0]) >= {"steps", "layers", "fade_in", "epsilon", "lambda"}
+    assert data["network"]["width"] == 512
+    assert "epsilon" in run_cli("presets", "show", str(TINY)).stdout
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "fit"
+    result = run_cli("fit", "builtin:capsule", "--preset", TINY, "--out", out, "--events",
+                     "--device", "cpu", "--seed", "1")
+    return out, result
+
+
+def test_fit_events_are_json_lines_only(fitted):
+    out, result = fitted
+    assert result.returncode == 0, result.stderr
+    events = [json.loads(line) for line in result.stdout.splitlines()]
+    assert events[0]["event"] == "started" and events[-1]["event"] == "finished"
+    finished = events[-1]
+    assert finished["final_mesh"] == str(out.resolve() / "final.ply")
+    stage_meshes = [e["mesh"] for e in events if e["event"] == "stage_finished"]
+    assert stage_meshes == [str(out.resolve() / f"stage_{k}.ply") for k in (1, 2, 3)]
+
+
+def test_fit_writes_every_result(fitted):
+    out, _ = fitted
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["final.ply", "model.pt", "report.json", "stage_1.ply", "stage_2.ply",
+                     "stage_3.ply"]  # and no temporary files left
+    report = json.loads((out / "report.json").read_text())
+    assert report["preset"] == "tiny" and len(report["stages"]) == 3
+
+
+def test_fit_refuses_to_overwrite(fitted):
+    out, _ = fitted
+    before = (out / "report.json").read_bytes()
+    line = one_line_error(run_cli("fit", "builtin:capsule", "--preset", TINY, "--out", out))
+    assert "already holds files" in line
+    assert (out / "report.json").read_bytes() == before
+
+
+def test_extract_again_at_another_resolution(fitted, tmp_path):
+    out, _ = fitted
+    target = tmp_path / "again.ply"
+    result = run_cli("extract", out / "model.pt", "--resolution", "24", "--out", target)
+    assert result.returncode == 0, result.stderr
+    vertices, faces = read_ply(target)
+    final_vertices, _ = read_ply(out / "final.ply")
+    assert len(faces) > 50
+    # Same shape in the same (input) coordinates, just coarser.
+    assert np.allclose(vertices.mean(0), final_vertices.mean(0), atol=0.05)
+
+
+def test_sample_writes_npz(tmp_path):
+    target = tmp_path / "s.npz"
+    result = run_cli("sample", "builtin:sphere", "--points", "5000", "--out", target)
+    assert result.returncode == 0, result.stderr
+    data = np.load(target)
+    assert data["points"].shape == (5000, 3) and data["points"].dtype == np.float32
+    assert data["sdf"].shape == (5000,) and data["sdf"].dtype == np.float32
+    assert data["center"].shape == (3,) and float(data["scale"]) > 0
+
+
+def test_cancel_through_stdin(tmp_path):
+    out = tmp_path / "fit"
+    result = run_cli("fit", "builtin:sphere", "--preset", "preview", "--out", out, "--events",
+                     "--device", "cpu", stdin="cancel\n")
+    assert result.returncode == 0, result.stderr
+    events = [json.loads(line) for line in result.stdout.splitlines()]
+    assert events[-1] == {"event": "cancelled"}
+    assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
+
+
+def write(path, text):
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("content, message", [
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
+    ("", "no vertices"),
+    ("v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN or infinite"),
+    ("v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n", "one point"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n", "flat"),
+    ("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 0 1 1\nf 1 2 3\n", "zero area"),
+    ("v 0 0 0\nv 1 0 0\nl 1 2\n", "no faces"),
+])
+def test_bad_meshes(tmp_path, content, message):
+    mesh = write(tmp_path / "bad.obj", content)
+    out = tmp_path / "out"
+    line = one_line_error(run_cli("fit", mesh, "--preset", TINY, "--out", out))
+    assert message in line
+    assert not out.exists()  # no half-written output folder
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fit", "missing.obj"], "no such file"),
+    (["fit", "{mesh}", "--preset", "nonexistent"], "unknown preset"),
+    (["fit", "{mesh}", "--preset", "{bad_preset}"], "stage 1: lambda"),
+    (["fit", "{mesh}", "--device", "tpu"], "unknown device"),
+    pytest.param(["fit", "{mesh}", "--device", "cuda"], "no CUDA", marks=pytest.mark.skipif(
+        torch.cuda.is_available(), reason="this machine has CUDA")),
+    (["fit", "{mesh}", "--resolution", "3", "--preset", "{tiny}"], "resolution must be"),
+    (["fit", "{text}"], "unsupported mesh format"),
+    (["fit", "builtin:teapot"], "unknown built-in shape"),
+    (["extract", "{text}", "--out", "x.ply"], "not a Curriculum SDF model"),
+    (["extract", "missing.pt", "--out", "x.ply"], "no such file"),
+    (["sample", "{mesh}", "--points", "5", "--out", "x.npz"], "--points"),
+])
+def test_usage_errors(tmp_path, args, message):
+    mesh = write(tmp_path / "tri.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
+                 "f 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    bad_preset = write(tmp_path / "bad.toml", "[[stages]]\nsteps = 1\nlayers = 8\nlambda = 2\n")
+    text = write(tmp_path / "notes.txt", "hello")
+    subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY}
+    argv = [str(subs.get(a, a)) for a in args]
+    if argv[0] == "fit":
+        argv += ["--out", str(tmp_path / "out")]
+    line = one_line_error(run_cli(*argv, cwd=tmp_path))
+    assert message in line
+    assert not (tmp_path / "out").exists()

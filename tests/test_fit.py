@@ -1,0 +1,101 @@
+"""End to end through the engine: a tiny schedule on a small closed shape."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from core.errors import Cancelled
+from core.modelfile import load_model
+from core.pipeline import run_fit
+from core.ply import read_ply
+from core.schedule import load_preset
+from core.shapes import builtin_mesh
+
+from .helpers import TINY
+
+
+@pytest.fixture(scope="module")
+def torus_fit(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit")
+    mesh = builtin_mesh("builtin:torus")
+    events = list(run_fit(mesh, load_preset(TINY), out, device="cpu", seed=3))
+    return mesh, out, events
+
+
+def test_event_stream_order(torus_fit):
+    _, out, events = torus_fit
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "started" and kinds[1] == "sampled" and kinds[-1] == "finished"
+    assert kinds.count("stage_started") == kinds.count("stage_finished") == 3
+    stages = [e["stage"] for e in events if e["event"] == "stage_finished"]
+    assert stages == [1, 2, 3]
+    progress = [e for e in events if e["event"] == "progress"]
+    assert progress[-1]["done_steps"] == progress[-1]["total_steps"] == 210
+    json.dumps(events)  # every event is plain JSON
+
+
+def test_quality_improves_through_the_stages(torus_fit):
+    _, out, _ = torus_fit
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "complete"
+    chamfers = [s["chamfer_x1e3"] for s in report["stages"]]
+    assert all(c is not None for c in chamfers)
+    assert chamfers[-1] < chamfers[0]
+    assert report["final"]["chamfer_x1e3"] < 5.0  # a torus, recognisably (×10³ units)
+    for key in ("index", "steps", "layers", "epsilon", "lambda", "loss", "train_seconds",
+                "points_per_second", "extract_seconds", "resolution", "vertices", "faces",
+                "chamfer_x1e3", "mesh_accuracy", "emd"):
+        assert key in report["stages"][0], key
+    for key in ("preset", "device", "samples", "sampling_seconds", "total_seconds"):
+        assert report[key] is not None, key
+
+
+def test_meshes_are_in_input_coordinates(torus_fit):
+    mesh, out, _ = torus_fit
+    vertices, faces = read_ply(out / "final.ply")
+    assert len(faces) > 100
+    # The torus (major 0.6, minor 0.25) spans ±0.85 in x and y, ±0.25 in z.
+    extent = vertices.max(axis=0) - vertices.min(axis=0)
+    assert np.allclose(extent, mesh.vertices.max(0) - mesh.vertices.min(0), atol=0.12)
+    for k in (1, 2, 3):
+        assert (out / f"stage_{k}.ply").is_file()
+
+
+def test_saved_model_reproduces_the_field(torus_fit):
+    mesh, out, _ = torus_fit
+    model = load_model(out / "model.pt")
+    assert model.active_layers == 4
+    # Points on the input surface, mapped to the unit frame, sit near the zero level.
+    surface = model.normalization.to_unit(mesh.vertices[::10])
+    with torch.no_grad():
+        values = model.net(torch.as_tensor(surface, dtype=torch.float32), 4)
+    assert values.abs().median() < 0.02
+
+
+def test_seeded_runs_are_reproducible(tmp_path):
+    mesh = builtin_mesh("builtin:sphere")
+    schedule = load_preset(TINY)
+    losses = []
+    for name in ("a", "b"):
+        events = run_fit(mesh, schedule, tmp_path / name, device="cpu", seed=7)
+        losses.append([e["loss"] for e in events if e["event"] == "stage_finished"])
+    assert losses[0] == losses[1]
+
+
+def test_cancel_stops_between_steps_and_says_so(tmp_path):
+    calls = {"n": 0}
+
+    def cancel():
+        calls["n"] += 1
+        return calls["n"] > 40
+
+    with pytest.raises(Cancelled):
+        for _ in run_fit(builtin_mesh("builtin:sphere"), load_preset(TINY), tmp_path,
+                         device="cpu", cancel=cancel):
+            pass
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["status"] == "cancelled"
+    assert len(report["stages"]) == 1  # stage 1 (30 steps) finished, stage 2 did not
+    assert not (tmp_path / "model.pt").exists()
