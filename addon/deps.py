@@ -1,0 +1,210 @@
+"""Which Python trains, and whether it has what the worker imports.
+
+Torch is far too large to bundle, so the worker runs either with a Python the user points
+to (one that already has torch) or with Blender's own Python plus packages installed on
+request into the extension's user folder. Nothing here imports torch: Blender's Python
+usually lacks it, and the answer must come from the interpreter that will really run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+
+# The extension's own package ("bl_ext.<repo>.curriculum_sdf" once installed); this module
+# lives one level below it.
+EXTENSION_PACKAGE = __package__.rpartition(".")[0]
+EXTENSION_ROOT = Path(__file__).resolve().parent.parent
+
+# import name → distribution name in requirements.txt; the worker imports all of these.
+MODULES = {
+    "torch": "torch",
+    "scipy": "scipy",
+    "skimage": "scikit-image",
+    "trimesh": "trimesh",
+    "igl": "libigl",
+    "numba": "numba",
+    "numpy": "numpy",
+}
+# numpy comes from whichever Python runs the worker and is never installed by us: upgrading
+# or shadowing Blender's numpy breaks Blender itself.
+INSTALLABLE = tuple(dist for dist in MODULES.values() if dist != "numpy")
+
+# Prints the import names the interpreter cannot find, without importing them (fast).
+_FIND_MISSING = (
+    "import importlib.util, json, sys\n"
+    "print(json.dumps([m for m in sys.argv[1:] if importlib.util.find_spec(m) is None]))"
+)
+# Prints torch's version and the devices it can use (slow: imports torch).
+_DESCRIBE_TORCH = (
+    "import json, torch\n"
+    "devices = ['cpu']\n"
+    "if torch.cuda.is_available():\n"
+    "    devices += [f'cuda:{i} {torch.cuda.get_device_name(i)}'"
+    " for i in range(torch.cuda.device_count())]\n"
+    "mps = getattr(torch.backends, 'mps', None)\n"
+    "if mps is not None and mps.is_available():\n"
+    "    devices.append('mps')\n"
+    "print(json.dumps({'torch': torch.__version__, 'devices': devices}))"
+)
+
+# Probe timeout: a cold interpreter start on a slow disk can take a few seconds.
+PROBE_SECONDS = 30.0
+
+
+def user_folder(*parts: str) -> Path:
+    """The extension's writable folder (deps, presets, jobs), created on demand."""
+    try:
+        base = Path(bpy.utils.extension_path_user(EXTENSION_PACKAGE, create=True))
+    except ValueError:
+        # Not running as an installed extension (tests, development checkouts).
+        base = Path(bpy.utils.user_resource("DATAFILES", path=EXTENSION_PACKAGE, create=True))
+    folder = base.joinpath(*parts)
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def site_packages() -> Path:
+    """Where "Install dependencies" puts packages for Blender's own Python."""
+    return user_folder("site-packages")
+
+
+def preferences() -> bpy.types.AddonPreferences | None:
+    """The add-on preferences, or None where the add-on is registered without being enabled."""
+    addon = bpy.context.preferences.addons.get(EXTENSION_PACKAGE)
+    return addon.preferences if addon is not None else None
+
+
+@dataclass(frozen=True)
+class TrainingPython:
+    executable: str
+    env: dict[str, str]
+    custom: bool  # the user's "Python for training" rather than Blender's own
+
+
+def training_python() -> TrainingPython:
+    """The interpreter and environment every worker subprocess is started with."""
+    prefs = preferences()
+    chosen = bpy.path.abspath(prefs.python_path) if prefs and prefs.python_path else ""
+    env = dict(os.environ)
+    if chosen:
+        # Blender's own variables must not leak into another installation's Python.
+        env.pop("PYTHONPATH", None)
+        env.pop("PYTHONHOME", None)
+        return TrainingPython(chosen, env, custom=True)
+    paths = [str(site_packages()), env.get("PYTHONPATH", "")]
+    env["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
+    return TrainingPython(sys.executable, env, custom=False)
+
+
+def popen_flags() -> int:
+    """No console window flashing up on Windows for each worker."""
+    return getattr(subprocess, "CREATE_NO_WINDOW", 0)
+
+
+@dataclass(frozen=True)
+class Status:
+    python: str
+    missing: tuple[str, ...]  # distribution names
+    problem: str  # one line, "" when the worker can run
+
+    @property
+    def ok(self) -> bool:
+        return not self.problem
+
+
+_status_cache: dict[tuple[str, str], Status] = {}
+
+
+def forget_status() -> None:
+    """Drop cached answers after the interpreter or the installed packages changed."""
+    _status_cache.clear()
+
+
+def status() -> Status:
+    """Whether the training Python can run the worker; cached because poll() asks on redraws."""
+    python = training_python()
+    key = (python.executable, python.env.get("PYTHONPATH", ""))
+    if key not in _status_cache:
+        _status_cache[key] = _probe_missing(python)
+    return _status_cache[key]
+
+
+def _probe_missing(python: TrainingPython) -> Status:
+    where = f"the Python for training ({python.executable})" if python.custom else "Blender"
+    hint = (
+        "set a Python with torch in the add-on preferences"
+        if python.custom
+        else "use Install Dependencies or set a Python for training in the add-on preferences"
+    )
+    if python.custom and not Path(python.executable).is_file():
+        return Status(python.executable, (), f"Python for training not found: {python.executable}")
+    try:
+        result = subprocess.run(
+            [python.executable, "-c", _FIND_MISSING, *MODULES],
+            env=python.env, capture_output=True, text=True, timeout=PROBE_SECONDS,
+            creationflags=popen_flags(),
+        )
+        missing_modules = json.loads(result.stdout.strip().splitlines()[-1])
+    except (OSError, subprocess.SubprocessError, ValueError, IndexError):
+        return Status(python.executable, (), f"cannot run {python.executable} as Python")
+    missing = tuple(MODULES[m] for m in missing_modules)
+    if not missing:
+        return Status(python.executable, (), "")
+    return Status(python.executable, missing,
+                  f"{where} lacks {', '.join(missing)}: {hint}")
+
+
+def check_command(python: TrainingPython) -> list[str]:
+    """The "Check" button's subprocess: prints {"torch": version, "devices": [...]}."""
+    return [python.executable, "-c", _DESCRIBE_TORCH]
+
+
+def describe_check(stdout: str) -> str:
+    """One line for the user from check_command's output."""
+    info = json.loads(stdout.strip().splitlines()[-1])
+    return f"torch {info['torch']}; devices: {', '.join(info['devices'])}"
+
+
+def pinned_requirements(requirements: Path = EXTENSION_ROOT / "requirements.txt") -> list[str]:
+    """The project's own pins for the installable packages, so Blender gets what we test."""
+    pins = {}
+    for line in requirements.read_text(encoding="utf-8").splitlines():
+        name, sep, version = line.strip().partition("==")
+        if sep:
+            pins[name.lower()] = f"{name}=={version}"
+    return [pins.get(dist.lower(), dist) for dist in INSTALLABLE]
+
+
+def install_command(target: Path, constraints: Path) -> list[str]:
+    """pip into ``target`` with Blender's Python; writes the numpy pin to ``constraints``.
+
+    pip's --target ignores what is installed, so without the constraint it would resolve a
+    numpy of its own choosing; pinned to Blender's version the others are built against it.
+    """
+    import numpy
+
+    constraints.write_text(f"numpy=={numpy.__version__}\n", encoding="utf-8")
+    return [
+        sys.executable, "-m", "pip", "install", "--disable-pip-version-check",
+        "--no-input", "--progress-bar", "off", "--upgrade",
+        "--target", str(target), "--constraint", str(constraints),
+        *pinned_requirements(),
+    ]
+
+
+def remove_numpy_copy(target: Path) -> None:
+    """Delete the numpy pip drops into ``target``: the worker must import Blender's own."""
+    import shutil
+
+    for path in target.glob("numpy*"):
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)

@@ -1,0 +1,279 @@
+"""Fit, Cancel, Re-extract and the preset buttons.
+
+Every operator turns bad input into one ``self.report({'ERROR'}, ...)`` line: UserError
+carries that line from wherever the problem is found.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import bpy
+from bpy.props import EnumProperty, IntProperty, StringProperty
+
+from ..core.errors import UserError
+from ..core.schedule import replace_settings
+from . import deps, jobs, presets, properties, results
+
+_OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
+
+
+def job_folder(source_name: str, output_dir: str = "") -> Path:
+    """``output_dir`` when given, else a fresh folder per fit under the user folder."""
+    if output_dir:
+        folder = Path(bpy.path.abspath(output_dir))
+    else:
+        safe = re.sub(r"[^\w.-]+", "_", source_name).strip("._") or "object"
+        folder = deps.user_folder("jobs") / f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _ensure_idle(key: str) -> None:
+    if jobs.get(key) is not None:
+        raise UserError(f"{key}: already fitting (cancel it first)")
+
+
+def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
+              output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
+              seed: int = -1) -> jobs.Job:
+    """Export ``source``, start its worker and return the job (not yet pumped).
+
+    Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings"; a ``preset`` given here
+    also brings its own preview and final resolutions.
+    """
+    settings = context.scene.curriculum_sdf
+    if source is None:
+        raise UserError("select a mesh object to fit")
+    _ensure_idle(source.name)
+    if not deps.status().ok:
+        raise UserError(deps.status().problem)
+    schedule = presets.load(preset or settings.preset)
+    if preset:
+        stage_resolution = schedule.extraction.resolution
+        resolution = resolution or schedule.extraction.final_resolution
+    else:
+        stage_resolution, resolution = settings.stage_resolution, resolution or settings.resolution
+    device = settings.device if device == "SETTINGS" else device
+    seed = settings.seed if seed < 0 else seed
+    folder = job_folder(source.name, output_dir)
+    mesh_path = folder / "input.ply"
+    results.export_source(context, source, mesh_path)
+
+    python = deps.training_python()
+    argv = [
+        # --overwrite: the folder already holds the input mesh and the log written here.
+        python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
+        "--events", "--overwrite",
+        "--preset", schedule.source, "--device", device.lower(), "--seed", str(seed),
+        "--resolution", str(resolution), "--stage-resolution", str(stage_resolution),
+    ]
+    run = results.FitRun(source, context.scene, settings.layout)
+    return jobs.Job(
+        source.name, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
+        log_path=folder / "worker.log", on_line=run.handle_line,
+        on_exit=lambda job: run.close(job.error or run.error, job.cancelled),
+    )
+
+
+def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
+    """Start ``python -m core extract`` on the final object's model at ``resolution``."""
+    source_name = final[results.SOURCE_KEY]
+    _ensure_idle(source_name)
+    model = Path(final.get(results.MODEL_KEY, ""))
+    if not model.is_file():
+        raise UserError(f"{final.name}: its model file is missing ({model})")
+    out = model.parent / f"final_{resolution}.ply"
+    python = deps.training_python()
+    argv = [python.executable, "-m", "core", "extract", str(model),
+            "--resolution", str(resolution), "--out", str(out)]
+    run = results.ExtractRun(final, out, resolution)
+    return jobs.Job(
+        source_name, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
+        log_path=model.parent / f"extract_{resolution}.log", on_line=run.handle_line,
+        on_exit=lambda job: run.close(job.error or run.error, job.cancelled),
+    )
+
+
+class _JobOperator:
+    """Shared by Fit and Re-extract: background runs wait, interactive ones go modal."""
+
+    _key: str
+    _timer: bpy.types.Timer | None = None
+
+    def launch(self, context: bpy.types.Context, job: jobs.Job) -> set[str]:
+        self._key = job.key
+        if bpy.app.background:
+            job.run()
+            return self.outcome(job.key)
+        jobs.start(job)
+        wm = context.window_manager
+        if context.window is not None:
+            # Only to notice the end and report it; the work is done by jobs.tick.
+            self._timer = wm.event_timer_add(0.5, window=context.window)
+            wm.modal_handler_add(self)
+            return {"RUNNING_MODAL"}
+        return {"FINISHED"}
+
+    def outcome(self, key: str) -> set[str]:
+        item = properties.progress(key)
+        if item is not None and item.error:
+            self.report({"ERROR"}, item.error)
+            return {"CANCELLED"}
+        if item is not None:
+            self.report({"INFO"}, f"{key}: {item.status}")
+        return {"FINISHED"}
+
+    def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        job = jobs.get(self._key)
+        if job is not None and event.type == "ESC":
+            job.cancel()
+        elif job is not None:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        return self.outcome(self._key)
+
+
+class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
+    """Fit a neural SDF to the active mesh, one new object per curriculum stage"""
+
+    bl_idname = "object.curriculum_sdf_fit"
+    bl_label = "Fit"
+    bl_options = {"REGISTER"}
+
+    preset: StringProperty(name="Preset", description="Preset name or TOML path ('' = panel)")
+    output_dir: StringProperty(name="Output Folder", subtype="DIR_PATH",
+                               description="Where the worker writes ('' = a new job folder)")
+    resolution: IntProperty(name="Final Resolution", default=0, min=0, max=1024,
+                            description="Final mesh grid (0 = settings)")
+    device: EnumProperty(name="Device", items=_OVERRIDE_DEVICE, default="SETTINGS")
+    seed: IntProperty(name="Seed", default=-1, min=-1, description="-1 = settings")
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        status = deps.status()
+        if not status.ok:
+            cls.poll_message_set(status.problem)
+        return status.ok
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        try:
+            job = start_fit(
+                context, context.active_object, preset=self.preset, output_dir=self.output_dir,
+                resolution=self.resolution, device=self.device, seed=self.seed,
+            )
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return self.launch(context, job)
+
+
+class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
+    """Build the final mesh again from the trained model at another resolution"""
+
+    bl_idname = "object.curriculum_sdf_reextract"
+    bl_label = "Re-extract"
+    bl_options = {"REGISTER"}
+
+    resolution: IntProperty(name="Resolution", default=0, min=0, max=1024,
+                            description="Marching-cubes grid (0 = the panel's final resolution)")
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        source = results.source_name_of(context.active_object)
+        if results.final_object(source) is None:
+            cls.poll_message_set("Fit the active object first (no final result with a model)")
+            return False
+        return True
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        final = results.final_object(results.source_name_of(context.active_object))
+        resolution = self.resolution or context.scene.curriculum_sdf.resolution
+        try:
+            job = start_reextract(final, resolution)
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return self.launch(context, job)
+
+
+class OBJECT_OT_curriculum_sdf_cancel(bpy.types.Operator):
+    """Stop the active object's fit; the stages already imported stay"""
+
+    bl_idname = "object.curriculum_sdf_cancel"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return jobs.get(results.source_name_of(context.active_object)) is not None
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        jobs.get(results.source_name_of(context.active_object)).cancel()
+        return {"FINISHED"}
+
+
+class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
+    """Save the current schedule and resolutions as a preset of your own"""
+
+    bl_idname = "scene.curriculum_sdf_preset_save"
+    bl_label = "Save Preset"
+
+    name: StringProperty(name="Name")
+
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        self.name = f"{context.scene.curriculum_sdf.preset}_custom"
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        settings = context.scene.curriculum_sdf
+        try:
+            schedule = presets.load(settings.preset)
+            schedule = replace_settings(
+                schedule, "extraction", resolution=settings.stage_resolution,
+                final_resolution=settings.resolution,
+            )
+            path = presets.save(schedule, self.name.strip())
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        settings.preset = path.stem
+        self.report({"INFO"}, f"Saved preset {path.stem} ({path})")
+        return {"FINISHED"}
+
+
+class SCENE_OT_curriculum_sdf_preset_delete(bpy.types.Operator):
+    """Delete the selected preset (only your own; built-ins stay)"""
+
+    bl_idname = "scene.curriculum_sdf_preset_delete"
+    bl_label = "Delete Preset"
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        preset = presets.find(context.scene.curriculum_sdf.preset)
+        if preset is None or preset["builtin"]:
+            cls.poll_message_set("Built-in presets cannot be deleted")
+            return False
+        return True
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        settings = context.scene.curriculum_sdf
+        name = settings.preset
+        try:
+            presets.delete(name)
+        except UserError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        settings.preset = presets.DEFAULT
+        self.report({"INFO"}, f"Deleted preset {name}")
+        return {"FINISHED"}
+
+
+CLASSES = [
+    OBJECT_OT_curriculum_sdf_fit,
+    OBJECT_OT_curriculum_sdf_reextract,
+    OBJECT_OT_curriculum_sdf_cancel,
+    SCENE_OT_curriculum_sdf_preset_save,
+    SCENE_OT_curriculum_sdf_preset_delete,
+]

@@ -1,0 +1,115 @@
+"""The "SDF" sidebar tab: preset and schedule, settings, Fit/Cancel, progress, results."""
+
+from __future__ import annotations
+
+import bpy
+
+from ..core.errors import UserError
+from . import deps, jobs, operators, presets, properties, results
+
+
+def _eta(seconds: float) -> str:
+    minutes, secs = divmod(int(seconds), 60)
+    return f"{minutes}:{secs:02d}"
+
+
+class VIEW3D_PT_curriculum_sdf(bpy.types.Panel):
+    bl_label = "Curriculum SDF"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SDF"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        settings = context.scene.curriculum_sdf
+        _draw_dependencies(layout)
+
+        row = layout.row(align=True)
+        row.prop(settings, "preset", text="")
+        row.operator(operators.SCENE_OT_curriculum_sdf_preset_save.bl_idname, text="",
+                     icon="ADD")
+        row.operator(operators.SCENE_OT_curriculum_sdf_preset_delete.bl_idname, text="",
+                     icon="REMOVE")
+        _draw_schedule(layout, settings.preset)
+
+        col = layout.column(align=True)
+        for name in ("stage_resolution", "resolution", "device", "seed", "layout"):
+            col.prop(settings, name)
+
+        source = results.source_name_of(context.active_object)
+        item = properties.progress(source) if source else None
+        row = layout.row(align=True)
+        row.scale_y = 1.4
+        row.operator(operators.OBJECT_OT_curriculum_sdf_fit.bl_idname, icon="PLAY")
+        if jobs.get(source) is not None:
+            row.operator(operators.OBJECT_OT_curriculum_sdf_cancel.bl_idname, icon="CANCEL")
+        if item is not None:
+            _draw_progress(layout, item)
+        _draw_results(layout, source)
+
+
+def _draw_dependencies(layout: bpy.types.UILayout) -> None:
+    status = deps.status()
+    if status.ok:
+        return
+    box = layout.box()
+    box.alert = True
+    box.label(text="Training is not available", icon="ERROR")
+    for part in status.problem.split(": ", 1):
+        box.label(text=part)
+    op = box.operator("preferences.addon_show", text="Open Preferences", icon="PREFERENCES")
+    op.module = deps.EXTENSION_PACKAGE
+
+
+def _draw_schedule(layout: bpy.types.UILayout, preset: str) -> None:
+    try:
+        schedule = presets.load(preset)
+    except UserError as exc:
+        layout.label(text=str(exc), icon="ERROR")
+        return
+    net = schedule.network
+    layout.label(text=f"{net.depth}×{net.width} network, {schedule.total_steps} steps")
+    grid = layout.grid_flow(row_major=True, columns=5, even_columns=True, align=True)
+    for heading in ("Stage", "Layers", "ε", "λ", "Steps"):
+        grid.label(text=heading)
+    for k, stage in enumerate(schedule.stages, 1):
+        layers = f"{stage.layers}{'+' if stage.fade_in else ''}"
+        for cell in (str(k), layers, f"{stage.epsilon:g}", f"{stage.lam:g}",
+                     str(stage.steps)):
+            grid.label(text=cell)
+
+
+def _draw_progress(layout: bpy.types.UILayout,
+                   item: properties.CurriculumSDFJobProgress) -> None:
+    if item.running and item.kind == "fit" and item.total_steps:
+        text = (f"Stage {item.stage}/{item.stages} · step {item.step}/{item.steps} · "
+                f"loss {item.loss:.4f} · {_eta(item.eta_seconds)} left")
+        layout.progress(factor=item.factor, type="BAR", text=text)
+    elif item.running:
+        layout.label(text=item.status, icon="SORTTIME")
+    elif item.error:
+        col = layout.column()
+        col.alert = True
+        col.label(text=item.error, icon="ERROR")
+    else:
+        layout.label(text=item.status, icon="INFO")
+
+
+def _draw_results(layout: bpy.types.UILayout, source: str) -> None:
+    stages = [o for o in results.result_objects(source) if "chamfer_x1e3" in o]
+    if stages:
+        box = layout.box()
+        box.label(text="Chamfer ×10³ per stage (lower is better)")
+        worst = max(o["chamfer_x1e3"] for o in stages) or 1.0
+        for obj in stages:
+            row = box.row()
+            row.label(text=f"Stage {obj[results.STAGE_KEY]}")
+            row.progress(factor=obj["chamfer_x1e3"] / worst, type="BAR",
+                         text=f"{obj['chamfer_x1e3']:.3f}")
+    if results.final_object(source) is not None:
+        # Resolution 0: the "Final Resolution" field above.
+        layout.operator(operators.OBJECT_OT_curriculum_sdf_reextract.bl_idname,
+                        icon="MESH_ICOSPHERE")
+
+
+CLASSES = [VIEW3D_PT_curriculum_sdf]

@@ -1,0 +1,103 @@
+"""Presets as the add-on sees them: built-ins from the engine, user ones in the user folder.
+
+Loading and validation are the engine's (core.schedule, torch-free); this module adds the
+user folder, writing a schedule back to TOML, and the enum items the panel shows.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from ..core import schedule as core_schedule
+from ..core.errors import UserError
+from ..core.fileutil import atomic_path
+from .deps import user_folder
+
+DEFAULT = "preview"
+
+
+def user_dir() -> Path:
+    return user_folder("presets")
+
+
+def available() -> list[dict[str, Any]]:
+    """Built-ins then user presets: name, path, description, builtin."""
+    return core_schedule.list_presets(user_dir())
+
+
+def load(name_or_path: str) -> core_schedule.Schedule:
+    return core_schedule.load_preset(name_or_path, user_dir())
+
+
+def find(name: str) -> dict[str, Any] | None:
+    return next((p for p in available() if p["name"] == name), None)
+
+
+def save(schedule: core_schedule.Schedule, name: str) -> Path:
+    """Write ``schedule`` as user preset ``name``; checked by loading it back."""
+    if not re.fullmatch(r"[\w.-]+", name) or name.startswith("."):
+        raise UserError(f"preset name {name!r}: use letters, digits, '_', '-' or '.'")
+    existing = find(name)
+    if existing and existing["builtin"]:
+        raise UserError(f"{name!r} is a built-in preset; choose another name")
+    data = core_schedule.schedule_to_dict(schedule)
+    data["name"] = name
+    path = user_dir() / f"{name}.toml"
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(to_toml(data), encoding="utf-8")
+    load(str(path))
+    return path
+
+
+def delete(name: str) -> None:
+    preset = find(name)
+    if preset is None:
+        raise UserError(f"no preset named {name!r}")
+    if preset["builtin"]:
+        raise UserError(f"{name!r} is a built-in preset and cannot be deleted")
+    Path(preset["path"]).unlink(missing_ok=True)
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """TOML for ``schedule_to_dict`` output: scalars, tables of scalars, stage tables.
+
+    The standard library reads TOML but cannot write it; the schedule's shape is fixed and
+    small, and every value's JSON spelling is valid TOML (strings, numbers, booleans, lists).
+    """
+    lines = [f"{key} = {_value(value)}" for key, value in data.items()
+             if not isinstance(value, dict | list)]
+    for key, table in data.items():
+        if isinstance(table, dict):
+            lines += ["", f"[{key}]"] + [f"{k} = {_value(v)}" for k, v in table.items()]
+    for stage in data.get("stages", []):
+        lines += ["", "[[stages]]"] + [f"{k} = {_value(v)}" for k, v in stage.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _value(value: Any) -> str:
+    return json.dumps(value, ensure_ascii=False)
+
+
+def default_index() -> int:
+    """Position of the default preset in the enum (built-ins come first, so it is stable)."""
+    names = [p["name"] for p in core_schedule.list_presets() if p["builtin"]]
+    return names.index(DEFAULT) if DEFAULT in names else 0
+
+
+# Blender keeps only pointers to enum item strings: the list must outlive the callback.
+_enum_items: list[tuple[str, str, str]] = []
+
+
+def enum_items(_self: object = None, _context: object = None) -> list[tuple[str, str, str]]:
+    try:
+        presets = available()
+    except (OSError, UserError):
+        presets = []
+    _enum_items[:] = [
+        (p["name"], p["name"] if p["builtin"] else f"{p['name']} (user)", p["description"])
+        for p in presets
+    ] or [(DEFAULT, DEFAULT, "")]
+    return _enum_items

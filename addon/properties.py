@@ -1,0 +1,114 @@
+"""Settings the user picks (saved with the scene) and job progress (window manager, unsaved)."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+from ..core.errors import UserError
+from . import presets
+
+DEVICES = [
+    ("AUTO", "Auto", "CUDA when the training Python has a GPU, else CPU"),
+    ("CPU", "CPU", "Train on the CPU"),
+    ("CUDA", "CUDA", "Train on an NVIDIA GPU"),
+]
+LAYOUTS = [
+    ("OVERLAY", "Overlay", "Each stage on top of the source object"),
+    ("SIDE_BY_SIDE", "Side by Side", "Stages in a row along +X, one bounding box apart"),
+]
+
+
+def _preset_changed(self: CurriculumSDFSettings, _context: bpy.types.Context) -> None:
+    """A preset brings its own preview and final resolutions."""
+    try:
+        extraction = presets.load(self.preset).extraction
+    except UserError:
+        return  # the panel shows the problem; keep the user's numbers
+    self.stage_resolution = extraction.resolution
+    self.resolution = extraction.final_resolution
+
+
+_DEFAULT_EXTRACTION = presets.load(presets.DEFAULT).extraction
+
+
+class CurriculumSDFSettings(bpy.types.PropertyGroup):
+    preset: EnumProperty(
+        name="Preset", description="Curriculum schedule (built-in or your own)",
+        items=presets.enum_items, update=_preset_changed, default=presets.default_index(),
+    )
+    stage_resolution: IntProperty(
+        name="Preview Resolution", description="Marching-cubes grid of each stage's mesh",
+        default=_DEFAULT_EXTRACTION.resolution, min=8, max=1024,
+    )
+    resolution: IntProperty(
+        name="Final Resolution", description="Marching-cubes grid of the final mesh",
+        default=_DEFAULT_EXTRACTION.final_resolution, min=8, max=1024,
+    )
+    device: EnumProperty(name="Device", items=DEVICES, default="AUTO")
+    seed: IntProperty(name="Seed", description="Sampling and initialisation seed",
+                      default=0, min=0)
+    layout: EnumProperty(name="Layout", items=LAYOUTS, default="OVERLAY")
+    new_preset_name: StringProperty(name="Name", description="Name of the preset to save")
+
+
+class CurriculumSDFJobProgress(bpy.types.PropertyGroup):
+    """What the panel shows about one job; ``name`` is the source object's name."""
+
+    kind: StringProperty()  # "fit" or "extract"
+    running: BoolProperty()
+    stage: IntProperty()
+    stages: IntProperty()
+    step: IntProperty()
+    steps: IntProperty()
+    done_steps: IntProperty()
+    total_steps: IntProperty()
+    loss: FloatProperty()
+    eta_seconds: FloatProperty()
+    status: StringProperty()
+    error: StringProperty()
+
+    @property
+    def factor(self) -> float:
+        return self.done_steps / self.total_steps if self.total_steps else 0.0
+
+
+class CurriculumSDFStatus(bpy.types.PropertyGroup):
+    jobs: CollectionProperty(type=CurriculumSDFJobProgress)
+    deps_message: StringProperty()  # last result of Install / Check
+    deps_running: BoolProperty()
+
+
+def progress(key: str, *, create: bool = False) -> CurriculumSDFJobProgress | None:
+    """The progress entry of ``key`` (a source object's name)."""
+    jobs = bpy.context.window_manager.curriculum_sdf.jobs
+    item = jobs.get(key)
+    if item is None and create:
+        item = jobs.add()
+        item.name = key
+    return item
+
+
+def status() -> CurriculumSDFStatus:
+    return bpy.context.window_manager.curriculum_sdf
+
+
+CLASSES = [CurriculumSDFSettings, CurriculumSDFJobProgress, CurriculumSDFStatus]
+
+
+def register() -> None:
+    bpy.types.Scene.curriculum_sdf = PointerProperty(type=CurriculumSDFSettings)
+    bpy.types.WindowManager.curriculum_sdf = PointerProperty(type=CurriculumSDFStatus)
+
+
+def unregister() -> None:
+    del bpy.types.WindowManager.curriculum_sdf
+    del bpy.types.Scene.curriculum_sdf

@@ -1,0 +1,372 @@
+"""The Blender extension with real bpy 5.0.1 and the real worker (``python -m core``).
+
+bpy as a module has no event loop: timers never fire and panels are never drawn, so the
+interactive path is driven by calling ``jobs.tick`` by hand and panels are drawn into a
+stub layout. Background mode (``bpy.app.background``) is what the operator sees here.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+import zipfile
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+
+import numpy as np
+import pytest
+
+from .conftest import ADDON_MODULE
+
+bpy = pytest.importorskip("bpy")
+
+pytestmark = pytest.mark.blender
+
+
+class StubLayout:
+    """Records what a draw() call puts on screen; every sub-layout is another stub."""
+
+    def __init__(self, texts: list[str] | None = None) -> None:
+        self.texts = [] if texts is None else texts
+
+    def __getattr__(self, name: str):
+        def call(*args, **kwargs):
+            text = kwargs.get("text")
+            if text:
+                self.texts.append(text)
+            return StubLayout(self.texts)
+
+        return call
+
+
+def draw_panel(addon: ModuleType) -> list[str]:
+    layout = StubLayout()
+    addon.addon.panel.VIEW3D_PT_curriculum_sdf.draw(SimpleNamespace(layout=layout), bpy.context)
+    return layout.texts
+
+
+def source_vertices(obj) -> np.ndarray:
+    co = np.empty(len(obj.data.vertices) * 3)
+    obj.data.vertices.foreach_get("co", co)
+    return co
+
+
+def result(name: str):
+    return bpy.data.objects.get(name)
+
+
+def tick_until(addon: ModuleType, done, timeout: float = 120.0) -> None:
+    """Call the add-on's timer function like Blender would, until ``done()``."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        assert time.monotonic() < deadline, "timed out waiting for the worker"
+        addon.addon.jobs.tick()
+        time.sleep(0.05)
+
+
+def set_training_python(addon: ModuleType, path: str) -> None:
+    prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
+    prefs.python_path = path  # its update callback forgets the cached status
+
+
+# --- registration and packaging -------------------------------------------------------
+
+
+def test_register_unregister_twice_leaves_nothing_behind(addon):
+    import addon_utils
+
+    jobs = addon.addon.jobs
+    handlers = len(bpy.app.handlers.load_pre)
+    for _ in range(2):
+        addon_utils.disable(ADDON_MODULE, default_set=True)
+        assert not hasattr(bpy.types, "VIEW3D_PT_curriculum_sdf")
+        assert not hasattr(bpy.types, "OBJECT_OT_curriculum_sdf_fit")
+        assert not hasattr(bpy.types.Scene, "curriculum_sdf")
+        assert not hasattr(bpy.types.WindowManager, "curriculum_sdf")
+        assert len(bpy.app.handlers.load_pre) == handlers - 1
+        assert not bpy.app.timers.is_registered(jobs.tick)
+        addon_utils.enable(ADDON_MODULE, default_set=True)
+        assert hasattr(bpy.types, "VIEW3D_PT_curriculum_sdf")
+        assert hasattr(bpy.types.Scene, "curriculum_sdf")
+        assert len(bpy.app.handlers.load_pre) == handlers
+    assert bpy.ops.object.curriculum_sdf_fit.poll()
+
+
+def test_zip_builds_validates_and_installs_as_extension(tmp_path):
+    from tools.build_extension import build
+
+    zip_path = build(output_dir=tmp_path / "dist")
+    names = set(zipfile.ZipFile(zip_path).namelist())
+    assert {"blender_manifest.toml", "__init__.py", "addon/__init__.py", "core/cli.py",
+            "presets/preview.toml", "requirements.txt"} <= names
+    assert not [n for n in names if n.split("/")[0] in (
+        "tests", "bench", "tools", ".venv", ".git", "dist", "out") or n.endswith(".pyc")]
+
+    # A fresh Python with its own Blender user folder, so this process stays clean.
+    script = textwrap.dedent(f"""
+        import bpy
+        result = bpy.ops.extensions.package_install_files(
+            filepath={str(zip_path)!r}, repo="user_default", enable_on_install=True)
+        assert result == {{"FINISHED"}}, result
+        package = "bl_ext.user_default.curriculum_sdf"
+        assert package in bpy.context.preferences.addons, list(bpy.context.preferences.addons)
+        assert hasattr(bpy.types, "VIEW3D_PT_curriculum_sdf")
+        import importlib
+        deps = importlib.import_module(package + ".addon.deps")
+        print("USER", deps.user_folder())
+        print("PRESETS", bpy.context.scene.curriculum_sdf.preset)
+    """)
+    home = tmp_path / "home"
+    home.mkdir()
+    env = dict(os.environ, HOME=str(home), BLENDER_USER_RESOURCES=str(home / "blender"))
+    done = subprocess.run([sys.executable, "-c", script], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"USER {home / 'blender'}" in done.stdout
+    assert "PRESETS preview" in done.stdout
+
+
+# --- fitting --------------------------------------------------------------------------
+
+
+def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_path):
+    before = source_vertices(suzanne)
+    matrix = suzanne.matrix_world.copy()
+    out = tmp_path / "job"
+
+    assert bpy.ops.object.curriculum_sdf_fit(
+        preset=str(tiny_preset), output_dir=str(out), device="CPU") == {"FINISHED"}
+
+    collection = bpy.data.collections["Curriculum SDF: Suzanne"]
+    assert collection.name in bpy.context.scene.collection.children
+    names = sorted(o.name for o in collection.objects)
+    assert names == ["Suzanne · final", "Suzanne · stage 1", "Suzanne · stage 2"]
+    for k in (1, 2):
+        obj = result(f"Suzanne · stage {k}")
+        assert obj["curriculum_sdf_stage"] == k
+        assert obj["curriculum_sdf_source"] == "Suzanne"
+        assert obj["layers"] == k + 2
+        assert obj["steps"] == 5
+        assert obj["chamfer_x1e3"] > 0 and obj["loss"] > 0
+        assert obj["epsilon"] == pytest.approx((0.025, 0.01)[k - 1])
+        assert obj["lambda"] == pytest.approx((0.0, 0.1)[k - 1])
+        assert len(obj.data.polygons) > 100
+        assert np.allclose(np.array(obj.matrix_world), np.array(matrix))
+    final = result("Suzanne · final")
+    assert final["curriculum_sdf_final"] and final["curriculum_sdf_stage"] == 2
+    assert Path(final["curriculum_sdf_model"]) == out / "model.pt"
+    assert Path(final["curriculum_sdf_report"]).is_file()
+    # Meshes live in the source's local frame: its bounding box, not the world's.
+    local = np.array([v.co for v in final.data.vertices])
+    assert np.abs(local).max() < 2.0
+    # The source is only read.
+    assert np.array_equal(source_vertices(suzanne), before)
+    assert suzanne.matrix_world == matrix and len(suzanne.modifiers) == 0
+
+    texts = draw_panel(addon)
+    assert "Chamfer ×10³ per stage (lower is better)" in texts
+
+    # Re-extract: same object, new mesh from the saved model, no training.
+    bpy.context.view_layer.objects.active = final
+    faces = len(final.data.polygons)
+    assert bpy.ops.object.curriculum_sdf_reextract(resolution=20) == {"FINISHED"}
+    final = result("Suzanne · final")
+    assert final["resolution"] == 20 and 0 < len(final.data.polygons) < faces
+    assert (out / "final_20.ply").is_file()
+
+
+def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny_preset,
+                                                            tmp_path):
+    jobs, operators = addon.addon.jobs, addon.addon.operators
+    bpy.context.scene.curriculum_sdf.layout = "SIDE_BY_SIDE"
+    width = addon.addon.results.world_width(suzanne)
+    job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(tiny_preset),
+                                         output_dir=str(tmp_path / "job")))
+    assert bpy.app.timers.is_registered(jobs.tick)
+    seen_while_running: set[str] = set()
+    progress_texts: list[str] = []
+
+    def done() -> bool:
+        running = job.process.poll() is None
+        for k in (1, 2):
+            if running and result(f"Suzanne · stage {k}"):
+                seen_while_running.add(f"stage {k}")
+        if running and not progress_texts:
+            progress_texts.extend(t for t in draw_panel(addon) if t.startswith("Stage "))
+        return jobs.get("Suzanne") is None
+
+    tick_until(addon, done)
+    assert "stage 1" in seen_while_running
+    item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
+    assert item.status == "Finished" and not item.error and item.total_steps == 10
+    # Side by side: stage k one bounding-box width along +X, the final one after them.
+    for k, name in ((1, "stage 1"), (2, "stage 2"), (3, "final")):
+        offset = result(f"Suzanne · {name}").matrix_world.translation - suzanne.location
+        assert offset.x == pytest.approx(width * k, rel=1e-5)
+    assert jobs.tick() is None  # nothing left: the timer unregisters itself
+
+
+def test_cancel_keeps_imported_stages_and_source_deleted_mid_fit(addon, suzanne, slow_preset,
+                                                                 tmp_path):
+    jobs, operators = addon.addon.jobs, addon.addon.operators
+    job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(slow_preset),
+                                         output_dir=str(tmp_path / "job")))
+    with pytest.raises(RuntimeError, match="already fitting"):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(slow_preset))
+
+    matrix = suzanne.matrix_world.copy()
+    bpy.data.objects.remove(suzanne)  # the user deletes the source mid-fit
+    tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
+    assert np.allclose(np.array(result("Suzanne · stage 1").matrix_world), np.array(matrix))
+
+    started = time.monotonic()
+    job.cancel()
+    assert time.monotonic() - started < 1.5
+    assert job.process.poll() is not None
+    for _ in range(5):
+        jobs.tick()
+    assert jobs.get("Suzanne") is None
+    assert result("Suzanne · stage 1") is not None
+    assert result("Suzanne · stage 2") is None and result("Suzanne · final") is None
+    assert bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"].status == "Cancelled"
+
+
+def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_preset,
+                                                          tmp_path):
+    jobs, operators = addon.addon.jobs, addon.addon.operators
+    job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(slow_preset),
+                                         output_dir=str(tmp_path / "job")))
+    tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
+    job.process.kill()
+    tick_until(addon, lambda: jobs.get("Suzanne") is None, timeout=10)
+    item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
+    assert item.status == "Failed" and "killed" in item.error
+    assert any("killed" in t for t in draw_panel(addon))
+    assert result("Suzanne · stage 1") is not None
+    bpy.data.meshes.new("still fine")  # Blender is unharmed
+
+
+@pytest.mark.parametrize("case, message", [
+    ("camera", "not a mesh"),
+    ("empty_mesh", "no vertices"),
+    ("edges_only", "no faces"),
+    ("zero_scale", "zero scale"),
+])
+def test_bad_input_is_one_error_line_and_no_scene_change(addon, blank_scene, case, message):
+    if case == "camera":
+        obj = bpy.data.objects.new("Thing", bpy.data.cameras.new("Thing"))
+    else:
+        mesh = bpy.data.meshes.new("Thing")
+        if case == "edges_only":
+            mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1), (1, 2)], [])
+        elif case == "zero_scale":
+            mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], [],
+                             [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)])
+        obj = bpy.data.objects.new("Thing", mesh)
+        if case == "zero_scale":
+            obj.scale = (1.0, 0.0, 1.0)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    objects = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match=message) as error:
+        bpy.ops.object.curriculum_sdf_fit()
+    assert "Traceback" not in str(error.value)
+    assert len(bpy.data.objects) == objects and not bpy.data.collections
+    assert addon.addon.jobs.get("Thing") is None
+
+
+# --- dependencies, presets, drawing ----------------------------------------------------
+
+
+@pytest.fixture
+def python_without_torch(tmp_path: Path) -> Path:
+    """A real interpreter that lacks torch: a bare venv (no pip, no packages)."""
+    venv = tmp_path / "bare-venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
+                   timeout=120)
+    return next(p for p in (venv / "bin" / "python", venv / "Scripts" / "python.exe")
+                if p.exists())
+
+
+def test_missing_dependencies_disable_fit_with_the_reason(addon, suzanne,
+                                                          python_without_torch):
+    try:
+        set_training_python(addon, str(python_without_torch))
+        assert not bpy.ops.object.curriculum_sdf_fit.poll()
+        problem = addon.addon.deps.status().problem
+        assert "lacks torch" in problem and str(python_without_torch) in problem
+        texts = draw_panel(addon)
+        assert "Training is not available" in texts and "Open Preferences" in texts
+        with pytest.raises(RuntimeError, match="lacks torch"):
+            bpy.ops.preferences.curriculum_sdf_check()
+        set_training_python(addon, str(python_without_torch.parent / "missing-python"))
+        assert "not found" in addon.addon.deps.status().problem
+    finally:
+        set_training_python(addon, "")
+    assert bpy.ops.object.curriculum_sdf_fit.poll()
+
+
+def test_check_reports_torch_and_devices_of_the_training_python(addon):
+    try:
+        set_training_python(addon, sys.executable)
+        assert bpy.ops.preferences.curriculum_sdf_check() == {"FINISHED"}
+        message = bpy.context.window_manager.curriculum_sdf.deps_message
+        import torch
+
+        assert message.startswith(f"torch {torch.__version__}; devices: cpu")
+    finally:
+        set_training_python(addon, "")
+
+
+def test_install_refuses_offline_and_reports_pip_failure(addon, monkeypatch, tmp_path):
+    deps = addon.addon.deps
+    system = bpy.context.preferences.system
+    system.use_online_access = False
+    with pytest.raises(RuntimeError, match="Online access is disabled"):
+        bpy.ops.preferences.curriculum_sdf_install()
+
+    # Online, but pip finds no packages anywhere: the job runs pip and says it failed.
+    monkeypatch.setenv("PIP_NO_INDEX", "1")
+    monkeypatch.setenv("PIP_FIND_LINKS", str(tmp_path))
+    system.use_online_access = True
+    try:
+        with pytest.raises(RuntimeError, match="Install failed"):
+            bpy.ops.preferences.curriculum_sdf_install()
+    finally:
+        system.use_online_access = False
+    constraints = deps.site_packages().parent / "constraints.txt"
+    assert constraints.read_text() == f"numpy=={np.__version__}\n"
+    argv = deps.install_command(deps.site_packages(), constraints)
+    assert "torch==2.15.0" in argv and not [a for a in argv if a.startswith("numpy")]
+    assert argv[:4] == [sys.executable, "-m", "pip", "install"]
+
+
+def test_presets_save_load_delete(addon, blank_scene):
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = "preview"
+    settings.stage_resolution, settings.resolution = 48, 64
+    assert not bpy.ops.scene.curriculum_sdf_preset_delete.poll()  # a built-in
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="mine") == {"FINISHED"}
+    assert settings.preset == "mine"
+    from curriculum_sdf.core.schedule import load_preset
+
+    path = addon.addon.presets.user_dir() / "mine.toml"
+    schedule = load_preset(path)
+    assert (schedule.extraction.resolution, schedule.extraction.final_resolution) == (48, 64)
+    assert schedule.stages == load_preset("preview").stages
+    with pytest.raises(RuntimeError, match="built-in"):
+        bpy.ops.scene.curriculum_sdf_preset_save(name="paper")
+    assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
+    assert not path.exists() and settings.preset == "preview"
+
+
+def test_panel_and_preferences_draw(addon, suzanne):
+    texts = draw_panel(addon)
+    assert {"Stage", "Layers", "ε", "λ", "Steps"} <= set(texts)
+    layout = StubLayout()
+    prefs = addon.addon.preferences.CurriculumSDFPreferences
+    prefs.draw(SimpleNamespace(layout=layout, python_path=""), bpy.context)
+    assert any(t.startswith("Training runs with") for t in layout.texts)
