@@ -17,6 +17,7 @@ from typing import IO
 
 import bpy
 
+from ..core.errors import UserError
 from .deps import popen_flags
 
 # The protocol asks the worker to stop between steps; after this it is terminated, then
@@ -56,12 +57,15 @@ class Job:
         self.cancelled = False
         self.done = False
         self._lines: queue.Queue[str | None] = queue.Queue()
-        with open(log_path, "wb") as log:
-            # The child keeps its own copy of the log handle; ours can close right away.
-            self.process = subprocess.Popen(
-                argv, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                stderr=log, creationflags=popen_flags(),
-            )
+        try:
+            with open(log_path, "wb") as log:
+                # The child keeps its own copy of the log handle; ours can close right away.
+                self.process = subprocess.Popen(
+                    argv, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                    stderr=log, creationflags=popen_flags(),
+                )
+        except OSError as exc:
+            raise UserError(f"cannot start {argv[0]}: {exc.strerror or exc}") from None
         self._reader = threading.Thread(
             target=_read_lines, args=(self.process.stdout, self._lines),
             name=f"curriculum-sdf {key}", daemon=True,

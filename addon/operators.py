@@ -7,6 +7,8 @@ carries that line from wherever the problem is found.
 from __future__ import annotations
 
 import re
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,11 +24,12 @@ _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *propert
 
 def job_folder(source_name: str, output_dir: str = "") -> Path:
     """``output_dir`` when given, else a fresh folder per fit under the user folder."""
-    if output_dir:
-        folder = Path(bpy.path.abspath(output_dir))
-    else:
+    if not output_dir:
         safe = re.sub(r"[^\w.-]+", "_", source_name).strip("._") or "object"
-        folder = deps.user_folder("jobs") / f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}"
+        # mkdtemp: unique even for two fits started within the same second.
+        return Path(tempfile.mkdtemp(prefix=f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}-",
+                                     dir=deps.user_folder("jobs")))
+    folder = Path(bpy.path.abspath(output_dir))
     folder.mkdir(parents=True, exist_ok=True)
     return folder
 
@@ -60,7 +63,12 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
     seed = settings.seed if seed < 0 else seed
     folder = job_folder(source.name, output_dir)
     mesh_path = folder / "input.ply"
-    results.export_source(context, source, mesh_path)
+    try:
+        results.export_source(context, source, mesh_path)
+    except UserError:
+        if not output_dir:
+            shutil.rmtree(folder, ignore_errors=True)  # nothing of a refused fit stays
+        raise
 
     python = deps.training_python()
     argv = [
@@ -71,11 +79,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         "--resolution", str(resolution), "--stage-resolution", str(stage_resolution),
     ]
     run = results.FitRun(source, context.scene, settings.layout)
-    return jobs.Job(
-        source.name, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
-        log_path=folder / "worker.log", on_line=run.handle_line,
-        on_exit=lambda job: run.close(job.error or run.error, job.cancelled),
-    )
+    return _spawn(source.name, argv, python, folder / "worker.log", run)
 
 
 def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
@@ -90,11 +94,21 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     argv = [python.executable, "-m", "core", "extract", str(model),
             "--resolution", str(resolution), "--out", str(out)]
     run = results.ExtractRun(final, out, resolution)
-    return jobs.Job(
-        source_name, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
-        log_path=model.parent / f"extract_{resolution}.log", on_line=run.handle_line,
-        on_exit=lambda job: run.close(job.error or run.error, job.cancelled),
-    )
+    return _spawn(source_name, argv, python, model.parent / f"extract_{resolution}.log", run)
+
+
+def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
+           run: results.FitRun | results.ExtractRun) -> jobs.Job:
+    """Start the worker for ``run``; a worker that cannot start still closes its progress."""
+    try:
+        return jobs.Job(
+            key, argv, cwd=deps.EXTENSION_ROOT, env=python.env, log_path=log_path,
+            on_line=run.handle_line,
+            on_exit=lambda job: run.close(job.error or run.error, job.cancelled),
+        )
+    except UserError as exc:
+        run.close(str(exc), cancelled=False)
+        raise
 
 
 class _JobOperator:

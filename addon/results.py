@@ -133,6 +133,8 @@ class FitRun:
             self.stages[event["stage"]] = event
             if event.get("mesh"):
                 self._add_object(event["stage"], event["mesh"], event)
+            else:  # an early, coarse stage may not have found the zero level yet
+                item.status = f"Stage {event['stage']}: no surface yet"
         elif kind == "finished":
             self.finished = True
             item.done_steps = item.total_steps

@@ -34,7 +34,11 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         shutil.rmtree(_user_resources, ignore_errors=True)
 
 
-def tiny_schedule_toml(stage2_steps: int = 5) -> str:
+# Steps per stage of the tiny schedule: about the fewest that reliably give a zero level set.
+TINY_STEPS = 40
+
+
+def tiny_schedule_toml(stage2_steps: int = TINY_STEPS) -> str:
     """A schedule that fits in seconds: 2 stages on a 3..4-layer, 32-wide network."""
     return f"""\
 name = "tiny"
@@ -58,7 +62,7 @@ resolution = 32
 final_resolution = 32
 
 [[stages]]
-steps = 5
+steps = {TINY_STEPS}
 layers = 3
 epsilon = 0.025
 
@@ -111,7 +115,7 @@ def addon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ModuleType]:
 
 @pytest.fixture
 def blank_scene(addon: ModuleType) -> Iterator[object]:
-    """The current scene emptied of objects, meshes and collections (before and after)."""
+    """The current scene with default settings and no objects, meshes or collections."""
     import bpy
 
     def clear() -> None:
@@ -123,6 +127,10 @@ def blank_scene(addon: ModuleType) -> Iterator[object]:
         for collection in list(bpy.data.collections):
             bpy.data.collections.remove(collection)
         bpy.context.window_manager.curriculum_sdf.jobs.clear()
+        settings = bpy.context.scene.curriculum_sdf
+        for name in settings.bl_rna.properties.keys():
+            if name != "rna_type":
+                settings.property_unset(name)
 
     clear()
     yield bpy.context.scene

@@ -19,7 +19,7 @@ from types import ModuleType, SimpleNamespace
 import numpy as np
 import pytest
 
-from .conftest import ADDON_MODULE
+from .conftest import ADDON_MODULE, TINY_STEPS
 
 bpy = pytest.importorskip("bpy")
 
@@ -149,7 +149,7 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
         assert obj["curriculum_sdf_stage"] == k
         assert obj["curriculum_sdf_source"] == "Suzanne"
         assert obj["layers"] == k + 2
-        assert obj["steps"] == 5
+        assert obj["steps"] == TINY_STEPS
         assert obj["chamfer_x1e3"] > 0 and obj["loss"] > 0
         assert obj["epsilon"] == pytest.approx((0.025, 0.01)[k - 1])
         assert obj["lambda"] == pytest.approx((0.0, 0.1)[k - 1])
@@ -201,7 +201,7 @@ def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny
     tick_until(addon, done)
     assert "stage 1" in seen_while_running
     item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
-    assert item.status == "Finished" and not item.error and item.total_steps == 10
+    assert item.status == "Finished" and not item.error and item.total_steps == 2 * TINY_STEPS
     # Side by side: stage k one bounding-box width along +X, the final one after them.
     for k, name in ((1, "stage 1"), (2, "stage 2"), (3, "final")):
         offset = result(f"Suzanne · {name}").matrix_world.translation - suzanne.location
