@@ -200,6 +200,7 @@ def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny
 
     tick_until(addon, done)
     assert "stage 1" in seen_while_running
+    assert progress_texts and " · step " in progress_texts[0]
     item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
     assert item.status == "Finished" and not item.error and item.total_steps == 2 * TINY_STEPS
     # Side by side: stage k one bounding-box width along +X, the final one after them.
@@ -247,6 +248,25 @@ def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_p
     assert any("killed" in t for t in draw_panel(addon))
     assert result("Suzanne · stage 1") is not None
     bpy.data.meshes.new("still fine")  # Blender is unharmed
+
+
+def test_disabling_the_addon_or_loading_a_file_stops_running_jobs(addon, suzanne,
+                                                                    slow_preset, tmp_path):
+    import addon_utils
+
+    def start(folder: str):
+        return addon.addon.jobs.start(addon.addon.operators.start_fit(
+            bpy.context, suzanne, preset=str(slow_preset), output_dir=str(tmp_path / folder)))
+
+    job = start("a")
+    addon_utils.disable(ADDON_MODULE, default_set=True)
+    assert job.process.poll() is not None
+    addon_utils.enable(ADDON_MODULE, default_set=True)
+
+    job = start("b")
+    bpy.ops.wm.read_homefile(use_empty=True)  # load_pre
+    assert job.process.poll() is not None and addon.addon.jobs.get("Suzanne") is None
+    assert ADDON_MODULE in bpy.context.preferences.addons
 
 
 @pytest.mark.parametrize("case, message", [
