@@ -223,8 +223,10 @@ def test_cancel_keeps_imported_stages_and_source_deleted_mid_fit(addon, suzanne,
     tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
     assert np.allclose(np.array(result("Suzanne · stage 1").matrix_world), np.array(matrix))
 
+    # With the source gone, its result objects lead the Cancel button to the job.
+    bpy.context.view_layer.objects.active = result("Suzanne · stage 1")
     started = time.monotonic()
-    job.cancel()
+    assert bpy.ops.object.curriculum_sdf_cancel() == {"FINISHED"}
     assert time.monotonic() - started < 1.5
     assert job.process.poll() is not None
     for _ in range(5):
