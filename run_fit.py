@@ -1,0 +1,378 @@
+"""Fit Curriculum SDF headless with the extension's own operator, then save, export, render.
+
+    blender -b [FILE.blend] --python run_fit.py -- [options]
+    python run_fit.py [FILE.blend] [options]          (where bpy is importable as a module)
+
+Both take the same options and behave the same. Fits every --object (default: the selected
+mesh objects, else the active one), every mesh of --mesh FILE, or Suzanne (--demo), through
+``object.curriculum_sdf_fit``: the objects, names and custom properties are the add-on's.
+One line per stage goes to stdout, a step progress bar too when it is a terminal.
+User errors print one line ``error: ...`` and exit 2; a fit that fails exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import os
+import sys
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+ROOT = Path(__file__).resolve().parent
+# The name Blender gives an add-on installed from a folder (an extension gets bl_ext.<repo>.…).
+PACKAGE = "curriculum_sdf"
+EXIT_OK, EXIT_FAILED, EXIT_USER = 0, 1, 2
+
+# Blender's own importers, by file extension: (operator module, operator name).
+IMPORTERS = {
+    ".obj": ("wm", "obj_import"),
+    ".ply": ("wm", "ply_import"),
+    ".stl": ("wm", "stl_import"),
+    ".glb": ("import_scene", "gltf"),
+    ".gltf": ("import_scene", "gltf"),
+}
+
+
+class ScriptError(Exception):
+    """A one-line problem with the command line or the scene, before the add-on is loaded."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not the usage block
+        raise ScriptError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="run_fit.py",
+        description="Fit a neural SDF to mesh objects with Curriculum DeepSDF (headless).",
+        epilog="In Blender: blender -b [FILE.blend] --python run_fit.py -- [options]",
+    )
+    parser.add_argument("blend", nargs="?", help=".blend file to open first")
+    parser.add_argument("--object", action="append", default=[], metavar="NAME",
+                        help="mesh object to fit (repeatable; default: the selected meshes, "
+                             "else the active object)")
+    parser.add_argument("--mesh", action="append", default=[], metavar="PATH",
+                        help="import OBJ, PLY, STL or GLB/glTF and fit its meshes (repeatable)")
+    parser.add_argument("--demo", action="store_true",
+                        help="add Blender's Suzanne and fit it (an empty scene when no "
+                             ".blend is open, so the default cube stays out of it)")
+    parser.add_argument("--preset", default="", metavar="NAME|FILE",
+                        help="preset name or TOML file (default: the scene's setting)")
+    parser.add_argument("--resolution", type=int, default=0, metavar="N",
+                        help="final mesh grid (default: the preset's)")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--seed", type=int, metavar="N")
+    parser.add_argument("--layout", choices=("overlay", "side-by-side"),
+                        help="where stage objects go (default: the scene's setting)")
+    parser.add_argument("--save", metavar="OUT.blend", help="save the scene when all fits succeed")
+    parser.add_argument("--export-dir", metavar="DIR",
+                        help="the worker's job folder: stage PLYs, final.ply, model.pt, "
+                             "report.json (one subfolder per object when fitting several)")
+    parser.add_argument("--render", metavar="FILE.png",
+                        help="render a contact sheet of the source and every stage")
+    parser.add_argument("--out", metavar="DIR",
+                        help="all of it: DIR/scene.blend, DIR/meshes/, DIR/contact_sheet.png")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a non-empty --out/--export-dir")
+    return parser
+
+
+def script_args(argv: Sequence[str], inside_blender: bool) -> list[str]:
+    """Blender passes a script its own arguments after ``--``; plain Python after argv[0]."""
+    if "--" in argv:
+        return list(argv[argv.index("--") + 1:])
+    return [] if inside_blender else list(argv[1:])
+
+
+@dataclass(frozen=True)
+class Outputs:
+    save: Path | None
+    export_dir: Path | None
+    render: Path | None
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> Outputs:
+        """--out fills in what --save/--export-dir/--render leave out."""
+        out = Path(args.out).resolve() if args.out else None
+
+        def pick(given: str | None, default: str) -> Path | None:
+            return Path(given).resolve() if given else (out / default if out else None)
+
+        outputs = cls(pick(args.save, "scene.blend"), pick(args.export_dir, "meshes"),
+                      pick(args.render, "contact_sheet.png"))
+        for folder, option in ((out, "--out"), (outputs.export_dir, "--export-dir")):
+            if folder is None:
+                continue
+            if folder.exists() and not folder.is_dir():
+                raise ScriptError(f"{option} {folder}: exists and is not a folder")
+            if folder.is_dir() and any(folder.iterdir()) and not args.overwrite:
+                raise ScriptError(f"{option} {folder}: already holds files; "
+                                  "choose another folder or pass --overwrite")
+        if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
+            raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
+        return outputs
+
+
+class _RepoFinder(importlib.abc.MetaPathFinder):
+    """Imports this checkout as package ``curriculum_sdf``, as Blender imports an add-on."""
+
+    def find_spec(self, name: str, path: object = None,
+                  target: object = None) -> importlib.machinery.ModuleSpec | None:
+        if name != PACKAGE:
+            return None
+        return importlib.util.spec_from_file_location(
+            name, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+
+
+def extension_package() -> str:
+    """The package of the enabled extension, enabling this checkout when none is.
+
+    An installed and enabled Curriculum SDF extension (``bl_ext.<repo>.curriculum_sdf``)
+    is used as it is; otherwise the checkout is enabled with ``addon_utils`` like any
+    add-on, so it gets its preferences and registers exactly as in the interactive case.
+    """
+    import addon_utils
+    import bpy
+
+    operator = getattr(bpy.types, "OBJECT_OT_curriculum_sdf_fit", None)
+    if operator is not None:
+        return operator.__module__.rpartition(".addon.")[0]
+    if not any(isinstance(f, _RepoFinder) for f in sys.meta_path):
+        sys.meta_path.append(_RepoFinder())
+
+    def fail(exc: BaseException) -> None:
+        raise exc
+
+    addon_utils.enable(PACKAGE, default_set=True, handle_error=fail)
+    return PACKAGE
+
+
+def import_meshes(path: str) -> list[str]:
+    """Import ``path`` with Blender's own importer; the names of the new mesh objects."""
+    import bpy
+
+    file = Path(path)
+    importer = IMPORTERS.get(file.suffix.lower())
+    if importer is None:
+        raise ScriptError(f"--mesh {path}: unsupported file type "
+                          f"(use {', '.join(sorted(IMPORTERS))})")
+    if not file.is_file():
+        raise ScriptError(f"--mesh {path}: no such file")
+    before = set(bpy.data.objects)
+    try:
+        getattr(getattr(bpy.ops, importer[0]), importer[1])(filepath=str(file.resolve()))
+    except RuntimeError as exc:
+        raise ScriptError(f"--mesh {path}: cannot read it ({_one_line(exc)})") from None
+    new = [o.name for o in bpy.data.objects if o not in before and o.type == "MESH"]
+    if not new:
+        raise ScriptError(f"--mesh {path}: no mesh could be read from it")
+    return new
+
+
+def fit_targets(args: argparse.Namespace) -> list[str]:
+    """Names of the objects to fit, checked: --object, --mesh, --demo, else the selection."""
+    import bpy
+
+    names = list(args.object)
+    for name in names:
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            raise ScriptError(f"--object {name}: no such object")
+        if obj.type != "MESH":
+            raise ScriptError(f"--object {name}: it is a {obj.type.lower()}, not a mesh")
+    for path in args.mesh:
+        names += import_meshes(path)
+    if args.demo:
+        bpy.ops.mesh.primitive_monkey_add()
+        names.append(bpy.context.active_object.name)
+    if names or args.mesh or args.demo:
+        return names
+    view_layer = bpy.context.view_layer
+    selected = [o.name for o in view_layer.objects if o.select_get() and o.type == "MESH"]
+    active = view_layer.objects.active
+    if selected:
+        return selected
+    if active is not None and active.type == "MESH":
+        return [active.name]
+    if active is not None:
+        raise ScriptError(f"the active object {active.name} is a {active.type.lower()}, "
+                          "not a mesh")
+    raise ScriptError("nothing to fit: select a mesh object, or pass --object NAME, "
+                      "--mesh FILE or --demo")
+
+
+def _one_line(exc: BaseException) -> str:
+    """bpy.ops turns an operator's error report into "Error: message\\n"."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return (lines[-1] if lines else type(exc).__name__).removeprefix("Error: ")
+
+
+@contextmanager
+def watching_events(results: ModuleType, show: Callable[[dict], None]) -> Iterator[None]:
+    """Pass every worker event the add-on applies to ``show`` as well (terminal progress).
+
+    The add-on has no event hook of its own yet; this wraps FitRun.apply for the duration,
+    so the events are exactly the ones the add-on turned into objects.
+    """
+    original = results.FitRun.apply
+
+    def apply(self: object, event: dict) -> None:
+        original(self, event)
+        show(event)
+
+    results.FitRun.apply = apply
+    try:
+        yield
+    finally:
+        results.FitRun.apply = original
+
+
+class Session:
+    """The enabled extension's modules and the fits of one run."""
+
+    def __init__(self, package: str) -> None:
+        def module(name: str) -> ModuleType:
+            return importlib.import_module(f"{package}.{name}")
+
+        self.errors = module("core.errors")
+        self.progress = module("core.progress")
+        self.deps = module("addon.deps")
+        self.presets = module("addon.presets")
+        self.properties = module("addon.properties")
+        self.results = module("addon.results")
+        self.contact_sheet = module("addon.contact_sheet")
+
+    def fit(self, name: str, args: argparse.Namespace, output_dir: Path | None) -> None:
+        """Fit object ``name`` with the add-on's operator, as the Fit button does."""
+        import bpy
+
+        obj = bpy.data.objects[name]
+        view_layer = bpy.context.view_layer
+        view_layer.objects.active = obj
+        bar = self.progress.ProgressBar(sys.stdout)
+        print(f"{name}: fitting ({args.preset or bpy.context.scene.curriculum_sdf.preset})",
+              flush=True)
+        with watching_events(self.results, bar.show):
+            try:
+                bpy.ops.object.curriculum_sdf_fit(
+                    preset=args.preset, output_dir=str(output_dir or ""),
+                    resolution=args.resolution, seed=-1 if args.seed is None else args.seed,
+                    device=args.device.upper() if args.device else "SETTINGS",
+                )
+            except RuntimeError as exc:
+                raise FitFailed(f"{name}: {_one_line(exc)}") from None
+        item = self.properties.progress(name)
+        if item is None or item.status != "Finished":
+            raise FitFailed(f"{name}: {item.status if item else 'did not run'}")
+        final = self.results.final_object(name)
+        stages = self.results.result_objects(name)
+        where = Path(final[self.results.REPORT_KEY]).parent if final else output_dir
+        print(f"{name}: {len(stages)} stage objects"
+              f"{' + final' if final else ''} in collection "
+              f"'{self.results.collection_name(name)}'; job folder {where}", flush=True)
+
+
+class FitFailed(Exception):
+    """A fit that started and did not finish (exit 1, not a usage problem)."""
+
+
+def save_blend(path: Path) -> None:
+    """Save to a temporary file beside ``path``, then replace it: never a half-written file."""
+    import bpy
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.blend")
+    try:
+        # copy=True: the session keeps its own file path; the temp name never becomes it.
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def open_scene(args: argparse.Namespace) -> None:
+    import bpy
+
+    if args.blend:
+        blend = Path(args.blend)
+        if not blend.is_file():
+            raise ScriptError(f"{args.blend}: no such file")
+        try:
+            bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
+        except RuntimeError as exc:
+            raise ScriptError(f"{args.blend}: cannot open it ({_one_line(exc)})") from None
+    elif args.demo and not bpy.data.filepath:
+        # Before the add-on is enabled: reading the home file must not reset it.
+        bpy.ops.wm.read_homefile(use_empty=True)
+
+
+def run(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    outputs = Outputs.from_args(args)
+    open_scene(args)
+    session = Session(extension_package())
+    try:
+        return fit_and_write(session, args, outputs)
+    except session.errors.UserError as exc:
+        raise ScriptError(str(exc)) from None
+
+
+def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:
+    import bpy
+
+    status = session.deps.status()
+    if not status.ok:
+        raise ScriptError(status.problem)
+    if args.preset:
+        session.presets.load(args.preset)  # a bad preset fails before anything is imported
+    if args.layout:
+        bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")
+    names = fit_targets(args)
+    view_layer = bpy.context.view_layer
+    active = view_layer.objects.active
+    for name in names:
+        folder = outputs.export_dir
+        if folder is not None and len(names) > 1:
+            folder = folder / bpy.path.clean_name(name)
+        session.fit(name, args, folder)
+    # Fitting makes each source active in turn; the user's choice comes back.
+    view_layer.objects.active = active
+    if outputs.render is not None:
+        width, height = session.contact_sheet.render(names, outputs.render)
+        print(f"contact sheet ({width}x{height}): {outputs.render}", flush=True)
+    if outputs.save is not None:
+        save_blend(outputs.save)
+        print(f"scene: {outputs.save}", flush=True)
+    if outputs.export_dir is not None:
+        print(f"meshes and report.json: {outputs.export_dir}", flush=True)
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    inside_blender = "bpy" in sys.modules  # Blender imports it before running a script
+    argv = script_args(sys.argv if argv is None else argv, inside_blender)
+    try:
+        return run(argv)
+    except FitFailed as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_FAILED
+    except ScriptError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_USER
+    except Exception:
+        traceback.print_exc()  # a bug: the whole story, and still a failing exit status
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    # Inside Blender an uncaught exception would not change the exit status; SystemExit does.
+    sys.exit(main())

@@ -1,0 +1,277 @@
+"""run_fit.py as a user runs it: a subprocess, both as ``python run_fit.py`` and Blender-style.
+
+Every subprocess imports bpy (and its worker torch), so two successful runs are shared by
+the module: ``demo`` (plain Python, --demo --out) and ``blender_style`` (``--`` arguments,
+an existing .blend, --object and --mesh, the separate output options). The error paths run
+concurrently, as they only import bpy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.ply import read_ply
+
+from .conftest import tiny_schedule_toml
+from .helpers import ROOT
+
+pytest.importorskip("bpy")
+pytestmark = pytest.mark.blender
+
+SCRIPT = ROOT / "run_fit.py"
+TIMEOUT = 240
+
+# The add-on tests' two-stage schedule plus a third stage: seconds, and three stage panels.
+MICRO_PRESET = tiny_schedule_toml() + """
+[[stages]]
+steps = 5
+layers = 4
+lambda = 0.5
+"""
+STAGES = 3
+
+# A saved scene: a moved, scaled, render-hidden mesh "Blob", a camera, nothing selected.
+MAKE_SCENE = """\
+import sys, bpy, bmesh
+bpy.ops.wm.read_homefile(use_empty=True)
+mesh = bpy.data.meshes.new("Blob")
+bm = bmesh.new()
+bmesh.ops.create_icosphere(bm, subdivisions=2, radius=1.0)
+bm.to_mesh(mesh)
+blob = bpy.data.objects.new("Blob", mesh)
+bpy.context.scene.collection.objects.link(blob)
+blob.location, blob.scale, blob.hide_render = (3.0, -1.0, 2.0), (1.0, 2.0, 0.5), True
+camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+bpy.context.scene.collection.objects.link(camera)
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+"""
+
+# Prints what a reopened .blend holds, as JSON.
+DESCRIBE = """\
+import json, sys, bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+print("JSON" + json.dumps({
+    "scenes": [s.name for s in bpy.data.scenes],
+    "cameras": len(bpy.data.cameras), "curves": len(bpy.data.curves),
+    "worlds": len(bpy.data.worlds),
+    "active": getattr(bpy.context.view_layer.objects.active, "name", None),
+    "objects": {o.name: {
+        "type": o.type, "collections": [c.name for c in o.users_collection],
+        "matrix": [list(row) for row in o.matrix_world], "hide_render": o.hide_render,
+        "faces": len(o.data.polygons) if o.type == "MESH" else 0,
+        "props": {k: o[k] for k in o.keys()},
+    } for o in bpy.data.objects},
+}))
+"""
+
+
+def python(*args: str | Path, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, *map(str, args)], cwd=cwd, capture_output=True,
+                          text=True, timeout=TIMEOUT, env=os.environ.copy())
+
+
+def blender_style(*args: str | Path) -> list[str]:
+    """``blender -b --python run_fit.py -- ARGS`` as bpy-the-module can emulate it."""
+    argv = ["blender", "-b", "--python", str(SCRIPT), "--", *map(str, args)]
+    code = (f"import sys, runpy; sys.argv = {argv!r}; "
+            f"runpy.run_path({str(SCRIPT)!r}, run_name='__main__')")
+    return ["-c", code]
+
+
+def describe(blend: Path) -> dict:
+    result = python("-c", DESCRIBE, blend)
+    assert result.returncode == 0, result.stderr
+    line = next(line for line in result.stdout.splitlines() if line.startswith("JSON"))
+    return json.loads(line.removeprefix("JSON"))
+
+
+def assert_ok(result: subprocess.CompletedProcess) -> None:
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+
+
+def stage_lines(stdout: str) -> list[str]:
+    return [line for line in stdout.splitlines() if line.startswith("stage ")]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("run-fit")
+    (folder / "micro.toml").write_text(MICRO_PRESET, encoding="utf-8")
+    result = python("-c", MAKE_SCENE, folder / "scene.blend")
+    assert result.returncode == 0, result.stderr
+    return folder
+
+
+@pytest.fixture(scope="module")
+def demo(workdir: Path) -> tuple[subprocess.CompletedProcess, Path]:
+    """``./dev demo`` with the micro preset: plain Python, --demo and --out."""
+    out = workdir / "demo"
+    result = python(SCRIPT, "--demo", "--preset", workdir / "micro.toml", "--resolution", "16",
+                    "--out", out)
+    return result, out
+
+
+@pytest.fixture(scope="module")
+def blender_run(workdir: Path, demo: tuple) -> tuple[subprocess.CompletedProcess, Path]:
+    """Blender-style: a saved .blend, --object and --mesh, the separate output options."""
+    out = workdir / "blender"
+    source_ply = demo[1] / "meshes" / "input.ply"  # Suzanne, as the demo's worker got it
+    result = python(*blender_style(
+        workdir / "scene.blend", "--object", "Blob", "--mesh", source_ply,
+        "--preset", workdir / "micro.toml", "--device", "cpu", "--seed", "3",
+        "--layout", "side-by-side", "--export-dir", out / "meshes",
+        "--save", out / "fitted.blend", "--render", out / "sheet.png"))
+    return result, out
+
+
+def test_demo_writes_scene_meshes_and_sheet(demo: tuple) -> None:
+    result, out = demo
+    assert_ok(result)
+    assert sorted(p.name for p in out.iterdir()) == ["contact_sheet.png", "meshes",
+                                                     "scene.blend"]
+    # One line per stage, and the script says where everything went.
+    assert len(stage_lines(result.stdout)) == STAGES
+    for path in ("scene.blend", "meshes", "contact_sheet.png"):
+        assert str(out / path) in result.stdout
+
+
+def test_demo_scene_has_the_addon_objects(demo: tuple) -> None:
+    scene = describe(demo[1] / "scene.blend")
+    objects = scene["objects"]
+    assert objects["Suzanne"]["props"] == {}  # the source is never touched
+    for k in range(1, STAGES + 1):
+        obj = objects[f"Suzanne · stage {k}"]
+        assert obj["collections"] == ["Curriculum SDF: Suzanne"]
+        assert obj["faces"] > 0
+        props = obj["props"]
+        assert props["curriculum_sdf_stage"] == k
+        assert props["curriculum_sdf_source"] == "Suzanne"
+        assert {"layers", "epsilon", "lambda", "steps", "loss", "chamfer_x1e3"} <= set(props)
+    final = objects["Suzanne · final"]["props"]
+    assert final["curriculum_sdf_final"] is True
+    assert Path(final["curriculum_sdf_report"]) == demo[1] / "meshes" / "report.json"
+    # --demo without a .blend starts empty; the contact sheet's scene left nothing behind.
+    assert set(objects) == {"Suzanne", "Suzanne · final",
+                            *(f"Suzanne · stage {k}" for k in range(1, STAGES + 1))}
+    assert (scene["scenes"], scene["cameras"], scene["curves"], scene["worlds"]) == (
+        ["Scene"], 0, 0, 0)
+
+
+def test_demo_exported_meshes_load(demo: tuple) -> None:
+    meshes = demo[1] / "meshes"
+    report = json.loads((meshes / "report.json").read_text(encoding="utf-8"))
+    assert len(report["stages"]) == STAGES
+    for stage in report["stages"]:
+        vertices, faces = read_ply(meshes / stage["mesh"])
+        assert len(vertices) > 0 and len(faces) > 0 and faces.max() < len(vertices)
+    assert len(read_ply(meshes / "final.ply")[1]) > 0
+
+
+def sheet_pixels(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def assert_not_blank(pixels: np.ndarray) -> None:
+    assert pixels.std() > 10.0
+    # Background, grey source, coloured stages, dark labels: several colours that each
+    # cover a visible part of the image (coarse bins absorb shading and anti-aliasing).
+    bins = (pixels // 64).reshape(-1, 3)
+    _, counts = np.unique(bins, axis=0, return_counts=True)
+    assert (counts > 0.002 * len(bins)).sum() >= 3
+
+
+def test_demo_contact_sheet(demo: tuple) -> None:
+    pixels = sheet_pixels(demo[1] / "contact_sheet.png")
+    # 1600 px wide for up to 8 panels; 4 panels (source + 3 stages), 1.3 times as tall.
+    assert pixels.shape == (520, 1600, 3)
+    assert_not_blank(pixels)
+    # Each panel has something in it, not just the background.
+    for panel in np.split(pixels, 4, axis=1):
+        assert panel.std() > 10.0
+
+
+def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
+    result, out = blender_run
+    assert_ok(result)
+    assert len(stage_lines(result.stdout)) == 2 * STAGES  # Blob, then the imported mesh
+    scene = describe(out / "fitted.blend")
+    objects = scene["objects"]
+    imported = "input"  # Blender's PLY importer names the object after the file
+    before = describe(workdir / "scene.blend")["objects"]["Blob"]
+    for source in ("Blob", imported):
+        for k in range(1, STAGES + 1):
+            props = objects[f"{source} · stage {k}"]["props"]
+            assert props["curriculum_sdf_source"] == source
+            assert props["curriculum_sdf_stage"] == k
+        # Several objects: one job folder per object under --export-dir.
+        report = out / "meshes" / source / "report.json"
+        assert json.loads(report.read_text(encoding="utf-8"))["device"] == "cpu"
+    # Side by side: stage k moved along +X; the source and its visibility are as they were.
+    blob = objects["Blob"]
+    assert (blob["matrix"], blob["hide_render"]) == (before["matrix"], before["hide_render"])
+    assert objects["Blob · stage 1"]["matrix"][0][3] > blob["matrix"][0][3]
+    assert (scene["scenes"], scene["cameras"], scene["worlds"]) == (["Scene"], 1, 0)
+    pixels = sheet_pixels(out / "sheet.png")
+    assert pixels.shape == (1040, 1600, 3)  # two rows (two sources) of four panels
+    assert_not_blank(pixels)
+
+
+# name: (arguments, Blender-style?, the expected message's start, exit status)
+ERRORS = {
+    "no object": (["--object", "Nope"], False, "error: --object Nope: no such object", 2),
+    "not a mesh": (["{blend}", "--object", "Camera"], True,
+                   "error: --object Camera: it is a camera, not a mesh", 2),
+    "file missing": (["--mesh", "{dir}/missing.obj"], False, "error: --mesh", 2),
+    "unreadable": (["--mesh", "{dir}/garbage.ply"], False, "error: --mesh", 2),
+    "no mesh in file": (["--mesh", "{dir}/garbage.obj"], True, "error: --mesh", 2),
+    "bad preset": (["--demo", "--preset", "nope"], False, "error: unknown preset 'nope'", 2),
+    "nothing selected": (["{blend}"], True, "error: nothing to fit", 2),
+    "out not empty": (["--demo", "--out", "{dir}"], False, "error: --out", 2),
+    # The worker refuses the resolution: the fit fails, so no .blend may appear.
+    "failed fit": (["--demo", "--preset", "{dir}/micro.toml", "--resolution", "3",
+                    "--save", "{dir}/failed/never.blend"], False, "error: Suzanne:", 1),
+}
+
+
+@pytest.fixture(scope="module")
+def error_runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
+    """All error cases at once: they spend their time importing bpy, not computing."""
+    (workdir / "garbage.ply").write_text("not a mesh\n", encoding="utf-8")
+    (workdir / "garbage.obj").write_text("not a mesh\n", encoding="utf-8")
+    started = {}
+    for name, (args, blender, _, _) in ERRORS.items():
+        args = [a.format(blend=workdir / "scene.blend", dir=workdir) for a in args]
+        argv = blender_style(*args) if blender else [str(SCRIPT), *args]
+        started[name] = subprocess.Popen(
+            [sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True, env=os.environ.copy())
+    done = {}
+    for name, process in started.items():
+        stdout, stderr = process.communicate(timeout=TIMEOUT)
+        done[name] = subprocess.CompletedProcess(process.args, process.returncode, stdout,
+                                                 stderr)
+    return done
+
+
+@pytest.mark.parametrize("case", list(ERRORS))
+def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path) -> None:
+    result = error_runs[case]
+    _, _, message, status = ERRORS[case]
+    assert result.returncode == status, result.stdout + result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and errors[0].startswith(message), result.stderr
+    if case == "failed fit":
+        assert not (workdir / "failed" / "never.blend").exists()
+        assert not [p for p in (workdir / "failed").glob("*") if p.suffix == ".blend"]
