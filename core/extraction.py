@@ -1,0 +1,279 @@
+"""Marching cubes of an SDF on the DeepSDF grid, evaluating the field only near its surface.
+
+The grid of resolution N has N points per axis over [-1, 1]^3: point (i, j, k) sits at
+-1 + (i, j, k) * 2 / (N - 1), computed from integer indices (DeepSDF's float-division bug in
+this arithmetic cost it about 5% in its metrics).
+
+``extract_surface`` gives the same mesh as ``extract_dense`` with a small fraction of the
+evaluations. It starts from a coarse lattice and halves the spacing level by level. Each new
+point's neighbours along the axes, one spacing away, are already known; if the field is
+L-Lipschitz and a neighbour has |f| > L * spacing, the new point has that neighbour's sign and
+|f| at least |f_neighbour| - L * spacing, so it gets that bound instead of an evaluation. On the
+final grid every cell whose corners change sign then gets its exact corner values, which are
+all marching cubes reads: cells without a sign change emit nothing whatever their values. A
+part thinner than a coarse spacing is not skipped: the bound holds at every point, so any grid
+point with the other sign is evaluated or correctly signed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .device import autocast, resolve_precision
+
+SDF = Callable[[torch.Tensor], torch.Tensor]
+
+BATCH_POINTS = 2**18
+# Trained SDF networks are close to 1-Lipschitz near the surface but not exactly; a larger
+# value costs evaluations, a smaller one risks missing parts thinner than a coarse spacing.
+LIPSCHITZ = 1.5
+# Cells per axis of the first, densely evaluated lattice.
+COARSE_CELLS = 16
+
+
+@dataclass(frozen=True)
+class Surface:
+    vertices: np.ndarray  # (V, 3) float64, normalised frame
+    faces: np.ndarray  # (F, 3) int64, counter-clockwise seen from outside
+
+
+def extract_dense(sdf: SDF, resolution: int, *, device: torch.device | str,
+                  batch_points: int = BATCH_POINTS, precision: str | None = None
+                  ) -> Surface | None:
+    """Evaluate every grid point: the reference that ``extract_surface`` must reproduce."""
+    grid = _Grid(resolution, torch.device(device))
+    n = resolution
+    values = torch.empty(n**3, dtype=torch.float32, device=grid.device)
+    with _evaluation_context(grid.device, precision):
+        for start in range(0, n**3, batch_points):
+            flat = torch.arange(start, min(start + batch_points, n**3), device=grid.device)
+            index = torch.stack([flat // (n * n), flat // n % n, flat % n], dim=1)
+            values[start:start + len(flat)] = _call(sdf, grid.points(index))
+    return _march(values.view(n, n, n), grid.spacing)
+
+
+def extract_surface(sdf: SDF, resolution: int, *, device: torch.device | str,
+                    batch_points: int = BATCH_POINTS, precision: str | None = None,
+                    lipschitz: float = LIPSCHITZ) -> Surface | None:
+    """Mesh the zero level set of ``sdf`` (negative inside) at ``resolution``^3, or None.
+
+    ``sdf`` maps float32 points (M, 3) on ``device`` to (M,) values. ``precision`` ("fp32",
+    "bf16", "auto") wraps each call in that autocast; None leaves it to ``sdf``. Returns None
+    when the field has no zero crossing on the grid.
+    """
+    if resolution < 2:
+        raise ValueError(f"resolution must be at least 2 (got {resolution})")
+    grid = _Grid(resolution, torch.device(device))
+    # Strides are powers of two, so the lattice is padded past the last grid index; padded
+    # indices repeat the last plane's coordinates and cells wholly past it are dropped.
+    stride = 1 << max(0, round(np.log2((resolution - 1) / COARSE_CELLS)))
+    cells = -(-(resolution - 1) // stride)
+    grid_size = cells * stride + 1
+    with _evaluation_context(grid.device, precision):
+        axis = torch.arange(cells + 1, device=grid.device)
+        lattice = _evaluate(sdf, grid.points(torch.cartesian_prod(axis, axis, axis) * stride),
+                            batch_points).view((cells + 1,) * 3)
+        cell_axis = torch.arange(cells, device=grid.device)
+        level = _Cells(base=torch.cartesian_prod(cell_axis, cell_axis, cell_axis),
+                       values=torch.stack([lattice[c].reshape(-1) for c in _CORNERS], 1)
+                       .view(-1, 2, 2, 2),
+                       exact=torch.ones(cells**3, 2, 2, 2, dtype=torch.bool, device=grid.device),
+                       stride=stride)
+        level = level.select(_keep(level.values, level.base, stride, grid, lipschitz))
+        while level.stride > 1:
+            level = level.subdivide(sdf, grid, grid_size, lipschitz, batch_points)
+        if len(level.base) == 0:
+            return None
+        level.make_exact(sdf, grid, grid_size, batch_points)
+    return _march_cells(level, grid)
+
+
+@dataclass(frozen=True)
+class _Grid:
+    resolution: int
+    device: torch.device
+
+    @property
+    def spacing(self) -> float:
+        return 2.0 / (self.resolution - 1)
+
+    def points(self, index: torch.Tensor) -> torch.Tensor:
+        """Coordinates of integer grid indices (K, 3); indices past the end are clamped."""
+        index = index.clamp(max=self.resolution - 1)
+        return (index.to(torch.float64) * self.spacing - 1.0).to(torch.float32)
+
+
+# Per corner of a cell, the slice of a (.., 2k+1, 2k+1, 2k+1) lattice holding it.
+_CORNERS = [tuple(slice(o, o - 1 if o == 0 else None) for o in offset)
+            for offset in itertools.product((0, 1), repeat=3)]
+_OFFSETS = torch.tensor(list(itertools.product((0, 1), repeat=3)))
+
+
+@dataclass
+class _Cells:
+    """Cells of one lattice level that may hold surface, with their corner values.
+
+    ``base`` (K, 3) is each cell's lowest corner in units of ``stride`` grid steps; ``values``
+    (K, 2, 2, 2) are exact where ``exact`` is set, else a lower bound on |f| with f's sign.
+    """
+
+    base: torch.Tensor
+    values: torch.Tensor
+    exact: torch.Tensor
+    stride: int
+
+    def select(self, keep: torch.Tensor) -> _Cells:
+        return _Cells(self.base[keep], self.values[keep], self.exact[keep], self.stride)
+
+    def subdivide(self, sdf: SDF, grid: _Grid, grid_size: int, lipschitz: float,
+                  batch_points: int) -> _Cells:
+        """Split each cell in 8 and keep the children that may hold surface.
+
+        Above the final grid every new point is evaluated: exact corners are what make the
+        Lipschitz test prune well. On the final grid a new point whose neighbour one spacing
+        away along one of its odd axes has |f| > L * spacing gets that neighbour's sign and
+        the bound instead; those neighbours are corners, edge midpoints or face centres of the
+        same cell, so each class of new points is settled before the next.
+        """
+        count, device = len(self.base), self.values.device
+        patch = torch.empty(count, 3, 3, 3, dtype=self.values.dtype, device=device)
+        patch_exact = torch.zeros(count, 3, 3, 3, dtype=torch.bool, device=device)
+        corners = (slice(None),) + (slice(0, None, 2),) * 3
+        patch[corners], patch_exact[corners] = self.values, self.exact
+        stride = self.stride // 2
+        margin = lipschitz * stride * grid.spacing
+        for odd_count in (1, 2, 3):
+            for odd in itertools.combinations(range(3), odd_count):
+                local = [1 if a in odd else slice(0, None, 2) for a in range(3)]
+                neighbours = torch.stack([patch[(slice(None), *_step(local, a, side))]
+                                          for a in odd for side in (0, 2)])
+                positive = neighbours > 0
+                one_sign = positive.all(0) | ~positive.any(0)
+                bound = (neighbours.abs() - margin).amax(0)
+                todo = ~(one_sign & (bound > 0))
+                target = (slice(None), *local)
+                patch[target] = torch.where(positive[0], bound, -bound)
+                patch_exact[target] = todo
+                if todo.any():
+                    position = torch.nonzero(todo)
+                    local_index = torch.ones(len(position), 3, dtype=torch.long, device=device)
+                    local_index[:, [a for a in range(3) if a not in odd]] = position[:, 1:] * 2
+                    index = (self.base[position[:, 0]] * 2 + local_index) * stride
+                    view = patch[target]
+                    view[todo] = _evaluate_unique(sdf, grid, index, grid_size, batch_points)
+        bases, values, exact = [], [], []
+        for offset in _OFFSETS.tolist():
+            child = (slice(None), *(slice(o, o + 2) for o in offset))
+            base = self.base * 2 + torch.tensor(offset, device=device)
+            keep = _keep(patch[child], base, stride, grid, lipschitz)
+            bases.append(base[keep])
+            values.append(patch[child][keep])
+            exact.append(patch_exact[child][keep])
+        children = _Cells(torch.cat(bases), torch.cat(values), torch.cat(exact), stride)
+        if stride == 1:
+            return children
+        # Bounds lose a spacing per step, so children kept only because of a bound corner
+        # get exact corners and a second test, which the final grid repays eightfold.
+        children.make_exact(sdf, grid, grid_size, batch_points)
+        return children.select(_keep(children.values, children.base, stride, grid, lipschitz))
+
+    def make_exact(self, sdf: SDF, grid: _Grid, grid_size: int, batch_points: int) -> None:
+        """Evaluate the corners that still hold bounds: marching cubes needs exact values."""
+        todo = ~self.exact
+        if todo.any():
+            position = torch.nonzero(todo)
+            index = (self.base[position[:, 0]] + position[:, 1:]) * self.stride
+            self.values[todo] = _evaluate_unique(sdf, grid, index, grid_size, batch_points)
+            self.exact[todo] = True
+
+
+def _keep(values: torch.Tensor, base: torch.Tensor, stride: int, grid: _Grid,
+          lipschitz: float) -> torch.Tensor:
+    """Which cells (corner values (K, 2, 2, 2)) may contain a zero of the field.
+
+    Every point of a cell is within half its diagonal of a corner, so corners of one sign with
+    |f| above L times that distance rule a zero out. Final-grid cells only need a sign change:
+    that is all marching cubes looks at. Cells wholly in the padding past the grid go too.
+    """
+    half_diagonal = 0.5 * np.sqrt(3.0) * stride * grid.spacing
+    threshold = lipschitz * half_diagonal if stride > 1 else 0.0
+    may_cross = (values.amin((1, 2, 3)) <= threshold) & (values.amax((1, 2, 3)) > -threshold)
+    return may_cross & (base * stride < grid.resolution - 1).all(1)
+
+
+def _step(local: list, axis: int, side: int) -> list:
+    shifted = list(local)
+    shifted[axis] = side
+    return shifted
+
+
+def _evaluate_unique(sdf: SDF, grid: _Grid, index: torch.Tensor, grid_size: int,
+                     batch_points: int) -> torch.Tensor:
+    """Values at grid indices (K, 3) that may repeat (cells share points): each once."""
+    flat = (index[:, 0] * grid_size + index[:, 1]) * grid_size + index[:, 2]
+    unique, inverse = torch.unique(flat, return_inverse=True)
+    points = torch.stack([unique // (grid_size * grid_size), unique // grid_size % grid_size,
+                          unique % grid_size], 1)
+    return _evaluate(sdf, grid.points(points), batch_points)[inverse]
+
+
+def _march_cells(cells: _Cells, grid: _Grid) -> Surface | None:
+    """Marching cubes over only the given stride-1 cells, inside their bounding box."""
+    lo = cells.base.amin(0)
+    shape = (cells.base.amax(0) - lo + 2).tolist()
+    volume = torch.ones(shape, dtype=torch.float32, device=cells.base.device)
+    corner = (cells.base - lo)[:, None] + _OFFSETS.to(cells.base.device)
+    volume[tuple(corner.reshape(-1, 3).T)] = cells.values.reshape(-1)
+    # scikit-image visits the cube at i only where mask[i + 1] is set.
+    mask = torch.zeros(shape, dtype=torch.bool, device=cells.base.device)
+    mask[tuple((cells.base - lo + 1).T)] = True
+    surface = _march(volume, grid.spacing, mask)
+    if surface is None:
+        return None
+    return Surface(surface.vertices + lo.cpu().numpy() * grid.spacing, surface.faces)
+
+
+def _evaluation_context(device: torch.device, precision: str | None):
+    if precision is None:
+        return contextlib.nullcontext()
+    return autocast(device, resolve_precision(precision, device))
+
+
+def _evaluate(sdf: SDF, points: torch.Tensor, batch_points: int) -> torch.Tensor:
+    out = torch.empty(len(points), dtype=torch.float32, device=points.device)
+    for start in range(0, len(points), batch_points):
+        chunk = points[start:start + batch_points]
+        out[start:start + len(chunk)] = _call(sdf, chunk)
+    return out
+
+
+def _call(sdf: SDF, points: torch.Tensor) -> torch.Tensor:
+    with torch.inference_mode():
+        values = sdf(points)
+    if values.shape != (len(points),):
+        raise ValueError(f"the SDF returned shape {tuple(values.shape)} for {len(points)} points")
+    return values.float()
+
+
+def _march(values: torch.Tensor, spacing: float, mask: torch.Tensor | None = None
+           ) -> Surface | None:
+    from skimage.measure import marching_cubes
+
+    volume = values.cpu().numpy()
+    if not (volume.min() <= 0.0 < volume.max()):
+        return None
+    # "ascent": the field grows outwards (negative inside), so faces wind counter-clockwise
+    # seen from outside and their normals point out.
+    vertices, faces, _, _ = marching_cubes(volume, level=0.0, gradient_direction="descent",
+                                           allow_degenerate=False,
+                                           mask=None if mask is None else mask.cpu().numpy())
+    if len(faces) == 0:
+        return None
+    return Surface(vertices=vertices.astype(np.float64) * spacing - 1.0,
+                   faces=faces.astype(np.int64))
