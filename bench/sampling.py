@@ -1,0 +1,101 @@
+"""Sample generation speed and correctness against libigl, in the same process.
+
+Per mesh: the project's ``sample_sdf`` (DeepSDF's 500k samples, exact distance and
+winding-number sign) against libigl's ``point_mesh_squared_distance`` + ``fast_winding_number``
+on the same points; signs checked against libigl's exact ``winding_number`` and distances
+against ``point_mesh_squared_distance`` on a subset. The first call in a process loads the numba
+cache; ``cold_compile_seconds`` measures the compile a fresh install pays once.
+Run alone with ``python -m bench.sampling`` from the repository root.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import igl
+import numpy as np
+
+from core.mesh import Mesh, load_mesh
+from core.samples import sample_sdf
+from core.schedule import SamplingSettings
+
+ROOT = Path(__file__).resolve().parent.parent
+MESHES = ROOT.parent / "shared" / "meshes"
+CHECKED = 20_000  # exact winding numbers cost about 0.1 ms per point on the bunny
+
+
+def bench_sampling(meshes: list[tuple[str, Mesh]], repeats: int = 3) -> list[dict]:
+    settings = SamplingSettings()
+    rows = []
+    for name, mesh in meshes:
+        t0 = time.perf_counter()
+        samples = sample_sdf(mesh, settings, 0)
+        first = time.perf_counter() - t0
+        times = []
+        for seed in range(1, repeats + 1):
+            t0 = time.perf_counter()
+            sample_sdf(mesh, settings, seed)
+            times.append(time.perf_counter() - t0)
+        seconds = statistics.median(times)
+
+        vertices = samples.normalization.to_unit(mesh.vertices)
+        faces = mesh.faces
+        points = samples.points.astype(np.float64)
+        t0 = time.perf_counter()
+        igl.point_mesh_squared_distance(points, vertices, faces)
+        igl.fast_winding_number(vertices, faces, points)
+        libigl = time.perf_counter() - t0
+
+        pick = np.random.default_rng(0).choice(len(points), min(CHECKED, len(points)),
+                                               replace=False)
+        d2, _, _ = igl.point_mesh_squared_distance(points[pick], vertices, faces)
+        inside = igl.winding_number(vertices, faces, points[pick]) > 0.5
+        ours = samples.sdf[pick].astype(np.float64)
+        rows.append({
+            "mesh": name, "faces": len(faces), "samples": len(samples.sdf),
+            "seconds": seconds, "samples_per_second": len(samples.sdf) / seconds,
+            "first_call_seconds": first,
+            "libigl_seconds": libigl, "speedup_vs_libigl": libigl / seconds,
+            "sign_agreement": float(np.mean((ours < 0) == inside)),
+            # sdf is stored as float32, so agreement is to float32 rounding of the distance.
+            "max_distance_error": float(np.abs(np.abs(ours) - np.sqrt(d2)).max()),
+        })
+    return rows
+
+
+def cold_compile_seconds(mesh_path: str) -> float:
+    """Time of a first sample_sdf with an empty numba cache (a fresh install)."""
+    code = ("import time; from core.mesh import load_mesh; from core.samples import sample_sdf; "
+            f"from core.schedule import SamplingSettings; m = load_mesh({mesh_path!r}); "
+            "t = time.perf_counter(); sample_sdf(m, SamplingSettings(points=1000), 0); "
+            "print(time.perf_counter() - t)")
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": str(ROOT)}
+        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, check=True,
+                             capture_output=True, text=True).stdout
+    return float(out.strip().splitlines()[-1])
+
+
+def default_meshes() -> list[tuple[str, Mesh]]:
+    names = ("stanford-bunny.obj", "spot.obj")
+    return [(n, load_mesh(MESHES / n)) for n in names if (MESHES / n).is_file()]
+
+
+if __name__ == "__main__":
+    meshes = default_meshes()
+    if not meshes:
+        sys.exit(f"no meshes in {MESHES}")
+    rows = bench_sampling(meshes)
+    columns = list(rows[0])
+    print(" | ".join(f"{c:>18}" for c in columns))
+    for row in rows:
+        print(" | ".join(f"{row[c]:>18.6g}" if isinstance(row[c], float) else f"{row[c]:>18}"
+                         for c in columns))
+    print(f"cold compile (empty numba cache), first sample_sdf: "
+          f"{cold_compile_seconds(str(MESHES / meshes[0][0])):.1f} s")

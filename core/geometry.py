@@ -1,0 +1,561 @@
+"""Exact distance to a triangle set and generalized-winding-number sign.
+
+One bounding-volume hierarchy (median splits, a few triangles per leaf) serves two queries:
+closest-point search (exact: boxes only prune, every candidate triangle is measured exactly) and
+the fast winding number of Barill et al. 2018 (far nodes as a dipole with its second-order
+correction, near nodes triangle by triangle with the exact solid angle). The winding number is
+what makes the sign right on open, multi-part and self-intersecting meshes, where ray parity and
+normal votes fail.
+
+The kernels are numba-compiled with cache=True: the first call in a fresh environment pays the
+compile, later processes load the machine code from the cache.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .errors import UserError
+
+# DeepSDF puts the farthest vertex at 1/1.03 so that the surface keeps a margin inside [-1, 1]^3.
+UNIT_RADIUS = 1.0 / 1.03
+
+LEAF_SIZE = 4
+# A node is replaced by its expansion when the query is farther than beta times the node's
+# radius. Only the side of 1/2 matters, so a loose first pass (measured |w - exact| <= 0.11 on
+# the bunny) is redone with a tight beta (<= 0.02) wherever it lands within MARGIN of 1/2;
+# that is under 1% of DeepSDF samples and halves the cost of Barill et al.'s beta = 2.
+BETA_FAST = 1.5
+BETA_SURE = 3.0
+MARGIN = 0.3
+# Queries are processed in blocks so that each thread allocates its traversal stack once and the
+# two cores share the work evenly whatever order the points come in.
+BLOCK = 256
+STACK = 128
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Maps the input mesh's frame to the unit frame the network sees, and back."""
+
+    center: np.ndarray
+    scale: float
+
+    def to_unit(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p, dtype=np.float64) - self.center) * self.scale
+
+    def from_unit(self, q: np.ndarray) -> np.ndarray:
+        return np.asarray(q, dtype=np.float64) / self.scale + self.center
+
+
+def normalization_for(vertices: np.ndarray) -> Normalization:
+    """DeepSDF normalisation: bounding-box centre to the origin, farthest vertex at 1/1.03."""
+    v = np.asarray(vertices, dtype=np.float64)
+    center = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    radius = float(np.sqrt(((v - center) ** 2).sum(axis=1).max()))
+    if not radius > 0.0 or not math.isfinite(radius):
+        raise UserError("the mesh has no extent (all vertices coincide)")
+    return Normalization(center=center, scale=UNIT_RADIUS / radius)
+
+
+class TriangleTree:
+    """A BVH over one triangle set, built once and queried many times."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        f = np.ascontiguousarray(faces, dtype=np.int64)
+        self.faces = len(f)
+        corners = v[f]
+        lo, hi = corners.min(axis=1), corners.max(axis=1)
+        del corners
+        self._order, self._box, self._first, self._count, self._span = _build(
+            0.5 * (lo + hi), lo, hi, LEAF_SIZE
+        )
+        del lo, hi
+        # Face index -> row of the leaf-ordered triangle table, for the per-sample hints.
+        self._row = np.empty_like(self._order)
+        self._row[self._order] = np.arange(len(self._order))
+        self._tri = _triangle_table(v, f, self._order)
+        self._expansion: np.ndarray | None = None
+
+    def closest(
+        self, points: np.ndarray, hint_faces: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Exact squared distance and the index of a nearest face, for each point.
+
+        hint_faces[i] >= 0 names a face near point i (the face a surface sample came from);
+        its distance seeds the search bound, which prunes most of the tree.
+        """
+        p = _as_points(points)
+        if hint_faces is None:
+            hint = np.full(len(p), -1, dtype=np.int64)
+        else:
+            hint = np.ascontiguousarray(hint_faces, dtype=np.int64)
+            if hint.shape != (len(p),) or (len(p) and hint.max() >= self.faces):
+                raise ValueError("hint_faces needs one face index (or -1) per point")
+            hint = np.where(hint >= 0, self._row[np.maximum(hint, 0)], -1)
+        with numba.parallel_chunksize(1):
+            return _closest(
+                p, _spatial_order(p), hint, self._tri, self._order, self._box,
+                self._first, self._count, BLOCK, STACK,
+            )
+
+    def winding_number(self, points: np.ndarray) -> np.ndarray:
+        """Generalized winding number: about 1 inside a closed surface, 0 outside.
+
+        Within about 0.02 of the exact value near 1/2, looser (about 0.1) where it is far from
+        1/2: it is made to decide inside/outside.
+        """
+        if self._expansion is None:
+            self._expansion = _expansions(
+                self._tri, self._box, self._first, self._count, self._span
+            )
+        p = _as_points(points)
+        w = self._winding(p, BETA_FAST)
+        unsure = np.flatnonzero(np.abs(w - 0.5) < MARGIN)
+        if len(unsure):
+            w[unsure] = self._winding(p[unsure], BETA_SURE)
+        return w
+
+    def _winding(self, p: np.ndarray, beta: float) -> np.ndarray:
+        with numba.parallel_chunksize(1):
+            return _winding(
+                p, _spatial_order(p), self._tri, self._first, self._count, self._expansion,
+                beta, BLOCK, STACK,
+            )
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), not {p.shape}")
+    return p
+
+
+def _spatial_order(points: np.ndarray) -> np.ndarray:
+    # Queries in Morton order walk nearly the same tree paths one after another, so the nodes
+    # stay in cache; on random input this is worth more than a second core.
+    if len(points) == 0:
+        return np.empty(0, dtype=np.int64)
+    return np.argsort(_morton_codes(points), kind="stable")
+
+
+def signed_distance(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    points: np.ndarray,
+    *,
+    hint_faces: np.ndarray | None = None,
+) -> np.ndarray:
+    """Exact distance to the triangles, negative where the winding number exceeds 1/2.
+
+    hint_faces (optional, one per point, -1 for none): a face near each point, such as the
+    face a surface sample was drawn on; it only speeds the search up.
+    """
+    p = _as_points(points)
+    # Sorted once here, the tree's own Morton sorts below meet ordered input and cost nothing.
+    order = _spatial_order(p)
+    p = p[order]
+    hint = None if hint_faces is None else np.asarray(hint_faces)[order]
+    tree = TriangleTree(vertices, faces)
+    d = np.sqrt(tree.closest(p, hint)[0])
+    out = np.empty_like(d)
+    out[order] = np.where(tree.winding_number(p) > 0.5, -d, d)
+    return out
+
+
+def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalized winding number of the triangle set at each point (see TriangleTree)."""
+    return TriangleTree(vertices, faces).winding_number(points)
+
+
+# --- kernels -------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _select(order, key, axis, lo, hi, k):
+    # Hoare selection: afterwards order[lo:k] <= order[k] <= order[k+1:hi] along axis, in O(n)
+    # on average, which keeps the build O(n log n) for 2M-face meshes.
+    left, right = lo, hi - 1
+    while right > left:
+        pivot = key[order[(left + right) // 2], axis]
+        i, j = left, right
+        while i <= j:
+            while key[order[i], axis] < pivot:
+                i += 1
+            while key[order[j], axis] > pivot:
+                j -= 1
+            if i <= j:
+                order[i], order[j] = order[j], order[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            right = j
+        elif k >= i:
+            left = i
+        else:
+            break
+
+
+@numba.njit(cache=True)
+def _build(centroid, tri_lo, tri_hi, leaf_size):
+    n = centroid.shape[0]
+    # Median splits never leave a child with fewer than (leaf_size + 1) // 2 triangles, which
+    # bounds the node count without a growable array.
+    max_nodes = 2 * (n // ((leaf_size + 1) // 2) + 1)
+    order = np.arange(n)
+    first = np.empty(max_nodes, np.int64)
+    count = np.empty(max_nodes, np.int64)
+    box = np.empty((max_nodes, 6))
+    lo_of = np.empty(max_nodes, np.int64)
+    hi_of = np.empty(max_nodes, np.int64)
+    lo_of[0], hi_of[0] = 0, n
+    used = 1
+    # Parents are numbered before their children, so a forward sweep builds the tree top-down.
+    node = 0
+    while node < used:
+        lo, hi = lo_of[node], hi_of[node]
+        if hi - lo <= leaf_size:
+            first[node], count[node] = lo, hi - lo
+        else:
+            axis = 0
+            best = -1.0
+            for ax in range(3):
+                cmin, cmax = np.inf, -np.inf
+                for t in range(lo, hi):
+                    x = centroid[order[t], ax]
+                    cmin = min(cmin, x)
+                    cmax = max(cmax, x)
+                if cmax - cmin > best:
+                    best, axis = cmax - cmin, ax
+            mid = (lo + hi) // 2
+            _select(order, centroid, axis, lo, hi, mid)
+            first[node], count[node] = used, 0
+            lo_of[used], hi_of[used] = lo, mid
+            lo_of[used + 1], hi_of[used + 1] = mid, hi
+            used += 2
+        node += 1
+    # Children are numbered after their parents, so a backward sweep fills boxes bottom-up.
+    for node in range(used - 1, -1, -1):
+        if count[node] > 0:
+            for ax in range(3):
+                box[node, ax] = np.inf
+                box[node, 3 + ax] = -np.inf
+            for t in range(first[node], first[node] + count[node]):
+                s = order[t]
+                for ax in range(3):
+                    box[node, ax] = min(box[node, ax], tri_lo[s, ax])
+                    box[node, 3 + ax] = max(box[node, 3 + ax], tri_hi[s, ax])
+        else:
+            c = first[node]
+            for ax in range(3):
+                box[node, ax] = min(box[c, ax], box[c + 1, ax])
+                box[node, 3 + ax] = max(box[c, 3 + ax], box[c + 1, 3 + ax])
+    span = np.empty((used, 2), np.int64)
+    span[:, 0] = lo_of[:used]
+    span[:, 1] = hi_of[:used]
+    return order, box[:used].copy(), first[:used].copy(), count[:used].copy(), span
+
+
+# Columns of the per-triangle table (leaf order): corner a, edges ab and ac, unit normal, and
+# reciprocals that turn the distance test into straight-line code (no unpredictable branches).
+_A, _AB, _AC, _N, _IAB, _IAC, _IBC, _IGRAM, _TRI_WIDTH = 0, 3, 6, 9, 12, 13, 14, 15, 16
+
+
+@numba.njit(cache=True)
+def _triangle_table(vertices, faces, order):
+    tri = np.empty((order.shape[0], _TRI_WIDTH))
+    for row in range(order.shape[0]):
+        f = order[row]
+        a, b, c = vertices[faces[f, 0]], vertices[faces[f, 1]], vertices[faces[f, 2]]
+        ab, ac, bc = b - a, c - a, c - b
+        nrm = np.cross(ab, ac)
+        nn = np.dot(nrm, nrm)
+        aa, cc, bb = np.dot(ab, ab), np.dot(ac, ac), np.dot(bc, bc)
+        gram = aa * cc - np.dot(ab, ac) ** 2
+        tri[row, _A:_A + 3] = a
+        tri[row, _AB:_AB + 3] = ab
+        tri[row, _AC:_AC + 3] = ac
+        # A (nearly) zero-area triangle has no face region: its normal is zero and NaN in the
+        # Gram reciprocal makes the inside test false, so it is measured by its edges alone.
+        flat = not nn > 1e-24 * aa * cc
+        tri[row, _N:_N + 3] = nrm * (0.0 if flat else 1.0 / math.sqrt(nn))
+        tri[row, _IGRAM] = np.nan if flat else 1.0 / gram
+        tri[row, _IAB] = 1.0 / aa if aa > 0.0 else 0.0
+        tri[row, _IAC] = 1.0 / cc if cc > 0.0 else 0.0
+        tri[row, _IBC] = 1.0 / bb if bb > 0.0 else 0.0
+    return tri
+
+
+@numba.njit(cache=True, inline="always")
+def _segment_d2(wx, wy, wz, ux, uy, uz, inv_uu):
+    # Squared distance from w (relative to the segment start) to the segment 0..u.
+    t = min(max((wx * ux + wy * uy + wz * uz) * inv_uu, 0.0), 1.0)
+    dx, dy, dz = wx - t * ux, wy - t * uy, wz - t * uz
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True, inline="always")
+def _triangle_d2(tri, k, px, py, pz):
+    # Exact squared distance to a triangle: the plane distance when p projects inside it,
+    # otherwise the nearest of its three edges (which is then exact).
+    wx, wy, wz = px - tri[k, 0], py - tri[k, 1], pz - tri[k, 2]
+    bx, by, bz = tri[k, 3], tri[k, 4], tri[k, 5]
+    cx, cy, cz = tri[k, 6], tri[k, 7], tri[k, 8]
+    d1 = bx * wx + by * wy + bz * wz
+    d2 = cx * wx + cy * wy + cz * wz
+    aa = bx * bx + by * by + bz * bz
+    cc = cx * cx + cy * cy + cz * cz
+    ac = bx * cx + by * cy + bz * cz
+    u = (cc * d1 - ac * d2) * tri[k, _IGRAM]
+    v = (aa * d2 - ac * d1) * tri[k, _IGRAM]
+    h = tri[k, 9] * wx + tri[k, 10] * wy + tri[k, 11] * wz
+    e = min(_segment_d2(wx, wy, wz, bx, by, bz, tri[k, _IAB]),
+            _segment_d2(wx, wy, wz, cx, cy, cz, tri[k, _IAC]),
+            _segment_d2(wx - bx, wy - by, wz - bz, cx - bx, cy - by, cz - bz, tri[k, _IBC]))
+    inside = (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0)
+    return h * h if inside else e
+
+
+@numba.njit(cache=True, inline="always")
+def _box_d2(box, node, px, py, pz):
+    dx = max(box[node, 0] - px, 0.0, px - box[node, 3])
+    dy = max(box[node, 1] - py, 0.0, py - box[node, 4])
+    dz = max(box[node, 2] - pz, 0.0, pz - box[node, 5])
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True)
+def _morton_codes(points):
+    n = points.shape[0]
+    lo = np.empty(3)
+    span = np.empty(3)
+    for ax in range(3):
+        lo[ax] = points[:, ax].min()
+        span[ax] = max(points[:, ax].max() - lo[ax], 1e-300)
+    codes = np.empty(n, np.uint64)
+    for i in range(n):
+        code = np.uint64(0)
+        for ax in range(3):
+            q = np.uint64(min(max((points[i, ax] - lo[ax]) / span[ax], 0.0), 1.0) * 2097151.0)
+            for bit in range(21):
+                code |= ((q >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + ax)
+        codes[i] = code
+    return codes
+
+
+@numba.njit(cache=True, parallel=True)
+def _closest(points, query_order, hint, tri, order, box, first, count, block, stack_size):
+    n = points.shape[0]
+    d2_out = np.empty(n)
+    face_out = np.empty(n, np.int64)
+    for b in numba.prange((n + block - 1) // block):
+        stack = np.empty(stack_size, np.int64)
+        previous = -1
+        for j in range(b * block, min(n, (b + 1) * block)):
+            i = query_order[j]
+            px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+            # Two cheap upper bounds before the search: the face the sample came from, and the
+            # previous (spatially adjacent) query's nearest face. Rows are leaf-table rows.
+            best, best_row = np.inf, -1
+            for row in (hint[i], previous):
+                if row >= 0:
+                    d = _triangle_d2(tri, row, px, py, pz)
+                    if d < best:
+                        best, best_row = d, row
+            stack[0] = 0
+            top = 1
+            while top > 0:
+                top -= 1
+                node = stack[top]
+                if _box_d2(box, node, px, py, pz) >= best:
+                    continue
+                if count[node] > 0:
+                    for t in range(first[node], first[node] + count[node]):
+                        d = _triangle_d2(tri, t, px, py, pz)
+                        if d < best:
+                            best, best_row = d, t
+                else:
+                    c = first[node]
+                    dl = _box_d2(box, c, px, py, pz)
+                    dr = _box_d2(box, c + 1, px, py, pz)
+                    # Nearer child on top of the stack: the bound shrinks sooner.
+                    near, far, dn, df = (c, c + 1, dl, dr) if dl < dr else (c + 1, c, dr, dl)
+                    if df < best:
+                        stack[top] = far
+                        top += 1
+                    if dn < best:
+                        stack[top] = near
+                        top += 1
+            d2_out[i] = best
+            face_out[i] = order[best_row]
+            previous = best_row
+    return d2_out, face_out
+
+
+# Layout of one row of the per-node expansion table (one row per node keeps a node's data in
+# two cache lines): centre, squared radius, summed area-weighted normal, symmetric part of the
+# second moment (only it survives the contraction with d d^T and the trace).
+_CX, _R2, _NX, _S00, _S11, _S22, _S01, _S02, _S12, _WIDTH = 0, 3, 4, 7, 8, 9, 10, 11, 12, 16
+
+
+@numba.njit(cache=True)
+def _expansions(leaf_tri, box, first, count, span):
+    # Per node: area-weighted centroid c, the radius of the ball around c holding all of the
+    # node's vertices, N = sum_t N_t (area-weighted normals) and M_ij = sum_t N_t,i (c_t - c)_j.
+    m = box.shape[0]
+    area = np.zeros(m)
+    center = np.zeros((m, 3))
+    normal = np.zeros((m, 3))
+    moment = np.zeros((m, 3, 3))
+    for node in range(m - 1, -1, -1):
+        if count[node] > 0:
+            acc = np.zeros(3)
+            for t in range(first[node], first[node] + count[node]):
+                nt = _half_cross(leaf_tri, t)
+                a = math.sqrt(nt[0] ** 2 + nt[1] ** 2 + nt[2] ** 2)
+                area[node] += a
+                for ax in range(3):
+                    normal[node, ax] += nt[ax]
+                    acc[ax] += a * _centroid(leaf_tri, t, ax)
+            for ax in range(3):
+                center[node, ax] = (acc[ax] / area[node] if area[node] > 0.0
+                                    else 0.5 * (box[node, ax] + box[node, 3 + ax]))
+            for t in range(first[node], first[node] + count[node]):
+                nt = _half_cross(leaf_tri, t)
+                for j in range(3):
+                    off = _centroid(leaf_tri, t, j) - center[node, j]
+                    for i in range(3):
+                        moment[node, i, j] += nt[i] * off
+        else:
+            c = first[node]
+            area[node] = area[c] + area[c + 1]
+            for ax in range(3):
+                normal[node, ax] = normal[c, ax] + normal[c + 1, ax]
+                center[node, ax] = (
+                    (area[c] * center[c, ax] + area[c + 1] * center[c + 1, ax]) / area[node]
+                    if area[node] > 0.0 else 0.5 * (box[node, ax] + box[node, 3 + ax]))
+            # Shift each child's moment to the parent's centre.
+            for k in (c, c + 1):
+                for i in range(3):
+                    for j in range(3):
+                        moment[node, i, j] += moment[k, i, j] + normal[k, i] * (
+                            center[k, j] - center[node, j])
+    table = np.zeros((m, _WIDTH))
+    for node in range(m):
+        r2 = 0.0
+        for t in range(span[node, 0], span[node, 1]):
+            for corner in range(3):
+                s = 0.0
+                for ax in range(3):
+                    x = leaf_tri[t, ax]
+                    if corner > 0:
+                        x += leaf_tri[t, 3 * corner + ax]
+                    s += (x - center[node, ax]) ** 2
+                r2 = max(r2, s)
+        for ax in range(3):
+            table[node, _CX + ax] = center[node, ax]
+            table[node, _NX + ax] = normal[node, ax]
+        table[node, _R2] = r2
+        table[node, _S00] = moment[node, 0, 0]
+        table[node, _S11] = moment[node, 1, 1]
+        table[node, _S22] = moment[node, 2, 2]
+        table[node, _S01] = 0.5 * (moment[node, 0, 1] + moment[node, 1, 0])
+        table[node, _S02] = 0.5 * (moment[node, 0, 2] + moment[node, 2, 0])
+        table[node, _S12] = 0.5 * (moment[node, 1, 2] + moment[node, 2, 1])
+    return table
+
+
+@numba.njit(cache=True, inline="always")
+def _half_cross(tri, t):
+    bx, by, bz = tri[t, 3], tri[t, 4], tri[t, 5]
+    cx, cy, cz = tri[t, 6], tri[t, 7], tri[t, 8]
+    return (0.5 * (by * cz - bz * cy), 0.5 * (bz * cx - bx * cz), 0.5 * (bx * cy - by * cx))
+
+
+@numba.njit(cache=True, inline="always")
+def _centroid(tri, t, ax):
+    return tri[t, ax] + (tri[t, 3 + ax] + tri[t, 6 + ax]) / 3.0
+
+
+@numba.njit(cache=True, inline="always")
+def _atan2(y, x):
+    # libm's atan2 is most of the cost of an exact solid angle; this odd minimax polynomial on
+    # [0, 1] plus octant folding is within 6e-9 rad, far below what the 1/2 threshold can see.
+    ax, ay = abs(x), abs(y)
+    hi = max(ax, ay)
+    if hi == 0.0:
+        return 0.0
+    a = min(ax, ay) / hi
+    s = a * a
+    r = a * (0.9999998863917312 + s * (-0.33332597052816043 + s * (0.19985906992285726 + s * (
+        -0.14161230149688753 + s * (0.10498948191453555 + s * (-0.07234859864642727 + s * (
+            0.03978123791931755 + s * (-0.014401360377364017 + s * 0.0024567240538656))))))))
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0.0:
+        r = math.pi - r
+    return -r if y < 0.0 else r
+
+
+@numba.njit(cache=True, inline="always")
+def _solid_angle(tri, t, px, py, pz):
+    # Van Oosterom and Strackee 1983: exact solid angle of a triangle seen from p.
+    ax, ay, az = tri[t, 0] - px, tri[t, 1] - py, tri[t, 2] - pz
+    bx, by, bz = ax + tri[t, 3], ay + tri[t, 4], az + tri[t, 5]
+    cx, cy, cz = ax + tri[t, 6], ay + tri[t, 7], az + tri[t, 8]
+    la = math.sqrt(ax * ax + ay * ay + az * az)
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    lc = math.sqrt(cx * cx + cy * cy + cz * cz)
+    det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+    if det == 0.0:
+        # Degenerate, or p in the triangle's plane: no solid angle (atan2 would say +-2 pi).
+        return 0.0
+    den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc
+           + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la)
+    return 2.0 * _atan2(det, den)
+
+
+@numba.njit(cache=True, parallel=True)
+def _winding(points, query_order, leaf_tri, first, count, table, beta, block, stack_size):
+    n = points.shape[0]
+    out = np.empty(n)
+    beta2 = beta * beta
+    for b in numba.prange((n + block - 1) // block):
+        stack = np.empty(stack_size, np.int64)
+        for j in range(b * block, min(n, (b + 1) * block)):
+            i = query_order[j]
+            px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+            w = 0.0
+            stack[0] = 0
+            top = 1
+            while top > 0:
+                top -= 1
+                node = stack[top]
+                e = table[node]
+                dx = e[_CX] - px
+                dy = e[_CX + 1] - py
+                dz = e[_CX + 2] - pz
+                r2 = dx * dx + dy * dy + dz * dz
+                if r2 > beta2 * e[_R2]:
+                    # Far node: Taylor expansion of (x - p)/|x - p|^3 about the node centre,
+                    # integrated against the normals, to second order.
+                    inv2 = 1.0 / r2
+                    inv3 = inv2 * math.sqrt(inv2)
+                    dmd = (e[_S00] * dx * dx + e[_S11] * dy * dy + e[_S22] * dz * dz
+                           + 2.0 * (e[_S01] * dx * dy + e[_S02] * dx * dz + e[_S12] * dy * dz))
+                    w += inv3 * (dx * e[_NX] + dy * e[_NX + 1] + dz * e[_NX + 2]
+                                 + e[_S00] + e[_S11] + e[_S22] - 3.0 * dmd * inv2)
+                elif count[node] > 0:
+                    for t in range(first[node], first[node] + count[node]):
+                        w += _solid_angle(leaf_tri, t, px, py, pz)
+                else:
+                    stack[top] = first[node]
+                    stack[top + 1] = first[node] + 1
+                    top += 2
+            out[i] = w / (4.0 * math.pi)
+    return out
