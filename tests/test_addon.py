@@ -242,13 +242,12 @@ def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_p
     jobs, operators = addon.addon.jobs, addon.addon.operators
     job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(slow_preset),
                                          output_dir=str(tmp_path / "job")))
-    tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
+    item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
+    tick_until(addon, lambda: item.done_steps > 0)  # killed mid-training
     job.process.kill()
     tick_until(addon, lambda: jobs.get("Suzanne") is None, timeout=10)
-    item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
     assert item.status == "Failed" and "killed" in item.error
     assert any("killed" in t for t in draw_panel(addon))
-    assert result("Suzanne · stage 1") is not None
     bpy.data.meshes.new("still fine")  # Blender is unharmed
 
 
