@@ -97,7 +97,7 @@ class Trainer:
                     elapsed = now - started
                     yield {"event": "progress", "stage": k, "step": step + 1,
                            "steps": stage.steps, "done_steps": self.done_steps,
-                           "total_steps": total, "loss": float(loss),
+                           "total_steps": total, "loss": float(losses[step]),
                            "points_per_second": t.batch * (step + 1) / (now - stage_start),
                            "eta_seconds": elapsed / self.done_steps * (total - self.done_steps)}
             seconds = time.perf_counter() - stage_start
