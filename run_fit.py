@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="final mesh grid (default: the preset's)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--seed", type=int, metavar="N")
+    parser.add_argument("--python", metavar="PATH",
+                        help="the Python with torch that trains (sets the add-on preference "
+                             "for this run; default: the preference, else this Python)")
     parser.add_argument("--layout", choices=("overlay", "side-by-side"),
                         help="where stage objects go (default: the scene's setting)")
     parser.add_argument("--save", metavar="OUT.blend", help="save the scene when all fits succeed")
@@ -251,23 +254,20 @@ class Session:
         self.results = module("addon.results")
         self.contact_sheet = module("addon.contact_sheet")
 
-    def fit(self, name: str, args: argparse.Namespace, output_dir: Path | None) -> None:
-        """Fit object ``name`` with the add-on's operator, as the Fit button does."""
+    def fit(self, name: str, options: dict[str, object], output_dir: Path | None) -> None:
+        """Fit object ``name`` with the add-on's operator, as the Fit button does.
+
+        ``options`` are the operator's own overrides (preset, resolution, seed, device).
+        """
         import bpy
 
-        obj = bpy.data.objects[name]
-        view_layer = bpy.context.view_layer
-        view_layer.objects.active = obj
+        bpy.context.view_layer.objects.active = bpy.data.objects[name]
         bar = self.progress.ProgressBar(sys.stdout)
-        print(f"{name}: fitting ({args.preset or bpy.context.scene.curriculum_sdf.preset})",
-              flush=True)
+        schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
+        print(f"{name}: fitting with preset {schedule.name}", flush=True)
         with watching_events(self.results, bar.show):
             try:
-                bpy.ops.object.curriculum_sdf_fit(
-                    preset=args.preset, output_dir=str(output_dir or ""),
-                    resolution=args.resolution, seed=-1 if args.seed is None else args.seed,
-                    device=args.device.upper() if args.device else "SETTINGS",
-                )
+                bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""), **options)
             except RuntimeError as exc:
                 raise FitFailed(f"{name}: {_one_line(exc)}") from None
         item = self.properties.progress(name)
@@ -329,11 +329,25 @@ def run(argv: list[str]) -> int:
 def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:
     import bpy
 
+    if args.python:
+        preferences = session.deps.preferences()
+        if preferences is None:
+            raise ScriptError("--python: the installed extension has no preferences")
+        # In memory only: background Blender never saves preferences.
+        # absolute(), not resolve(): a venv's python is a symlink to a Python without its packages.
+        preferences.python_path = str(Path(args.python).absolute())
     status = session.deps.status()
     if not status.ok:
         raise ScriptError(status.problem)
-    if args.preset:
-        session.presets.load(args.preset)  # a bad preset fails before anything is imported
+    options = {
+        # A bad preset fails before anything is imported. A preset file goes by its absolute
+        # path: the worker runs in the extension's folder, not in ours.
+        "preset": str(Path(session.presets.load(args.preset).source).absolute())
+        if args.preset else "",
+        "resolution": args.resolution,
+        "seed": -1 if args.seed is None else args.seed,
+        "device": args.device.upper() if args.device else "SETTINGS",
+    }
     if args.layout:
         bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")
     names = fit_targets(args)
@@ -343,7 +357,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         folder = outputs.export_dir
         if folder is not None and len(names) > 1:
             folder = folder / bpy.path.clean_name(name)
-        session.fit(name, args, folder)
+        session.fit(name, options, folder)
     # Fitting makes each source active in turn; the user's choice comes back.
     view_layer.objects.active = active
     if outputs.render is not None:

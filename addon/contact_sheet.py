@@ -125,13 +125,14 @@ def render(source_names: Sequence[str], path: str | Path) -> tuple[int, int]:
         _setup_render(scene, width, height, made)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            bpy.ops.render.render(scene=scene.name)
+        except RuntimeError as exc:
+            raise UserError(f"contact sheet: Blender could not render: "
+                            f"{str(exc).strip().splitlines()[-1]}") from None
         with atomic_path(path) as tmp:
-            scene.render.filepath = tmp
-            try:
-                bpy.ops.render.render(write_still=True, scene=scene.name)
-            except RuntimeError as exc:
-                raise UserError(f"contact sheet: Blender could not render: "
-                                f"{str(exc).strip().splitlines()[-1]}") from None
+            # save_render: the scene's PNG settings, and no "Saved: <temporary name>" line.
+            bpy.data.images["Render Result"].save_render(tmp, scene=scene)
     finally:
         _remove(scene, made)
     return width, height
@@ -212,7 +213,6 @@ def _setup_render(scene: bpy.types.Scene, width: int, height: int,
     render_settings.resolution_x, render_settings.resolution_y = width, height
     render_settings.resolution_percentage = 100
     render_settings.film_transparent = False
-    render_settings.use_file_extension = False  # write exactly to the temporary path
     render_settings.image_settings.file_format = "PNG"
     render_settings.image_settings.color_mode = "RGB"
     # "Standard" keeps the background and the colours as given (AgX would wash them out).
