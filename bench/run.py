@@ -1,0 +1,125 @@
+"""The benchmark: every speed figure of the README, measured in one process on this machine.
+
+    ./dev bench                      # everything, the paper preset included (long on a CPU)
+    ./dev bench --skip-paper         # the rest, a few minutes
+    ./dev bench --only sampling,extraction
+
+Ratios are computed against baselines run in the same process (libigl for sampling, a
+plain fp32 PyTorch step for training, dense marching cubes for extraction). Fits run as
+subprocesses, as users run them, so their wall time and peak memory are the whole story.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+SECTIONS = ("sampling", "training", "extraction", "fits")
+
+
+def environment() -> dict:
+    import torch
+
+    from core.device import cpu_has_fast_bf16, resolve_device, resolve_precision
+
+    device = resolve_device("auto")
+    return {"machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "fast_cpu_bf16": cpu_has_fast_bf16(), "device": str(device),
+            "gpu": torch.cuda.get_device_name() if device.type == "cuda" else None,
+            "precision_auto": resolve_precision("auto", device)}
+
+
+def table(rows: list[dict]) -> str:
+    columns = list(rows[0])
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for row in rows:
+        cells = [f"{v:,.4g}" if isinstance(v, float) else str(v) for v in row.values()]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def timed_subprocess(argv: list[str]) -> dict:
+    """Wall time, exit status and peak resident memory of one child process."""
+    t0 = time.perf_counter()
+    process = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    _, status, usage = os.wait4(process.pid, 0)
+    seconds = time.perf_counter() - t0
+    stderr = process.stderr.read().decode(errors="replace").strip().splitlines()
+    return {"seconds": seconds, "status": os.waitstatus_to_exitcode(status),
+            "peak_rss_mb": usage.ru_maxrss / 1024, "last_line": stderr[-1] if stderr else ""}
+
+
+def bench_fits(skip_paper: bool, mesh: str) -> list[dict]:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        demo = timed_subprocess([sys.executable, "run_fit.py", "--demo", "--preset", "preview",
+                                 "--out", f"{tmp}/demo"])
+        rows.append({"fit": "preview on Suzanne (run_fit.py --demo)", **demo})
+        if not skip_paper:
+            paper = timed_subprocess([sys.executable, "-m", "core", "fit", mesh, "--preset",
+                                      "paper", "--out", f"{tmp}/paper"])
+            rows.append({"fit": f"paper on {Path(mesh).name}", **paper})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
+    parser.add_argument("--skip-paper", action="store_true", help="leave out the paper fit")
+    parser.add_argument("--json", help="also write every figure to this file")
+    args = parser.parse_args(argv)
+    chosen = [s.strip() for s in args.only.split(",") if s.strip()]
+    unknown = set(chosen) - set(SECTIONS)
+    if unknown:
+        parser.error(f"unknown section {sorted(unknown)[0]!r} (choose from {', '.join(SECTIONS)})")
+
+    results: dict = {"environment": environment()}
+    print("## Environment\n" + table([results["environment"]]), flush=True)
+
+    from bench.sampling import bench_sampling, default_meshes
+    from core.shapes import builtin_mesh
+
+    meshes = default_meshes() or [("builtin:torus", builtin_mesh("builtin:torus"))]
+    if "sampling" in chosen:
+        results["sampling"] = bench_sampling(meshes)
+        print("\n## Sampling (500k samples, exact distance + winding-number sign)\n"
+              + table(results["sampling"]), flush=True)
+    if "training" in chosen:
+        from bench.training import bench_training
+
+        results["training"] = [bench_training()]
+        print("\n## Training (8x512, batch 16384): trainer vs plain fp32 step\n"
+              + table(results["training"]), flush=True)
+    if "extraction" in chosen:
+        from bench.extraction import bench_extraction, stand_in_field
+        from core.device import resolve_device
+
+        device = resolve_device("auto")
+        results["extraction"] = bench_extraction(stand_in_field(device), device)
+        print("\n## Extraction (8x512 network): sparse vs dense marching cubes\n"
+              + table(results["extraction"]), flush=True)
+    if "fits" in chosen:
+        shared = ROOT.parent / "shared" / "meshes" / "stanford-bunny.obj"
+        mesh = str(shared) if shared.is_file() else "builtin:torus"
+        results["fits"] = bench_fits(args.skip_paper, mesh)
+        print("\n## Whole fits (wall time, peak memory)\n" + table(results["fits"]), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
