@@ -5,14 +5,14 @@ The grid of resolution N has N points per axis over [-1, 1]^3: point (i, j, k) s
 this arithmetic cost it about 5% in its metrics).
 
 ``extract_surface`` gives the same mesh as ``extract_dense`` with a small fraction of the
-evaluations. It starts from a coarse lattice and halves the spacing level by level. Each new
-point's neighbours along the axes, one spacing away, are already known; if the field is
-L-Lipschitz and a neighbour has |f| > L * spacing, the new point has that neighbour's sign and
-|f| at least |f_neighbour| - L * spacing, so it gets that bound instead of an evaluation. On the
-final grid every cell whose corners change sign then gets its exact corner values, which are
-all marching cubes reads: cells without a sign change emit nothing whatever their values. A
-part thinner than a coarse spacing is not skipped: the bound holds at every point, so any grid
-point with the other sign is evaluated or correctly signed.
+evaluations, assuming the field is L-Lipschitz (``lipschitz``, with a margin over the 1 of a
+true SDF). It evaluates a coarse lattice, then halves the cells level by level, keeping only
+cells that may hold a zero: every point of a cell is within half its diagonal of a corner, so
+corners of one sign with |f| > L * half-diagonal rule a zero out. That test looks at every
+cell, not only at sign changes, so parts thinner than a coarse cell are kept. On the final grid
+a new point whose neighbour one spacing away has |f| > L * spacing is not evaluated: it has that
+neighbour's sign. Cells whose corners change sign then get exact corner values, which is all
+marching cubes reads; cells without a sign change emit nothing whatever their values.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ class _Grid:
         return (index.to(torch.float64) * self.spacing - 1.0).to(torch.float32)
 
 
-# Per corner of a cell, the slice of a (.., 2k+1, 2k+1, 2k+1) lattice holding it.
+# Per corner of a cell, the slice of a point lattice that holds that corner of every cell.
 _CORNERS = [tuple(slice(o, o - 1 if o == 0 else None) for o in offset)
             for offset in itertools.product((0, 1), repeat=3)]
 _OFFSETS = torch.tensor(list(itertools.product((0, 1), repeat=3)))
