@@ -42,7 +42,11 @@ IMPORTERS = {
 
 
 class ScriptError(Exception):
-    """A one-line problem with the command line or the scene, before the add-on is loaded."""
+    """A one-line problem with the command line, the scene or a file (exit 2)."""
+
+
+class FitFailed(Exception):
+    """A fit that started and did not finish (exit 1, not a usage problem)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -281,10 +285,6 @@ class Session:
               f"'{self.results.collection_name(name)}'; job folder {where}", flush=True)
 
 
-class FitFailed(Exception):
-    """A fit that started and did not finish (exit 1, not a usage problem)."""
-
-
 def save_blend(path: Path) -> None:
     """Save to a temporary file beside ``path``, then replace it: never a half-written file."""
     import bpy
@@ -295,6 +295,8 @@ def save_blend(path: Path) -> None:
         # copy=True: the session keeps its own file path; the temp name never becomes it.
         bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
         os.replace(tmp, path)
+    except (RuntimeError, OSError) as exc:
+        raise ScriptError(f"--save {path}: cannot write it ({_one_line(exc)})") from None
     finally:
         tmp.unlink(missing_ok=True)
 

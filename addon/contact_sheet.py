@@ -160,6 +160,12 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
             if panel.obj is not None:
                 copy = panel.obj.copy()
                 made.append(copy)
+                if panel.color is STAGE_COLOR:
+                    # Marching-cubes facets shaded flat read as noise; the smooth normals go
+                    # on a temporary copy of the mesh, never on the result itself.
+                    copy.data = panel.obj.data.copy()
+                    made.append(copy.data)
+                    copy.data.shade_smooth()
                 copy.parent = None
                 copy.constraints.clear()
                 copy.animation_data_clear()
@@ -220,7 +226,7 @@ def _setup_render(scene: bpy.types.Scene, width: int, height: int,
     shading = scene.display.shading
     shading.light = "STUDIO"
     shading.color_type = "OBJECT"
-    shading.show_cavity = True
+    # No cavity: on marching-cubes triangles its ridges and valleys read as wood grain.
     shading.show_object_outline = True
 
 
@@ -235,5 +241,7 @@ def _remove(scene: bpy.types.Scene, made: list[bpy.types.ID]) -> None:
             bpy.data.curves.remove(datablock)
         elif isinstance(datablock, bpy.types.Camera):
             bpy.data.cameras.remove(datablock)
+        elif isinstance(datablock, bpy.types.Mesh):
+            bpy.data.meshes.remove(datablock)
         elif isinstance(datablock, bpy.types.World):
             bpy.data.worlds.remove(datablock)
