@@ -225,22 +225,12 @@ def _one_line(exc: BaseException) -> str:
 
 @contextmanager
 def watching_events(results: ModuleType, show: Callable[[dict], None]) -> Iterator[None]:
-    """Pass every worker event the add-on applies to ``show`` as well (terminal progress).
-
-    The add-on has no event hook of its own yet; this wraps FitRun.apply for the duration,
-    so the events are exactly the ones the add-on turned into objects.
-    """
-    original = results.FitRun.apply
-
-    def apply(self: object, event: dict) -> None:
-        original(self, event)
-        show(event)
-
-    results.FitRun.apply = apply
+    """Pass every worker event the add-on applies to ``show`` as well (terminal progress)."""
+    results.listeners.append(show)
     try:
         yield
     finally:
-        results.FitRun.apply = original
+        results.listeners.remove(show)
 
 
 class Session:

@@ -8,6 +8,7 @@ misses.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +90,11 @@ def parse_event(line: str) -> dict[str, Any] | None:
     return event if isinstance(event, dict) and "event" in event else None
 
 
+# Called with every worker event after the add-on applied it; run_fit.py prints progress
+# from here, so the terminal shows exactly what became objects.
+listeners: list[Callable[[dict[str, Any]], None]] = []
+
+
 class FitRun:
     """Applies one fit's events: progress for the panel, one object per finished stage.
 
@@ -115,6 +121,11 @@ class FitRun:
             self.apply(event)
 
     def apply(self, event: dict[str, Any]) -> None:
+        self._apply(event)
+        for listener in listeners:
+            listener(event)
+
+    def _apply(self, event: dict[str, Any]) -> None:
         kind = event.get("event")
         item = properties.progress(self.source_name, create=True)
         if kind == "started":
@@ -132,7 +143,7 @@ class FitRun:
         elif kind == "stage_finished":
             self.stages[event["stage"]] = event
             if event.get("mesh"):
-                self._add_object(event["stage"], event["mesh"], event)
+                push_undo(self._add_object(event["stage"], event["mesh"], event).name)
             else:  # an early, coarse stage may not have found the zero level yet
                 item.status = f"Stage {event['stage']}: no surface yet"
         elif kind == "finished":
@@ -143,6 +154,7 @@ class FitRun:
                 final = self._add_object(None, event["final_mesh"], last)
                 final[MODEL_KEY] = event["model"]
                 final[REPORT_KEY] = event["report"]
+                push_undo(final.name)
         elif kind == "error":
             self.error = event.get("message", "unknown error")
 
@@ -192,6 +204,16 @@ class FitRun:
         if stage is None:
             obj[FINAL_KEY] = True
         return obj
+
+
+def push_undo(what: str) -> None:
+    """Make an import its own undo step.
+
+    Objects added from a timer belong to no step, so undoing anything done after them
+    would go back to a state before them, and imported stages would silently vanish.
+    """
+    if bpy.ops.ed.undo_push.poll():  # no undo stack in some background sessions
+        bpy.ops.ed.undo_push(message=f"Curriculum SDF: {what}")
 
 
 def remove_object(obj: bpy.types.Object) -> None:
@@ -254,6 +276,7 @@ class ExtractRun:
         obj = bpy.data.objects.get(self.object_name)
         if not (cancelled or self.error or error) and obj is not None and self.out.is_file():
             replace_mesh(obj, self.out, self.resolution)
+            push_undo(f"{obj.name} at {self.resolution}³")
             item.status, item.error = f"Re-extracted at {self.resolution}³", ""
         elif cancelled:
             item.status, item.error = "Cancelled", ""

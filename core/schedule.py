@@ -125,7 +125,8 @@ def resolve_preset_path(name_or_path: str | os.PathLike,
     if text.endswith(".toml") or os.sep in text or "/" in text:
         if not candidate.is_file():
             raise UserError(f"preset file {text}: no such file")
-        return candidate
+        # Absolute, because the worker that reads it again runs in another folder.
+        return candidate.resolve()
     user = Path(user_dir) if user_dir else user_preset_dir()
     for folder in (user, BUILTIN_DIR):
         if folder is not None and (folder / f"{text}.toml").is_file():
