@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .mesh import Mesh
-from .samples import _surface_points
+from .samples import surface_points
 
 CHAMFER_POINTS = 30_000
 ACCURACY_POINTS = 1_000
@@ -19,7 +19,7 @@ EMD_POINTS = 500
 
 def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` points uniform over the mesh's area (zero-area faces never drawn), (n, 3)."""
-    return _surface_points(mesh.vertices, mesh.faces, n, rng)[0]
+    return surface_points(mesh.vertices, mesh.faces, n, rng)[0]
 
 
 def surface_metrics(reference: Mesh, reconstruction: Mesh, seed: int = 0) -> dict[str, float]:

@@ -43,7 +43,7 @@ def sample_sdf(mesh: Mesh, settings: SamplingSettings, seed: int) -> SampleSet:
 
     # As DeepSDF, every band perturbs the same surface points, so each near sample keeps the
     # face it came from: the distance to that face bounds the exact search.
-    surface, face = _surface_points(vertices, mesh.faces, int(per_band.max(initial=0)), rng)
+    surface, face = surface_points(vertices, mesh.faces, int(per_band.max(initial=0)), rng)
     parts = [surface[:k] + rng.normal(0.0, std, (k, 3))
              for std, k in zip(bands, per_band, strict=True)]
     parts.append(rng.uniform(-1.0, 1.0, (uniform, 3)))
@@ -54,9 +54,10 @@ def sample_sdf(mesh: Mesh, settings: SamplingSettings, seed: int) -> SampleSet:
     return SampleSet(points=points, sdf=sdf.astype(np.float32), normalization=norm)
 
 
-def _surface_points(
+def surface_points(
     vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` area-weighted random points on the triangles, and the face of each."""
     tri = vertices[faces]
     ab, ac = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     cumulative = np.cumsum(np.linalg.norm(np.cross(ab, ac), axis=1))
