@@ -52,13 +52,19 @@ class SDFNetwork(nn.Module):
         for i in range(active):
             if skip and i == skip:
                 x = torch.cat([x, inputs], dim=1)
-            y = self.hidden[i](x)
+            y = self._first_layer(x) if i == 0 else self.hidden[i](x)
             if i == active - 1 and alpha < 1.0:
                 # x is already a ReLU output, so at alpha = 0 this layer is the identity and
                 # the grown network computes exactly what the smaller one did.
                 y = (1.0 - alpha) * x + alpha * y
             x = self.dropout(torch.relu(y))
         return torch.tanh(self.output(x)).squeeze(1)
+
+    def _first_layer(self, x: torch.Tensor) -> torch.Tensor:
+        # Under bf16 autocast the coordinates themselves would be rounded to ~0.004, half a
+        # voxel at 256³; this 3-input layer costs nothing in fp32 and keeps them exact.
+        with torch.autocast(x.device.type, enabled=False):
+            return self.hidden[0](x.float())
 
 
 def sdf_field(net: SDFNetwork, layers: int, device: torch.device,
