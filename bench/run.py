@@ -98,11 +98,14 @@ def main(argv: list[str] | None = None) -> int:
         print("\n## Sampling (500k samples, exact distance + winding-number sign)\n"
               + table(results["sampling"]), flush=True)
     if "training" in chosen:
-        from bench.training import bench_training
+        from bench.training import bench_training, quality_check
 
         results["training"] = [bench_training()]
         print("\n## Training (8x512, batch 16384): trainer vs plain fp32 step\n"
               + table(results["training"]), flush=True)
+        results["training_quality"] = [quality_check()]
+        print("\n## Fast path quality (same schedule, final Chamfer x1e3)\n"
+              + table(results["training_quality"]), flush=True)
     if "extraction" in chosen:
         from bench.extraction import bench_extraction, stand_in_field
         from core.device import resolve_device

@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 import torch
-from core.samples import Normalization, SampleSet
 
 from core.device import resolve_device, resolve_precision
 from core.loss import curriculum_loss
 from core.network import SDFNetwork
+from core.samples import Normalization, SampleSet
 from core.schedule import NetworkSettings, Stage, load_preset
 from core.trainer import Trainer
 
@@ -93,3 +93,29 @@ if __name__ == "__main__":
     result = bench_training()
     for key, value in result.items():
         print(f"{key:>28}: {value:,.3f}" if isinstance(value, float) else f"{key:>28}: {value}")
+
+
+def quality_check(mesh_spec: str = "builtin:torus", preset: str = "preview",
+                  device_name: str = "auto") -> dict:
+    """Final Chamfer of the fast path against fp32 on the same schedule, samples and seed."""
+    import tempfile
+
+    from core.cli import load_input
+    from core.pipeline import run_fit
+    from core.samples import sample_sdf
+
+    device = resolve_device(device_name)
+    fast = resolve_precision("auto", device)
+    result = {"mesh": mesh_spec, "preset": preset, "fast_precision": fast}
+    if fast == "fp32":
+        return result | {"note": "auto is fp32 on this machine: one path, nothing to compare"}
+    schedule = load_preset(preset)
+    mesh = load_input(mesh_spec)
+    samples = sample_sdf(mesh, schedule.sampling, 0)
+    for precision in ("fp32", fast):
+        with tempfile.TemporaryDirectory() as out:
+            events = list(run_fit(mesh, schedule, out, device=str(device), precision=precision,
+                                  samples=samples))
+        result[f"chamfer_{precision}"] = events[-1]["final"]["chamfer_x1e3"]
+    result["ratio"] = result[f"chamfer_{fast}"] / result["chamfer_fp32"]
+    return result
