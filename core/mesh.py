@@ -43,7 +43,52 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise UserError(f"{path}: cannot read mesh ({_one_line(exc)})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
-    return check_mesh(vertices, faces, str(path))
+    return consistent_winding(check_mesh(vertices, faces, str(path)))
+
+
+def consistent_winding(mesh: Mesh) -> Mesh:
+    """Flip the faces whose winding disagrees with their neighbours'.
+
+    The distance's sign comes from the winding number, which a flipped face turns wrong
+    all around it. Each connected patch keeps the orientation of most of its area, so a
+    mostly right mesh is repaired while a patch that is inside out as a whole (the wall of
+    a cavity) keeps its own. Needs libigl, so it runs in the worker, not in Blender.
+    """
+    import igl
+
+    faces = _merge_equal_vertices(mesh.vertices)[mesh.faces]
+    # Consistent neighbours run a shared edge in opposite directions, so when no directed
+    # edge occurs twice there is nothing to repair (the common case, and a cheap test).
+    directed = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2) @ [len(mesh.vertices), 1])
+    if not (directed[1:] == directed[:-1]).any():
+        return mesh
+    oriented, patch = igl.bfs_orient(faces)
+    # bfs_orient only reverses faces; a face kept as it was is one of its own rotations.
+    kept = np.zeros(len(faces), dtype=bool)
+    for shift in range(3):
+        kept |= (np.roll(faces, shift, axis=1) == oriented).all(axis=1)
+    tri = mesh.triangles
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    patch = np.asarray(patch).reshape(-1)
+    kept_area = np.bincount(patch, weights=area * kept)
+    flipped_area = np.bincount(patch, weights=area * ~kept)
+    flip = ~kept ^ (flipped_area > kept_area)[patch]
+    faces = mesh.faces.copy()
+    faces[flip] = faces[flip][:, ::-1]
+    return Mesh(vertices=mesh.vertices, faces=faces)
+
+
+def _merge_equal_vertices(vertices: np.ndarray) -> np.ndarray:
+    """One index per distinct position, so that triangle soups (STL) have shared edges.
+
+    A lexicographic sort: several times faster than ``np.unique(axis=0)`` on big meshes.
+    """
+    order = np.lexsort(vertices.T[::-1])
+    ordered = vertices[order]
+    starts = np.concatenate([[0], (ordered[1:] != ordered[:-1]).any(axis=1)])
+    merged = np.empty(len(vertices), dtype=np.int64)
+    merged[order] = np.cumsum(starts)
+    return merged
 
 
 def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> Mesh:
@@ -54,13 +99,14 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-        raise UserError(f"{name}: the mesh has no vertices")
+    # Checked before the vertices: readers drop the points of a mesh without faces.
     if faces.size == 0:
         raise UserError(
-            f"{name}: the mesh has no faces (only points or loose edges); "
+            f"{name}: the mesh has no faces (it is empty, or only points or loose edges); "
             "a signed distance needs a surface"
         )
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise UserError(f"{name}: the mesh has no vertices")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise UserError(f"{name}: faces must be triangles (got shape {faces.shape})")
     faces = faces.astype(np.int64)

@@ -38,6 +38,10 @@ class SDFNetwork(nn.Module):
             hidden.append(weight_norm(layer) if settings.weight_norm else layer)
         self.hidden = nn.ModuleList(hidden)
         self.output = nn.Linear(width, 1)
+        # The loss clamps predictions to ±δ, and a clamped prediction has no gradient: a
+        # default bias (up to ±1/√width) can start the whole field beyond δ, where training
+        # never begins. A zero bias starts it at the zero level, inside the clamp.
+        nn.init.zeros_(self.output.bias)
         self.dropout = nn.Dropout(settings.dropout)
 
     def forward(self, xyz: torch.Tensor, active_layers: int | None = None,

@@ -107,7 +107,7 @@ def write(path, text):
 
 @pytest.mark.parametrize("content, message", [
     ("v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
-    ("", "no vertices"),
+    ("", "no faces"),
     ("v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN or infinite"),
     ("v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n", "one point"),
     ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n", "flat"),
