@@ -16,6 +16,7 @@ import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..core.errors import UserError
+from ..core.fileutil import remove_temporaries
 from ..core.schedule import replace_settings
 from . import deps, jobs, presets, properties, results
 
@@ -100,12 +101,16 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
 def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
            run: results.FitRun | results.ExtractRun) -> jobs.Job:
     """Start the worker for ``run``; a worker that cannot start still closes its progress."""
+
+    def on_exit(job: jobs.Job) -> None:
+        # A worker killed mid-write (out-of-memory killer, kill -9) leaves its temporary
+        # file; it is gone now, so whatever is temporary in its folder is litter.
+        remove_temporaries(log_path.parent)
+        run.close(job.error or run.error, job.cancelled)
+
     try:
-        return jobs.Job(
-            key, argv, cwd=deps.EXTENSION_ROOT, env=python.env, log_path=log_path,
-            on_line=run.handle_line,
-            on_exit=lambda job: run.close(job.error or run.error, job.cancelled),
-        )
+        return jobs.Job(key, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
+                        log_path=log_path, on_line=run.handle_line, on_exit=on_exit)
     except UserError as exc:
         run.close(str(exc), cancelled=False)
         raise

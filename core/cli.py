@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import tempfile
 import threading
@@ -23,6 +24,7 @@ if TYPE_CHECKING:
     from .mesh import Mesh
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
+OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
 
 
 def load_input(spec: str) -> Mesh:
@@ -208,8 +210,26 @@ def _one_line(exc: BaseException) -> str:
     return text or type(exc).__name__
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM (the add-on's second request to stop, or a system shutdown) stops like Ctrl+C.
+
+    Unwinding instead of dying removes half-written temporary files and marks
+    report.json cancelled, as a cancel between steps does.
+    """
+    def stop(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, stop)
+
+
 def main(argv: list[str] | None = None) -> int:
+    # numba's OpenMP threads (sampling) and torch's (training) each busy-wait for work by
+    # default and steal the cores from each other: training ran 50x slower on two cores.
+    # Read when OpenMP loads, i.e. at the first torch or numba import, which is below.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
+    _stop_on_sigterm()
     events = getattr(args, "events", False)
     real_stdout = sys.stdout
     if events:
@@ -241,8 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         print("cancelled", file=sys.stderr)
         return 130
     except MemoryError:
-        return fail("memory", "out of memory: try a smaller [training] batch or fewer "
-                    "[sampling] points", EXIT_INTERNAL)
+        return fail("memory", OUT_OF_MEMORY, EXIT_INTERNAL)
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
         return fail("io", f"{where}{exc.strerror or _one_line(exc)}", EXIT_INTERNAL)
@@ -250,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
         if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
             return fail("memory", f"out of memory on the device: {_one_line(exc)[:200]}",
                         EXIT_INTERNAL)
+        if isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc):
+            # torch's CPU allocator fails with a plain RuntimeError, not MemoryError.
+            return fail("memory", OUT_OF_MEMORY, EXIT_INTERNAL)
         fd, log = tempfile.mkstemp(prefix="curriculum-sdf-error-", suffix=".log")
         with os.fdopen(fd, "w") as f:
             traceback.print_exc(file=f)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,9 +49,16 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
     if not os.path.isfile(path):
         raise UserError(f"{path}: no such file")
     try:
-        payload = torch.load(path, map_location=device, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        # torch warns about pickle protocols before refusing; the refusal below says it all.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # the unpickler fails in many ways on a corrupt file
+        text = str(exc).strip()
+        first_line = f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+        if text.startswith("Weights only load failed"):
+            # torch goes on to suggest weights_only=False: exactly what must never happen.
+            first_line = "it holds Python objects, not only tensors and numbers; refused"
         raise UserError(f"{path}: not a Curriculum SDF model ({first_line[:160]})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise UserError(f"{path}: not a Curriculum SDF model (format {FORMAT!r} expected)")
@@ -62,7 +69,9 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
         normalization = Normalization(center=payload["center"].cpu().numpy(),
                                       scale=float(payload["scale"]))
         active = int(payload["active_layers"])
-    except (KeyError, TypeError, RuntimeError, json.JSONDecodeError) as exc:
+        if not 1 <= active <= schedule.network.depth:
+            raise ValueError(f"active_layers {active}")
+    except (KeyError, TypeError, AttributeError, ValueError, RuntimeError) as exc:
         raise UserError(f"{path}: damaged Curriculum SDF model ({type(exc).__name__})") from None
     net.to(device).eval()
     return SavedModel(net=net, schedule=schedule, normalization=normalization,

@@ -9,6 +9,7 @@ Torch-free: the Blender add-on reads presets with this module inside Blender.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -199,8 +200,18 @@ def _reject_unknown(data: dict[str, Any], allowed: set[str], where: str) -> None
         )
 
 
-_KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a number", str: "a string",
-               tuple: "a list of numbers"}
+_KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a finite number",
+               str: "a string", tuple: "a list of finite numbers"}
+
+
+def _finite(value: Any) -> bool:
+    """A TOML number other than nan and inf, which TOML allows and no setting means."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond any float
+        return False
 
 
 def _coerce(value: Any, default: Any, where: str) -> Any:
@@ -210,13 +221,12 @@ def _coerce(value: Any, default: Any, where: str) -> Any:
     elif isinstance(default, int):
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif isinstance(default, float):
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        ok = _finite(value)
         value = float(value) if ok else value
     elif isinstance(default, str):
         ok = isinstance(value, str)
     elif isinstance(default, tuple):
-        ok = isinstance(value, list | tuple) and all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        ok = isinstance(value, list | tuple) and all(_finite(v) for v in value)
         value = tuple(float(v) for v in value) if ok else value
     else:  # pragma: no cover - every default above has one of those types
         ok = False
