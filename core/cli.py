@@ -224,10 +224,6 @@ def _stop_on_sigterm() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    # numba's OpenMP threads (sampling) and torch's (training) each busy-wait for work by
-    # default and steal the cores from each other: training ran 50x slower on two cores.
-    # Read when OpenMP loads, i.e. at the first torch or numba import, which is below.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
     _stop_on_sigterm()
     events = getattr(args, "events", False)
