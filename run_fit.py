@@ -13,6 +13,7 @@ User errors print one line ``error: ...`` and exit 2; a fit that fails exits 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.abc
 import importlib.machinery
@@ -105,6 +106,13 @@ class Outputs:
     save: Path | None
     export_dir: Path | None
     render: Path | None
+    new_folders: tuple[Path, ...] = ()  # output folders this run would create
+
+    def remove_empty_new_folders(self) -> None:
+        """After a failed run: no empty folder of ours is left behind."""
+        for folder in self.new_folders:  # innermost first
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only succeeds while it is empty
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> Outputs:
@@ -114,8 +122,10 @@ class Outputs:
         def pick(given: str | None, default: str) -> Path | None:
             return Path(given).resolve() if given else (out / default if out else None)
 
-        outputs = cls(pick(args.save, "scene.blend"), pick(args.export_dir, "meshes"),
-                      pick(args.render, "contact_sheet.png"))
+        export_dir = pick(args.export_dir, "meshes")
+        new_folders = tuple(f for f in (export_dir, out) if f is not None and not f.exists())
+        outputs = cls(pick(args.save, "scene.blend"), export_dir,
+                      pick(args.render, "contact_sheet.png"), new_folders)
         for folder, option in ((out, "--out"), (outputs.export_dir, "--export-dir")):
             if folder is None:
                 continue
@@ -263,7 +273,12 @@ class Session:
             try:
                 bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""), **options)
             except RuntimeError as exc:
-                raise FitFailed(f"{name}: {_one_line(exc)}") from None
+                message = _one_line(exc)
+                if not message.startswith(f"{name}:"):
+                    message = f"{name}: {message}"
+                # No progress entry: the operator refused the input before any worker ran.
+                refused = self.properties.progress(name) is None
+                raise (ScriptError if refused else FitFailed)(message) from None
         item = self.properties.progress(name)
         if item is None or item.status != "Finished":
             raise FitFailed(f"{name}: {item.status if item else 'did not run'}")
@@ -315,7 +330,11 @@ def run(argv: list[str]) -> int:
     try:
         return fit_and_write(session, args, outputs)
     except session.errors.UserError as exc:
+        outputs.remove_empty_new_folders()
         raise ScriptError(str(exc)) from None
+    except BaseException:
+        outputs.remove_empty_new_folders()
+        raise
 
 
 def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:

@@ -67,8 +67,11 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
     try:
         results.export_source(context, source, mesh_path)
     except UserError:
+        # Nothing of a refused fit stays: our own job folder goes, a given one if still empty.
         if not output_dir:
-            shutil.rmtree(folder, ignore_errors=True)  # nothing of a refused fit stays
+            shutil.rmtree(folder, ignore_errors=True)
+        elif not any(folder.iterdir()):
+            folder.rmdir()
         raise
 
     python = deps.training_python()
