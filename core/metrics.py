@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import TriangleTree
 from .mesh import Mesh
 from .samples import surface_points
 
@@ -47,9 +48,7 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 def mesh_accuracy(reference: Mesh, points: np.ndarray) -> float:
     """Distance to the reference surface within which 90% of ``points`` lie."""
-    import igl
-
-    squared = igl.point_mesh_squared_distance(points, reference.vertices, reference.faces)[0]
+    squared = TriangleTree(reference.vertices, reference.faces).closest(points)[0]
     return float(np.quantile(np.sqrt(squared), ACCURACY_QUANTILE))
 
 
