@@ -220,15 +220,17 @@ def markdown_table(results: dict) -> str:
              "|---|---:|---:|---:|---:|---:|"]
     for variant, s in results["per_variant"].items():
         reduction = s["reduction_vs_baseline"]
-        relative = "—" if reduction is None else f"{-reduction * 100:+.1f}%"
+        # + 0.0: the baseline's own -0.0 prints as +0.0%.
+        relative = "—" if reduction is None else f"{-reduction * 100 + 0.0:+.1f}%"
         lines.append(f"| {variant} | {_fmt(s['chamfer_mean'])} | {_fmt(s['chamfer_median'])} | "
                      f"{_fmt(s['emd_mean'], 1, 4)} | {_fmt(s['mesh_accuracy_mean'], 10)} | "
                      f"{relative} |")
-    lines += ["", "Per mesh (mean ± spread over seeds):", "",
+    several = results["seeds"] > 1
+    lines += ["", "Per mesh" + (" (mean ± spread over seeds):" if several else ":"), "",
               "| Mesh | Variant | CD | EMD | Accuracy |", "|---|---|---:|---:|---:|"]
     for mesh, by_variant in results["per_mesh"].items():
         for variant, e in by_variant.items():
-            cells = [f"{_fmt(e[m], k, d)} ± {_fmt(e[m + '_spread'], k, d)}"
+            cells = [_fmt(e[m], k, d) + (f" ± {_fmt(e[m + '_spread'], k, d)}" if several else "")
                      for m, k, d in (("chamfer_x1e3", 1, 3), ("emd", 1, 4),
                                      ("mesh_accuracy", 10, 3))]
             missing = f" ({e['no_surface']} without surface)" if e["no_surface"] else ""
