@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import Cancelled, UserError
 from .extraction import extract_surface
-from .fileutil import write_json
+from .fileutil import remove_temporaries, write_json
 from .mesh import Mesh
 from .metrics import surface_metrics
 from .modelfile import save_model
@@ -56,6 +56,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     trainer_args = {"device": device, "seed": seed, "precision": precision}
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    _clear_earlier_results(out_dir)
     report: dict = {"status": "running", "preset": schedule.name, "device": device,
                     "precision": None, "seed": seed, "samples": None, "sampling_seconds": None,
                     "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
@@ -115,6 +116,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         except OSError:
             pass  # the folder itself may be what failed; the original error matters more
         raise
+
+
+def _clear_earlier_results(out_dir: Path) -> None:
+    """An overwritten folder must not mix fits: a longer earlier one's stage_7.ply, say."""
+    for pattern in ("stage_*.ply", "final.ply", "model.pt", "report.json"):
+        for path in out_dir.glob(pattern):
+            path.unlink()
+    remove_temporaries(out_dir)  # left by a killed earlier writer
 
 
 def _downsample(values: list[float], n: int) -> list[float]:

@@ -148,3 +148,17 @@ def test_usage_errors(tmp_path, args, message):
     line = one_line_error(run_cli(*argv, cwd=tmp_path))
     assert message in line
     assert not (tmp_path / "out").exists()
+
+
+def test_overwrite_leaves_no_file_of_the_earlier_fit(tmp_path):
+    target = tmp_path / "again"
+    target.mkdir()
+    for name in ("stage_9.ply", "report.json", ".final.ply.x.tmp"):
+        (target / name).write_text("from an earlier, longer fit")
+    (target / "notes.txt").write_text("the user's own file")
+    result = run_cli("fit", "builtin:capsule", "--preset", TINY, "--out", target,
+                     "--overwrite", "--device", "cpu")
+    assert result.returncode == 0, result.stderr
+    names = sorted(p.name for p in target.iterdir())
+    assert names == ["final.ply", "model.pt", "notes.txt", "report.json", "stage_1.ply",
+                     "stage_2.ply", "stage_3.ply"]
