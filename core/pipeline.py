@@ -56,7 +56,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     trainer_args = {"device": device, "seed": seed, "precision": precision}
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    _clear_earlier_results(out_dir)
+    remove_temporaries(out_dir)  # left by a killed earlier writer
     report: dict = {"status": "running", "preset": schedule.name, "device": device,
                     "precision": None, "seed": seed, "samples": None, "sampling_seconds": None,
                     "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
@@ -98,6 +98,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                    **public, "mesh": _abs(out_dir, row["mesh"])}
 
         final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
+        _remove_stale_meshes(out_dir, {row["mesh"] for row in [*report["stages"], final]})
         save_model(out_dir / "model.pt", trainer.net, schedule, norm, trainer.active_layers)
         report["final"] = final
         report["status"] = "complete"
@@ -118,12 +119,13 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         raise
 
 
-def _clear_earlier_results(out_dir: Path) -> None:
-    """An overwritten folder must not mix fits: a longer earlier one's stage_7.ply, say."""
-    for pattern in ("stage_*.ply", "final.ply", "model.pt", "report.json"):
-        for path in out_dir.glob(pattern):
-            path.unlink()
-    remove_temporaries(out_dir)  # left by a killed earlier writer
+def _remove_stale_meshes(out_dir: Path, written: set[str]) -> None:
+    """After a complete fit, an overwritten folder holds no mesh of an earlier fit (a
+    longer one's stage_7.ply, say). Until then the earlier results stay, each replaced
+    only when this fit writes its own, so a failed fit loses nothing."""
+    for path in [*out_dir.glob("stage_*.ply"), out_dir / "final.ply"]:
+        if path.name not in written:
+            path.unlink(missing_ok=True)
 
 
 def _downsample(values: list[float], n: int) -> list[float]:
