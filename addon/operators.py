@@ -52,8 +52,9 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
     if source is None:
         raise UserError("select a mesh object to fit")
     _ensure_idle(source.name)
-    if not deps.status().ok:
-        raise UserError(deps.status().problem)
+    status = deps.status()
+    if not status.ok:
+        raise UserError(status.problem)
     schedule = presets.load(preset or settings.preset)
     if preset:
         stage_resolution = schedule.extraction.resolution

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from .errors import Cancelled, UserError
+from .errors import Cancelled, UserError, one_line
 
 if TYPE_CHECKING:
     from .mesh import Mesh
@@ -80,6 +80,7 @@ def _is_pipe(stream: TextIO) -> bool:
 
 
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .device import resolve_device
     from .pipeline import check_output_dir, run_fit
     from .schedule import load_preset
 
@@ -87,8 +88,6 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     mesh = load_input(args.mesh)
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
     check_output_dir(out_dir, args.overwrite)
-    from .device import resolve_device
-
     resolve_device(args.device)  # fail before any folder is made
     cancel = _stdin_cancel_flag() if args.events else None
     for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
@@ -205,11 +204,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
-
-
 def _stop_on_sigterm() -> None:
     """SIGTERM (the add-on's second request to stop, or a system shutdown) stops like Ctrl+C.
 
@@ -249,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.run(args, emit)
     except UserError as exc:
-        return fail("user", _one_line(exc), EXIT_USER)
+        return fail("user", one_line(exc), EXIT_USER)
     except (Cancelled, KeyboardInterrupt):
         if events:
             emit({"event": "cancelled"})
@@ -260,10 +254,10 @@ def main(argv: list[str] | None = None) -> int:
         return fail("memory", OUT_OF_MEMORY, EXIT_INTERNAL)
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
-        return fail("io", f"{where}{exc.strerror or _one_line(exc)}", EXIT_INTERNAL)
+        return fail("io", f"{where}{exc.strerror or one_line(exc)}", EXIT_INTERNAL)
     except Exception as exc:
         if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
-            return fail("memory", f"out of memory on the device: {_one_line(exc)[:200]}",
+            return fail("memory", f"out of memory on the device: {one_line(exc)[:200]}",
                         EXIT_INTERNAL)
         if isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc):
             # torch's CPU allocator fails with a plain RuntimeError, not MemoryError.
@@ -271,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         fd, log = tempfile.mkstemp(prefix="curriculum-sdf-error-", suffix=".log")
         with os.fdopen(fd, "w") as f:
             traceback.print_exc(file=f)
-        return fail("internal", f"internal error: {_one_line(exc)[:300]} (details: {log})",
+        return fail("internal", f"internal error: {one_line(exc)[:300]} (details: {log})",
                     EXIT_INTERNAL)
     finally:
         sys.stdout = real_stdout

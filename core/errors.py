@@ -8,3 +8,8 @@ class UserError(Exception):
 
 class Cancelled(Exception):
     """The user asked to stop; raised between training steps."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message folded onto one line (its type name when it has none)."""
+    return " ".join(str(exc).split()) or type(exc).__name__

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UserError
+from .errors import UserError, one_line
 
 READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
@@ -40,7 +40,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise UserError(f"{path}: cannot read mesh ({_one_line(exc)})") from None
+        raise UserError(f"{path}: cannot read mesh ({one_line(exc)[:200]})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     return consistent_winding(check_mesh(vertices, faces, str(path)))
@@ -135,8 +135,3 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     # Compact so that loose vertices do not stretch the normalisation box.
     used, inverse = np.unique(faces, return_inverse=True)
     return Mesh(vertices=vertices[used].copy(), faces=inverse.reshape(-1, 3).astype(np.int64))
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text[:200]

@@ -53,7 +53,6 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     for name, value in (("resolution", final_res), ("stage resolution", stage_res)):
         if not 8 <= value <= 1024:
             raise UserError(f"{name} must be 8..1024 (got {value})")
-    trainer_args = {"device": device, "seed": seed, "precision": precision}
 
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out_dir)  # left by a killed earlier writer
@@ -74,7 +73,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                "seconds": report["sampling_seconds"]}
         norm = samples.normalization
         reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
-        trainer = Trainer(samples, schedule, **trainer_args)
+        trainer = Trainer(samples, schedule, device=device, seed=seed, precision=precision)
         report["device"], report["precision"] = str(trainer.device), trainer.precision
         write_json(out_dir / "report.json", report)
 
