@@ -3,6 +3,7 @@
     ./dev bench                      # everything, the paper preset included (long on a CPU)
     ./dev bench --skip-paper         # the rest, a few minutes
     ./dev bench --only sampling,extraction
+    ./dev bench --device cuda        # on a GPU machine (auto picks CUDA there anyway)
 
 Ratios are computed against baselines run in the same process (libigl for sampling, a
 plain fp32 PyTorch step for training, dense marching cubes for extraction). Fits run as
@@ -27,18 +28,28 @@ sys.path.insert(0, str(ROOT))
 SECTIONS = ("sampling", "training", "extraction", "fits")
 
 
-def environment() -> dict:
+def environment(device_name: str) -> dict:
     import torch
 
     from core.device import cpu_has_fast_bf16, resolve_device, resolve_precision
 
-    device = resolve_device("auto")
-    return {"machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+    device = resolve_device(device_name)
+    return {"machine": _cpu_name(), "cores": os.cpu_count(),
             "torch": torch.__version__, "threads": torch.get_num_threads(),
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "fast_cpu_bf16": cpu_has_fast_bf16(), "device": str(device),
             "gpu": torch.cuda.get_device_name() if device.type == "cuda" else None,
             "precision_auto": resolve_precision("auto", device)}
+
+
+def _cpu_name() -> str:
+    # platform.processor() is empty on Linux; /proc/cpuinfo names the model.
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
 
 
 def table(rows: list[dict]) -> str:
@@ -62,15 +73,15 @@ def timed_subprocess(argv: list[str]) -> dict:
             "peak_rss_mb": usage.ru_maxrss / 1024, "last_line": stderr[-1] if stderr else ""}
 
 
-def bench_fits(skip_paper: bool, mesh: str) -> list[dict]:
+def bench_fits(skip_paper: bool, mesh: str, device: str) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         demo = timed_subprocess([sys.executable, "run_fit.py", "--demo", "--preset", "preview",
-                                 "--out", f"{tmp}/demo"])
+                                 "--device", device, "--out", f"{tmp}/demo"])
         rows.append({"fit": "preview on Suzanne (run_fit.py --demo)", **demo})
         if not skip_paper:
             paper = timed_subprocess([sys.executable, "-m", "core", "fit", mesh, "--preset",
-                                      "paper", "--out", f"{tmp}/paper"])
+                                      "paper", "--device", device, "--out", f"{tmp}/paper"])
             rows.append({"fit": f"paper on {Path(mesh).name}", **paper})
     return rows
 
@@ -79,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
     parser.add_argument("--skip-paper", action="store_true", help="leave out the paper fit")
+    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                        help="where training, extraction and the fits run")
     parser.add_argument("--json", help="also write every figure to this file")
     args = parser.parse_args(argv)
     chosen = [s.strip() for s in args.only.split(",") if s.strip()]
@@ -86,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown section {sorted(unknown)[0]!r} (choose from {', '.join(SECTIONS)})")
 
-    results: dict = {"environment": environment()}
+    results: dict = {"environment": environment(args.device)}
     print("## Environment\n" + table([results["environment"]]), flush=True)
 
     from bench.sampling import bench_sampling, default_meshes
@@ -100,24 +113,24 @@ def main(argv: list[str] | None = None) -> int:
     if "training" in chosen:
         from bench.training import bench_training, quality_check
 
-        results["training"] = [bench_training()]
+        results["training"] = [bench_training(args.device)]
         print("\n## Training (8x512, batch 16384): trainer vs plain fp32 step\n"
               + table(results["training"]), flush=True)
-        results["training_quality"] = [quality_check()]
+        results["training_quality"] = [quality_check(device_name=args.device)]
         print("\n## Fast path quality (same schedule, final Chamfer x1e3)\n"
               + table(results["training_quality"]), flush=True)
     if "extraction" in chosen:
         from bench.extraction import bench_extraction, stand_in_field
         from core.device import resolve_device
 
-        device = resolve_device("auto")
+        device = resolve_device(args.device)
         results["extraction"] = bench_extraction(stand_in_field(device), device)
         print("\n## Extraction (8x512 network): sparse vs dense marching cubes\n"
               + table(results["extraction"]), flush=True)
     if "fits" in chosen:
         shared = ROOT.parent / "shared" / "meshes" / "stanford-bunny.obj"
         mesh = str(shared) if shared.is_file() else "builtin:torus"
-        results["fits"] = bench_fits(args.skip_paper, mesh)
+        results["fits"] = bench_fits(args.skip_paper, mesh, args.device)
         print("\n## Whole fits (wall time, peak memory)\n" + table(results["fits"]), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))

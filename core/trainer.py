@@ -23,13 +23,15 @@ PROGRESS_INTERVAL_S = 0.2
 
 
 class Trainer:
+    network_class: type[SDFNetwork] = SDFNetwork  # the benchmark swaps in its reference
+
     def __init__(self, samples: SampleSet, schedule: Schedule, *, device: str = "auto",
                  seed: int = 0, precision: str | None = None) -> None:
         self.schedule = schedule
         self.device = resolve_device(device)
         self.precision = resolve_precision(precision or schedule.training.precision, self.device)
         torch.manual_seed(seed)
-        self.net = SDFNetwork(schedule.network).to(self.device)
+        self.net = self.network_class(schedule.network).to(self.device)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=schedule.training.lr)
         # The sample set lives on the device once; each step gathers only its batch.
         self.points = torch.as_tensor(samples.points, device=self.device)
