@@ -10,7 +10,7 @@ from core.errors import Cancelled
 from core.modelfile import load_model
 from core.pipeline import run_fit
 from core.ply import read_ply
-from core.schedule import load_preset
+from core.schedule import load_preset, replace_settings
 from core.shapes import builtin_mesh
 
 from .helpers import TINY
@@ -99,3 +99,18 @@ def test_cancel_stops_between_steps_and_says_so(tmp_path):
     assert report["status"] == "cancelled"
     assert len(report["stages"]) == 1  # stage 1 (30 steps) finished, stage 2 did not
     assert not (tmp_path / "model.pt").exists()
+
+
+def test_bf16_training_with_dropout_keeps_the_fp32_quality(tmp_path):
+    # The fast paths: fused ReLU + dropout everywhere, bf16 autocast where `auto` picks it.
+    # bf16 is only emulated on some CPUs (slow there) but rounds the same way everywhere.
+    schedule = replace_settings(load_preset(TINY), "network", dropout=0.2)
+    mesh = builtin_mesh("builtin:sphere")
+    final = {}
+    for precision in ("fp32", "bf16"):
+        events = list(run_fit(mesh, schedule, tmp_path / precision, device="cpu", seed=1,
+                              precision=precision))
+        assert events[-1]["event"] == "finished"
+        final[precision] = events[-1]["final"]["chamfer_x1e3"]
+    assert final["fp32"] < 3.0
+    assert final["bf16"] < 1.5 * final["fp32"]
