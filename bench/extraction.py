@@ -12,6 +12,7 @@ import argparse
 import math
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -81,6 +82,20 @@ def stand_in_field(device: torch.device) -> Callable[[torch.Tensor], torch.Tenso
         net.output.bias.fill_(-0.5)
     net.to(device)
     return sdf_field(net, net.settings.depth, device)
+
+
+def trained_field(model_path: str | Path, device: torch.device
+                  ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A fit's saved network (``model.pt``): a real surface, with a trained one's detail.
+
+    The stand-in ball has little surface, so it flatters the sparse extraction; a trained
+    network of a scanned mesh needs several times the evaluations at the same resolution.
+    """
+    from core.modelfile import load_model
+    from core.network import sdf_field
+
+    model = load_model(model_path, device)
+    return sdf_field(model.net, model.active_layers, device)
 
 
 def main() -> None:

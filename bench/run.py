@@ -4,6 +4,7 @@
     ./dev bench --skip-paper         # the rest, a few minutes
     ./dev bench --only sampling,extraction
     ./dev bench --device cuda        # on a GPU machine (auto picks CUDA there anyway)
+    ./dev bench --only extraction --model out/fit/model.pt   # a trained network too
 
 Ratios are computed against baselines run in the same process (libigl for sampling, a
 plain fp32 PyTorch step for training, dense marching cubes for extraction). Fits run as
@@ -73,8 +74,12 @@ def timed_subprocess(argv: list[str]) -> dict:
             "peak_rss_mb": usage.ru_maxrss / 1024, "last_line": stderr[-1] if stderr else ""}
 
 
-def bench_fits(skip_paper: bool, mesh: str, device: str) -> list[dict]:
-    rows = []
+def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], list[dict]]:
+    """Rows of the whole fits, and extraction rows of the paper fit's trained network."""
+    from bench.extraction import bench_extraction, trained_field
+    from core.device import resolve_device
+
+    rows, extraction = [], []
     with tempfile.TemporaryDirectory() as tmp:
         demo = timed_subprocess([sys.executable, "run_fit.py", "--demo", "--preset", "preview",
                                  "--device", device, "--out", f"{tmp}/demo"])
@@ -83,7 +88,12 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> list[dict]:
             paper = timed_subprocess([sys.executable, "-m", "core", "fit", mesh, "--preset",
                                       "paper", "--device", device, "--out", f"{tmp}/paper"])
             rows.append({"fit": f"paper on {Path(mesh).name}", **paper})
-    return rows
+            if paper["status"] == 0:
+                torch_device = resolve_device(device)
+                extraction = bench_extraction(trained_field(f"{tmp}/paper/model.pt",
+                                                            torch_device), torch_device,
+                                              dense_up_to=0)
+    return rows, extraction
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-paper", action="store_true", help="leave out the paper fit")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                         help="where training, extraction and the fits run")
+    parser.add_argument("--model", metavar="MODEL.pt",
+                        help="also time extracting this fit's trained network")
     parser.add_argument("--json", help="also write every figure to this file")
     args = parser.parse_args(argv)
     chosen = [s.strip() for s in args.only.split(",") if s.strip()]
@@ -120,18 +132,27 @@ def main(argv: list[str] | None = None) -> int:
         print("\n## Fast path quality (same schedule, final Chamfer x1e3)\n"
               + table(results["training_quality"]), flush=True)
     if "extraction" in chosen:
-        from bench.extraction import bench_extraction, stand_in_field
+        from bench.extraction import bench_extraction, stand_in_field, trained_field
         from core.device import resolve_device
 
         device = resolve_device(args.device)
         results["extraction"] = bench_extraction(stand_in_field(device), device)
-        print("\n## Extraction (8x512 network): sparse vs dense marching cubes\n"
+        print("\n## Extraction (8x512 stand-in ball): sparse vs dense marching cubes\n"
               + table(results["extraction"]), flush=True)
+        if args.model:
+            results["extraction_trained"] = bench_extraction(
+                trained_field(args.model, device), device, dense_up_to=0)
+            print(f"\n## Extraction of the trained {args.model}\n"
+                  + table(results["extraction_trained"]), flush=True)
     if "fits" in chosen:
         shared = ROOT.parent / "shared" / "meshes" / "stanford-bunny.obj"
         mesh = str(shared) if shared.is_file() else "builtin:torus"
-        results["fits"] = bench_fits(args.skip_paper, mesh, args.device)
+        results["fits"], trained = bench_fits(args.skip_paper, mesh, args.device)
         print("\n## Whole fits (wall time, peak memory)\n" + table(results["fits"]), flush=True)
+        if trained:
+            results["extraction_paper_fit"] = trained
+            print("\n## Extraction of the paper fit's trained network\n" + table(trained),
+                  flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
