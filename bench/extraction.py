@@ -84,9 +84,8 @@ def stand_in_field(device: torch.device) -> Callable[[torch.Tensor], torch.Tenso
     return sdf_field(net, net.settings.depth, device)
 
 
-def trained_field(model_path: str | Path, device: torch.device
-                  ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """A fit's saved network (``model.pt``): a real surface, with a trained one's detail.
+def bench_trained(model_path: str | Path, device: torch.device) -> list[dict]:
+    """Sparse extraction of a fit's saved network (``model.pt``); dense is too slow for it.
 
     The stand-in ball has little surface, so it flatters the sparse extraction; a trained
     network of a scanned mesh needs several times the evaluations at the same resolution.
@@ -95,7 +94,8 @@ def trained_field(model_path: str | Path, device: torch.device
     from core.network import sdf_field
 
     model = load_model(model_path, device)
-    return sdf_field(model.net, model.active_layers, device)
+    field = sdf_field(model.net, model.active_layers, device)
+    return bench_extraction(field, device, dense_up_to=0)
 
 
 def main() -> None:

@@ -76,7 +76,7 @@ def timed_subprocess(argv: list[str]) -> dict:
 
 def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], list[dict]]:
     """Rows of the whole fits, and extraction rows of the paper fit's trained network."""
-    from bench.extraction import bench_extraction, trained_field
+    from bench.extraction import bench_trained
     from core.device import resolve_device
 
     rows, extraction = [], []
@@ -89,10 +89,7 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], li
                                       "paper", "--device", device, "--out", f"{tmp}/paper"])
             rows.append({"fit": f"paper on {Path(mesh).name}", **paper})
             if paper["status"] == 0:
-                torch_device = resolve_device(device)
-                extraction = bench_extraction(trained_field(f"{tmp}/paper/model.pt",
-                                                            torch_device), torch_device,
-                                              dense_up_to=0)
+                extraction = bench_trained(f"{tmp}/paper/model.pt", resolve_device(device))
     return rows, extraction
 
 
@@ -132,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\n## Fast path quality (same schedule, final Chamfer x1e3)\n"
               + table(results["training_quality"]), flush=True)
     if "extraction" in chosen:
-        from bench.extraction import bench_extraction, stand_in_field, trained_field
+        from bench.extraction import bench_extraction, bench_trained, stand_in_field
         from core.device import resolve_device
 
         device = resolve_device(args.device)
@@ -140,8 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\n## Extraction (8x512 stand-in ball): sparse vs dense marching cubes\n"
               + table(results["extraction"]), flush=True)
         if args.model:
-            results["extraction_trained"] = bench_extraction(
-                trained_field(args.model, device), device, dense_up_to=0)
+            results["extraction_trained"] = bench_trained(args.model, device)
             print(f"\n## Extraction of the trained {args.model}\n"
                   + table(results["extraction_trained"]), flush=True)
     if "fits" in chosen:
