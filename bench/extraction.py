@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,12 +23,14 @@ from core.metrics import surface_metrics
 
 
 def bench_extraction(net_sdf: Callable[[torch.Tensor], torch.Tensor], device: torch.device | str,
-                     resolutions: tuple[int, ...] = (128, 256), dense_up_to: int = 128
-                     ) -> list[dict]:
+                     resolutions: tuple[int, ...] = (128, 256), dense_up_to: int = 128,
+                     repeats: int = 3) -> list[dict]:
+    """Sparse seconds are the median of ``repeats`` runs; dense runs once, being minutes."""
     rows = []
     for resolution in resolutions:
-        sparse, sparse_seconds, sparse_calls = _timed(extract_surface, net_sdf, resolution,
-                                                      device)
+        runs = [_timed(extract_surface, net_sdf, resolution, device) for _ in range(repeats)]
+        sparse, _, sparse_calls = runs[0]
+        sparse_seconds = statistics.median(seconds for _, seconds, _ in runs)
         row = {"resolution": resolution, "sparse_seconds": sparse_seconds,
                "sparse_evaluations": sparse_calls,
                "faces": 0 if sparse is None else len(sparse.faces),
@@ -85,17 +88,18 @@ def stand_in_field(device: torch.device) -> Callable[[torch.Tensor], torch.Tenso
 
 
 def bench_trained(model_path: str | Path, device: torch.device) -> list[dict]:
-    """Sparse extraction of a fit's saved network (``model.pt``); dense is too slow for it.
+    """Extraction of a fit's saved network (``model.pt``), against dense at 128³ (2 minutes).
 
-    The stand-in ball has little surface, so it flatters the sparse extraction; a trained
-    network of a scanned mesh needs several times the evaluations at the same resolution.
+    The stand-in ball has little surface and is exactly 1-Lipschitz, so it flatters the
+    sparse extraction; a trained network of a scanned mesh needs several times the
+    evaluations at the same resolution, and is steeper than an SDF near its surface.
     """
     from core.modelfile import load_model
     from core.network import sdf_field
 
     model = load_model(model_path, device)
     field = sdf_field(model.net, model.active_layers, device)
-    return bench_extraction(field, device, dense_up_to=0)
+    return bench_extraction(field, device)
 
 
 def main() -> None:

@@ -5,14 +5,15 @@ The grid of resolution N has N points per axis over [-1, 1]^3: point (i, j, k) s
 this arithmetic cost it about 5% in its metrics).
 
 ``extract_surface`` gives the same mesh as ``extract_dense`` with a small fraction of the
-evaluations, assuming the field is L-Lipschitz (``lipschitz``, with a margin over the 1 of a
-true SDF). It evaluates a coarse lattice, then halves the cells level by level, keeping only
-cells that may hold a zero: every point of a cell is within half its diagonal of a corner, so
-corners of one sign with |f| > L * half-diagonal rule a zero out. That test looks at every
-cell, not only at sign changes, so parts thinner than a coarse cell are kept. On the final grid
-a new point whose neighbour one spacing away has |f| > L * spacing is not evaluated: it has that
-neighbour's sign. Cells whose corners change sign then get exact corner values, which is all
-marching cubes reads; cells without a sign change emit nothing whatever their values.
+evaluations, assuming the field is L-Lipschitz (``lipschitz``). It evaluates a coarse
+lattice, then halves the cells level by level, keeping only cells that may hold a zero:
+every point of a cell is within half its diagonal of a corner, so corners of one sign with
+|f| > L * half-diagonal rule a zero out. That test looks at every cell, not only at sign
+changes, so parts thinner than a coarse cell are kept. A new point whose nearby known points
+all have one sign, one of them |f| > L * its distance, is not evaluated: it has that sign and
+a bound on |f|. Marching cubes reads exact values only at the two ends of an edge whose sign
+changes, and at every corner of the rare ambiguous cells; those get evaluated last, and all
+other corners keep their bounds.
 """
 
 from __future__ import annotations
@@ -30,8 +31,11 @@ from .device import autocast, resolve_precision
 SDF = Callable[[torch.Tensor], torch.Tensor]
 
 BATCH_POINTS = 2**18
-# Trained SDF networks are close to 1-Lipschitz near the surface but not exactly; a larger
-# value costs evaluations, a smaller one risks missing parts thinner than a coarse spacing.
+# A true SDF is 1-Lipschitz. Trained networks are steeper near their surface (the `paper`
+# fit of the bunny: |grad f| 1.45 at the median within 0.01 of it, up to 2.4), but pruning
+# goes wrong only where a zero hides between points whose values do not show it, so 1.5
+# reproduces dense extraction on it where 1.0 loses faces. Each 0.5 more costs about 20%
+# more evaluations.
 LIPSCHITZ = 1.5
 # Cells per axis of the first, densely evaluated lattice.
 COARSE_CELLS = 16
@@ -90,7 +94,7 @@ def extract_surface(sdf: SDF, resolution: int, *, device: torch.device | str,
             level = level.subdivide(sdf, grid, grid_size, lipschitz, batch_points)
         if len(level.base) == 0:
             return None
-        level.make_exact(sdf, grid, grid_size, batch_points)
+        level.make_exact(sdf, grid, grid_size, batch_points, _read_by_marching(level.values))
     return _march_cells(level, grid)
 
 
@@ -115,6 +119,24 @@ _CORNERS = [tuple(slice(o, o - 1 if o == 0 else None) for o in offset)
 _OFFSETS = torch.tensor(list(itertools.product((0, 1), repeat=3)))
 
 
+def _connected(corners: list[int]) -> bool:
+    """Whether cube corners, numbered 4i + 2j + k, are one piece along the cube's edges."""
+    seen, todo = set(), corners[:1]
+    while todo:
+        corner = todo.pop()
+        seen.add(corner)
+        todo += [c for c in corners if c not in seen and bin(c ^ corner).count("1") == 1]
+    return len(seen) == len(corners)
+
+
+# Per sign pattern of a cell (bit 4i + 2j + k set where corner (i, j, k) is positive):
+# whether its positive or its negative corners fall apart, marching cubes' ambiguous cases.
+_AMBIGUOUS = torch.tensor([
+    not (_connected([c for c in range(8) if case >> c & 1])
+         and _connected([c for c in range(8) if not case >> c & 1]))
+    for case in range(256)])
+
+
 @dataclass
 class _Cells:
     """Cells of one lattice level that may hold surface, with their corner values.
@@ -135,11 +157,12 @@ class _Cells:
                   batch_points: int) -> _Cells:
         """Split each cell in 8 and keep the children that may hold surface.
 
-        Above the final grid every new point is evaluated: exact corners are what make the
-        Lipschitz test prune well. On the final grid a new point whose neighbour one spacing
-        away along one of its odd axes has |f| > L * spacing gets that neighbour's sign and
-        the bound instead; those neighbours are corners, edge midpoints or face centres of the
-        same cell, so each class of new points is settled before the next.
+        A new point whose provers all have one sign, and one of them |f| > L * its distance,
+        gets that sign and the bound instead of an evaluation. Its provers are the points one
+        child spacing away along its odd axes (the cell's corners, edge midpoints or face
+        centres, so each class of new points is settled before the next) and the cell's
+        corners nearest to it, sqrt(2) or sqrt(3) spacings away, which bound it better than a
+        chain of bounds through the class before.
         """
         count, device = len(self.base), self.values.device
         patch = torch.empty(count, 3, 3, 3, dtype=self.values.dtype, device=device)
@@ -151,11 +174,17 @@ class _Cells:
         for odd_count in (1, 2, 3):
             for odd in itertools.combinations(range(3), odd_count):
                 local = [1 if a in odd else slice(0, None, 2) for a in range(3)]
-                neighbours = torch.stack([patch[(slice(None), *_step(local, a, side))]
-                                          for a in odd for side in (0, 2)])
-                positive = neighbours > 0
+                provers = [(_moved(local, {a: side}), 1.0) for a in odd for side in (0, 2)]
+                if odd_count > 1:
+                    provers += [(_moved(local, dict(zip(odd, sides, strict=True))),
+                                 np.sqrt(odd_count))
+                                for sides in itertools.product((0, 2), repeat=odd_count)]
+                known = torch.stack([patch[(slice(None), *at)] for at, _ in provers])
+                distance = torch.tensor([d for _, d in provers], dtype=known.dtype,
+                                        device=device).view(-1, *[1] * (known.dim() - 1))
+                positive = known > 0
                 one_sign = positive.all(0) | ~positive.any(0)
-                bound = (neighbours.abs() - margin).amax(0)
+                bound = (known.abs() - margin * distance).amax(0)
                 todo = ~(one_sign & (bound > 0))
                 target = (slice(None), *local)
                 patch[target] = torch.where(positive[0], bound, -bound)
@@ -176,16 +205,27 @@ class _Cells:
             values.append(patch[child][keep])
             exact.append(patch_exact[child][keep])
         children = _Cells(torch.cat(bases), torch.cat(values), torch.cat(exact), stride)
-        if stride == 1:
+        if stride <= 2:
+            # The final grid's bounds settle most new points of these cells anyway; exact
+            # corners here would cost more evaluations than their second test saves.
             return children
         # Bounds lose a spacing per step, so children kept only because of a bound corner
-        # get exact corners and a second test, which the final grid repays eightfold.
+        # get exact corners and a second test, which the finer levels repay.
         children.make_exact(sdf, grid, grid_size, batch_points)
         return children.select(_keep(children.values, children.base, stride, grid, lipschitz))
 
-    def make_exact(self, sdf: SDF, grid: _Grid, grid_size: int, batch_points: int) -> None:
-        """Evaluate the corners that still hold bounds: marching cubes needs exact values."""
+    def make_exact(self, sdf: SDF, grid: _Grid, grid_size: int, batch_points: int,
+                   needed: torch.Tensor | None = None) -> None:
+        """Evaluate the corners that still hold bounds (of those ``needed``, if given).
+
+        Cells share corners, each with its own copy: a point needed in one cell is evaluated
+        in all, so every copy marching cubes may read holds the same value.
+        """
         todo = ~self.exact
+        if needed is not None:
+            corner = (self.base[:, None] + _OFFSETS.to(self.base.device)) * self.stride
+            flat = _flat(corner.view(-1, 2, 2, 2, 3), grid_size)
+            todo &= torch.isin(flat, flat[needed & todo])
         if todo.any():
             position = torch.nonzero(todo)
             index = (self.base[position[:, 0]] + position[:, 1:]) * self.stride
@@ -207,17 +247,38 @@ def _keep(values: torch.Tensor, base: torch.Tensor, stride: int, grid: _Grid,
     return may_cross & (base * stride < grid.resolution - 1).all(1)
 
 
-def _step(local: list, axis: int, side: int) -> list:
-    shifted = list(local)
-    shifted[axis] = side
-    return shifted
+def _read_by_marching(values: torch.Tensor) -> torch.Tensor:
+    """Which corners of final cells (K, 2, 2, 2) marching cubes reads beyond their sign.
+
+    It places vertices on edges whose ends differ in sign, from those two values only. Cells
+    whose corners of one sign are not edge-connected are ambiguous: Lewiner's tests and
+    centre vertex read all eight corners there.
+    """
+    positive = values > 0
+    needed = torch.zeros_like(positive)
+    for axis in (1, 2, 3):
+        flips = positive.narrow(axis, 0, 1) != positive.narrow(axis, 1, 1)
+        needed |= flips
+    weights = torch.tensor([1 << b for b in range(8)], device=values.device)
+    case = (positive.reshape(-1, 8).long() * weights).sum(1)
+    needed |= _AMBIGUOUS.to(values.device)[case].view(-1, 1, 1, 1)
+    return needed
+
+
+def _moved(local: list, positions: dict[int, int]) -> list:
+    """A patch index with the given axes moved to the given positions."""
+    return [positions.get(a, entry) for a, entry in enumerate(local)]
+
+
+def _flat(index: torch.Tensor, grid_size: int) -> torch.Tensor:
+    """One integer per grid index (..., 3)."""
+    return (index[..., 0] * grid_size + index[..., 1]) * grid_size + index[..., 2]
 
 
 def _evaluate_unique(sdf: SDF, grid: _Grid, index: torch.Tensor, grid_size: int,
                      batch_points: int) -> torch.Tensor:
     """Values at grid indices (K, 3) that may repeat (cells share points): each once."""
-    flat = (index[:, 0] * grid_size + index[:, 1]) * grid_size + index[:, 2]
-    unique, inverse = torch.unique(flat, return_inverse=True)
+    unique, inverse = torch.unique(_flat(index, grid_size), return_inverse=True)
     points = torch.stack([unique // (grid_size * grid_size), unique // grid_size % grid_size,
                           unique % grid_size], 1)
     return _evaluate(sdf, grid.points(points), batch_points)[inverse]

@@ -82,7 +82,8 @@ def relu_dropout(y: torch.Tensor, p: float, training: bool = True) -> torch.Tens
     for backward serves both the ReLU and the dropout.
     """
     if not training or p == 0.0:
-        return torch.relu(y)
+        # In place when no graph keeps y: one pass less over memory, 5% of an extraction.
+        return torch.relu(y) if torch.is_grad_enabled() else y.relu_()
     return _ReluDropout.apply(y, p)
 
 

@@ -1,10 +1,12 @@
 """Marching cubes on the DeepSDF grid: convention, orientation, and sparse == dense."""
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
 
-from core.extraction import extract_dense, extract_surface
+from core.extraction import _AMBIGUOUS, _read_by_marching, extract_dense, extract_surface
 from core.mesh import Mesh
 from core.metrics import chamfer, sample_surface
 
@@ -116,12 +118,41 @@ def test_thin_parts_survive_where_coarse_samples_miss_them():
         assert (np.linalg.norm(surface.vertices - blob, axis=1) < 0.05).any()
 
 
-def test_sparse_evaluates_a_small_fraction_in_bounded_batches():
+def test_sparse_evaluates_few_more_points_than_marching_cubes_sees_in_bounded_batches():
     n = 129
     sdf, calls = counting(sphere(), limit=5000)
     surface = extract_surface(sdf, n, device="cpu", batch_points=5000)
     assert surface is not None
-    assert sum(calls) < 0.05 * n**3
+    axis = torch.arange(n, dtype=torch.float64) * (2.0 / (n - 1)) - 1.0
+    inside = (sphere()(torch.cartesian_prod(axis, axis, axis).float()) <= 0).view(n, n, n)
+    corners = [inside[i:n - 1 + i, j:n - 1 + j, k:n - 1 + k]
+               for i, j, k in itertools.product((0, 1), repeat=3)]
+    crossing = torch.stack(corners).any(0) & ~torch.stack(corners).all(0)
+    seen = torch.zeros_like(inside)
+    for (i, j, k) in itertools.product((0, 1), repeat=3):
+        seen[i:n - 1 + i, j:n - 1 + j, k:n - 1 + k] |= crossing
+    # Proving the rest of the grid empty costs something, but far less than the 3x of
+    # evaluating every corner of the refined cells.
+    assert sum(calls) < 1.5 * seen.sum()
+
+
+def test_marching_cubes_reads_edge_ends_and_every_corner_of_ambiguous_cells():
+    def needed(positive_corners):
+        values = -torch.ones(1, 2, 2, 2)
+        for corner in positive_corners:
+            values[(0, *corner)] = 1.0
+        return _read_by_marching(values)[0]
+
+    one = needed([(0, 0, 0)])
+    assert one.sum() == 4 and one[0, 0, 0] and one[1, 0, 0] and one[0, 1, 0] and one[0, 0, 1]
+    edge = needed([(0, 0, 0), (0, 0, 1)])
+    assert edge.sum() == 6 and not edge[1, 1, 0] and not edge[1, 1, 1]
+    face = needed([(0, 0, 0), (0, 1, 0), (0, 0, 1), (0, 1, 1)])
+    assert face.all()  # every corner is the end of a crossing edge
+    for ambiguous in ([(0, 0, 0), (1, 1, 1)], [(0, 0, 0), (0, 1, 1)]):
+        assert needed(ambiguous).all()
+    # Swapping inside and outside keeps a case ambiguous or not.
+    assert torch.equal(_AMBIGUOUS, _AMBIGUOUS.flip(0))
 
 
 @pytest.mark.parametrize("value", [0.25, -0.25])

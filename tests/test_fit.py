@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from core.errors import Cancelled
+from core.extraction import extract_dense, extract_surface
 from core.modelfile import load_model
+from core.network import sdf_field
 from core.pipeline import run_fit
 from core.ply import read_ply
 from core.schedule import load_preset, replace_settings
@@ -73,6 +75,19 @@ def test_saved_model_reproduces_the_field(torus_fit):
         values = model.net(torch.as_tensor(surface, dtype=torch.float32), 4)
     assert values.abs().median() < 0.02
 
+
+
+def test_sparse_extraction_of_the_trained_network_equals_dense(torus_fit):
+    # A trained network is only roughly Lipschitz, unlike the analytic fields of
+    # test_extraction: the sparse extraction must still find every cell dense marching does.
+    _, out, _ = torus_fit
+    model = load_model(out / "model.pt")
+    field = sdf_field(model.net, model.active_layers, torch.device("cpu"))
+    dense = extract_dense(field, 64, device="cpu")
+    sparse = extract_surface(field, 64, device="cpu")
+    assert len(dense.faces) > 1000
+    np.testing.assert_array_equal(sparse.faces, dense.faces)
+    np.testing.assert_allclose(sparse.vertices, dense.vertices, atol=1e-6)
 
 def test_seeded_runs_are_reproducible(tmp_path):
     mesh = builtin_mesh("builtin:sphere")
