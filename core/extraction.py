@@ -34,7 +34,7 @@ BATCH_POINTS = 2**18
 # A true SDF is 1-Lipschitz. Trained networks are steeper near their surface (the `paper`
 # fit of the bunny: |grad f| 1.45 at the median within 0.01 of it, up to 2.4), but pruning
 # goes wrong only where a zero hides between points whose values do not show it, so 1.5
-# reproduces dense extraction on it where 1.0 loses faces. Each 0.5 more costs about 20%
+# reproduces dense extraction on it where 1.0 loses faces. Each 0.5 more costs about 25%
 # more evaluations.
 LIPSCHITZ = 1.5
 # Cells per axis of the first, densely evaluated lattice.
