@@ -79,7 +79,8 @@ def relu_dropout(y: torch.Tensor, p: float, training: bool = True) -> torch.Tens
     On a CPU, torch's dropout spends longer drawing its Bernoulli mask than the layer's
     matmul takes (0.13 s against 0.09 s at 16384×512 on two cores). Sixteen random bits per
     element from one 64-bit draw give the mask about 6× faster, and one scaled mask kept
-    for backward serves both the ReLU and the dropout.
+    for backward serves both the ReLU and the dropout. Without autograd and dropout the
+    ReLU works in place, so ``y`` must be a fresh result nothing else reads (a layer's output).
     """
     if not training or p == 0.0:
         # In place when no graph keeps y: one pass less over memory, 5% of an extraction.

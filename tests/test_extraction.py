@@ -125,9 +125,9 @@ def test_sparse_evaluates_few_more_points_than_marching_cubes_sees_in_bounded_ba
     assert surface is not None
     axis = torch.arange(n, dtype=torch.float64) * (2.0 / (n - 1)) - 1.0
     inside = (sphere()(torch.cartesian_prod(axis, axis, axis).float()) <= 0).view(n, n, n)
-    corners = [inside[i:n - 1 + i, j:n - 1 + j, k:n - 1 + k]
-               for i, j, k in itertools.product((0, 1), repeat=3)]
-    crossing = torch.stack(corners).any(0) & ~torch.stack(corners).all(0)
+    corners = torch.stack([inside[i:n - 1 + i, j:n - 1 + j, k:n - 1 + k]
+                           for i, j, k in itertools.product((0, 1), repeat=3)])
+    crossing = corners.any(0) & ~corners.all(0)
     seen = torch.zeros_like(inside)
     for (i, j, k) in itertools.product((0, 1), repeat=3):
         seen[i:n - 1 + i, j:n - 1 + j, k:n - 1 + k] |= crossing
