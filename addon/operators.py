@@ -17,7 +17,7 @@ from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..core.errors import UserError
 from ..core.fileutil import remove_temporaries
-from ..core.schedule import replace_settings
+from ..core.schedule import MAX_RESOLUTION, replace_settings
 from . import deps, jobs, presets, properties, results
 
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
@@ -169,7 +169,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     preset: StringProperty(name="Preset", description="Preset name or TOML path ('' = panel)")
     output_dir: StringProperty(name="Output Folder", subtype="DIR_PATH",
                                description="Where the worker writes ('' = a new job folder)")
-    resolution: IntProperty(name="Final Resolution", default=0, min=0, max=1024,
+    resolution: IntProperty(name="Final Resolution", default=0, min=0, max=MAX_RESOLUTION,
                             description="Final mesh grid (0 = settings)")
     device: EnumProperty(name="Device", items=_OVERRIDE_DEVICE, default="SETTINGS")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="-1 = settings")
@@ -200,7 +200,7 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
     bl_label = "Re-extract"
     bl_options = {"REGISTER"}
 
-    resolution: IntProperty(name="Resolution", default=0, min=0, max=1024,
+    resolution: IntProperty(name="Resolution", default=0, min=0, max=MAX_RESOLUTION,
                             description="Marching-cubes grid (0 = the panel's final resolution)")
 
     @classmethod

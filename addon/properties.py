@@ -14,6 +14,7 @@ from bpy.props import (
 )
 
 from ..core.errors import UserError
+from ..core.schedule import MAX_RESOLUTION, MIN_RESOLUTION
 from . import presets
 
 DEVICES = [
@@ -47,11 +48,11 @@ class CurriculumSDFSettings(bpy.types.PropertyGroup):
     )
     stage_resolution: IntProperty(
         name="Preview Resolution", description="Marching-cubes grid of each stage's mesh",
-        default=_DEFAULT_EXTRACTION.resolution, min=8, max=1024,
+        default=_DEFAULT_EXTRACTION.resolution, min=MIN_RESOLUTION, max=MAX_RESOLUTION,
     )
     resolution: IntProperty(
         name="Final Resolution", description="Marching-cubes grid of the final mesh",
-        default=_DEFAULT_EXTRACTION.final_resolution, min=8, max=1024,
+        default=_DEFAULT_EXTRACTION.final_resolution, min=MIN_RESOLUTION, max=MAX_RESOLUTION,
     )
     device: EnumProperty(name="Device", items=DEVICES, default="AUTO")
     seed: IntProperty(name="Seed", description="Sampling and initialisation seed",

@@ -80,15 +80,24 @@ def _is_pipe(stream: TextIO) -> bool:
 
 
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .device import resolve_device
-    from .pipeline import check_output_dir, run_fit
-    from .schedule import load_preset
+    from .fileutil import check_output_dir
+    from .schedule import check_resolution, load_preset
 
+    # Everything a typo can break is checked before torch is imported (2-3 s), so the
+    # user's mistake comes back at once, and before any folder is made.
     schedule = load_preset(args.preset)
     mesh = load_input(args.mesh)
+    for label, value in (("--resolution", args.resolution),
+                         ("--stage-resolution", args.stage_resolution)):
+        if value is not None:
+            check_resolution(label, value)
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
     check_output_dir(out_dir, args.overwrite)
-    resolve_device(args.device)  # fail before any folder is made
+
+    from .device import resolve_device
+    from .pipeline import run_fit
+
+    resolve_device(args.device)
     cancel = _stdin_cancel_flag() if args.events else None
     for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                          precision=args.precision, resolution=args.resolution,
@@ -117,14 +126,16 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .schedule import check_resolution
+
+    check_resolution("--resolution", args.resolution)
+
     from .device import resolve_device
     from .extraction import extract_surface
     from .modelfile import load_model
     from .network import sdf_field
     from .ply import write_ply
 
-    if not 8 <= args.resolution <= 1024:
-        raise UserError(f"--resolution must be 8..1024 (got {args.resolution})")
     device = resolve_device(args.device)
     model = load_model(args.model, device)
     surface = extract_surface(sdf_field(model.net, model.active_layers, device),

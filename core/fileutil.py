@@ -1,4 +1,5 @@
-"""Atomic writes: an interrupted run leaves the previous file or none, never a torn one."""
+"""Output files and folders: an interrupted run leaves the previous file or none, never a torn
+one, and a new fit never mixes into an earlier one's folder."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from .errors import UserError
 
 
 @contextmanager
@@ -46,3 +49,12 @@ def _umask() -> int:
 def write_json(path: str | os.PathLike, data: object) -> None:
     with atomic_path(path) as tmp:
         Path(tmp).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+
+def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
+    """Refuse to mix a new fit into an earlier one's folder."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"{out_dir}: exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+        raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
+                        "choose another --out or pass --overwrite")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import Cancelled, UserError
+from .errors import Cancelled
 from .extraction import extract_surface
 from .fileutil import remove_temporaries, write_json
 from .mesh import Mesh
@@ -21,19 +21,10 @@ from .metrics import surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
 from .samples import Normalization, SampleSet, sample_sdf
-from .schedule import Schedule, schedule_to_dict
+from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 
 LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
-
-
-def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
-    """Refuse to mix a new fit into an earlier one's folder."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UserError(f"{out_dir}: exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
-        raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
-                        "choose another --out or pass --overwrite")
 
 
 def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
@@ -50,9 +41,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     out_dir = Path(out_dir).resolve()
     stage_res = stage_resolution or schedule.extraction.resolution
     final_res = resolution or schedule.extraction.final_resolution
-    for name, value in (("resolution", final_res), ("stage resolution", stage_res)):
-        if not 8 <= value <= 1024:
-            raise UserError(f"{name} must be 8..1024 (got {value})")
+    check_resolution("resolution", final_res)
+    check_resolution("stage resolution", stage_res)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out_dir)  # left by a killed earlier writer

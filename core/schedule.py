@@ -21,6 +21,7 @@ from .errors import UserError
 BUILTIN_DIR = Path(__file__).resolve().parent.parent / "presets"
 WEIGHT_DIRECTIONS = ("up", "keep", "down")
 PRECISIONS = ("auto", "fp32", "bf16")
+MIN_RESOLUTION, MAX_RESOLUTION = 8, 1024  # marching-cubes grid points per axis
 
 
 @dataclass(frozen=True)
@@ -259,6 +260,12 @@ def _stage(raw: Any, where: str) -> Stage:
     return Stage(**values)
 
 
+def check_resolution(label: str, value: int) -> None:
+    """A grid size the extraction accepts; ``label`` names it in the message."""
+    if not MIN_RESOLUTION <= value <= MAX_RESOLUTION:
+        raise UserError(f"{label} must be {MIN_RESOLUTION}..{MAX_RESOLUTION} (got {value})")
+
+
 def _check(ok: bool, where: str, message: str) -> None:
     if not ok:
         raise UserError(f"{where}: {message}")
@@ -299,8 +306,7 @@ def _validate(s: Schedule, where: str) -> None:
     _check(0 <= samp.uniform_fraction < 1, f"{where}: [sampling] uniform_fraction",
            f"must be in [0, 1) (got {samp.uniform_fraction})")
     for key in ("resolution", "final_resolution"):
-        value = getattr(ext, key)
-        _check(8 <= value <= 1024, f"{where}: [extraction] {key}", f"must be 8..1024 (got {value})")
+        check_resolution(f"{where}: [extraction] {key}:", getattr(ext, key))
 
     previous = None
     for k, stage in enumerate(s.stages, 1):

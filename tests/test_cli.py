@@ -129,11 +129,13 @@ def test_bad_meshes(tmp_path, content, message):
     (["fit", "{mesh}", "--device", "tpu"], "unknown device"),
     pytest.param(["fit", "{mesh}", "--device", "cuda"], "no CUDA", marks=pytest.mark.skipif(
         torch.cuda.is_available(), reason="this machine has CUDA")),
-    (["fit", "{mesh}", "--resolution", "3", "--preset", "{tiny}"], "resolution must be"),
+    (["fit", "{mesh}", "--resolution", "3", "--preset", "{tiny}"], "--resolution must be"),
+    (["fit", "{mesh}", "--stage-resolution", "2000"], "--stage-resolution must be"),
     (["fit", "{text}"], "unsupported mesh format"),
     (["fit", "builtin:teapot"], "unknown built-in shape"),
     (["extract", "{text}", "--out", "x.ply"], "not a Curriculum SDF model"),
     (["extract", "missing.pt", "--out", "x.ply"], "no such file"),
+    (["extract", "missing.pt", "--resolution", "4", "--out", "x.ply"], "--resolution must be"),
     (["sample", "{mesh}", "--points", "5", "--out", "x.npz"], "--points"),
 ])
 def test_usage_errors(tmp_path, args, message):
