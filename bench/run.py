@@ -5,6 +5,7 @@
     ./dev bench --only sampling,extraction
     ./dev bench --device cuda        # on a GPU machine (auto picks CUDA there anyway)
     ./dev bench --only extraction --model out/fit/model.pt   # a trained network too
+    ./dev bench --mesh a.obj --mesh b.ply   # these meshes (the paper fit takes the first)
 
 Ratios are computed against baselines run in the same process (libigl for sampling, a
 plain fp32 PyTorch step for training, dense marching cubes for extraction). Fits run as
@@ -14,6 +15,7 @@ subprocesses, as users run them, so their wall time and peak memory are the whol
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -81,9 +83,16 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], li
 
     rows, extraction = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        demo = timed_subprocess([sys.executable, "run_fit.py", "--demo", "--preset", "preview",
-                                 "--device", device, "--out", f"{tmp}/demo"])
-        rows.append({"fit": "preview on Suzanne (run_fit.py --demo)", **demo})
+        if importlib.util.find_spec("bpy"):
+            preview = timed_subprocess([sys.executable, "run_fit.py", "--demo", "--preset",
+                                        "preview", "--device", device, "--out", f"{tmp}/demo"])
+            rows.append({"fit": "preview on Suzanne (run_fit.py --demo)", **preview})
+        else:
+            # Suzanne comes from Blender; a GPU machine's Python may have no bpy (3.11 only).
+            preview = timed_subprocess([sys.executable, "-m", "core", "fit", "builtin:torus",
+                                        "--preset", "preview", "--device", device,
+                                        "--out", f"{tmp}/preview"])
+            rows.append({"fit": "preview on builtin:torus (no bpy in this Python)", **preview})
         if not skip_paper:
             paper = timed_subprocess([sys.executable, "-m", "core", "fit", mesh, "--preset",
                                       "paper", "--device", device, "--out", f"{tmp}/paper"])
@@ -101,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="where training, extraction and the fits run")
     parser.add_argument("--model", metavar="MODEL.pt",
                         help="also time extracting this fit's trained network")
+    parser.add_argument("--mesh", action="append", metavar="PATH",
+                        help="a mesh to sample and fit, repeatable (default: the two meshes in "
+                             "../shared/meshes where present, else builtin:torus)")
     parser.add_argument("--json", help="also write every figure to this file")
     args = parser.parse_args(argv)
     chosen = [s.strip() for s in args.only.split(",") if s.strip()]
@@ -108,13 +120,21 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown section {sorted(unknown)[0]!r} (choose from {', '.join(SECTIONS)})")
 
+    from bench.sampling import bench_sampling, default_meshes
+    from core.cli import load_input
+    from core.errors import UserError, one_line
+    from core.shapes import is_builtin
+
+    # Fits run from the repository root, so paths given relative to here are made absolute.
+    specs = [spec if is_builtin(spec) else str(Path(spec).resolve())
+             for spec in args.mesh or default_meshes() or ["builtin:torus"]]
+    try:
+        meshes = [(Path(spec).name, load_input(spec)) for spec in specs]
+    except UserError as exc:
+        parser.error(one_line(exc))
+
     results: dict = {"environment": environment(args.device)}
     print("## Environment\n" + table([results["environment"]]), flush=True)
-
-    from bench.sampling import bench_sampling, default_meshes
-    from core.shapes import builtin_mesh
-
-    meshes = default_meshes() or [("builtin:torus", builtin_mesh("builtin:torus"))]
     if "sampling" in chosen:
         results["sampling"] = bench_sampling(meshes)
         print("\n## Sampling (500k samples, exact distance + winding-number sign)\n"
@@ -141,9 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n## Extraction of the trained {args.model}\n"
                   + table(results["extraction_trained"]), flush=True)
     if "fits" in chosen:
-        shared = ROOT.parent / "shared" / "meshes" / "stanford-bunny.obj"
-        mesh = str(shared) if shared.is_file() else "builtin:torus"
-        results["fits"], trained = bench_fits(args.skip_paper, mesh, args.device)
+        results["fits"], trained = bench_fits(args.skip_paper, specs[0], args.device)
         print("\n## Whole fits (wall time, peak memory)\n" + table(results["fits"]), flush=True)
         if trained:
             results["extraction_paper_fit"] = trained

@@ -82,15 +82,17 @@ def cold_compile_seconds(mesh_path: str) -> float:
     return float(out.strip().splitlines()[-1])
 
 
-def default_meshes() -> list[tuple[str, Mesh]]:
+def default_meshes() -> list[str]:
+    """The two scanned meshes beside the repository, where they are."""
     names = ("stanford-bunny.obj", "spot.obj")
-    return [(n, load_mesh(MESHES / n)) for n in names if (MESHES / n).is_file()]
+    return [str(MESHES / n) for n in names if (MESHES / n).is_file()]
 
 
 if __name__ == "__main__":
-    meshes = default_meshes()
-    if not meshes:
+    paths = default_meshes()
+    if not paths:
         sys.exit(f"no meshes in {MESHES}")
+    meshes = [(Path(p).name, load_mesh(p)) for p in paths]
     rows = bench_sampling(meshes)
     columns = list(rows[0])
     print(" | ".join(f"{c:>18}" for c in columns))
@@ -98,4 +100,4 @@ if __name__ == "__main__":
         print(" | ".join(f"{row[c]:>18.6g}" if isinstance(row[c], float) else f"{row[c]:>18}"
                          for c in columns))
     print(f"cold compile (empty numba cache), first sample_sdf: "
-          f"{cold_compile_seconds(str(MESHES / meshes[0][0])):.1f} s")
+          f"{cold_compile_seconds(paths[0]):.1f} s")

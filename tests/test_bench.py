@@ -1,10 +1,15 @@
 """The benchmark's own parts: its reference network and its arithmetic."""
 
+import subprocess
+import sys
+
 import torch
 
 from bench.training import PlainSDFNetwork, schedule_floor_seconds, step_gflop
 from core.network import SDFNetwork
 from core.schedule import NetworkSettings, load_preset
+
+from .helpers import ROOT
 
 
 def test_reference_network_is_the_same_function():
@@ -28,3 +33,11 @@ def test_step_arithmetic_counts_the_active_layers():
     assert step_gflop(settings, 5, 16384) < step_gflop(settings, 6, 16384) < full
     paper = load_preset("paper")
     assert schedule_floor_seconds(paper, 2 * full) < paper.total_steps / 2
+
+
+def test_a_mesh_that_cannot_be_read_stops_the_benchmark_with_one_line(tmp_path):
+    result = subprocess.run([sys.executable, "bench/run.py", "--mesh", str(tmp_path / "no.obj")],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1].endswith("no.obj: no such file")
+    assert "Traceback" not in result.stderr
