@@ -25,8 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench import ROOT, child_env  # noqa: E402  (run as a script, the root is not on the path)
 
 SECTIONS = ("sampling", "training", "extraction", "fits")
 
@@ -68,7 +68,7 @@ def timed_subprocess(argv: list[str]) -> dict:
     """Wall time, exit status and peak resident memory of one child process."""
     t0 = time.perf_counter()
     process = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                               stderr=subprocess.PIPE, env=child_env())
     _, status, usage = os.wait4(process.pid, 0)
     seconds = time.perf_counter() - t0
     stderr = process.stderr.read().decode(errors="replace").strip().splitlines()

@@ -10,7 +10,6 @@ Run alone with ``python -m bench.sampling`` from the repository root.
 
 from __future__ import annotations
 
-import os
 import statistics
 import subprocess
 import sys
@@ -21,11 +20,11 @@ from pathlib import Path
 import igl
 import numpy as np
 
+from bench import ROOT, child_env
 from core.mesh import Mesh, load_mesh
 from core.samples import sample_sdf
 from core.schedule import SamplingSettings
 
-ROOT = Path(__file__).resolve().parent.parent
 MESHES = ROOT.parent / "shared" / "meshes"
 CHECKED = 20_000  # exact winding numbers cost about 0.1 ms per point on the bunny
 
@@ -76,8 +75,8 @@ def cold_compile_seconds(mesh_path: str) -> float:
             "t = time.perf_counter(); sample_sdf(m, SamplingSettings(points=1000), 0); "
             "print(time.perf_counter() - t)")
     with tempfile.TemporaryDirectory() as cache:
-        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": str(ROOT)}
-        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, check=True,
+        out = subprocess.run([sys.executable, "-c", code], env=child_env(NUMBA_CACHE_DIR=cache),
+                             cwd=ROOT, check=True,
                              capture_output=True, text=True).stdout
     return float(out.strip().splitlines()[-1])
 

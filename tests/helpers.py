@@ -6,6 +6,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from bench import child_env
+
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"
 TINY = DATA / "tiny.toml"
@@ -16,7 +18,7 @@ def cli_argv(*args: object) -> list[str]:
 
 
 def cli_env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(ROOT)}
+    return child_env()
 
 
 def run_cli(*args: object, cwd: Path | None = None, stdin: str | None = None,
