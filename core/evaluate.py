@@ -115,12 +115,17 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                    device: str = "auto", baseline: str = "deepsdf",
                    log: Callable[[str], None] = print) -> dict:
     from .cli import load_input
+
+    # The user's mistakes (a mesh, the device) are reported before any folder is made.
+    meshes = {label: load_input(spec) for label, spec in
+              zip(_mesh_labels(mesh_specs), mesh_specs, strict=True)}
+
+    from .device import resolve_device
     from .pipeline import run_fit
     from .samples import sample_sdf
 
+    resolve_device(device)
     out_dir.mkdir(parents=True, exist_ok=True)
-    meshes = {label: load_input(spec) for label, spec in
-              zip(_mesh_labels(mesh_specs), mesh_specs, strict=True)}
     fits = []
     total = len(meshes) * len(variants) * seeds
     for label, mesh in meshes.items():

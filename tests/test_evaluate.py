@@ -83,3 +83,17 @@ def test_overrides_and_sweeps():
         apply_overrides(paper, ["optimizer.lr=1"])
     with pytest.raises(UserError, match="named twice"):
         build_variants("paper,paper", [], [], 1.0)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["missing.obj"], "no such file"),
+    (["builtin:sphere", "--device", "tpu"], "unknown device"),
+    (["builtin:sphere", "--presets", "nonexistent"], "unknown preset"),
+])
+def test_mistakes_are_one_line_and_make_no_folder(tmp_path, args, message):
+    out = tmp_path / "evaluation"
+    result = run_cli("evaluate", *args, "--out", out, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().startswith("error: ") and message in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists()
