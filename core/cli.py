@@ -81,10 +81,11 @@ def _is_pipe(stream: TextIO) -> bool:
 
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .fileutil import check_output_dir
-    from .schedule import check_resolution, load_preset
+    from .schedule import check_resolution, check_seed, load_preset
 
     # Everything a typo can break is checked before torch is imported (2-3 s), so the
     # user's mistake comes back at once, and before any folder is made.
+    check_seed("--seed", args.seed)
     schedule = load_preset(args.preset)
     mesh = load_input(args.mesh)
     for label, value in (("--resolution", args.resolution),
@@ -110,10 +111,13 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     import dataclasses
     import time
 
+    from .fileutil import check_output_file
     from .samples import sample_sdf, save_samples
-    from .schedule import SamplingSettings
+    from .schedule import SamplingSettings, check_seed
 
+    check_seed("--seed", args.seed)
     mesh = load_input(args.mesh)
+    check_output_file(Path(args.out), ".npz", Path(args.mesh))
     if args.points < 100:
         raise UserError(f"--points must be at least 100 (got {args.points})")
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
@@ -126,9 +130,11 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .fileutil import check_output_file
     from .schedule import check_resolution
 
     check_resolution("--resolution", args.resolution)
+    check_output_file(Path(args.out), ".ply", Path(args.model))
 
     from .device import resolve_device
     from .extraction import extract_surface

@@ -17,7 +17,11 @@ from .errors import UserError
 def atomic_path(path: str | os.PathLike) -> Iterator[str]:
     """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        exc.filename = str(path)  # not the temporary name, which the user never gave
+        raise
     os.close(fd)
     try:
         yield tmp
@@ -26,8 +30,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[str]:
         os.replace(tmp, path)
     except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.filename is None:
-            exc.filename = str(path)  # a failed write (disk full) names no file by itself
+        # A failed write (disk full) names no file, a failed replace the temporary one.
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            exc.filename, exc.filename2 = str(path), None
         raise
 
 
@@ -58,3 +63,19 @@ def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
                         "choose another --out or pass --overwrite")
+
+
+def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
+    """Refuse an output file that cannot be written or would replace one of the inputs.
+
+    Checked before the work, so a long extraction does not end in a failed write.
+    """
+    if path.suffix.lower() != suffix:
+        raise UserError(f"{path}: the output is written as {suffix}; name it *{suffix}")
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise UserError(f"{path.parent}: no such folder")
+    for source in inputs:
+        if path.exists() and source.exists() and os.path.samefile(path, source):
+            raise UserError(f"{path}: is the input file; choose another output")

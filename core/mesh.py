@@ -43,7 +43,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise UserError(f"{path}: cannot read mesh ({one_line(exc)[:200]})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
-    return consistent_winding(check_mesh(vertices, faces, str(path)))
+    return facing_out(consistent_winding(check_mesh(vertices, faces, str(path))))
 
 
 def consistent_winding(mesh: Mesh) -> Mesh:
@@ -76,6 +76,20 @@ def consistent_winding(mesh: Mesh) -> Mesh:
     faces = mesh.faces.copy()
     faces[flip] = faces[flip][:, ::-1]
     return Mesh(vertices=mesh.vertices, faces=faces)
+
+
+def facing_out(mesh: Mesh) -> Mesh:
+    """Flip every face of a mesh that is inside out as a whole (negative enclosed volume).
+
+    Exporters and flipped normals produce such meshes; the winding number is then -1
+    inside, the whole volume would count as outside and the fit would find no surface. A
+    cavity (an inner wall facing in) encloses less than its outer shell, so it stays.
+    """
+    tri = mesh.triangles - mesh.vertices.mean(axis=0)  # centred: less cancellation
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+    if volume >= 0:
+        return mesh
+    return Mesh(vertices=mesh.vertices, faces=mesh.faces[:, ::-1].copy())
 
 
 def _merge_equal_vertices(vertices: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ BUILTIN_DIR = Path(__file__).resolve().parent.parent / "presets"
 WEIGHT_DIRECTIONS = ("up", "keep", "down")
 PRECISIONS = ("auto", "fp32", "bf16")
 MIN_RESOLUTION, MAX_RESOLUTION = 8, 1024  # marching-cubes grid points per axis
+MAX_SEED = 2**31 - 1  # a Blender integer property's range, so a seed works everywhere
 
 
 @dataclass(frozen=True)
@@ -264,6 +265,11 @@ def check_resolution(label: str, value: int) -> None:
     """A grid size the extraction accepts; ``label`` names it in the message."""
     if not MIN_RESOLUTION <= value <= MAX_RESOLUTION:
         raise UserError(f"{label} must be {MIN_RESOLUTION}..{MAX_RESOLUTION} (got {value})")
+
+
+def check_seed(label: str, value: int) -> None:
+    if not 0 <= value <= MAX_SEED:
+        raise UserError(f"{label} must be 0..{MAX_SEED} (got {value})")
 
 
 def _check(ok: bool, where: str, message: str) -> None:

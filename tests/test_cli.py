@@ -131,25 +131,36 @@ def test_bad_meshes(tmp_path, content, message):
         torch.cuda.is_available(), reason="this machine has CUDA")),
     (["fit", "{mesh}", "--resolution", "3", "--preset", "{tiny}"], "--resolution must be"),
     (["fit", "{mesh}", "--stage-resolution", "2000"], "--stage-resolution must be"),
+    (["fit", "{mesh}", "--seed", "-1"], "--seed must be"),
+    (["fit", "{mesh}", "--seed", "99999999999999999999"], "--seed must be"),
+    (["sample", "{mesh}", "--seed", "-1", "--out", "x.npz"], "--seed must be"),
     (["fit", "{text}"], "unsupported mesh format"),
     (["fit", "builtin:teapot"], "unknown built-in shape"),
     (["extract", "{text}", "--out", "x.ply"], "not a Curriculum SDF model"),
     (["extract", "missing.pt", "--out", "x.ply"], "no such file"),
     (["extract", "missing.pt", "--resolution", "4", "--out", "x.ply"], "--resolution must be"),
     (["sample", "{mesh}", "--points", "5", "--out", "x.npz"], "--points"),
+    (["sample", "{mesh}", "--out", "{mesh}"], "name it *.npz"),
+    (["extract", "{text}", "--out", "x.obj"], "name it *.ply"),
+    (["extract", "{text}", "--out", "nowhere/x.ply"], "nowhere: no such folder"),
+    (["extract", "{mesh_ply}", "--out", "{mesh_ply}"], "is the input file"),
 ])
 def test_usage_errors(tmp_path, args, message):
     mesh = write(tmp_path / "tri.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
                  "f 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
     bad_preset = write(tmp_path / "bad.toml", "[[stages]]\nsteps = 1\nlayers = 8\nlambda = 2\n")
     text = write(tmp_path / "notes.txt", "hello")
-    subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY}
+    mesh_ply = write(tmp_path / "tri.ply", "ply")
+    subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY,
+            "{mesh_ply}": mesh_ply}
     argv = [str(subs.get(a, a)) for a in args]
     if argv[0] == "fit":
         argv += ["--out", str(tmp_path / "out")]
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     line = one_line_error(run_cli(*argv, cwd=tmp_path))
     assert message in line
     assert not (tmp_path / "out").exists()
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # inputs untouched
 
 
 def test_overwrite_leaves_no_file_of_the_earlier_fit(tmp_path):

@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from core.errors import UserError
-from core.fileutil import atomic_path, remove_temporaries
+from core.fileutil import atomic_path, remove_temporaries, write_json
 from core.mesh import check_mesh, load_mesh
 from core.modelfile import load_model
 from core.ply import read_ply, write_ply
@@ -328,6 +328,17 @@ def test_interrupted_write_leaves_the_previous_file(tmp_path):
     assert not temporaries(tmp_path)
 
 
+@pytest.mark.parametrize("where", ["missing folder", "a folder in the way"])
+def test_a_failed_write_names_the_file_asked_for_not_its_temporary(tmp_path, where):
+    target = tmp_path / ("missing" if where == "missing folder" else "") / "result.json"
+    if where == "a folder in the way":
+        target.mkdir()
+    with pytest.raises(OSError) as failure:
+        write_json(target, {"a": 1})
+    assert failure.value.filename == str(target)
+    assert not temporaries(tmp_path)
+
+
 # --- fuzz ------------------------------------------------------------------------------
 
 FUZZ_SECONDS = 60  # per run, generous for a loaded machine; a hang is far beyond it
@@ -401,3 +412,23 @@ def test_fuzz_corrupt_presets_and_meshes(tmp_path, tiny_preset):
                      "--device", "cpu", timeout=3 * FUZZ_SECONDS)
     ends_cleanly(result, fitted.read_bytes()[:500])
     assert not temporaries(tmp_path)
+
+
+@pytest.mark.parametrize("layout", ["shared vertices", "triangle soup"])
+def test_a_mesh_inside_out_as_a_whole_is_turned_outwards(tmp_path, layout):
+    vertices, faces = awkward_mesh()
+    if layout == "triangle soup":
+        vertices, faces = soup(vertices, faces)
+    mesh = load_mesh(write_obj(tmp_path / "inverted.obj", vertices, faces[:, ::-1]))
+    assert inside_is_negative(mesh.vertices, mesh.faces)
+
+
+def test_a_cavity_facing_in_stays_a_cavity(tmp_path):
+    from core.geometry import signed_distance
+
+    outer, inner = box((-1, -1, -1), (1, 1, 1)), box((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5))
+    vertices = np.vstack([outer[0], inner[0]])
+    faces = np.vstack([outer[1], inner[1][:, ::-1] + 8])  # the cavity's wall faces inwards
+    mesh = load_mesh(write_obj(tmp_path / "hollow.obj", vertices, faces))
+    sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[0.75, 0, 0], [0.0, 0, 0]]))
+    assert sdf[0] < 0 < sdf[1]  # the shell is inside, the cavity outside
