@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from .errors import Cancelled, UserError, one_line
+from .errors import Cancelled, UserError, is_stop, one_line
 
 if TYPE_CHECKING:
     from .mesh import Mesh
@@ -257,22 +257,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {message}", file=sys.stderr)
         return code
 
-    try:
-        return args.run(args, emit)
-    except UserError as exc:
-        return fail("user", one_line(exc), EXIT_USER)
-    except (Cancelled, KeyboardInterrupt):
+    def stopped() -> int:
         if events:
             emit({"event": "cancelled"})
             return EXIT_OK
         print("cancelled", file=sys.stderr)
         return 130
+
+    try:
+        return args.run(args, emit)
+    except UserError as exc:
+        return fail("user", one_line(exc), EXIT_USER)
+    except (Cancelled, KeyboardInterrupt):
+        return stopped()
     except MemoryError:
         return fail("memory", OUT_OF_MEMORY, EXIT_INTERNAL)
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
         return fail("io", f"{where}{exc.strerror or one_line(exc)}", EXIT_INTERNAL)
     except Exception as exc:
+        if is_stop(exc):
+            return stopped()
         if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
             return fail("memory", f"out of memory on the device: {one_line(exc)[:200]}",
                         EXIT_INTERNAL)

@@ -10,6 +10,16 @@ class Cancelled(Exception):
     """The user asked to stop; raised between training steps."""
 
 
+def is_stop(exc: BaseException) -> bool:
+    """Whether ``exc`` is the user stopping: a cancel, Ctrl+C, or Ctrl+C that arrived inside
+    a numba kernel, which re-raises it as the direct cause of a SystemError."""
+    while exc is not None:
+        if isinstance(exc, Cancelled | KeyboardInterrupt):
+            return True
+        exc = exc.__cause__
+    return False
+
+
 def one_line(exc: BaseException) -> str:
     """An exception's message folded onto one line (its type name when it has none)."""
     return " ".join(str(exc).split()) or type(exc).__name__

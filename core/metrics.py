@@ -41,8 +41,10 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     """Sum of the two mean squared nearest-neighbour distances between point sets."""
     from scipy.spatial import cKDTree
 
-    a_to_b = cKDTree(b).query(a, workers=-1)[0]
-    b_to_a = cKDTree(a).query(b, workers=-1)[0]
+    # One thread: scipy's worker threads crash the process when Ctrl+C lands during a
+    # query (seen as a segfault in _ckdtree); threads would save 30 ms here.
+    a_to_b = cKDTree(b).query(a)[0]
+    b_to_a = cKDTree(a).query(b)[0]
     return float(np.mean(a_to_b**2) + np.mean(b_to_a**2))
 
 

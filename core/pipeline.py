@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import Cancelled
+from .errors import is_stop
 from .extraction import extract_surface
 from .fileutil import remove_temporaries, write_json
 from .mesh import Mesh
@@ -98,7 +98,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                "final_mesh": _abs(out_dir, final["mesh"]), "no_surface": final["mesh"] is None,
                "total_seconds": report["total_seconds"], "final": final}
     except BaseException as exc:
-        stopped = isinstance(exc, Cancelled | KeyboardInterrupt)
+        stopped = is_stop(exc)
         report["status"] = "cancelled" if stopped else "failed"
         report["total_seconds"] = time.perf_counter() - started
         try:

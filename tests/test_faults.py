@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 
+from core import cli, pipeline
 from core.errors import UserError
 from core.fileutil import atomic_path, remove_temporaries, write_json
 from core.mesh import check_mesh, load_mesh
@@ -233,6 +234,25 @@ def test_worker_killed_at_a_random_moment_leaves_a_consistent_folder(tmp_path, s
         assert report is None or report["status"] == "running"
         remove_temporaries(out)
         assert not temporaries(out)
+
+
+def test_ctrl_c_inside_a_numba_kernel_is_a_cancel(tmp_path, monkeypatch, capsys):
+    # numba re-raises a KeyboardInterrupt that lands as a kernel starts as the direct
+    # cause of a SystemError; the moment is too narrow to hit with a real signal.
+    def interrupted(*_args, **_kwargs):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set") \
+                from exc
+
+    monkeypatch.setattr(pipeline, "sample_sdf", interrupted)
+    out = tmp_path / "fit"
+    status = cli.main(["fit", "builtin:sphere", "--preset", str(TINY), "--out", str(out),
+                       "--device", "cpu"])
+    assert status == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "cancelled"
+    assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
 
 
 def test_out_of_memory_is_one_line(tmp_path):
