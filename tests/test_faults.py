@@ -452,3 +452,19 @@ def test_a_cavity_facing_in_stays_a_cavity(tmp_path):
     mesh = load_mesh(write_obj(tmp_path / "hollow.obj", vertices, faces))
     sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[0.75, 0, 0], [0.0, 0, 0]]))
     assert sdf[0] < 0 < sdf[1]  # the shell is inside, the cavity outside
+
+
+def test_a_mesh_far_from_the_origin_keeps_its_shape_in_ply(tmp_path):
+    import trimesh
+
+    vertices, faces = box((0, 0, 0), (1, 1, 1))
+    vertices[:, 1] *= 1 / 3  # thirds: not exact in float32 or float64
+    for offset, kind in ((0.0, "float"), (1e6, "double")):
+        path = tmp_path / f"box{offset:g}.ply"
+        write_ply(path, vertices + offset, faces)
+        assert f"property {kind} x".encode() in path.read_bytes()[:200]
+        back, _ = read_ply(path)
+        # float32 would move a vertex at 1e6 by up to 1/32: a sixth of this box's size.
+        np.testing.assert_allclose(back - offset, vertices, atol=1e-6)
+        other = trimesh.load(path, process=False)  # other tools read it too
+        np.testing.assert_allclose(np.asarray(other.vertices) - offset, vertices, atol=1e-6)
