@@ -8,6 +8,7 @@ whose report says ``complete`` is reused, so an interrupted evaluation resumes w
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import shutil
@@ -17,11 +18,16 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from .errors import UserError
 from .fileutil import atomic_path, write_json
 from .schedule import Schedule, load_preset, schedule_from_dict, schedule_to_dict
+
+if TYPE_CHECKING:
+    from .mesh import Mesh
 
 DEFAULT_PRESETS = "paper,deepsdf,sur,sur_wo,sam"
 METRICS = ("chamfer_x1e3", "emd", "mesh_accuracy")
@@ -103,12 +109,26 @@ def _mesh_labels(specs: list[str]) -> list[str]:
     return labels
 
 
-def _complete_report(folder: Path) -> dict | None:
+FIT_KEY = "evaluation_key.json"
+
+
+def _fit_key(mesh: Mesh, schedule: Schedule, seed: int) -> dict:
+    """What a fit's result depends on: a finished fit is reused only when all of it matches."""
+    digest = hashlib.sha256(np.ascontiguousarray(mesh.vertices).tobytes())
+    digest.update(np.ascontiguousarray(mesh.faces).tobytes())
+    # Through JSON, so that it compares equal to what was read back (tuples become lists).
+    return json.loads(json.dumps({"mesh_sha256": digest.hexdigest(), "seed": seed,
+                                  "schedule": schedule_to_dict(schedule)}))
+
+
+def _reusable_report(folder: Path, key: dict) -> dict | None:
+    """The report of a complete earlier fit made with the same mesh, schedule and seed."""
     try:
         report = json.loads((folder / "report.json").read_text())
+        earlier = json.loads((folder / FIT_KEY).read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return report if report.get("status") == "complete" else None
+    return report if report.get("status") == "complete" and earlier == key else None
 
 
 def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, out_dir: Path, *,
@@ -134,17 +154,21 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
             for variant in variants:
                 folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
                 n = len(fits) + 1
-                report = _complete_report(folder)
+                key = _fit_key(mesh, variant.schedule, seed)
+                report = _reusable_report(folder, key)
                 if report is None:
-                    shutil.rmtree(folder, ignore_errors=True)  # our own unfinished fit
-                    key = (seed, variant.schedule.sampling)
-                    if key not in shared_samples:
-                        shared_samples[key] = sample_sdf(mesh, variant.schedule.sampling, seed)
+                    # Our own folder: an unfinished fit, or one made with other settings.
+                    shutil.rmtree(folder, ignore_errors=True)
+                    sampling = (seed, variant.schedule.sampling)
+                    if sampling not in shared_samples:
+                        shared_samples[sampling] = sample_sdf(mesh, variant.schedule.sampling,
+                                                              seed)
                     log(f"[{n}/{total}] {label} · {variant.label} · seed {seed}: fitting")
                     for _ in run_fit(mesh, variant.schedule, folder, device=device, seed=seed,
-                                     samples=shared_samples[key]):
+                                     samples=shared_samples[sampling]):
                         pass
-                    report = _complete_report(folder)
+                    write_json(folder / FIT_KEY, key)
+                    report = _reusable_report(folder, key)
                 else:
                     log(f"[{n}/{total}] {label} · {variant.label} · seed {seed}: done earlier")
                 fits.append({"mesh": label, "variant": variant.label, "seed": seed,
@@ -308,7 +332,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scale-steps", type=float, default=1.0,
                    help="multiply every stage's steps (keeps the schedule's shape)")
     p.add_argument("--seeds", type=int, default=1)
-    p.add_argument("--baseline", default="deepsdf", help="variant the reduction is against")
+    p.add_argument("--baseline", help="variant the reduction is against (default: deepsdf, "
+                                      "where it is one of them)")
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default="out/evaluation")
     p.set_defaults(run=cmd_evaluate)
@@ -320,9 +345,16 @@ def cmd_evaluate(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     if not 0 < args.scale_steps <= 100:
         raise UserError(f"--scale-steps must be in (0, 100] (got {args.scale_steps})")
     variants = build_variants(args.presets, args.variant, args.overrides, args.scale_steps)
+    labels = [v.label for v in variants]
+    if args.baseline is not None and args.baseline not in labels:
+        raise UserError(f"--baseline {args.baseline!r} is not one of the variants "
+                        f"({', '.join(labels)})")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
     run_evaluation(args.meshes, variants, args.seeds, out, device=args.device,
-                   baseline=args.baseline, log=lambda line: print(line, file=sys.stderr))
+                   baseline=args.baseline or "deepsdf",
+                   log=lambda line: print(line, file=sys.stderr))
     print(f"results: {out / 'results.md'}, {out / 'results.json'} and plots in {out}",
           file=sys.stderr)
     return 0

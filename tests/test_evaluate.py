@@ -19,11 +19,15 @@ def evaluation(tmp_path_factory):
             "--seeds", "1", "--out", out, "--device", "cpu"]
     first = run_cli(*args)
     second = run_cli(*args)
-    return out, first, second
+    # One variant's settings change: only its fit is redone, not reused.
+    changed = [a.replace(":stages.lambda=0", ":stages.lambda=0.05") if isinstance(a, str) else a
+               for a in args]
+    third = run_cli(*changed)
+    return out, first, second, third
 
 
 def test_outputs(evaluation):
-    out, first, _ = evaluation
+    out, first, _, _ = evaluation
     assert first.returncode == 0, first.stderr
     results = json.loads((out / "results.json").read_text())
     assert results["variants"] == ["tiny", "flat"] and results["meshes"] == ["sphere"]
@@ -31,7 +35,7 @@ def test_outputs(evaluation):
     for fit in results["fits"]:
         assert fit["final"]["chamfer_x1e3"] is not None
     flat_stages = results["schedules"]["flat"]["stages"]
-    assert all(s["epsilon"] == 0 and s["lambda"] == 0 for s in flat_stages)
+    assert all(s["epsilon"] == 0 for s in flat_stages)  # the variant's own override
     table = (out / "results.md").read_text()
     assert "| tiny |" in table and "| flat |" in table and "CD vs flat" in table
     for plot in ("chamfer_per_stage.png", "loss.png", "final_metrics.png"):
@@ -39,12 +43,17 @@ def test_outputs(evaluation):
         assert data.startswith(b"\x89PNG") and len(data) > 5000
 
 
-def test_resume_skips_finished_fits(evaluation):
-    out, first, second = evaluation
+def test_resume_skips_finished_fits_made_with_the_same_settings(evaluation):
+    out, first, second, third = evaluation
     assert second.returncode == 0, second.stderr
     assert first.stderr.count(": fitting") == 2
     assert second.stderr.count(": fitting") == 0
     assert second.stderr.count("done earlier") == 2
+    assert third.returncode == 0, third.stderr
+    assert "flat · seed 0: fitting" in third.stderr
+    assert "tiny · seed 0: done earlier" in third.stderr
+    results = json.loads((out / "results.json").read_text())
+    assert all(s["lambda"] == 0.05 for s in results["schedules"]["flat"]["stages"])
 
 
 def fit(variant, mesh, chamfer, seed=0):
@@ -89,10 +98,16 @@ def test_overrides_and_sweeps():
     (["missing.obj"], "no such file"),
     (["builtin:sphere", "--device", "tpu"], "unknown device"),
     (["builtin:sphere", "--presets", "nonexistent"], "unknown preset"),
+    (["builtin:sphere", "--presets", "preview", "--baseline", "nope"], "not one of the variants"),
+    (["builtin:sphere", "--presets", "preview", "--out", "{file}"], "is not a folder"),
 ])
 def test_mistakes_are_one_line_and_make_no_folder(tmp_path, args, message):
     out = tmp_path / "evaluation"
-    result = run_cli("evaluate", *args, "--out", out, cwd=tmp_path)
+    (tmp_path / "notes.txt").write_text("the user's")
+    args = [str(tmp_path / "notes.txt") if a == "{file}" else a for a in args]
+    if "--out" not in args:
+        args += ["--out", str(out)]
+    result = run_cli("evaluate", *args, cwd=tmp_path)
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().startswith("error: ") and message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
