@@ -156,6 +156,8 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .schedule import list_presets, load_preset, schedule_to_dict
 
+    if args.action == "list" and (args.name or args.json):
+        raise UserError("presets list takes no name and no --json; use: presets show NAME --json")
     if args.action == "show":
         if not args.name:
             raise UserError("presets show needs a preset name or file")
@@ -183,7 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = sub.add_parser("fit", help="fit a mesh stage by stage")
     fit.add_argument("mesh", help="OBJ/PLY/STL/OFF/GLB file, or builtin:torus|sphere|box|capsule")
-    fit.add_argument("--preset", default="paper", help="preset name or TOML file")
+    fit.add_argument("--preset", default="paper",
+                     help="preset name or TOML file (default: paper, the full 2000-step "
+                          "schedule: about 80 min on a 2-core CPU; preview takes under a minute)")
     fit.add_argument("--out", help="output folder (default: a new out/fit-<name>)")
     fit.add_argument("--device", default="auto", help="auto, cpu or cuda")
     fit.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
@@ -265,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
     try:
+        if getattr(args, "out", None) is not None and not str(args.out).strip():
+            raise UserError("--out is empty; give a folder or file name")
         return args.run(args, emit)
     except UserError as exc:
         return fail("user", one_line(exc), EXIT_USER)

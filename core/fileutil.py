@@ -79,3 +79,14 @@ def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
     for source in inputs:
         if path.exists() and source.exists() and os.path.samefile(path, source):
             raise UserError(f"{path}: is the input file; choose another output")
+
+
+def check_input_file(path: str | os.PathLike, what: str = "") -> Path:
+    """``path`` as a Path if it is a readable file's name; else a UserError that says why."""
+    path = Path(path)
+    label = f"{what} {path}" if what else str(path)
+    if path.is_dir():
+        raise UserError(f"{label}: is a folder, not a file")
+    if not path.is_file():
+        raise UserError(f"{label}: no such file")
+    return path

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .errors import UserError, one_line
+from .fileutil import check_input_file
 
 READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
@@ -28,9 +28,7 @@ class Mesh:
 
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read OBJ, PLY, STL, OFF or glTF/GLB (scenes are merged with their transforms)."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: no such file")
+    path = check_input_file(path)
     if path.suffix.lower() not in READABLE_SUFFIXES:
         raise UserError(
             f"{path}: unsupported mesh format {path.suffix!r} (use {', '.join(READABLE_SUFFIXES)})"

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .errors import UserError
-from .fileutil import atomic_path
+from .fileutil import atomic_path, check_input_file
 from .network import SDFNetwork
 from .samples import Normalization
 from .schedule import Schedule, schedule_from_dict, schedule_to_dict
@@ -46,8 +46,7 @@ def save_model(path: str | os.PathLike, net: SDFNetwork, schedule: Schedule,
 
 
 def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> SavedModel:
-    if not os.path.isfile(path):
-        raise UserError(f"{path}: no such file")
+    check_input_file(path)
     try:
         # torch warns about pickle protocols before refusing; the refusal below says it all.
         with warnings.catch_warnings():

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
+from .fileutil import check_input_file
 
 BUILTIN_DIR = Path(__file__).resolve().parent.parent / "presets"
 WEIGHT_DIRECTIONS = ("up", "keep", "down")
@@ -111,11 +112,14 @@ def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, An
     for folder, builtin in ((BUILTIN_DIR, True), (user, False)):
         if folder is None or not folder.is_dir():
             continue
+        builtin_names = {p["name"] for p in found}
         for path in sorted(folder.glob("*.toml")):
             try:
                 description = load_preset(path).description
             except UserError as exc:
                 description = f"(invalid: {exc})"
+            if not builtin and path.stem in builtin_names:
+                description = f"(ignored: a built-in preset has this name; rename {path.name})"
             found.append({"name": path.stem, "path": str(path), "description": description,
                           "builtin": builtin})
     return found
@@ -126,12 +130,11 @@ def resolve_preset_path(name_or_path: str | os.PathLike,
     text = str(name_or_path)
     candidate = Path(text)
     if text.endswith(".toml") or os.sep in text or "/" in text:
-        if not candidate.is_file():
-            raise UserError(f"preset file {text}: no such file")
         # Absolute, because the worker that reads it again runs in another folder.
-        return candidate.resolve()
+        return check_input_file(candidate, "preset file").resolve()
     user = Path(user_dir) if user_dir else user_preset_dir()
-    for folder in (user, BUILTIN_DIR):
+    # Built-ins first: a user file named like one cannot change what `paper` means.
+    for folder in (BUILTIN_DIR, user):
         if folder is not None and (folder / f"{text}.toml").is_file():
             return folder / f"{text}.toml"
     names = ", ".join(p["name"] for p in list_presets(user_dir))

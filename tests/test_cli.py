@@ -141,6 +141,10 @@ def test_bad_meshes(tmp_path, content, message):
     (["extract", "missing.pt", "--resolution", "4", "--out", "x.ply"], "--resolution must be"),
     (["sample", "{mesh}", "--points", "5", "--out", "x.npz"], "--points"),
     (["sample", "{mesh}", "--out", "{mesh}"], "name it *.npz"),
+    (["fit", "{mesh}", "--out", ""], "--out is empty"),
+    (["fit", "{text_folder}"], "is a folder, not a file"),
+    (["fit", "{mesh}", "--preset", "{text_folder}"], "is a folder, not a file"),
+    (["presets", "list", "paper"], "presets list takes no name"),
     (["extract", "{text}", "--out", "x.obj"], "name it *.ply"),
     (["extract", "{text}", "--out", "nowhere/x.ply"], "nowhere: no such folder"),
     (["extract", "{mesh_ply}", "--out", "{mesh_ply}"], "is the input file"),
@@ -151,16 +155,19 @@ def test_usage_errors(tmp_path, args, message):
     bad_preset = write(tmp_path / "bad.toml", "[[stages]]\nsteps = 1\nlayers = 8\nlambda = 2\n")
     text = write(tmp_path / "notes.txt", "hello")
     mesh_ply = write(tmp_path / "tri.ply", "ply")
+    folder = tmp_path / "a.obj"
+    folder.mkdir()
     subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY,
-            "{mesh_ply}": mesh_ply}
+            "{mesh_ply}": mesh_ply, "{text_folder}": folder}
     argv = [str(subs.get(a, a)) for a in args]
-    if argv[0] == "fit":
+    if argv[0] == "fit" and "--out" not in argv:
         argv += ["--out", str(tmp_path / "out")]
-    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
     line = one_line_error(run_cli(*argv, cwd=tmp_path))
     assert message in line
     assert not (tmp_path / "out").exists()
-    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # inputs untouched
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    assert after == before  # the inputs are untouched
 
 
 def test_overwrite_leaves_no_file_of_the_earlier_fit(tmp_path):

@@ -104,3 +104,14 @@ def test_malformed_presets_name_file_stage_and_field(tmp_path, body, message):
 def test_unknown_preset_name_lists_choices():
     with pytest.raises(UserError, match="unknown preset 'papr'.*paper"):
         load_preset("papr")
+
+
+def test_a_user_preset_named_like_a_built_in_cannot_replace_it(tmp_path):
+    five_steps = "[[stages]]\nsteps = 5\nlayers = 8\n"
+    (tmp_path / "paper.toml").write_text(five_steps)
+    (tmp_path / "mine.toml").write_text(five_steps)
+    assert load_preset("paper", tmp_path).total_steps == 2000
+    assert load_preset("mine", tmp_path).total_steps == 5
+    listed = {(p["name"], p["builtin"]): p["description"] for p in list_presets(tmp_path)}
+    assert listed[("paper", False)].startswith("(ignored: a built-in preset has this name")
+    assert not listed[("mine", False)].startswith("(ignored")
