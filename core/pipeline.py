@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .device import resolve_device
 from .errors import is_stop
 from .extraction import extract_surface
 from .fileutil import remove_temporaries, write_json
@@ -43,6 +44,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     final_res = resolution or schedule.extraction.final_resolution
     check_resolution("resolution", final_res)
     check_resolution("stage resolution", stage_res)
+    device = str(resolve_device(device))  # "auto" made concrete for the events and report
 
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out_dir)  # left by a killed earlier writer
@@ -64,7 +66,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         norm = samples.normalization
         reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
         trainer = Trainer(samples, schedule, device=device, seed=seed, precision=precision)
-        report["device"], report["precision"] = str(trainer.device), trainer.precision
+        report["precision"] = trainer.precision
         write_json(out_dir / "report.json", report)
 
         for event in trainer.run(cancel):

@@ -107,8 +107,9 @@ def test_awkward_mesh_fits_through_paths_with_shell_characters(awkward_fit):
 
 @no_cuda
 def test_cuda_request_is_refused_and_auto_runs_on_the_cpu(awkward_fit):
-    out, _ = awkward_fit
+    out, result = awkward_fit
     assert json.loads((out / "report.json").read_text())["device"] == "cpu"  # from --device auto
+    assert json.loads(result.stdout.splitlines()[0])["device"] == "cpu"  # from the start on
     line = one_line_error(run_cli("extract", out / "model.pt", "--device", "cuda",
                                   "--out", out / "cuda.ply"))
     assert "--device cuda" in line and "no CUDA" in line
