@@ -75,14 +75,12 @@ def surface_points(
 
 def save_samples(path: str | os.PathLike, samples: SampleSet) -> None:
     """Write points, sdf (normalised frame), center and scale as .npz, atomically."""
-    try:
-        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                points=samples.points.astype(np.float32),
-                sdf=samples.sdf.astype(np.float32),
-                center=np.asarray(samples.normalization.center, dtype=np.float64),
-                scale=np.float64(samples.normalization.scale),
-            )
-    except OSError as exc:
-        raise UserError(f"cannot write {path}: {exc.strerror or exc}") from None
+    # A failed write is an I/O error naming ``path``, reported as fit reports its own.
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(
+            fh,
+            points=samples.points.astype(np.float32),
+            sdf=samples.sdf.astype(np.float32),
+            center=np.asarray(samples.normalization.center, dtype=np.float64),
+            scale=np.float64(samples.normalization.scale),
+        )
