@@ -234,5 +234,6 @@ def test_save_samples_writes_npz_atomically(tmp_path):
         np.testing.assert_array_equal(data["sdf"], s.sdf)
         np.testing.assert_array_equal(data["center"], s.normalization.center)
         assert float(data["scale"]) == s.normalization.scale
-    with pytest.raises(UserError):
+    with pytest.raises(FileNotFoundError) as failure:
         save_samples(tmp_path / "missing" / "samples.npz", s)
+    assert failure.value.filename == str(tmp_path / "missing" / "samples.npz")
