@@ -17,7 +17,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import igl
 import numpy as np
 
 from bench import ROOT, child_env
@@ -30,6 +29,8 @@ CHECKED = 20_000  # exact winding numbers cost about 0.1 ms per point on the bun
 
 
 def bench_sampling(meshes: list[tuple[str, Mesh]], repeats: int = 3) -> list[dict]:
+    import igl  # only this section needs the reference, so the others run without it
+
     settings = SamplingSettings()
     rows = []
     for name, mesh in meshes:
