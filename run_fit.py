@@ -7,19 +7,24 @@ Both take the same options and behave the same. Fits every --object (default: th
 mesh objects, else the active one), every mesh of --mesh FILE, or Suzanne (--demo), through
 ``object.curriculum_sdf_fit``: the objects, names and custom properties are the add-on's.
 One line per stage goes to stdout, a step progress bar too when it is a terminal.
-User errors print one line ``error: ...`` and exit 2; a fit that fails exits 1.
+User errors print one line ``error: ...`` and exit 2, before any folder is made or any
+training starts; a fit that fails exits 1; Ctrl+C prints ``cancelled`` and exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import importlib
 import importlib.abc
 import importlib.machinery
 import importlib.util
+import io
 import os
+import signal
 import sys
+import tempfile
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -31,6 +36,7 @@ ROOT = Path(__file__).resolve().parent
 # The name Blender gives an add-on installed from a folder (an extension gets bl_ext.<repo>.…).
 PACKAGE = "curriculum_sdf"
 EXIT_OK, EXIT_FAILED, EXIT_USER = 0, 1, 2
+EXIT_CANCELLED = 130  # 128 + SIGINT, as `python -m core fit` and shells report Ctrl+C
 
 # Blender's own importers, by file extension: (operator module, operator name).
 IMPORTERS = {
@@ -48,6 +54,10 @@ class ScriptError(Exception):
 
 class FitFailed(Exception):
     """A fit that started and did not finish (exit 1, not a usage problem)."""
+
+
+class FitCancelled(Exception):
+    """The user stopped the run (Ctrl+C) and the worker with it (exit 130)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -72,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
                              ".blend is open, so the default cube stays out of it)")
     parser.add_argument("--preset", default="", metavar="NAME|FILE",
                         help="preset name or TOML file (default: the scene's setting)")
-    parser.add_argument("--resolution", type=int, default=0, metavar="N",
+    parser.add_argument("--resolution", type=int, metavar="N",
                         help="final mesh grid (default: the preset's)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--seed", type=int, metavar="N")
@@ -90,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR",
                         help="all of it: DIR/scene.blend, DIR/meshes/, DIR/contact_sheet.png")
     parser.add_argument("--overwrite", action="store_true",
-                        help="write into a non-empty --out/--export-dir")
+                        help="replace existing --save/--render files and write into a "
+                             "non-empty --out/--export-dir")
     return parser
 
 
@@ -134,9 +145,35 @@ class Outputs:
             if folder.is_dir() and any(folder.iterdir()) and not args.overwrite:
                 raise ScriptError(f"{option} {folder}: already holds files; "
                                   "choose another folder or pass --overwrite")
+            check_writable(option, folder, folder)
         if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
             raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
+        # The same rule as for folders: what exists is only replaced when asked to (the
+        # .blend that was opened, say); and a folder that cannot take the file fails now,
+        # not after the fit.
+        for file, option in ((outputs.save, "--save"), (outputs.render, "--render")):
+            if file is None:
+                continue
+            if file.is_dir():
+                raise ScriptError(f"{option} {file}: is a folder")
+            if file.exists() and not args.overwrite:
+                raise ScriptError(f"{option} {file}: already exists; "
+                                  "choose another file or pass --overwrite")
+            check_writable(option, file, file.parent)
         return outputs
+
+
+def check_writable(option: str, given: Path, folder: Path) -> None:
+    """``folder`` (made later where missing) can take new files: tried with one now."""
+    existing = next(p for p in (folder, *folder.parents) if os.path.lexists(p))
+    if not existing.is_dir():
+        raise ScriptError(f"{option} {given}: {existing} is a file, not a folder")
+    try:
+        with tempfile.NamedTemporaryFile(dir=existing, prefix=".curriculum-sdf-check-"):
+            pass
+    except OSError as exc:
+        raise ScriptError(f"{option} {given}: cannot write in {existing} "
+                          f"({exc.strerror or exc})") from None
 
 
 class _RepoFinder(importlib.abc.MetaPathFinder):
@@ -186,30 +223,129 @@ def import_meshes(path: str) -> list[str]:
         raise ScriptError(f"--mesh {path}: no such file")
     before = set(bpy.data.objects)
     try:
-        getattr(getattr(bpy.ops, importer[0]), importer[1])(filepath=str(file.resolve()))
+        with INTERRUPT.deferred(), native_output() as said:
+            getattr(getattr(bpy.ops, importer[0]), importer[1])(filepath=str(file.resolve()))
     except RuntimeError as exc:
         raise ScriptError(f"--mesh {path}: cannot read it ({_one_line(exc)})") from None
     new = [o.name for o in bpy.data.objects if o not in before and o.type == "MESH"]
     if not new:
-        raise ScriptError(f"--mesh {path}: no mesh could be read from it")
+        complaint = first_complaint(said.getvalue())
+        raise ScriptError(f"--mesh {path}: no mesh could be read from it"
+                          + (f" ({complaint})" if complaint else ""))
     return new
 
 
-def fit_targets(args: argparse.Namespace) -> list[str]:
-    """Names of the objects to fit, checked: --object, --mesh, --demo, else the selection."""
+@contextmanager
+def native_output() -> Iterator[io.StringIO]:
+    """Collect what is written to file descriptors 1 and 2 meanwhile; filled on exit.
+
+    Blender's importers log from C, straight to the descriptors, a warning for every line
+    they skip and a timing, which would bury run_fit's one-line error under dozens.
+    """
+    said = io.StringIO()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in (1, 2)]
+    with tempfile.TemporaryFile() as sink:
+        try:
+            for fd in (1, 2):
+                os.dup2(sink.fileno(), fd)
+            yield said
+        finally:
+            # C's stdout is block-buffered when not a terminal: out with it before the
+            # descriptor points back at the terminal.
+            with contextlib.suppress(OSError, AttributeError, TypeError):
+                ctypes.CDLL(None).fflush(None)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            for fd, copy in zip((1, 2), saved, strict=True):
+                os.dup2(copy, fd)
+                os.close(copy)
+            sink.seek(0)
+            said.write(sink.read().decode("utf-8", "replace"))
+
+
+def first_complaint(log: str) -> str:
+    """The first warning or error in Blender's log lines ("… io.obj | WARNING text")."""
+    for line in log.splitlines():
+        _, bar, message = line.partition(" | ")
+        level, _, text = message.strip().partition(" ")
+        if bar and level in ("WARNING", "ERROR") and text.strip():
+            return text.strip()
+    return ""
+
+
+class Interrupt:
+    """Ctrl+C: a KeyboardInterrupt, but never inside a Blender operator.
+
+    Blender runs an operator's Python (poll, execute, file handlers) in callbacks that print
+    an exception escaping them as a traceback and turn it into an unrelated error. Inside
+    :meth:`deferred`, Ctrl+C is only recorded (and ``on_request`` asks the running fit to
+    stop); it is raised once the operator has returned. After the first Ctrl+C, SIGINT is
+    ignored: a second one, or the copy `timeout -s INT` sends the whole process group, must
+    not interrupt the clean-up. Installed by run_fit itself, so that plain Python and
+    background Blender, which has a SIGINT handler of its own, behave the same.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._deferring = False
+        self._on_request: Callable[[], None] | None = None
+
+    def install(self) -> None:
+        signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, _signum: int, _frame: object) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        self.requested = True
+        if not self._deferring:
+            raise KeyboardInterrupt
+        if self._on_request is not None:
+            self._on_request()
+
+    @contextmanager
+    def deferred(self, on_request: Callable[[], None] | None = None) -> Iterator[None]:
+        self._deferring, self._on_request = True, on_request
+        try:
+            yield
+        finally:
+            self._deferring, self._on_request = False, None
+        if self.requested:
+            raise KeyboardInterrupt
+
+
+INTERRUPT = Interrupt()
+
+
+def quiet_reports() -> contextlib.AbstractContextManager:
+    """Hide bpy.ops' echo of an operator's reports ("Info: Saved copy as …", "Error: …").
+
+    run_fit prints one line of its own for every outcome; the echo would repeat it, and a
+    failure would be told twice.
+    """
+    return contextlib.redirect_stdout(io.StringIO())
+
+
+def fit_targets(session: Session, args: argparse.Namespace) -> list[str]:
+    """Names of the objects to fit: --object, --mesh, --demo, else the selection.
+
+    Only their existence and type are checked here; their meshes by check_fit.
+    """
     import bpy
 
-    names = list(args.object)
+    names = list(dict.fromkeys(args.object))  # each once, in the order given
     for name in names:
         obj = bpy.data.objects.get(name)
         if obj is None:
             raise ScriptError(f"--object {name}: no such object")
         if obj.type != "MESH":
-            raise ScriptError(f"--object {name}: it is a {obj.type.lower()}, not a mesh")
+            raise ScriptError(f"--object {name}: it is {session.results.type_phrase(obj)}, "
+                              "not a mesh")
     for path in args.mesh:
         names += import_meshes(path)
     if args.demo:
-        bpy.ops.mesh.primitive_monkey_add()
+        with INTERRUPT.deferred():
+            bpy.ops.mesh.primitive_monkey_add()
         names.append(bpy.context.active_object.name)
     if names or args.mesh or args.demo:
         return names
@@ -221,8 +357,8 @@ def fit_targets(args: argparse.Namespace) -> list[str]:
     if active is not None and active.type == "MESH":
         return [active.name]
     if active is not None:
-        raise ScriptError(f"the active object {active.name} is a {active.type.lower()}, "
-                          "not a mesh")
+        raise ScriptError(f"the active object {active.name} is "
+                          f"{session.results.type_phrase(active)}, not a mesh")
     raise ScriptError("nothing to fit: select a mesh object, or pass --object NAME, "
                       "--mesh FILE or --demo")
 
@@ -252,10 +388,13 @@ class Session:
 
         self.errors = module("core.errors")
         self.progress = module("core.progress")
+        self.schedule = module("core.schedule")
         self.deps = module("addon.deps")
         self.presets = module("addon.presets")
         self.properties = module("addon.properties")
         self.results = module("addon.results")
+        self.jobs = module("addon.jobs")
+        self.operators = module("addon.operators")
         self.contact_sheet = module("addon.contact_sheet")
 
     def fit(self, name: str, options: dict[str, object], output_dir: Path | None) -> None:
@@ -269,9 +408,11 @@ class Session:
         bar = self.progress.ProgressBar(sys.stdout)
         schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
         print(f"{name}: fitting with preset {schedule.name}", flush=True)
-        with watching_events(self.results, bar.show):
+        with (watching_events(self.results, bar.show),
+              INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):
             try:
-                bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""), **options)
+                result = bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""),
+                                                           **options)
             except RuntimeError as exc:
                 message = _one_line(exc)
                 if not message.startswith(f"{name}:"):
@@ -279,12 +420,15 @@ class Session:
                 # No progress entry: the operator refused the input before any worker ran.
                 refused = self.properties.progress(name) is None
                 raise (ScriptError if refused else FitFailed)(message) from None
+        if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
+            raise FitCancelled
         item = self.properties.progress(name)
         if item is None or item.status != "Finished":
             raise FitFailed(f"{name}: {item.status if item else 'did not run'}")
         final = self.results.final_object(name)
         stages = self.results.result_objects(name)
-        where = Path(final[self.results.REPORT_KEY]).parent if final else output_dir
+        report = self.results.stored_path(final, self.results.REPORT_KEY) if final else None
+        where = report.parent if report else output_dir
         print(f"{name}: {len(stages)} stage objects"
               f"{' + final' if final else ''} in collection "
               f"'{self.results.collection_name(name)}'; job folder {where}", flush=True)
@@ -298,7 +442,8 @@ def save_blend(path: Path) -> None:
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.blend")
     try:
         # copy=True: the session keeps its own file path; the temp name never becomes it.
-        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
+        with INTERRUPT.deferred(), quiet_reports():
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
         os.replace(tmp, path)
     except (RuntimeError, OSError) as exc:
         raise ScriptError(f"--save {path}: cannot write it ({_one_line(exc)})") from None
@@ -311,15 +456,20 @@ def open_scene(args: argparse.Namespace) -> None:
 
     if args.blend:
         blend = Path(args.blend)
+        if blend.suffix.lower() in IMPORTERS:
+            raise ScriptError(f"{args.blend}: a mesh file, not a .blend; "
+                              f"fit it with --mesh {args.blend}")
         if not blend.is_file():
             raise ScriptError(f"{args.blend}: no such file")
         try:
-            bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
+            with INTERRUPT.deferred():
+                bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
         except RuntimeError as exc:
             raise ScriptError(f"{args.blend}: cannot open it ({_one_line(exc)})") from None
     elif args.demo and not bpy.data.filepath:
         # Before the add-on is enabled: reading the home file must not reset it.
-        bpy.ops.wm.read_homefile(use_empty=True)
+        with INTERRUPT.deferred():
+            bpy.ops.wm.read_homefile(use_empty=True)
 
 
 def run(argv: list[str]) -> int:
@@ -337,9 +487,44 @@ def run(argv: list[str]) -> int:
         raise
 
 
+def check_options(session: Session, args: argparse.Namespace) -> None:
+    """The numbers, before anything is made (the worker would only refuse them later)."""
+    if args.seed is not None and args.seed < 0:
+        raise ScriptError(f"--seed must be 0 or more (got {args.seed})")
+    if args.resolution is not None:
+        session.schedule.check_resolution("--resolution", args.resolution)
+
+
+def check_device(session: Session, args: argparse.Namespace) -> None:
+    """CUDA asked for (or set in the scene) exists in the training Python's torch."""
+    import bpy
+
+    device = args.device.upper() if args.device else bpy.context.scene.curriculum_sdf.device
+    if device != "CUDA":
+        return
+    python = session.deps.training_python()
+    if not any(d.startswith("cuda") for d in session.deps.torch_devices(python)):
+        where = "--device cuda" if args.device else "device CUDA (the scene's setting)"
+        raise ScriptError(f"{where}: the torch of {python.executable} sees no CUDA device; "
+                          "use --device cpu or auto")
+
+
+def discard_unstarted(session: Session, folder: Path, made: bool) -> None:
+    """After Ctrl+C: a job folder without report.json holds only what the add-on wrote
+    before its worker began; that goes, so the folder is a cancelled fit's or gone."""
+    if (folder / "report.json").exists():
+        return
+    for name in (session.operators.INPUT_MESH, session.operators.WORKER_LOG):
+        (folder / name).unlink(missing_ok=True)
+    if made:
+        with contextlib.suppress(OSError):
+            folder.rmdir()  # only while empty
+
+
 def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:
     import bpy
 
+    check_options(session, args)
     if args.python:
         preferences = session.deps.preferences()
         if preferences is None:
@@ -355,24 +540,36 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         # path: the worker runs in the extension's folder, not in ours.
         "preset": str(Path(session.presets.load(args.preset).source).absolute())
         if args.preset else "",
-        "resolution": args.resolution,
+        "resolution": args.resolution or 0,
         "seed": -1 if args.seed is None else args.seed,
         "device": args.device.upper() if args.device else "SETTINGS",
     }
     if args.layout:
         bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")
-    names = fit_targets(args)
+    names = fit_targets(session, args)
+    # Every object's evaluated mesh and the device, before the first fit: a run must not
+    # fit one object for minutes and then refuse the next.
+    for name in names:
+        session.operators.check_fit(bpy.context, bpy.data.objects[name], **options)
+    check_device(session, args)
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
     for name in names:
         folder = outputs.export_dir
         if folder is not None and len(names) > 1:
             folder = folder / bpy.path.clean_name(name)
-        session.fit(name, options, folder)
+        made = folder is not None and not folder.exists()
+        try:
+            session.fit(name, options, folder)
+        except (KeyboardInterrupt, FitCancelled):
+            if folder is not None:
+                discard_unstarted(session, folder, made)
+            raise FitCancelled from None
     # Fitting makes each source active in turn; the user's choice comes back.
     view_layer.objects.active = active
     if outputs.render is not None:
-        width, height = session.contact_sheet.render(names, outputs.render)
+        with INTERRUPT.deferred():  # a render runs Python callbacks too: seconds at most
+            width, height = session.contact_sheet.render(names, outputs.render)
         print(f"contact sheet ({width}x{height}): {outputs.render}", flush=True)
     if outputs.save is not None:
         save_blend(outputs.save)
@@ -385,8 +582,12 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
 def main(argv: Sequence[str] | None = None) -> int:
     inside_blender = "bpy" in sys.modules  # Blender imports it before running a script
     argv = script_args(sys.argv if argv is None else argv, inside_blender)
+    INTERRUPT.install()
     try:
         return run(argv)
+    except (KeyboardInterrupt, FitCancelled):
+        print("cancelled", file=sys.stderr, flush=True)
+        return EXIT_CANCELLED
     except FitFailed as exc:
         print(f"error: {exc}", file=sys.stderr, flush=True)
         return EXIT_FAILED

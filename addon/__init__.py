@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import jobs, operators, panel, preferences, properties
+from . import jobs, operators, panel, preferences, properties, results
 
 _MODULES = (properties, preferences, operators, panel)
 
@@ -18,12 +18,14 @@ def register() -> None:
         for cls in module.CLASSES:
             bpy.utils.register_class(cls)
     properties.register()
+    results.register()
     jobs.register()
 
 
 def unregister() -> None:
     # Workers first: their last events may still need the properties below.
     jobs.unregister()
+    results.unregister()
     properties.unregister()
     for module in reversed(_MODULES):
         for cls in reversed(module.CLASSES):

@@ -82,11 +82,12 @@ def panels_of(source_name: str) -> list[Panel]:
     source = bpy.data.objects.get(source_name)
     if source is None:
         raise UserError(f"contact sheet: no object named {source_name!r}")
-    faces = len(source.data.polygons) if source.type == "MESH" else 0
+    # The faces the fit used: a Subdivision modifier's, not the base mesh's.
+    faces = results.evaluated_face_count(bpy.context, source) if source.type == "MESH" else 0
     panels = [Panel(source, f"source\n{source_name}\n{faces:,} faces", SOURCE_COLOR)]
     objects = {o[results.STAGE_KEY]: o for o in results.result_objects(source_name)}
     final = results.final_object(source_name)
-    report = Path(final.get(results.REPORT_KEY, "")) if final else None
+    report = results.stored_path(final, results.REPORT_KEY) if final else None
     if report is not None and report.is_file():
         # The report also lists stages that found no surface (and so made no object).
         stages = json.loads(report.read_text(encoding="utf-8"))["stages"]

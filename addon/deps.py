@@ -17,6 +17,8 @@ from pathlib import Path
 
 import bpy
 
+from ..core.errors import UserError
+
 # The extension's own package ("bl_ext.<repo>.curriculum_sdf" once installed); this module
 # lives one level below it.
 EXTENSION_PACKAGE = __package__.rpartition(".")[0]
@@ -54,8 +56,10 @@ _DESCRIBE_TORCH = (
     "print(json.dumps({'torch': torch.__version__, 'devices': devices}))"
 )
 
-# Probe timeout: a cold interpreter start on a slow disk can take a few seconds.
+# Probe timeouts: a cold interpreter start on a slow disk can take a few seconds, and a
+# cold torch import ten times that.
 PROBE_SECONDS = 30.0
+TORCH_PROBE_SECONDS = 300.0
 
 
 def user_folder(*parts: str) -> Path:
@@ -166,10 +170,36 @@ def check_command(python: TrainingPython) -> list[str]:
     return [python.executable, "-c", _DESCRIBE_TORCH]
 
 
+def _check_result(stdout: str) -> dict:
+    """check_command's answer: {"torch": version, "devices": [...]}."""
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
 def describe_check(stdout: str) -> str:
     """One line for the user from check_command's output."""
-    info = json.loads(stdout.strip().splitlines()[-1])
+    info = _check_result(stdout)
     return f"torch {info['torch']}; devices: {', '.join(info['devices'])}"
+
+
+def torch_devices(python: TrainingPython) -> list[str]:
+    """The devices the training Python's torch can use ("cpu", "cuda:0 <name>", …).
+
+    Blocks while that Python imports torch (seconds): for headless runs, which check a
+    device before training rather than after the worker started.
+    """
+    try:
+        result = subprocess.run(
+            check_command(python), cwd=EXTENSION_ROOT, env=python.env, capture_output=True,
+            text=True, timeout=TORCH_PROBE_SECONDS, creationflags=popen_flags(),
+        )
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise UserError(f"cannot run {python.executable}: {exc}") from None
+    try:
+        return list(_check_result(result.stdout)["devices"])
+    except (ValueError, KeyError, IndexError):
+        said = [line for line in result.stderr.splitlines() if line.strip()]
+        raise UserError(f"{python.executable} could not list torch's devices: "
+                        f"{said[-1].strip() if said else 'no output'}") from None
 
 
 def pinned_requirements(requirements: Path = EXTENSION_ROOT / "requirements.txt") -> list[str]:

@@ -9,6 +9,7 @@ is the shape of Blender's own extension manager (bl_pkg), which runs its jobs th
 from __future__ import annotations
 
 import queue
+import signal
 import subprocess
 import threading
 from collections.abc import Callable
@@ -72,14 +73,15 @@ class Job:
         )
         self._reader.start()
 
-    def pump(self, block: bool = False) -> bool:
-        """Hand over the lines that arrived (all of them until EOF when ``block``).
+    def pump(self, block: bool = False, timeout: float | None = None) -> bool:
+        """Hand over the lines that arrived (all of them until EOF when ``block``, or until
+        none came for ``timeout`` seconds).
 
         Returns True once the worker has exited and everything was handled.
         """
         while not self.done:
             try:
-                line = self._lines.get(block=block)
+                line = self._lines.get(block=block, timeout=timeout)
             except queue.Empty:
                 return False
             if line is None:
@@ -94,8 +96,13 @@ class Job:
         return True
 
     def run(self) -> Job:
-        """Background mode: apply every line as it arrives until the worker exits."""
-        self.pump(block=True)
+        """Background mode: apply every line as it arrives until the worker exits, or
+        cancel it once :func:`request_stop` was called."""
+        global _stop_requested
+        while not self.pump(block=True, timeout=TICK_SECONDS):
+            if _stop_requested:
+                self.cancel()
+        _stop_requested = False  # it was meant for this job, finished now either way
         return self
 
     def fail(self, message: str) -> None:
@@ -142,6 +149,9 @@ class Job:
         returncode = self.process.wait()
         if self.process.stdin and not self.process.stdin.closed:
             self.process.stdin.close()
+        # Ctrl+C at a terminal reaches the worker too; one that arrives before its Python
+        # can turn it into a clean cancel kills it. The user stopped it all the same.
+        self.cancelled = self.cancelled or returncode == -signal.SIGINT
         if returncode != 0 and not self.cancelled and not self.error:
             tail = self.stderr_tail()
             # Negative: killed by a signal (POSIX), e.g. the out-of-memory killer.
@@ -153,6 +163,17 @@ class Job:
 
 
 _running: dict[str, Job] = {}
+_stop_requested = False
+
+
+def request_stop() -> None:
+    """Cancel the job a background operator is waiting for (:meth:`Job.run`), or the next.
+
+    For a signal handler (run_fit.py's Ctrl+C): it only sets a flag, because an exception
+    raised into an operator's Python is printed by Blender as a traceback.
+    """
+    global _stop_requested
+    _stop_requested = True
 
 
 def get(key: str) -> Job | None:

@@ -10,6 +10,7 @@ import re
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
@@ -17,10 +18,14 @@ from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..core.errors import UserError
 from ..core.fileutil import remove_temporaries
-from ..core.schedule import MAX_RESOLUTION, replace_settings
+from ..core.mesh import Mesh
+from ..core.ply import write_ply
+from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_settings
 from . import deps, jobs, presets, properties, results
 
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
+# What a fit's job folder holds before its worker writes anything.
+INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
 
 
 def job_folder(source_name: str, output_dir: str = "") -> Path:
@@ -40,13 +45,26 @@ def _ensure_idle(key: str) -> None:
         raise UserError(f"{key}: already fitting (cancel it first)")
 
 
-def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
-              output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1) -> jobs.Job:
-    """Export ``source``, start its worker and return the job (not yet pumped).
+@dataclass(frozen=True)
+class FitPlan:
+    """A fit's settings resolved against the scene's, and the checked mesh to fit."""
+
+    schedule: Schedule
+    stage_resolution: int
+    resolution: int
+    device: str
+    seed: int
+    mesh: Mesh
+
+
+def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
+              preset: str = "", resolution: int = 0, device: str = "SETTINGS",
+              seed: int = -1) -> FitPlan:
+    """Everything that can refuse a fit of ``source``, checked before anything is made.
 
     Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings"; a ``preset`` given here
-    also brings its own preview and final resolutions.
+    also brings its own preview and final resolutions. run_fit.py calls this for every
+    object before it fits the first one.
     """
     settings = context.scene.curriculum_sdf
     if source is None:
@@ -61,18 +79,32 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         resolution = resolution or schedule.extraction.final_resolution
     else:
         stage_resolution, resolution = settings.stage_resolution, resolution or settings.resolution
-    device = settings.device if device == "SETTINGS" else device
-    seed = settings.seed if seed < 0 else seed
+    check_resolution("final resolution", resolution)
+    check_resolution("preview resolution", stage_resolution)
+    return FitPlan(schedule, stage_resolution, resolution,
+                   settings.device if device == "SETTINGS" else device,
+                   settings.seed if seed < 0 else seed, results.source_mesh(context, source))
+
+
+def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
+              output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
+              seed: int = -1) -> jobs.Job:
+    """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
+    plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
+                     seed=seed)
     folder = job_folder(source.name, output_dir)
-    mesh_path = folder / "input.ply"
+    mesh_path = folder / INPUT_MESH
     try:
-        results.export_source(context, source, mesh_path)
-    except UserError:
-        # Nothing of a refused fit stays: our own job folder goes, a given one if still empty.
+        write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
+    except BaseException as exc:
+        # Nothing of a fit that never started stays: our own job folder goes, a given one
+        # if still empty.
         if not output_dir:
             shutil.rmtree(folder, ignore_errors=True)
         elif not any(folder.iterdir()):
             folder.rmdir()
+        if isinstance(exc, OSError):
+            raise UserError(f"cannot write {mesh_path}: {exc.strerror or exc}") from None
         raise
 
     python = deps.training_python()
@@ -80,20 +112,22 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         # --overwrite: the folder already holds the input mesh and the log written here.
         python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
         "--events", "--overwrite",
-        "--preset", schedule.source, "--device", device.lower(), "--seed", str(seed),
-        "--resolution", str(resolution), "--stage-resolution", str(stage_resolution),
+        "--preset", plan.schedule.source, "--device", plan.device.lower(),
+        "--seed", str(plan.seed), "--resolution", str(plan.resolution),
+        "--stage-resolution", str(plan.stage_resolution),
     ]
-    run = results.FitRun(source, context.scene, settings.layout)
-    return _spawn(source.name, argv, python, folder / "worker.log", run)
+    run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
+    return _spawn(source.name, argv, python, folder / WORKER_LOG, run)
 
 
 def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     """Start ``python -m core extract`` on the final object's model at ``resolution``."""
     source_name = final[results.SOURCE_KEY]
     _ensure_idle(source_name)
-    model = Path(final.get(results.MODEL_KEY, ""))
-    if not model.is_file():
-        raise UserError(f"{final.name}: its model file is missing ({model})")
+    model = results.stored_path(final, results.MODEL_KEY)
+    if model is None or not model.is_file():
+        raise UserError(f"{final.name}: its model file is missing "
+                        f"({model or 'no path stored'})")
     out = model.parent / f"final_{resolution}.ply"
     python = deps.training_python()
     argv = [python.executable, "-m", "core", "extract", str(model),
@@ -141,12 +175,16 @@ class _JobOperator:
         return {"FINISHED"}
 
     def outcome(self, key: str) -> set[str]:
+        """FINISHED, or CANCELLED: with an error report when it failed, without one when the
+        user stopped it (what run_fit.py reads as Ctrl+C)."""
         item = properties.progress(key)
         if item is not None and item.error:
             self.report({"ERROR"}, item.error)
             return {"CANCELLED"}
         if item is not None:
             self.report({"INFO"}, f"{key}: {item.status}")
+            if item.status == "Cancelled":
+                return {"CANCELLED"}
         return {"FINISHED"}
 
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:

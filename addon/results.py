@@ -17,8 +17,8 @@ import numpy as np
 from mathutils import Matrix, Vector
 
 from ..core.errors import UserError
-from ..core.mesh import check_mesh
-from ..core.ply import read_ply, write_ply
+from ..core.mesh import Mesh, check_mesh
+from ..core.ply import read_ply
 from . import properties
 
 # Custom property keys on result objects (the contract's names).
@@ -28,6 +28,10 @@ STAGE_KEY = "curriculum_sdf_stage"
 FINAL_KEY = "curriculum_sdf_final"
 MODEL_KEY = "curriculum_sdf_model"
 REPORT_KEY = "curriculum_sdf_report"
+# Keys holding file paths: relative to the .blend in a saved file (see _paths_for_save).
+PATH_KEYS = (MODEL_KEY, REPORT_KEY)
+# What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
+METRIC_KEYS = ("chamfer_x1e3",)
 
 
 def collection_name(source_name: str) -> str:
@@ -38,14 +42,20 @@ def stage_object_name(source_name: str, stage: int | None) -> str:
     return f"{source_name} · final" if stage is None else f"{source_name} · stage {stage}"
 
 
-def export_source(context: bpy.types.Context, source: bpy.types.Object, path: Path) -> None:
-    """Write the evaluated mesh (modifiers applied, triangulated, local space) as PLY.
+def type_phrase(obj: bpy.types.Object) -> str:
+    """The object's type as Blender names it, with its article: "a camera", "an empty"."""
+    name = obj.bl_rna.properties["type"].enum_items[obj.type].name.lower()
+    return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
+
+
+def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
+    """The evaluated mesh (modifiers applied, triangulated, local space), checked.
 
     Raises UserError, in one line, for anything that cannot be fitted; the source object
     and its mesh are only read.
     """
     if source.type != "MESH":
-        raise UserError(f"{source.name} is a {source.type.lower()}, not a mesh")
+        raise UserError(f"{source.name} is {type_phrase(source)}, not a mesh")
     if abs(source.matrix_world.determinant()) < 1e-12:
         raise UserError(f"{source.name} has zero scale")
     evaluated = source.evaluated_get(context.evaluated_depsgraph_get())
@@ -58,8 +68,12 @@ def export_source(context: bpy.types.Context, source: bpy.types.Object, path: Pa
         mesh.loop_triangles.foreach_get("vertices", faces)
     finally:
         evaluated.to_mesh_clear()
-    checked = check_mesh(vertices.reshape(-1, 3), faces.reshape(-1, 3), source.name)
-    write_ply(path, checked.vertices, checked.faces)
+    return check_mesh(vertices.reshape(-1, 3), faces.reshape(-1, 3), source.name)
+
+
+def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:
+    """Faces of the mesh a fit uses (modifiers applied), not of the base mesh."""
+    return len(source.evaluated_get(context.evaluated_depsgraph_get()).data.polygons)
 
 
 def mesh_from_ply(path: str | Path, name: str) -> bpy.types.Mesh:
@@ -111,6 +125,7 @@ class FitRun:
         self.stages: dict[int, dict[str, Any]] = {}
         self.error = ""
         self.finished = False
+        self.cancelled = False
         item = properties.progress(self.source_name, create=True)
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
         item.done_steps = item.total_steps = item.stage = item.stages = 0
@@ -150,11 +165,16 @@ class FitRun:
             self.finished = True
             item.done_steps = item.total_steps
             if event.get("final_mesh"):
+                # The last stage's settings, with the final mesh's own resolution and metrics.
                 last = self.stages[max(self.stages)] if self.stages else {}
-                final = self._add_object(None, event["final_mesh"], last)
+                info = {**last, **event.get("final", {})}
+                final = self._add_object(None, event["final_mesh"], info)
+                final["resolution"] = info["resolution"]
                 final[MODEL_KEY] = event["model"]
                 final[REPORT_KEY] = event["report"]
                 push_undo(final.name)
+        elif kind == "cancelled":  # the worker was stopped by a signal of its own (Ctrl+C)
+            self.cancelled = True
         elif kind == "error":
             self.error = event.get("message", "unknown error")
 
@@ -162,7 +182,7 @@ class FitRun:
         """The worker has exited: leave a one-line outcome in the progress entry."""
         item = properties.progress(self.source_name, create=True)
         item.running = False
-        if cancelled:
+        if cancelled or self.cancelled:
             item.status, item.error = "Cancelled", ""
         elif self.error or error:
             item.status, item.error = "Failed", self.error or error
@@ -228,6 +248,9 @@ def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> Non
     old = obj.data
     obj.data = mesh_from_ply(ply, obj.name)
     obj["resolution"] = resolution
+    for key in METRIC_KEYS:  # they measured the mesh just replaced
+        if key in obj:
+            del obj[key]
     if old.users == 0:
         bpy.data.meshes.remove(old)
 
@@ -243,6 +266,71 @@ def result_objects(source_name: str) -> list[bpy.types.Object]:
 def final_object(source_name: str) -> bpy.types.Object | None:
     return next((o for o in bpy.data.objects
                  if o.get(SOURCE_KEY) == source_name and o.get(FINAL_KEY)), None)
+
+
+def stored_path(obj: bpy.types.Object, key: str) -> Path | None:
+    """A path kept on a result object; a relative one ("//…") is to the open .blend."""
+    value = obj.get(key)
+    return Path(bpy.path.abspath(value)) if isinstance(value, str) and value else None
+
+
+# (object name, key, absolute path) of the values _paths_for_save changed, to put back.
+_saved_paths: list[tuple[str, str, str]] = []
+
+
+@bpy.app.handlers.persistent
+def _paths_for_save(filepath: str, *_args: object) -> None:
+    """save_pre: in the file, paths inside the .blend's folder become relative to it.
+
+    So a moved project folder (the .blend with its job folders) keeps Re-extract working.
+    Paths elsewhere (a job in Blender's user folder) stay absolute: they do not move with
+    the .blend. In memory every path stays absolute; see _paths_after_save.
+    """
+    folder = Path(filepath).resolve().parent
+    for obj in bpy.data.objects:
+        if obj.library is not None:  # linked from another file: not written into this one
+            continue
+        for key in PATH_KEYS:
+            path = stored_path(obj, key)
+            if path is None:
+                continue
+            path = path.resolve()
+            _saved_paths.append((obj.name, key, str(path)))
+            # bpy.path.abspath above resolved a relative value against the file it came
+            # from; a Save As to another folder rebases it here.
+            obj[key] = (bpy.path.relpath(str(path), start=str(folder))
+                        if path.is_relative_to(folder) else str(path))
+
+
+@bpy.app.handlers.persistent
+def _paths_after_save(*_args: object) -> None:
+    """save_post and save_post_fail: the session keeps absolute paths.
+
+    After a "Save Copy" the session's own file is elsewhere, so a path relative to the copy
+    would point at the wrong place in memory.
+    """
+    for name, key, path in _saved_paths:
+        obj = bpy.data.objects.get(name)
+        if obj is not None:
+            obj[key] = path
+    _saved_paths.clear()
+
+
+_HANDLERS = ((bpy.app.handlers.save_pre, _paths_for_save),
+             (bpy.app.handlers.save_post, _paths_after_save),
+             (bpy.app.handlers.save_post_fail, _paths_after_save))
+
+
+def register() -> None:
+    for handlers, handler in _HANDLERS:
+        if handler not in handlers:
+            handlers.append(handler)
+
+
+def unregister() -> None:
+    for handlers, handler in _HANDLERS:
+        if handler in handlers:
+            handlers.remove(handler)
 
 
 def source_name_of(obj: bpy.types.Object | None) -> str:

@@ -7,6 +7,7 @@ stub layout. Background mode (``bpy.app.background``) is what the operator sees 
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -137,8 +138,10 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     matrix = suzanne.matrix_world.copy()
     out = tmp_path / "job"
 
+    # Final mesh at 24, the stages at the preset's 32.
     assert bpy.ops.object.curriculum_sdf_fit(
-        preset=str(tiny_preset), output_dir=str(out), device="CPU") == {"FINISHED"}
+        preset=str(tiny_preset), output_dir=str(out), device="CPU", resolution=24
+    ) == {"FINISHED"}
 
     collection = bpy.data.collections["Curriculum SDF: Suzanne"]
     assert collection.name in bpy.context.scene.collection.children
@@ -159,6 +162,11 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     assert final["curriculum_sdf_final"] and final["curriculum_sdf_stage"] == 2
     assert Path(final["curriculum_sdf_model"]) == out / "model.pt"
     assert Path(final["curriculum_sdf_report"]).is_file()
+    # The final object carries its own mesh's measurement, not stage 2's.
+    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    assert final["resolution"] == report["final"]["resolution"] == 24
+    assert final["chamfer_x1e3"] == pytest.approx(report["final"]["chamfer_x1e3"])
+    assert final["chamfer_x1e3"] != pytest.approx(result("Suzanne · stage 2")["chamfer_x1e3"])
     # Meshes live in the source's local frame: its bounding box, not the world's.
     local = np.array([v.co for v in final.data.vertices])
     assert np.abs(local).max() < 2.0
@@ -175,6 +183,7 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     assert bpy.ops.object.curriculum_sdf_reextract(resolution=20) == {"FINISHED"}
     final = result("Suzanne · final")
     assert final["resolution"] == 20 and 0 < len(final.data.polygons) < faces
+    assert "chamfer_x1e3" not in final  # it measured the mesh that was replaced
     assert (out / "final_20.ply").is_file()
 
 
@@ -297,6 +306,46 @@ def test_bad_input_is_one_error_line_and_no_scene_change(addon, blank_scene, cas
     assert "Traceback" not in str(error.value)
     assert len(bpy.data.objects) == objects and not bpy.data.collections
     assert addon.addon.jobs.get("Thing") is None
+
+
+def test_saved_file_keeps_paths_in_its_folder_relative(addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    project, elsewhere = tmp_path / "project", tmp_path / "jobs" / "job"
+    final = bpy.data.objects.new("Thing · final", bpy.data.meshes.new("Thing · final"))
+    bpy.context.scene.collection.objects.link(final)
+    final[results.MODEL_KEY] = str(project / "meshes" / "model.pt")
+    final[results.REPORT_KEY] = str(elsewhere / "report.json")
+    blend = project / "scene.blend"
+    project.mkdir()
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True) == {"FINISHED"}
+    # The session is not the saved file: its paths stay absolute.
+    assert final[results.MODEL_KEY] == str(project / "meshes" / "model.pt")
+    with bpy.data.libraries.load(str(blend)) as (source, loaded):
+        loaded.objects = ["Thing · final"]
+    saved = loaded.objects[0]
+    try:
+        # In the file: relative to it inside its folder; a job elsewhere keeps its place.
+        assert saved[results.MODEL_KEY] == "//meshes/model.pt"
+        assert saved[results.REPORT_KEY] == str(elsewhere / "report.json")
+    finally:
+        bpy.data.objects.remove(saved)
+
+
+def test_contact_sheet_counts_the_faces_that_were_fitted(addon, blank_scene):
+    results = addon.addon.results
+    mesh = bpy.data.meshes.new("SubCube")
+    mesh.from_pydata([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], [],
+                     [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4),
+                      (1, 5, 7, 3)])
+    cube = bpy.data.objects.new("SubCube", mesh)
+    bpy.context.scene.collection.objects.link(cube)
+    cube.modifiers.new("Subdivision", "SUBSURF").levels = 2  # 6 faces become 96
+    stage = bpy.data.objects.new("SubCube · stage 1", mesh.copy())
+    stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "SubCube", 1
+    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
+
+    source_panel = contact_sheet.panels_of("SubCube")[0]
+    assert source_panel.label.splitlines() == ["source", "SubCube", "96 faces"]
 
 
 # --- dependencies, presets, drawing ----------------------------------------------------

@@ -155,6 +155,20 @@ def test_worker_killed_after_a_stage_keeps_that_stage(addon, suzanne, slow_prese
     assert_nothing_left(out)
 
 
+def test_ctrl_c_reaching_the_worker_is_a_cancel_not_a_failure(addon, suzanne, slow_preset,
+                                                               tmp_path):
+    # Ctrl+C at a terminal signals the whole process group, so the worker gets it too.
+    out = tmp_path / "job"
+    job = start(addon, suzanne, slow_preset, out)
+    tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
+    job.process.send_signal(signal.SIGINT)
+    tick_until(addon, lambda: addon.addon.jobs.get("Suzanne") is None, timeout=10)
+    assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
+    assert result("Suzanne · stage 1") is not None and result("Suzanne · final") is None
+    assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
+    assert_nothing_left(out)
+
+
 @pytest.fixture
 def limited_python(addon, tmp_path):
     """Make a "Python for training" that runs this Python under given rlimits."""

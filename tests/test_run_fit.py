@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +22,7 @@ import pytest
 from core.ply import read_ply
 
 from .conftest import tiny_schedule_toml
-from .helpers import ROOT
+from .helpers import ROOT, temporaries
 
 pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
@@ -37,7 +39,8 @@ lambda = 0.5
 """
 STAGES = 3
 
-# A saved scene: a moved, scaled, render-hidden mesh "Blob", a camera, nothing selected.
+# A saved scene: a moved, scaled, render-hidden mesh "Blob", a camera, an empty, a mesh of
+# three points "Points", nothing selected.
 MAKE_SCENE = """\
 import sys, bpy, bmesh
 bpy.ops.wm.read_homefile(use_empty=True)
@@ -50,6 +53,10 @@ bpy.context.scene.collection.objects.link(blob)
 blob.location, blob.scale, blob.hide_render = (3.0, -1.0, 2.0), (1.0, 2.0, 0.5), True
 camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
 bpy.context.scene.collection.objects.link(camera)
+bpy.context.scene.collection.objects.link(bpy.data.objects.new("Empty", None))
+points = bpy.data.meshes.new("Points")
+points.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [])
+bpy.context.scene.collection.objects.link(bpy.data.objects.new("Points", points))
 bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
 """
 
@@ -125,7 +132,8 @@ def blender_run(workdir: Path, demo: tuple) -> tuple[subprocess.CompletedProcess
     out = workdir / "blender"
     source_ply = demo[1] / "meshes" / "input.ply"  # Suzanne, as the demo's worker got it
     result = python(*blender_style(
-        workdir / "scene.blend", "--object", "Blob", "--mesh", source_ply,
+        # Blob twice: fitted once, one row on the contact sheet.
+        workdir / "scene.blend", "--object", "Blob", "--object", "Blob", "--mesh", source_ply,
         "--preset", workdir / "micro.toml", "--device", "cpu", "--seed", "3",
         "--layout", "side-by-side", "--export-dir", out / "meshes",
         "--save", out / "fitted.blend", "--render", out / "sheet.png"))
@@ -157,7 +165,15 @@ def test_demo_scene_has_the_addon_objects(demo: tuple) -> None:
         assert {"layers", "epsilon", "lambda", "steps", "loss", "chamfer_x1e3"} <= set(props)
     final = objects["Suzanne · final"]["props"]
     assert final["curriculum_sdf_final"] is True
-    assert Path(final["curriculum_sdf_report"]) == demo[1] / "meshes" / "report.json"
+    # Relative to the .blend, which lies beside meshes/ (so the folder can be moved).
+    assert final["curriculum_sdf_report"] == "//meshes/report.json"
+    assert final["curriculum_sdf_model"] == "//meshes/model.pt"
+    # The final object is measured on the final mesh (--resolution 16), not on the last
+    # stage's (the preset's 32).
+    report = json.loads((demo[1] / "meshes" / "report.json").read_text(encoding="utf-8"))
+    assert final["resolution"] == report["final"]["resolution"] == 16
+    assert final["chamfer_x1e3"] == pytest.approx(report["final"]["chamfer_x1e3"])
+    assert final["chamfer_x1e3"] != pytest.approx(report["stages"][-1]["chamfer_x1e3"])
     # --demo without a .blend starts empty; the contact sheet's scene left nothing behind.
     assert set(objects) == {"Suzanne", "Suzanne · final",
                             *(f"Suzanne · stage {k}" for k in range(1, STAGES + 1))}
@@ -173,6 +189,35 @@ def test_demo_exported_meshes_load(demo: tuple) -> None:
         vertices, faces = read_ply(meshes / stage["mesh"])
         assert len(vertices) > 0 and len(faces) > 0 and faces.max() < len(vertices)
     assert len(read_ply(meshes / "final.ply")[1]) > 0
+
+
+# Opens a .blend with the add-on enabled and re-extracts Suzanne's final mesh at 12³.
+REEXTRACT = """\
+import json, sys, bpy
+sys.path.insert(0, sys.argv[2])
+import run_fit
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+run_fit.extension_package()
+final = bpy.data.objects["Suzanne · final"]
+bpy.context.view_layer.objects.active = final
+result = bpy.ops.object.curriculum_sdf_reextract(resolution=12)
+print("JSON" + json.dumps({"result": sorted(result), "resolution": final.get("resolution"),
+                           "faces": len(final.data.polygons)}))
+"""
+
+
+def test_moved_out_folder_still_reextracts(demo: tuple, workdir: Path) -> None:
+    # The whole --out folder elsewhere; the original stays, so only a path relative to the
+    # .blend makes the new mesh appear in the moved folder.
+    moved = workdir / "moved" / "demo"
+    shutil.copytree(demo[1], moved)
+    result = python("-c", REEXTRACT, moved / "scene.blend", ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    line = next(line for line in result.stdout.splitlines() if line.startswith("JSON"))
+    info = json.loads(line.removeprefix("JSON"))
+    assert info["result"] == ["FINISHED"] and info["resolution"] == 12 and info["faces"] > 0
+    assert (moved / "meshes" / "final_12.ply").is_file()
+    assert not (demo[1] / "meshes" / "final_12.ply").exists()
 
 
 def sheet_pixels(path: Path) -> np.ndarray:
@@ -232,26 +277,73 @@ ERRORS = {
     "no object": (["--object", "Nope"], False, "error: --object Nope: no such object", 2),
     "not a mesh": (["{blend}", "--object", "Camera"], True,
                    "error: --object Camera: it is a camera, not a mesh", 2),
+    "an empty": (["{blend}", "--object", "Empty"], True,
+                 "error: --object Empty: it is an empty, not a mesh", 2),
     "file missing": (["--mesh", "{dir}/missing.obj"], False, "error: --mesh", 2),
     "unreadable": (["--mesh", "{dir}/garbage.ply"], False, "error: --mesh", 2),
-    "no mesh in file": (["--mesh", "{dir}/garbage.obj"], True, "error: --mesh", 2),
+    "no mesh in file": (["--mesh", "{dir}/garbage.obj"], True,
+                        "error: --mesh {dir}/garbage.obj: no mesh could be read from it", 2),
+    "mesh as .blend": (["{dir}/garbage.obj"], False,
+                       "error: {dir}/garbage.obj: a mesh file, not a .blend; fit it with "
+                       "--mesh {dir}/garbage.obj", 2),
     "bad preset": (["--demo", "--preset", "nope"], False, "error: unknown preset 'nope'", 2),
     "nothing selected": (["{blend}"], True, "error: nothing to fit", 2),
     "out not empty": (["--demo", "--out", "{dir}"], False, "error: --out", 2),
-    # The worker refuses the resolution: the fit fails, so no .blend may appear.
-    "failed fit": (["--demo", "--preset", "{dir}/micro.toml", "--resolution", "3",
-                    "--save", "{dir}/failed/never.blend"], False, "error: Suzanne:", 1),
+    # Existing files are only replaced with --overwrite: here the .blend that was opened.
+    "save exists": (["{blend}", "--object", "Blob", "--save", "{blend}"], True,
+                    "error: --save {blend}: already exists", 2),
+    "render exists": (["--demo", "--render", "{dir}/taken.png"], False,
+                      "error: --render {dir}/taken.png: already exists", 2),
+    "save not writable": (["--demo", "--save", "/proc/curriculum-sdf/never.blend"], False,
+                          "error: --save /proc/curriculum-sdf/never.blend: cannot write in", 2),
+    # Refused before any folder is made or anything is fitted (checked below).
+    "resolution": (["--demo", "--resolution", "7", "--out", "{dir}/refused/resolution"], False,
+                   "error: --resolution must be 8..1024 (got 7)", 2),
+    "negative seed": (["--demo", "--seed", "-1", "--out", "{dir}/refused/seed"], False,
+                      "error: --seed must be 0 or more (got -1)", 2),
+    "no cuda": (["--demo", "--device", "cuda", "--out", "{dir}/refused/cuda"], False,
+                "error: --device cuda: ", 2),
+    "second object has no faces": (["{blend}", "--object", "Blob", "--object", "Points",
+                                    "--out", "{dir}/refused/points"], True,
+                                   "error: Points: the mesh has no faces", 2),
+    # The worker fails (its Python refuses to fit): no .blend may appear.
+    "failed fit": (["--demo", "--preset", "{dir}/micro.toml", "--python", "{dir}/broken-python",
+                    "--save", "{dir}/failed/never.blend"], False,
+                   "error: Suzanne: the worker stopped with exit status 1: the worker broke", 1),
 }
+# A "Python for training" that answers the add-on's probes but fails to fit.
+BROKEN_PYTHON = f"""\
+#!{sys.executable}
+import os, sys
+if "fit" in sys.argv:
+    sys.exit("the worker broke")
+os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
+"""
+
+
+def fill(text: str, workdir: Path) -> str:
+    return text.format(blend=workdir / "scene.blend", dir=workdir)
 
 
 @pytest.fixture(scope="module")
-def error_runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
+def scene_written(workdir: Path) -> int:
+    """When the module's scene.blend was written (nanoseconds), before any run could."""
+    return (workdir / "scene.blend").stat().st_mtime_ns
+
+
+@pytest.fixture(scope="module")
+def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.CompletedProcess]:
     """All error cases at once: they spend their time importing bpy, not computing."""
     (workdir / "garbage.ply").write_text("not a mesh\n", encoding="utf-8")
-    (workdir / "garbage.obj").write_text("not a mesh\n", encoding="utf-8")
+    # Each line of it makes Blender's OBJ importer log a warning.
+    (workdir / "garbage.obj").write_text("not a mesh\n" * 30, encoding="utf-8")
+    (workdir / "taken.png").write_bytes(b"")
+    broken = workdir / "broken-python"
+    broken.write_text(BROKEN_PYTHON, encoding="utf-8")
+    broken.chmod(0o755)
     started = {}
     for name, (args, blender, _, _) in ERRORS.items():
-        args = [a.format(blend=workdir / "scene.blend", dir=workdir) for a in args]
+        args = [fill(a, workdir) for a in args]
         argv = blender_style(*args) if blender else [str(SCRIPT), *args]
         started[name] = subprocess.Popen(
             [sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -265,13 +357,76 @@ def error_runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
 
 
 @pytest.mark.parametrize("case", list(ERRORS))
-def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path) -> None:
+def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path,
+                             scene_written: int) -> None:
+    if case == "no cuda":
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("this torch has CUDA")
+    if case == "save not writable" and not Path("/proc").is_dir():
+        pytest.skip("no /proc: no folder that nobody can write to")
     result = error_runs[case]
     _, _, message, status = ERRORS[case]
     assert result.returncode == status, result.stdout + result.stderr
     assert "Traceback" not in result.stdout + result.stderr
     errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and errors[0].startswith(message), result.stderr
+    assert len(errors) == 1 and errors[0].startswith(fill(message, workdir)), result.stderr
+    if case != "failed fit":
+        # Nothing else: no importer warnings, no echo of Blender's reports, no stage line
+        # (Blender's own "Read blend:" when a .blend is opened is all there may be).
+        other = [line for line in (result.stdout + result.stderr).splitlines()
+                 if line.strip() and line != errors[0] and "Read blend:" not in line]
+        assert not other, other
     if case == "failed fit":
         assert not (workdir / "failed" / "never.blend").exists()
         assert not [p for p in (workdir / "failed").glob("*") if p.suffix == ".blend"]
+    assert not (workdir / "refused").exists()  # no output folder for a refused run
+    assert (workdir / "scene.blend").stat().st_mtime_ns == scene_written
+
+
+# --- Ctrl+C -----------------------------------------------------------------------------
+
+
+def interrupted_run(out: Path, when: str, slow_preset: Path) -> subprocess.CompletedProcess:
+    """run_fit --demo, sent SIGINT as `timeout -s INT` does (the process group, then the
+    process itself) once a stdout line starts with ``when``."""
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+        start_new_session=True)
+    seen = []
+    for line in process.stdout:
+        seen.append(line)
+        if line.startswith(when):
+            os.killpg(process.pid, signal.SIGINT)
+            os.kill(process.pid, signal.SIGINT)
+            break
+    stdout, stderr = process.communicate(timeout=TIMEOUT)
+    # The worker went with it: nothing is left in the process group.
+    with pytest.raises(ProcessLookupError):
+        os.killpg(process.pid, 0)
+    return subprocess.CompletedProcess(process.args, process.returncode,
+                                       "".join(seen) + stdout, stderr)
+
+
+def test_ctrl_c_mid_fit_keeps_a_cancelled_job_folder(workdir: Path, slow_preset: Path) -> None:
+    out = workdir / "interrupted"
+    result = interrupted_run(out, "stage 1/", slow_preset)
+    assert result.returncode == 130, result.stdout + result.stderr
+    assert result.stderr.splitlines() == ["cancelled"], result.stderr
+    assert "Traceback" not in result.stdout
+    # No .blend, no contact sheet; the job folder as `python -m core fit` leaves it.
+    assert [p.name for p in out.iterdir()] == ["meshes"]
+    report = json.loads((out / "meshes" / "report.json").read_text(encoding="utf-8"))
+    assert report["status"] == "cancelled" and len(report["stages"]) == 1
+    assert (out / "meshes" / "stage_1.ply").is_file() and not temporaries(out)
+
+
+def test_ctrl_c_before_training_leaves_no_folder(workdir: Path, slow_preset: Path) -> None:
+    out = workdir / "interrupted-early"
+    # The worker is only starting (importing torch): it has not written anything yet.
+    result = interrupted_run(out, "Suzanne: fitting", slow_preset)
+    assert result.returncode == 130, result.stdout + result.stderr
+    assert result.stderr.splitlines() == ["cancelled"], result.stderr
+    assert not out.exists()
