@@ -489,8 +489,8 @@ def run(argv: list[str]) -> int:
 
 def check_options(session: Session, args: argparse.Namespace) -> None:
     """The numbers, before anything is made (the worker would only refuse them later)."""
-    if args.seed is not None and args.seed < 0:
-        raise ScriptError(f"--seed must be 0 or more (got {args.seed})")
+    if args.seed is not None:
+        session.schedule.check_seed("--seed", args.seed)
     if args.resolution is not None:
         session.schedule.check_resolution("--resolution", args.resolution)
 

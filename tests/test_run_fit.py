@@ -300,7 +300,7 @@ ERRORS = {
     "resolution": (["--demo", "--resolution", "7", "--out", "{dir}/refused/resolution"], False,
                    "error: --resolution must be 8..1024 (got 7)", 2),
     "negative seed": (["--demo", "--seed", "-1", "--out", "{dir}/refused/seed"], False,
-                      "error: --seed must be 0 or more (got -1)", 2),
+                      "error: --seed must be 0..2147483647 (got -1)", 2),
     "no cuda": (["--demo", "--device", "cuda", "--out", "{dir}/refused/cuda"], False,
                 "error: --device cuda: ", 2),
     "second object has no faces": (["{blend}", "--object", "Blob", "--object", "Points",
