@@ -24,7 +24,8 @@ _user_resources: str | None = None
 
 def pytest_configure(config: pytest.Config) -> None:
     global _user_resources
-    if "BLENDER_USER_RESOURCES" not in os.environ:
+    # Each xdist worker gets its own: parallel tests must not share jobs or presets.
+    if "BLENDER_USER_RESOURCES" not in os.environ or "PYTEST_XDIST_WORKER" in os.environ:
         _user_resources = tempfile.mkdtemp(prefix="curriculum-sdf-blender-user-")
         os.environ["BLENDER_USER_RESOURCES"] = _user_resources
 
