@@ -95,10 +95,8 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
     check_output_dir(out_dir, args.overwrite)
 
-    from .device import resolve_device
-    from .pipeline import run_fit
+    from .pipeline import run_fit  # which checks the device before it makes the folder
 
-    resolve_device(args.device)
     cancel = _stdin_cancel_flag() if args.events else None
     for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                          precision=args.precision, resolution=args.resolution,
