@@ -112,12 +112,16 @@ def _mesh_labels(specs: list[str]) -> list[str]:
 FIT_KEY = "evaluation_key.json"
 
 
-def _fit_key(mesh: Mesh, schedule: Schedule, seed: int) -> dict:
-    """What a fit's result depends on: a finished fit is reused only when all of it matches."""
+def _mesh_digest(mesh: Mesh) -> str:
     digest = hashlib.sha256(np.ascontiguousarray(mesh.vertices).tobytes())
     digest.update(np.ascontiguousarray(mesh.faces).tobytes())
+    return digest.hexdigest()
+
+
+def _fit_key(mesh_digest: str, schedule: Schedule, seed: int) -> dict:
+    """What a fit's result depends on: a finished fit is reused only when all of it matches."""
     # Through JSON, so that it compares equal to what was read back (tuples become lists).
-    return json.loads(json.dumps({"mesh_sha256": digest.hexdigest(), "seed": seed,
+    return json.loads(json.dumps({"mesh_sha256": mesh_digest, "seed": seed,
                                   "schedule": schedule_to_dict(schedule)}))
 
 
@@ -149,12 +153,13 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     fits = []
     total = len(meshes) * len(variants) * seeds
     for label, mesh in meshes.items():
+        digest = _mesh_digest(mesh)  # once per mesh: hashing a big one takes a while
         shared_samples: dict = {}  # same mesh, seed and sampling settings → same samples
         for seed in range(seeds):
             for variant in variants:
                 folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
                 n = len(fits) + 1
-                key = _fit_key(mesh, variant.schedule, seed)
+                key = _fit_key(digest, variant.schedule, seed)
                 report = _reusable_report(folder, key)
                 if report is None:
                     # Our own folder: an unfinished fit, or one made with other settings.

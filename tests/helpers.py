@@ -6,7 +6,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from bench import child_env
+from bench import child_env as cli_env
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"
@@ -15,10 +15,6 @@ TINY = DATA / "tiny.toml"
 
 def cli_argv(*args: object) -> list[str]:
     return [sys.executable, "-m", "core", *map(str, args)]
-
-
-def cli_env() -> dict[str, str]:
-    return child_env()
 
 
 def run_cli(*args: object, cwd: Path | None = None, stdin: str | None = None,
