@@ -38,10 +38,21 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise UserError(f"{path}: cannot read mesh ({one_line(exc)[:200]})") from None
+        raise UserError(f"{path}: cannot read mesh ({_read_error(exc)[:200]})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     return facing_out(consistent_winding(check_mesh(vertices, faces, str(path))))
+
+
+def _read_error(exc: Exception) -> str:
+    """trimesh's reason for a file it cannot read, in the user's terms."""
+    # A .gltf that is not JSON is retried as a glTF named "model.gltf" by trimesh, whose
+    # "not found" then hides the real reason it was given.
+    if isinstance(exc, FileNotFoundError) and isinstance(exc.__context__, ValueError):
+        return f"not valid glTF JSON: {one_line(exc.__context__)}"
+    if isinstance(exc, FileNotFoundError):
+        return f"a file it refers to is missing: {exc}"
+    return one_line(exc)
 
 
 def consistent_winding(mesh: Mesh) -> Mesh:

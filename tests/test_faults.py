@@ -130,7 +130,13 @@ def truncated_ply(path: Path) -> None:
     ("points.ply", lambda p: write_ply(p, np.random.default_rng(0).random((50, 3)),
                                        np.empty((0, 3))), "no faces"),
     ("truncated.ply", truncated_ply, "cannot read mesh"),
-], ids=["infinite", "one flat polygon", "only points", "truncated"])
+    ("not json.gltf", lambda p: p.write_text("garbage{"), "not valid glTF JSON"),
+    ("no buffer.gltf",
+     lambda p: p.write_text('{"asset": {"version": "2.0"}, '
+                            '"buffers": [{"uri": "missing.bin", "byteLength": 10}]}'),
+     "a file it refers to is missing: missing.bin"),
+], ids=["infinite", "one flat polygon", "only points", "truncated", "gltf not json",
+        "gltf buffer missing"])
 def test_more_bad_meshes_stop_with_one_line(tmp_path, name, make, message):
     make(tmp_path / name)
     line = one_line_error(run_cli("sample", tmp_path / name, "--points", "200",
