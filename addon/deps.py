@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -92,10 +93,21 @@ class TrainingPython:
     custom: bool  # the user's "Python for training" rather than Blender's own
 
 
+def resolve_python(text: str) -> str:
+    """A "Python for training" as typed: spaces around it dropped, ``~`` expanded, a bare
+    command name (``python3.11``) looked up on PATH, ``//`` relative to the .blend."""
+    text = text.strip()
+    if not text:
+        return ""
+    if os.sep not in text and "/" not in text and not text.startswith("~"):
+        return shutil.which(text) or text
+    return bpy.path.abspath(os.path.expanduser(text))
+
+
 def training_python() -> TrainingPython:
     """The interpreter and environment every worker subprocess is started with."""
     prefs = preferences()
-    chosen = bpy.path.abspath(prefs.python_path) if prefs and prefs.python_path else ""
+    chosen = resolve_python(prefs.python_path) if prefs else ""
     env = dict(os.environ)
     if chosen:
         # Blender's own variables must not leak into another installation's Python.
@@ -142,11 +154,15 @@ def status() -> Status:
 
 def _probe_missing(python: TrainingPython) -> Status:
     where = f"the Python for training ({python.executable})" if python.custom else "Blender"
-    hint = (
-        "set a Python with torch in the add-on preferences"
-        if python.custom
-        else "use Install Dependencies or set a Python for training in the add-on preferences"
-    )
+    if bpy.app.background:  # run_fit.py: there are no preferences to click, but --python
+        hint = "pass --python PATH, a Python with torch"
+    elif python.custom:
+        hint = "set a Python with torch in the add-on preferences"
+    else:
+        hint = "use Install Dependencies or set a Python for training in the add-on preferences"
+    if python.custom and Path(python.executable).is_dir():
+        return Status(python.executable, (),
+                      f"Python for training is a folder, not a program: {python.executable}")
     if python.custom and not Path(python.executable).is_file():
         return Status(python.executable, (), f"Python for training not found: {python.executable}")
     try:
@@ -231,8 +247,6 @@ def install_command(target: Path, constraints: Path) -> list[str]:
 
 def remove_numpy_copy(target: Path) -> None:
     """Delete the numpy pip drops into ``target``: the worker must import Blender's own."""
-    import shutil
-
     for path in target.glob("numpy*"):
         if path.is_dir():
             shutil.rmtree(path, ignore_errors=True)
