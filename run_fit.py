@@ -31,6 +31,10 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # bpy is imported lazily: `run_fit.py --help` must not need it
+    import bpy
 
 ROOT = Path(__file__).resolve().parent
 # The name Blender gives an add-on installed from a folder (an extension gets bl_ext.<repo>.…).
@@ -148,6 +152,9 @@ class Outputs:
             check_writable(option, folder, folder)
         if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
             raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
+        if outputs.render is not None and outputs.render.suffix.lower() != ".png":
+            # The sheet is always PNG: a .jpg name would hold PNG data.
+            raise ScriptError(f"--render {outputs.render}: the file name must end in .png")
         # The same rule as for folders: what exists is only replaced when asked to (the
         # .blend that was opened, say); and a folder that cannot take the file fails now,
         # not after the fit.
@@ -326,41 +333,91 @@ def quiet_reports() -> contextlib.AbstractContextManager:
     return contextlib.redirect_stdout(io.StringIO())
 
 
-def fit_targets(session: Session, args: argparse.Namespace) -> list[str]:
-    """Names of the objects to fit: --object, --mesh, --demo, else the selection.
+def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Object]:
+    """The objects to fit: --object, --mesh, --demo, else the selection.
 
-    Only their existence and type are checked here; their meshes by check_fit.
+    Objects, not names: a linked object may share its name with a local one. Only their
+    existence, type and place in the view layer are checked here; their meshes by check_fit.
     """
     import bpy
 
-    names = list(dict.fromkeys(args.object))  # each once, in the order given
-    for name in names:
-        obj = bpy.data.objects.get(name)
-        if obj is None:
-            raise ScriptError(f"--object {name}: no such object")
-        if obj.type != "MESH":
-            raise ScriptError(f"--object {name}: it is {session.results.type_phrase(obj)}, "
-                              "not a mesh")
+    view_layer = bpy.context.view_layer
+    in_view_layer = {o.session_uid for o in view_layer.objects}
+    targets = [named_object(session, name, in_view_layer)
+               for name in dict.fromkeys(args.object)]  # each once, in the order given
     for path in args.mesh:
-        names += import_meshes(path)
+        targets += [bpy.data.objects[name] for name in import_meshes(path)]
     if args.demo:
         with INTERRUPT.deferred():
             bpy.ops.mesh.primitive_monkey_add()
-        names.append(bpy.context.active_object.name)
-    if names or args.mesh or args.demo:
-        return names
-    view_layer = bpy.context.view_layer
-    selected = [o.name for o in view_layer.objects if o.select_get() and o.type == "MESH"]
+        targets.append(bpy.context.active_object)
+    if targets or args.mesh or args.demo:
+        return targets
+    if not args.blend:
+        # The factory startup scene's Cube is nobody's object to fit.
+        raise ScriptError("nothing to fit: open a .blend, or pass --mesh FILE or --demo")
+    is_result = session.results.is_result
+    # Earlier results are outputs, not sources: a default run fits what the user made.
+    selected = [o for o in view_layer.objects
+                if o.select_get() and o.type == "MESH" and not is_result(o)]
     active = view_layer.objects.active
     if selected:
         return selected
-    if active is not None and active.type == "MESH":
-        return [active.name]
-    if active is not None:
+    if active is not None and active.type == "MESH" and not is_result(active):
+        return [active]
+    if active is not None and active.type != "MESH":
         raise ScriptError(f"the active object {active.name} is "
                           f"{session.results.type_phrase(active)}, not a mesh")
     raise ScriptError("nothing to fit: select a mesh object, or pass --object NAME, "
                       "--mesh FILE or --demo")
+
+
+def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.types.Object:
+    """--object NAME: the one object of that name the scene's view layer can fit."""
+    import bpy
+
+    found = [o for o in bpy.data.objects if o.name == name]
+    if not found:
+        raise ScriptError(f"--object {name}: no such object")
+    visible = [o for o in found if o.session_uid in in_view_layer]
+    if len(visible) > 1:
+        raise ScriptError(f"--object {name}: a local and a linked object have this name; "
+                          "select the one to fit and leave out --object")
+    if not visible:
+        layer = bpy.context.view_layer
+        raise ScriptError(f"--object {name}: not in view layer '{layer.name}' of scene "
+                          f"'{bpy.context.scene.name}' (another scene, or an excluded "
+                          "collection)")
+    obj = visible[0]
+    if obj.type != "MESH":
+        raise ScriptError(f"--object {name}: it is {session.results.type_phrase(obj)}, "
+                          "not a mesh")
+    return obj
+
+
+def job_folders(objects: Sequence[bpy.types.Object], export_dir: Path | None
+                ) -> list[Path | None]:
+    """Each object's job folder: --export-dir itself for one object, else one subfolder
+    each, unique even where names clean up alike (Cube.001, Cube_001) or differ only in
+    case (a case-insensitive file system)."""
+    import bpy
+
+    if export_dir is None:
+        return [None] * len(objects)
+    if len(objects) == 1:
+        return [export_dir]
+    used: set[str] = set()
+    folders = []
+    for obj in objects:
+        # Cut: a 255-byte object name would make a folder name longer than file systems allow.
+        base = bpy.path.clean_name(obj.name)[:100]
+        name, k = base, 1
+        while name.lower() in used:
+            k += 1
+            name = f"{base}_{k}"
+        used.add(name.lower())
+        folders.append(export_dir / name)
+    return folders
 
 
 def _one_line(exc: BaseException) -> str:
@@ -397,14 +454,16 @@ class Session:
         self.operators = module("addon.operators")
         self.contact_sheet = module("addon.contact_sheet")
 
-    def fit(self, name: str, options: dict[str, object], output_dir: Path | None) -> None:
-        """Fit object ``name`` with the add-on's operator, as the Fit button does.
+    def fit(self, obj: bpy.types.Object, options: dict[str, object],
+            output_dir: Path | None) -> None:
+        """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
         ``options`` are the operator's own overrides (preset, resolution, seed, device).
         """
         import bpy
 
-        bpy.context.view_layer.objects.active = bpy.data.objects[name]
+        name, key = obj.name, self.results.source_key(obj)
+        bpy.context.view_layer.objects.active = obj
         bar = self.progress.ProgressBar(sys.stdout)
         schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
         print(f"{name}: fitting with preset {schedule.name}", flush=True)
@@ -418,20 +477,22 @@ class Session:
                 if not message.startswith(f"{name}:"):
                     message = f"{name}: {message}"
                 # No progress entry: the operator refused the input before any worker ran.
-                refused = self.properties.progress(name) is None
+                refused = self.properties.progress(key) is None
                 raise (ScriptError if refused else FitFailed)(message) from None
         if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
             raise FitCancelled
-        item = self.properties.progress(name)
+        item = self.properties.progress(key)
         if item is None or item.status != "Finished":
             raise FitFailed(f"{name}: {item.status if item else 'did not run'}")
-        final = self.results.final_object(name)
-        stages = self.results.result_objects(name)
+        ref = self.results.source_of(obj)
+        final = self.results.final_object(*ref)
+        stages = self.results.result_objects(*ref)
+        collection = self.results.result_collection(*ref)
         report = self.results.stored_path(final, self.results.REPORT_KEY) if final else None
         where = report.parent if report else output_dir
         print(f"{name}: {len(stages)} stage objects"
               f"{' + final' if final else ''} in collection "
-              f"'{self.results.collection_name(name)}'; job folder {where}", flush=True)
+              f"'{collection.name if collection else ''}'; job folder {where}", flush=True)
 
 
 def save_blend(path: Path) -> None:
@@ -529,9 +590,12 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         preferences = session.deps.preferences()
         if preferences is None:
             raise ScriptError("--python: the installed extension has no preferences")
+        python = session.deps.resolve_python(args.python)
+        if not os.path.isabs(python):
+            raise ScriptError(f"--python {args.python}: not found on PATH")
         # In memory only: background Blender never saves preferences.
         # absolute(), not resolve(): a venv's python is a symlink to a Python without its packages.
-        preferences.python_path = str(Path(args.python).absolute())
+        preferences.python_path = str(Path(python).absolute())
     status = session.deps.status()
     if not status.ok:
         raise ScriptError(status.problem)
@@ -546,21 +610,19 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     }
     if args.layout:
         bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")
-    names = fit_targets(session, args)
+    targets = fit_targets(session, args)
+    folders = job_folders(targets, outputs.export_dir)
     # Every object's evaluated mesh and the device, before the first fit: a run must not
     # fit one object for minutes and then refuse the next.
-    for name in names:
-        session.operators.check_fit(bpy.context, bpy.data.objects[name], **options)
+    for obj, folder in zip(targets, folders, strict=True):
+        session.operators.check_fit(bpy.context, obj, output_dir=str(folder or ""), **options)
     check_device(session, args)
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
-    for name in names:
-        folder = outputs.export_dir
-        if folder is not None and len(names) > 1:
-            folder = folder / bpy.path.clean_name(name)
+    for obj, folder in zip(targets, folders, strict=True):
         made = folder is not None and not folder.exists()
         try:
-            session.fit(name, options, folder)
+            session.fit(obj, options, folder)
         except (KeyboardInterrupt, FitCancelled):
             if folder is not None:
                 discard_unstarted(session, folder, made)
@@ -569,7 +631,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     view_layer.objects.active = active
     if outputs.render is not None:
         with INTERRUPT.deferred():  # a render runs Python callbacks too: seconds at most
-            width, height = session.contact_sheet.render(names, outputs.render)
+            width, height = session.contact_sheet.render(targets, outputs.render)
         print(f"contact sheet ({width}x{height}): {outputs.render}", flush=True)
     if outputs.save is not None:
         save_blend(outputs.save)

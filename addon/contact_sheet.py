@@ -77,16 +77,21 @@ def stage_label(obj: bpy.types.Object | None, info: dict, stages: int) -> str:
     return "\n".join(lines)
 
 
-def panels_of(source_name: str) -> list[Panel]:
-    """The source, then one panel per stage of its latest fit (from report.json when known)."""
-    source = bpy.data.objects.get(source_name)
-    if source is None:
-        raise UserError(f"contact sheet: no object named {source_name!r}")
+def panels_of(source: bpy.types.Object | str) -> list[Panel]:
+    """The source (an object, or a local object's name), then one panel per stage of its
+    latest fit (from report.json when known)."""
+    if isinstance(source, str):
+        name = source
+        source = results.find_source(name)
+        if source is None:
+            raise UserError(f"contact sheet: no object named {name!r}")
+    ref = results.source_of(source)
+    source_name = source.name
     # The faces the fit used: a Subdivision modifier's, not the base mesh's.
     faces = results.evaluated_face_count(bpy.context, source) if source.type == "MESH" else 0
     panels = [Panel(source, f"source\n{source_name}\n{faces:,} faces", SOURCE_COLOR)]
-    objects = {o[results.STAGE_KEY]: o for o in results.result_objects(source_name)}
-    final = results.final_object(source_name)
+    objects = {o[results.STAGE_KEY]: o for o in results.result_objects(*ref)}
+    final = results.final_object(*ref)
     report = results.stored_path(final, results.REPORT_KEY) if final else None
     if report is not None and report.is_file():
         # The report also lists stages that found no surface (and so made no object).
@@ -111,12 +116,12 @@ def _extent(obj: bpy.types.Object, basis: Matrix, right: Vector, up: Vector
     return centre, max(xs) - min(xs), max(ys) - min(ys)
 
 
-def render(source_names: Sequence[str], path: str | Path) -> tuple[int, int]:
-    """Render the contact sheet of ``source_names`` (one row each) to PNG ``path``.
+def render(sources: Sequence[bpy.types.Object | str], path: str | Path) -> tuple[int, int]:
+    """Render the contact sheet of ``sources`` (one row each) to PNG ``path``.
 
     Returns the image size. The file is written atomically; the user's data is untouched.
     """
-    rows = [panels_of(name) for name in source_names]
+    rows = [panels_of(source) for source in sources]
     columns = max(len(row) for row in rows)
     width, height = sheet_size(len(rows), columns)
     scene = bpy.data.scenes.new("Curriculum SDF contact sheet")

@@ -180,6 +180,10 @@ def get(key: str) -> Job | None:
     return _running.get(key)
 
 
+def running() -> list[Job]:
+    return list(_running.values())
+
+
 def start(job: Job) -> Job:
     """Track ``job`` and make sure the timer that pumps it runs (interactive mode)."""
     _running[job.key] = job

@@ -31,7 +31,8 @@ INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
 def job_folder(source_name: str, output_dir: str = "") -> Path:
     """``output_dir`` when given, else a fresh folder per fit under the user folder."""
     if not output_dir:
-        safe = re.sub(r"[^\w.-]+", "_", source_name).strip("._") or "object"
+        # Cut: a 255-byte object name would make a folder name longer than file systems allow.
+        safe = re.sub(r"[^\w.-]+", "_", source_name).strip("._")[:40] or "object"
         # mkdtemp: unique even for two fits started within the same second.
         return Path(tempfile.mkdtemp(prefix=f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}-",
                                      dir=deps.user_folder("jobs")))
@@ -40,9 +41,32 @@ def job_folder(source_name: str, output_dir: str = "") -> Path:
     return folder
 
 
-def _ensure_idle(key: str) -> None:
+def check_folder_free(source: bpy.types.Object, output_dir: str) -> None:
+    """``output_dir`` holds no other source's fit, running or imported.
+
+    The worker writes into it with --overwrite: another source's model.pt there would be
+    replaced, and that source's Re-extract would then build this one's shape.
+    """
+    if not output_dir:
+        return
+    folder = Path(bpy.path.abspath(output_dir)).resolve()
+    key, ref = results.source_key(source), results.source_of(source)
+    for job in jobs.running():
+        if job.key != key and job.log_path.parent.resolve() == folder:
+            raise UserError(f"{folder}: another fit is writing there; choose another folder")
+    for obj in bpy.data.objects:
+        if not results.is_result(obj) or results.source_of(obj) == ref:
+            continue
+        for path_key in results.PATH_KEYS:
+            path = results.stored_path(obj, path_key)
+            if path is not None and path.parent.resolve() == folder:
+                raise UserError(f"{folder}: holds the fit of {obj[results.SOURCE_KEY]}; "
+                                "choose another folder")
+
+
+def _ensure_idle(key: str, name: str) -> None:
     if jobs.get(key) is not None:
-        raise UserError(f"{key}: already fitting (cancel it first)")
+        raise UserError(f"{name}: already fitting (cancel it first)")
 
 
 @dataclass(frozen=True)
@@ -59,7 +83,7 @@ class FitPlan:
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
               preset: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1) -> FitPlan:
+              seed: int = -1, output_dir: str = "") -> FitPlan:
     """Everything that can refuse a fit of ``source``, checked before anything is made.
 
     Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings"; a ``preset`` given here
@@ -69,7 +93,8 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     settings = context.scene.curriculum_sdf
     if source is None:
         raise UserError("select a mesh object to fit")
-    _ensure_idle(source.name)
+    _ensure_idle(results.source_key(source), source.name)
+    check_folder_free(source, output_dir)
     status = deps.status()
     if not status.ok:
         raise UserError(status.problem)
@@ -91,7 +116,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
               seed: int = -1) -> jobs.Job:
     """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
     plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
-                     seed=seed)
+                     seed=seed, output_dir=output_dir)
     folder = job_folder(source.name, output_dir)
     mesh_path = folder / INPUT_MESH
     try:
@@ -117,13 +142,15 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         "--stage-resolution", str(plan.stage_resolution),
     ]
     run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
-    return _spawn(source.name, argv, python, folder / WORKER_LOG, run)
+    return _spawn(run.key, argv, python, folder / WORKER_LOG, run)
 
 
 def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     """Start ``python -m core extract`` on the final object's model at ``resolution``."""
-    source_name = final[results.SOURCE_KEY]
-    _ensure_idle(source_name)
+    # Here, not by the worker: a refused try must not leave an extract_N.log behind.
+    check_resolution("resolution", resolution)
+    key = results.job_key(final)
+    _ensure_idle(key, final[results.SOURCE_KEY])
     model = results.stored_path(final, results.MODEL_KEY)
     if model is None or not model.is_file():
         raise UserError(f"{final.name}: its model file is missing "
@@ -133,7 +160,7 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     argv = [python.executable, "-m", "core", "extract", str(model),
             "--resolution", str(resolution), "--out", str(out)]
     run = results.ExtractRun(final, out, resolution)
-    return _spawn(source_name, argv, python, model.parent / f"extract_{resolution}.log", run)
+    return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run)
 
 
 def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
@@ -182,7 +209,7 @@ class _JobOperator:
             self.report({"ERROR"}, item.error)
             return {"CANCELLED"}
         if item is not None:
-            self.report({"INFO"}, f"{key}: {item.status}")
+            self.report({"INFO"}, f"{item.label}: {item.status}")
             if item.status == "Cancelled":
                 return {"CANCELLED"}
         return {"FINISHED"}
@@ -217,7 +244,14 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
         status = deps.status()
         if not status.ok:
             cls.poll_message_set(status.problem)
-        return status.ok
+            return False
+        active = context.active_object
+        if results.is_result(active):
+            # Fitting a fit is almost surely a slip; execute() would refuse it anyway.
+            cls.poll_message_set(f"{active.name} is a result; select "
+                                 f"{active[results.SOURCE_KEY]} to fit it again")
+            return False
+        return True
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         try:
@@ -243,14 +277,13 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        source = results.source_name_of(context.active_object)
-        if results.final_object(source) is None:
+        if results.final_for(context.active_object) is None:
             cls.poll_message_set("Fit the active object first (no final result with a model)")
             return False
         return True
 
     def execute(self, context: bpy.types.Context) -> set[str]:
-        final = results.final_object(results.source_name_of(context.active_object))
+        final = results.final_for(context.active_object)
         resolution = self.resolution or context.scene.curriculum_sdf.resolution
         try:
             job = start_reextract(final, resolution)
@@ -268,10 +301,10 @@ class OBJECT_OT_curriculum_sdf_cancel(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        return jobs.get(results.source_name_of(context.active_object)) is not None
+        return jobs.get(results.job_key(context.active_object)) is not None
 
     def execute(self, context: bpy.types.Context) -> set[str]:
-        jobs.get(results.source_name_of(context.active_object)).cancel()
+        jobs.get(results.job_key(context.active_object)).cancel()
         return {"FINISHED"}
 
 
@@ -313,7 +346,10 @@ class SCENE_OT_curriculum_sdf_preset_delete(bpy.types.Operator):
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
         preset = presets.find(context.scene.curriculum_sdf.preset)
-        if preset is None or preset["builtin"]:
+        if preset is None:
+            cls.poll_message_set("The chosen preset is not there")
+            return False
+        if preset["builtin"]:
             cls.poll_message_set("Built-in presets cannot be deleted")
             return False
         return True

@@ -25,7 +25,7 @@ class VIEW3D_PT_curriculum_sdf(bpy.types.Panel):
         _draw_dependencies(layout)
 
         row = layout.row(align=True)
-        row.prop(settings, "preset", text="")
+        row.prop(settings, "preset_menu", text="")
         row.operator(operators.SCENE_OT_curriculum_sdf_preset_save.bl_idname, text="",
                      icon="ADD")
         row.operator(operators.SCENE_OT_curriculum_sdf_preset_delete.bl_idname, text="",
@@ -36,16 +36,16 @@ class VIEW3D_PT_curriculum_sdf(bpy.types.Panel):
         for name in ("stage_resolution", "resolution", "device", "seed", "layout"):
             col.prop(settings, name)
 
-        source = results.source_name_of(context.active_object)
-        item = properties.progress(source) if source else None
+        key = results.job_key(context.active_object)
+        item = properties.progress(key) if key else None
         row = layout.row(align=True)
         row.scale_y = 1.4
         row.operator(operators.OBJECT_OT_curriculum_sdf_fit.bl_idname, icon="PLAY")
-        if jobs.get(source) is not None:
+        if jobs.get(key) is not None:
             row.operator(operators.OBJECT_OT_curriculum_sdf_cancel.bl_idname, icon="CANCEL")
         if item is not None:
             _draw_progress(layout, item)
-        _draw_results(layout, source)
+        _draw_results(layout, context.active_object)
 
 
 def _draw_dependencies(layout: bpy.types.UILayout) -> None:
@@ -95,8 +95,9 @@ def _draw_progress(layout: bpy.types.UILayout,
         layout.label(text=item.status, icon="INFO")
 
 
-def _draw_results(layout: bpy.types.UILayout, source: str) -> None:
-    stages = [o for o in results.result_objects(source) if "chamfer_x1e3" in o]
+def _draw_results(layout: bpy.types.UILayout, active: bpy.types.Object | None) -> None:
+    stages = [o for o in results.result_objects(*results.source_of(active))
+              if "chamfer_x1e3" in o]
     if stages:
         box = layout.box()
         box.label(text="Chamfer ×10³ per stage (lower is better)")
@@ -106,7 +107,7 @@ def _draw_results(layout: bpy.types.UILayout, source: str) -> None:
             row.label(text=f"Stage {obj[results.STAGE_KEY]}")
             row.progress(factor=obj["chamfer_x1e3"] / worst, type="BAR",
                          text=f"{obj['chamfer_x1e3']:.3f}")
-    if results.final_object(source) is not None:
+    if results.final_for(active) is not None:
         # Resolution 0: the "Final Resolution" field above.
         layout.operator(operators.OBJECT_OT_curriculum_sdf_reextract.bl_idname,
                         icon="MESH_ICOSPHERE")

@@ -7,6 +7,7 @@ user folder, writing a schedule back to TOML, and the enum items the panel shows
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,22 @@ def available() -> list[dict[str, Any]]:
 
 
 def load(name_or_path: str) -> core_schedule.Schedule:
-    return core_schedule.load_preset(name_or_path, user_dir())
+    """A preset by name (built-in or user) or a TOML file by path.
+
+    A name that is neither says so plainly: the scene keeps the name even when its file is
+    gone (deleted, or a render farm without the user's presets).
+    """
+    text = str(name_or_path).strip()
+    if not text:
+        raise UserError("no preset chosen: pick one in the panel")
+    if not _is_path(text) and find(text) is None:
+        raise UserError(f"preset {text!r} not found")
+    return core_schedule.load_preset(text, user_dir())
+
+
+def _is_path(text: str) -> bool:
+    """Whether the engine reads ``text`` as a file rather than a preset name."""
+    return text.lower().endswith(".toml") or "/" in text or os.sep in text
 
 
 def find(name: str) -> dict[str, Any] | None:
@@ -37,7 +53,12 @@ def find(name: str) -> dict[str, Any] | None:
 
 
 def save(schedule: core_schedule.Schedule, name: str) -> Path:
-    """Write ``schedule`` as user preset ``name``; checked by loading it back."""
+    """Write ``schedule`` as user preset ``name``; checked by loading it back by name.
+
+    A ".toml" the user typed is dropped: the name must load as a name, and a name ending
+    in .toml would be read as a file path.
+    """
+    name = re.sub(r"\.toml$", "", name.strip(), flags=re.IGNORECASE)
     if not re.fullmatch(r"[\w.-]+", name) or name.startswith("."):
         raise UserError(f"preset name {name!r}: use letters, digits, '_', '-' or '.'")
     existing = find(name)
@@ -48,7 +69,7 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
     path = user_dir() / f"{name}.toml"
     with atomic_path(path) as tmp:
         Path(tmp).write_text(to_toml(data), encoding="utf-8")
-    load(str(path))
+    load(name)
     return path
 
 
@@ -81,23 +102,35 @@ def _value(value: Any) -> str:
     return json.dumps(value, ensure_ascii=False)
 
 
-def default_index() -> int:
-    """Position of the default preset in the enum (built-ins come first, so it is stable)."""
-    names = [p["name"] for p in core_schedule.list_presets() if p["builtin"]]
-    return names.index(DEFAULT) if DEFAULT in names else 0
-
-
+# The menu's entry for a chosen preset that is not there (its file deleted, say); "<" is
+# not allowed in a preset name.
+MISSING = "<missing>"
 # Blender keeps only pointers to enum item strings: the list must outlive the callback.
 _enum_items: list[tuple[str, str, str]] = []
 
 
-def enum_items(_self: object = None, _context: object = None) -> list[tuple[str, str, str]]:
+def _menu(current: str) -> list[tuple[str, str, str]]:
     try:
         presets = available()
     except (OSError, UserError):
         presets = []
-    _enum_items[:] = [
+    items = [
         (p["name"], p["name"] if p["builtin"] else f"{p['name']} (user)", p["description"])
         for p in presets
-    ] or [(DEFAULT, DEFAULT, "")]
+    ]
+    if current not in [item[0] for item in items]:
+        items.insert(0, (MISSING, f"{current or '(none)'} (not found)",
+                         "The chosen preset's file is gone; pick another"))
+    return items
+
+
+def menu_names(current: str) -> list[str]:
+    """The identifiers of :func:`enum_items`, in order (for the menu's get and set)."""
+    return [item[0] for item in _menu(current)]
+
+
+def enum_items(current: str = "") -> list[tuple[str, str, str]]:
+    """The panel's preset menu: every preset, plus ``current`` marked missing if absent."""
+    # Only the items callback may replace the list: Blender may still point at its strings.
+    _enum_items[:] = _menu(current)
     return _enum_items

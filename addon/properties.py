@@ -38,13 +38,36 @@ def _preset_changed(self: CurriculumSDFSettings, _context: bpy.types.Context) ->
     self.resolution = extraction.final_resolution
 
 
+def _menu_items(self: CurriculumSDFSettings, _context: bpy.types.Context | None
+                ) -> list[tuple[str, str, str]]:
+    return presets.enum_items(self.preset)
+
+
+def _menu_get(self: CurriculumSDFSettings) -> int:
+    names = presets.menu_names(self.preset)
+    return names.index(self.preset) if self.preset in names else 0
+
+
+def _menu_set(self: CurriculumSDFSettings, index: int) -> None:
+    names = presets.menu_names(self.preset)
+    if 0 <= index < len(names) and names[index] != presets.MISSING:
+        self.preset = names[index]
+
+
 _DEFAULT_EXTRACTION = presets.load(presets.DEFAULT).extraction
 
 
 class CurriculumSDFSettings(bpy.types.PropertyGroup):
-    preset: EnumProperty(
+    # The preset is kept by name: an enum would be saved as a position in the list of
+    # presets, which shifts when a user preset is added or deleted, and means nothing on a
+    # machine without those files. The menu is only the way to set it.
+    preset: StringProperty(
         name="Preset", description="Curriculum schedule (built-in or your own)",
-        items=presets.enum_items, update=_preset_changed, default=presets.default_index(),
+        default=presets.DEFAULT, update=_preset_changed,
+    )
+    preset_menu: EnumProperty(
+        name="Preset", description="Curriculum schedule (built-in or your own)",
+        items=_menu_items, get=_menu_get, set=_menu_set,
     )
     stage_resolution: IntProperty(
         name="Preview Resolution", description="Marching-cubes grid of each stage's mesh",
@@ -62,8 +85,10 @@ class CurriculumSDFSettings(bpy.types.PropertyGroup):
 
 
 class CurriculumSDFJobProgress(bpy.types.PropertyGroup):
-    """What the panel shows about one job; ``name`` is the source object's name."""
+    """What the panel shows about one job; ``name`` is its key (results.job_key), ``label``
+    the source object's name."""
 
+    label: StringProperty()
     kind: StringProperty()  # "fit" or "extract"
     running: BoolProperty()
     stage: IntProperty()
@@ -89,7 +114,7 @@ class CurriculumSDFStatus(bpy.types.PropertyGroup):
 
 
 def progress(key: str, *, create: bool = False) -> CurriculumSDFJobProgress | None:
-    """The progress entry of ``key`` (a source object's name)."""
+    """The progress entry of ``key`` (results.job_key of the source)."""
     jobs = bpy.context.window_manager.curriculum_sdf.jobs
     item = jobs.get(key)
     if item is None and create:

@@ -1,14 +1,16 @@
 """Blender data in and out: the source mesh to a file, worker events to objects.
 
-Only names are kept between events, never bpy references: the user may delete or rename
-things while a fit runs, and a stale reference crashes Blender where a name lookup just
-misses.
+No bpy references are kept between events: the user may delete things while a fit runs,
+and a stale reference crashes Blender where a lookup just misses. The source is found by
+its ``session_uid`` (stable across renames and undo, unlike its name, which a linked
+object may even share with a local one); result objects and their collection by the
+markers they carry, never by re-deriving a name Blender may have truncated.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,10 @@ from . import properties
 
 # Custom property keys on result objects (the contract's names).
 STAGE_KEYS = ("layers", "epsilon", "lambda", "steps", "loss", "chamfer_x1e3")
-SOURCE_KEY = "curriculum_sdf_source"
+SOURCE_KEY = "curriculum_sdf_source"  # also on the result collection
+# Only where the source is linked: the library's file path, so a local object with the
+# same name keeps results of its own.
+SOURCE_LIBRARY_KEY = "curriculum_sdf_source_library"
 STAGE_KEY = "curriculum_sdf_stage"
 FINAL_KEY = "curriculum_sdf_final"
 MODEL_KEY = "curriculum_sdf_model"
@@ -34,12 +39,89 @@ PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 METRIC_KEYS = ("chamfer_x1e3",)
 
 
+# Blender 5 keeps at most this many bytes of an ID's name (UTF-8) and silently cuts the rest.
+MAX_NAME_BYTES = 255
+
+
+def _fitted_name(prefix: str, source_name: str, suffix: str) -> str:
+    """``prefix + source_name + suffix`` within Blender's limit: the source part is cut (at
+    a character boundary), so " · stage 2" and " · final" always survive."""
+    room = MAX_NAME_BYTES - len(prefix.encode()) - len(suffix.encode())
+    source = source_name.encode()[:max(room, 0)].decode("utf-8", "ignore")
+    return f"{prefix}{source}{suffix}"
+
+
 def collection_name(source_name: str) -> str:
-    return f"Curriculum SDF: {source_name}"
+    return _fitted_name("Curriculum SDF: ", source_name, "")
 
 
 def stage_object_name(source_name: str, stage: int | None) -> str:
-    return f"{source_name} · final" if stage is None else f"{source_name} · stage {stage}"
+    return _fitted_name("", source_name, " · final" if stage is None else f" · stage {stage}")
+
+
+def library_of(obj: bpy.types.ID) -> str:
+    """The file a linked ID comes from; "" for local data."""
+    return obj.library.filepath if obj.library is not None else ""
+
+
+def source_key(source: bpy.types.Object) -> str:
+    """The key of ``source``'s job and progress entry: the same after a rename."""
+    return f"uid:{source.session_uid}"
+
+
+def find_by_uid(uid: int) -> bpy.types.Object | None:
+    return next((o for o in bpy.data.objects if o.session_uid == uid), None)
+
+
+def is_result(obj: bpy.types.ID | None) -> bool:
+    return obj is not None and isinstance(obj.get(SOURCE_KEY), str)
+
+
+def _belongs_to(data: bpy.types.ID, source_name: str, library: str) -> bool:
+    return data.get(SOURCE_KEY) == source_name and data.get(SOURCE_LIBRARY_KEY, "") == library
+
+
+def _mark(data: bpy.types.ID, source_name: str, library: str) -> None:
+    data[SOURCE_KEY] = source_name
+    if library:
+        data[SOURCE_LIBRARY_KEY] = library
+
+
+def source_of(obj: bpy.types.Object | None) -> tuple[str, str]:
+    """(name, library) of the source ``obj`` belongs to: itself, or a result's source."""
+    if obj is None:
+        return "", ""
+    if is_result(obj):
+        return obj[SOURCE_KEY], obj.get(SOURCE_LIBRARY_KEY, "")
+    return obj.name, library_of(obj)
+
+
+def find_source(source_name: str, library: str = "") -> bpy.types.Object | None:
+    """The source object itself: by name *and* library, as names alone may be shared."""
+    return next((o for o in bpy.data.objects if o.name == source_name
+                 and library_of(o) == library and not is_result(o)), None)
+
+
+def result_collection(source_name: str, library: str = "") -> bpy.types.Collection | None:
+    """The collection a fit of this source put its results in (found by its marker)."""
+    return next((c for c in bpy.data.collections if _belongs_to(c, source_name, library)),
+                None)
+
+
+def job_key(obj: bpy.types.Object | None) -> str:
+    """The key of the job ``obj`` belongs to (as source or result); "" for None.
+
+    A result of a deleted source still leads to the job that is making it.
+    """
+    if obj is None:
+        return ""
+    if not is_result(obj):
+        return source_key(obj)
+    ref = source_of(obj)
+    source = find_source(*ref)
+    if source is not None:
+        return source_key(source)
+    return next((key for key, run in _runs.items() if run.ref == ref), f"gone:{ref}")
 
 
 def type_phrase(obj: bpy.types.Object) -> str:
@@ -56,24 +138,59 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
     """
     if source.type != "MESH":
         raise UserError(f"{source.name} is {type_phrase(source)}, not a mesh")
+    if is_result(source):
+        raise UserError(f"{source.name} is a result of fitting {source[SOURCE_KEY]}; "
+                        f"select {source[SOURCE_KEY]} to fit it again")
     if abs(source.matrix_world.determinant()) < 1e-12:
         raise UserError(f"{source.name} has zero scale")
-    evaluated = source.evaluated_get(context.evaluated_depsgraph_get())
-    mesh = evaluated.to_mesh()
-    try:
-        mesh.calc_loop_triangles()
-        vertices = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
-        mesh.vertices.foreach_get("co", vertices)
-        faces = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
-        mesh.loop_triangles.foreach_get("vertices", faces)
-    finally:
-        evaluated.to_mesh_clear()
-    return check_mesh(vertices.reshape(-1, 3), faces.reshape(-1, 3), source.name)
+    vertices, faces, offset = [], [], 0
+    for evaluated, matrix in _evaluated_parts(context, source):
+        mesh = evaluated.to_mesh()
+        try:
+            mesh.calc_loop_triangles()
+            co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+            mesh.vertices.foreach_get("co", co)
+            tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+            mesh.loop_triangles.foreach_get("vertices", tris)
+        finally:
+            evaluated.to_mesh_clear()
+        co = co.reshape(-1, 3)
+        if matrix is not None:
+            m = np.array(matrix)
+            co = co @ m[:3, :3].T + m[:3, 3]
+        vertices.append(co)
+        faces.append(tris.reshape(-1, 3) + offset)
+        offset += len(co)
+    return check_mesh(np.concatenate(vertices), np.concatenate(faces), source.name)
+
+
+def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
+                     ) -> Iterator[tuple[bpy.types.Object, Matrix | None]]:
+    """The evaluated object, plus the instances its geometry nodes make, each with its
+    matrix relative to the source (None: the source's own frame).
+
+    Instances are not part of the object's own mesh: without them a field of instanced
+    geometry would look empty. A generator because an instance's object is only valid
+    while the depsgraph iteration stands on it.
+    """
+    depsgraph = context.evaluated_depsgraph_get()
+    evaluated = source.evaluated_get(depsgraph)
+    if not evaluated.is_evaluated and (source.modifiers or source.data.shape_keys):
+        # Disabled in viewports (or in an excluded collection): Blender evaluates nothing,
+        # so its base mesh would be fitted without modifiers or shape keys.
+        raise UserError(f"{source.name} is disabled in viewports, so Blender does not "
+                        "evaluate its modifiers; enable it (monitor icon) to fit it")
+    yield evaluated, None
+    inverse = source.matrix_world.inverted()
+    for instance in depsgraph.object_instances:
+        if (instance.is_instance and instance.parent is not None
+                and instance.parent.original == source and instance.object.type == "MESH"):
+            yield instance.object, inverse @ instance.matrix_world
 
 
 def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:
-    """Faces of the mesh a fit uses (modifiers applied), not of the base mesh."""
-    return len(source.evaluated_get(context.evaluated_depsgraph_get()).data.polygons)
+    """Faces of the mesh a fit uses (modifiers applied, instances too), not of the base mesh."""
+    return sum(len(obj.data.polygons) for obj, _ in _evaluated_parts(context, source))
 
 
 def mesh_from_ply(path: str | Path, name: str) -> bpy.types.Mesh:
@@ -112,21 +229,30 @@ listeners: list[Callable[[dict[str, Any]], None]] = []
 class FitRun:
     """Applies one fit's events: progress for the panel, one object per finished stage.
 
-    ``error`` is the worker's own one-line message when it sent one.
+    ``error`` is the worker's own one-line message when it sent one. The earlier fit's
+    result objects of this source are removed when this fit's first object arrives, not
+    before: a refit that fails or is cancelled before producing anything leaves them as
+    they were, and one that produced something leaves no stale stage of the old one.
     """
 
     def __init__(self, source: bpy.types.Object, scene: bpy.types.Scene, layout: str) -> None:
+        self.key = source_key(source)
+        self.uid = source.session_uid
         self.source_name = source.name
+        self.ref = (source.name, library_of(source))
         self.scene_name = scene.name
         self.layout = layout
         # Last known transform: objects created after the source is deleted still line up.
         self.matrix = source.matrix_world.copy()
         self.width = world_width(source)
         self.stages: dict[int, dict[str, Any]] = {}
+        self.made: set[int] = set()  # session_uid of the objects this fit created
         self.error = ""
         self.finished = False
         self.cancelled = False
-        item = properties.progress(self.source_name, create=True)
+        _runs[self.key] = self
+        item = properties.progress(self.key, create=True)
+        item.label = self.source_name
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
         item.done_steps = item.total_steps = item.stage = item.stages = 0
 
@@ -142,7 +268,7 @@ class FitRun:
 
     def _apply(self, event: dict[str, Any]) -> None:
         kind = event.get("event")
-        item = properties.progress(self.source_name, create=True)
+        item = properties.progress(self.key, create=True)
         if kind == "started":
             item.stages, item.total_steps = event["stages"], event["total_steps"]
             item.status = f"Sampling on {event['device']}…"
@@ -180,7 +306,8 @@ class FitRun:
 
     def close(self, error: str, cancelled: bool) -> None:
         """The worker has exited: leave a one-line outcome in the progress entry."""
-        item = properties.progress(self.source_name, create=True)
+        _runs.pop(self.key, None)
+        item = properties.progress(self.key, create=True)
         item.running = False
         if cancelled or self.cancelled:
             item.status, item.error = "Cancelled", ""
@@ -190,15 +317,20 @@ class FitRun:
             item.status, item.error = "Finished" if self.finished else "Stopped", ""
 
     def _collection(self) -> bpy.types.Collection:
-        name = collection_name(self.source_name)
-        collection = bpy.data.collections.get(name) or bpy.data.collections.new(name)
+        """The source's result collection, found by its marker: still the same one after
+        the user renamed it, and left where the user moved it."""
+        collection = result_collection(*self.ref)
+        if collection is None:
+            collection = bpy.data.collections.new(collection_name(self.source_name))
+            _mark(collection, *self.ref)
         scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
-        if collection.name not in scene.collection.children:
+        if (collection != scene.collection
+                and collection not in scene.collection.children_recursive):
             scene.collection.children.link(collection)
         return collection
 
     def _placement(self, stage: int | None) -> Matrix:
-        source = bpy.data.objects.get(self.source_name)
+        source = find_by_uid(self.uid)
         if source is not None:
             self.matrix = source.matrix_world.copy()
         if self.layout != "SIDE_BY_SIDE":
@@ -207,16 +339,18 @@ class FitRun:
         return Matrix.Translation((self.width * k, 0.0, 0.0)) @ self.matrix
 
     def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
-        """Create (or replace a previous run's) result object for ``stage`` (None = final)."""
+        """Create the result object for ``stage`` (None = final); the first one replaces
+        every result of the source's earlier fits."""
+        if not self.made:
+            for old in [o for o in bpy.data.objects if _belongs_to(o, *self.ref)]:
+                remove_object(old)
         name = stage_object_name(self.source_name, stage)
         collection = self._collection()
-        old = bpy.data.objects.get(name)
-        if old is not None and old.get(SOURCE_KEY) == self.source_name:
-            remove_object(old)
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
+        self.made.add(obj.session_uid)
         collection.objects.link(obj)
         obj.matrix_world = self._placement(stage)
-        obj[SOURCE_KEY] = self.source_name
+        _mark(obj, *self.ref)
         obj[STAGE_KEY] = int(info.get("stage", stage or 0))
         for key in STAGE_KEYS:
             if info.get(key) is not None:
@@ -224,6 +358,11 @@ class FitRun:
         if stage is None:
             obj[FINAL_KEY] = True
         return obj
+
+
+# The runs whose worker is running, by job key: a result whose source was deleted still
+# finds the job making it (job_key).
+_runs: dict[str, FitRun | ExtractRun] = {}
 
 
 def push_undo(what: str) -> None:
@@ -255,17 +394,25 @@ def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> Non
         bpy.data.meshes.remove(old)
 
 
-def result_objects(source_name: str) -> list[bpy.types.Object]:
+def result_objects(source_name: str, library: str = "") -> list[bpy.types.Object]:
     """This source's stage objects (final excluded), in stage order."""
     found = [o for o in bpy.data.objects
-             if o.get(SOURCE_KEY) == source_name and not o.get(FINAL_KEY)
+             if _belongs_to(o, source_name, library) and not o.get(FINAL_KEY)
              and o.get(STAGE_KEY) is not None]
     return sorted(found, key=lambda o: o[STAGE_KEY])
 
 
-def final_object(source_name: str) -> bpy.types.Object | None:
+def final_object(source_name: str, library: str = "") -> bpy.types.Object | None:
     return next((o for o in bpy.data.objects
-                 if o.get(SOURCE_KEY) == source_name and o.get(FINAL_KEY)), None)
+                 if _belongs_to(o, source_name, library) and o.get(FINAL_KEY)), None)
+
+
+def final_for(obj: bpy.types.Object | None) -> bpy.types.Object | None:
+    """What Re-extract acts on: ``obj`` itself when it is a final result (a duplicate of
+    one too), else its source's final object."""
+    if obj is not None and is_result(obj) and obj.get(FINAL_KEY):
+        return obj
+    return final_object(*source_of(obj)) if obj is not None else None
 
 
 def stored_path(obj: bpy.types.Object, key: str) -> Path | None:
@@ -333,23 +480,20 @@ def unregister() -> None:
             handlers.remove(handler)
 
 
-def source_name_of(obj: bpy.types.Object | None) -> str:
-    """The source an object belongs to: itself, or the one a result object came from."""
-    if obj is None:
-        return ""
-    return obj.get(SOURCE_KEY) or obj.name
-
-
 class ExtractRun:
     """Re-extract: when the worker succeeds, the final object's mesh is swapped in place."""
 
     def __init__(self, final: bpy.types.Object, out: Path, resolution: int) -> None:
         self.object_name = final.name
-        self.source_name = final[SOURCE_KEY]
+        self.uid = final.session_uid
+        self.ref = source_of(final)
+        self.key = job_key(final)
         self.out = out
         self.resolution = resolution
         self.error = ""
-        item = properties.progress(self.source_name, create=True)
+        _runs[self.key] = self
+        item = properties.progress(self.key, create=True)
+        item.label = self.ref[0]
         item.kind, item.running, item.error = "extract", True, ""
         item.status = f"Re-extracting at {resolution}³…"
 
@@ -359,9 +503,10 @@ class ExtractRun:
             self.error = event.get("message", "unknown error")
 
     def close(self, error: str, cancelled: bool) -> None:
-        item = properties.progress(self.source_name, create=True)
+        _runs.pop(self.key, None)
+        item = properties.progress(self.key, create=True)
         item.running = False
-        obj = bpy.data.objects.get(self.object_name)
+        obj = find_by_uid(self.uid)
         if not (cancelled or self.error or error) and obj is not None and self.out.is_file():
             replace_mesh(obj, self.out, self.resolution)
             push_undo(f"{obj.name} at {self.resolution}³")

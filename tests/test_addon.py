@@ -55,6 +55,12 @@ def source_vertices(obj) -> np.ndarray:
     return co
 
 
+def progress(name: str):
+    """The progress entry of the job of the source named ``name`` (entries are keyed by a
+    session id, so that a rename does not lose the job)."""
+    return next(i for i in bpy.context.window_manager.curriculum_sdf.jobs if i.label == name)
+
+
 def result(name: str):
     return bpy.data.objects.get(name)
 
@@ -205,12 +211,12 @@ def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny
                 seen_while_running.add(f"stage {k}")
         if running and not progress_texts:
             progress_texts.extend(t for t in draw_panel(addon) if t.startswith("Stage "))
-        return jobs.get("Suzanne") is None
+        return not progress("Suzanne").running
 
     tick_until(addon, done)
     assert "stage 1" in seen_while_running
     assert progress_texts and " · step " in progress_texts[0]
-    item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
+    item = progress("Suzanne")
     assert item.status == "Finished" and not item.error and item.total_steps == 2 * TINY_STEPS
     # Side by side: stage k one bounding-box width along +X, the final one after them.
     for k, name in ((1, "stage 1"), (2, "stage 2"), (3, "final")):
@@ -240,10 +246,10 @@ def test_cancel_keeps_imported_stages_and_source_deleted_mid_fit(addon, suzanne,
     assert job.process.poll() is not None
     for _ in range(5):
         jobs.tick()
-    assert jobs.get("Suzanne") is None
+    assert not progress("Suzanne").running
     assert result("Suzanne · stage 1") is not None
     assert result("Suzanne · stage 2") is None and result("Suzanne · final") is None
-    assert bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"].status == "Cancelled"
+    assert progress("Suzanne").status == "Cancelled"
 
 
 def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_preset,
@@ -251,10 +257,10 @@ def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_p
     jobs, operators = addon.addon.jobs, addon.addon.operators
     job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(slow_preset),
                                          output_dir=str(tmp_path / "job")))
-    item = bpy.context.window_manager.curriculum_sdf.jobs["Suzanne"]
+    item = progress("Suzanne")
     tick_until(addon, lambda: item.done_steps > 0)  # killed mid-training
     job.process.kill()
-    tick_until(addon, lambda: jobs.get("Suzanne") is None, timeout=10)
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=10)
     assert item.status == "Failed" and "killed" in item.error
     assert any("killed" in t for t in draw_panel(addon))
     bpy.data.meshes.new("still fine")  # Blender is unharmed
@@ -275,7 +281,7 @@ def test_disabling_the_addon_or_loading_a_file_stops_running_jobs(addon, suzanne
 
     job = start("b")
     bpy.ops.wm.read_homefile(use_empty=True)  # load_pre
-    assert job.process.poll() is not None and addon.addon.jobs.get("Suzanne") is None
+    assert job.process.poll() is not None and not addon.addon.jobs.running()
     assert ADDON_MODULE in bpy.context.preferences.addons
 
 
@@ -305,7 +311,7 @@ def test_bad_input_is_one_error_line_and_no_scene_change(addon, blank_scene, cas
         bpy.ops.object.curriculum_sdf_fit()
     assert "Traceback" not in str(error.value)
     assert len(bpy.data.objects) == objects and not bpy.data.collections
-    assert addon.addon.jobs.get("Thing") is None
+    assert not addon.addon.jobs.running()
 
 
 def test_saved_file_keeps_paths_in_its_folder_relative(addon, blank_scene, tmp_path):

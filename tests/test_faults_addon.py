@@ -47,7 +47,9 @@ def mesh_object(name: str, vertices, faces, edges=()) -> bpy.types.Object:
 
 
 def progress(name: str):
-    return bpy.context.window_manager.curriculum_sdf.jobs[name]
+    """The progress entry of the job of the source named ``name`` (entries are keyed by a
+    session id, so that a rename does not lose the job)."""
+    return next(i for i in bpy.context.window_manager.curriculum_sdf.jobs if i.label == name)
 
 
 def start(addon, obj, preset: Path, folder: Path | str = ""):
@@ -89,7 +91,7 @@ def test_bad_objects_are_refused_in_one_line_leaving_nothing(addon, blank_scene,
     assert "\n" not in str(error.value).strip() and "Traceback" not in str(error.value)
     assert set(bpy.data.objects) == objects and not bpy.data.collections
     assert job_folders(addon) == folders  # its fresh job folder went again
-    assert addon.addon.jobs.get("Thing") is None and not live_children()
+    assert not addon.addon.jobs.running() and not live_children()
 
 
 def test_awkward_object_with_negative_scale_fits(addon, blank_scene, tiny_preset, tmp_path):
@@ -148,7 +150,7 @@ def test_worker_killed_after_a_stage_keeps_that_stage(addon, suzanne, slow_prese
     # What a kill in the middle of writing a mesh leaves (core.fileutil's naming).
     (out / ".stage_2.ply.k1ll3d.tmp").write_bytes(b"ply\nformat binary_lit")
     job.process.send_signal(signal.SIGKILL)
-    tick_until(addon, lambda: addon.addon.jobs.get("Suzanne") is None, timeout=10)
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=10)
     assert progress("Suzanne").status == "Failed" and "killed" in progress("Suzanne").error
     assert len(result("Suzanne · stage 1").data.polygons) > 100
     assert result("Suzanne · final") is None
@@ -162,7 +164,7 @@ def test_ctrl_c_reaching_the_worker_is_a_cancel_not_a_failure(addon, suzanne, sl
     job = start(addon, suzanne, slow_preset, out)
     tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
     job.process.send_signal(signal.SIGINT)
-    tick_until(addon, lambda: addon.addon.jobs.get("Suzanne") is None, timeout=10)
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=10)
     assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
     assert result("Suzanne · stage 1") is not None and result("Suzanne · final") is None
     assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
@@ -222,7 +224,7 @@ def test_undo_mid_fit_keeps_imported_stages(addon, suzanne, tiny_preset, tmp_pat
     bpy.ops.ed.undo()
     assert bpy.data.objects["Suzanne"].location.x == pytest.approx(1.0)
     assert result("Suzanne · stage 1") is not None  # the import was its own undo step
-    tick_until(addon, lambda: addon.addon.jobs.get("Suzanne") is None)
+    tick_until(addon, lambda: not progress("Suzanne").running)
     assert job.error == "" and progress("Suzanne").status == "Finished"
     collection = bpy.data.collections["Curriculum SDF: Suzanne"]
     assert sorted(o.name for o in collection.objects) == [
@@ -237,7 +239,7 @@ def test_deleting_source_and_results_mid_fit(addon, suzanne, tiny_preset, tmp_pa
     bpy.data.objects.remove(result("Suzanne · stage 1"))
     bpy.data.collections.remove(bpy.data.collections["Curriculum SDF: Suzanne"])
     bpy.data.objects.remove(bpy.data.objects["Suzanne"])
-    tick_until(addon, lambda: addon.addon.jobs.get("Suzanne") is None)
+    tick_until(addon, lambda: not progress("Suzanne").running)
     assert progress("Suzanne").status == "Finished"
     # Later stages come back in a new collection, linked to the scene again.
     collection = bpy.data.collections["Curriculum SDF: Suzanne"]
@@ -251,7 +253,7 @@ def test_opening_another_file_mid_fit_stops_it_cleanly(addon, suzanne, slow_pres
     job = start(addon, suzanne, slow_preset, out)
     tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
     bpy.ops.wm.read_homefile(use_empty=True)
-    assert job.process.poll() is not None and addon.addon.jobs.get("Suzanne") is None
+    assert job.process.poll() is not None and not addon.addon.jobs.running()
     assert not [o for o in bpy.data.objects if o.get("curriculum_sdf_source")]
     assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
     assert (out / "stage_1.ply").is_file()  # what was done is kept on disk

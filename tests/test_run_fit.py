@@ -40,7 +40,8 @@ lambda = 0.5
 STAGES = 3
 
 # A saved scene: a moved, scaled, render-hidden mesh "Blob", a camera, an empty, a mesh of
-# three points "Points", nothing selected.
+# three points "Points", a mesh "InExcluded" in an excluded collection, and the selected
+# final object "Gone · final" of an earlier fit (a result, so no source by default).
 MAKE_SCENE = """\
 import sys, bpy, bmesh
 bpy.ops.wm.read_homefile(use_empty=True)
@@ -57,6 +58,15 @@ bpy.context.scene.collection.objects.link(bpy.data.objects.new("Empty", None))
 points = bpy.data.meshes.new("Points")
 points.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [])
 bpy.context.scene.collection.objects.link(bpy.data.objects.new("Points", points))
+excluded = bpy.data.collections.new("Excluded")
+bpy.context.scene.collection.children.link(excluded)
+excluded.objects.link(bpy.data.objects.new("InExcluded", mesh.copy()))
+bpy.context.view_layer.layer_collection.children["Excluded"].exclude = True
+old = bpy.data.objects.new("Gone · final", mesh.copy())
+bpy.context.scene.collection.objects.link(old)
+old["curriculum_sdf_source"], old["curriculum_sdf_stage"] = "Gone", 2
+old["curriculum_sdf_final"] = True
+old.select_set(True)
 bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
 """
 
@@ -286,8 +296,21 @@ ERRORS = {
     "mesh as .blend": (["{dir}/garbage.obj"], False,
                        "error: {dir}/garbage.obj: a mesh file, not a .blend; fit it with "
                        "--mesh {dir}/garbage.obj", 2),
-    "bad preset": (["--demo", "--preset", "nope"], False, "error: unknown preset 'nope'", 2),
+    "bad preset": (["--demo", "--preset", "nope"], False, "error: preset 'nope' not found", 2),
+    # Only an earlier result is selected: it is no source.
     "nothing selected": (["{blend}"], True, "error: nothing to fit", 2),
+    "no .blend, no target": ([], False, "error: nothing to fit: open a .blend", 2),
+    "result as object": (["{blend}", "--object", "Gone · final"], True,
+                         "error: Gone · final is a result of fitting Gone", 2),
+    # Checked up front: Blob is not fitted first.
+    "excluded collection": (["{blend}", "--object", "Blob", "--object", "InExcluded",
+                             "--out", "{dir}/refused/excluded"], True,
+                            "error: --object InExcluded: not in view layer", 2),
+    "render not png": (["--demo", "--render", "{dir}/refused/sheet.jpg"], False,
+                       "error: --render {dir}/refused/sheet.jpg: the file name must end in "
+                       ".png", 2),
+    "python not on PATH": (["--demo", "--python", "no-such-python3.99"], False,
+                           "error: --python no-such-python3.99: not found on PATH", 2),
     "out not empty": (["--demo", "--out", "{dir}"], False, "error: --out", 2),
     # Existing files are only replaced with --overwrite: here the .blend that was opened.
     "save exists": (["{blend}", "--object", "Blob", "--save", "{blend}"], True,
@@ -383,6 +406,17 @@ def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path,
         assert not [p for p in (workdir / "failed").glob("*") if p.suffix == ".blend"]
     assert not (workdir / "refused").exists()  # no output folder for a refused run
     assert (workdir / "scene.blend").stat().st_mtime_ns == scene_written
+
+
+def test_job_folders_are_unique_per_object(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    import run_fit
+
+    objects = [SimpleNamespace(name=n) for n in ("Cube.001", "Cube_001", "cube_001", "Cube")]
+    folders = run_fit.job_folders(objects, tmp_path)
+    assert len({f.name.lower() for f in folders}) == 4
+    assert run_fit.job_folders(objects[:1], tmp_path) == [tmp_path]
 
 
 # --- Ctrl+C -----------------------------------------------------------------------------
