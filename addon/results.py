@@ -321,7 +321,11 @@ class FitRun:
         the user renamed it, and left where the user moved it."""
         collection = result_collection(*self.ref)
         if collection is None:
-            collection = bpy.data.collections.new(collection_name(self.source_name))
+            # An unmarked one of that name: made by an add-on version before the marker.
+            name = collection_name(self.source_name)
+            found = bpy.data.collections.get(name)
+            collection = (found if found is not None and found.library is None
+                          and SOURCE_KEY not in found else bpy.data.collections.new(name))
             _mark(collection, *self.ref)
         scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
         if (collection != scene.collection
