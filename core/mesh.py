@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -14,6 +16,17 @@ READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
 # Below this thickness relative to its size a mesh encloses no volume, so "inside" is undefined.
 _FLAT_RATIO = 1e-6
+# A shell enclosing less than this times the cube of the mesh's diagonal (a cube about 1/200 of
+# the diagonal wide: a cell of the final 256^3 extraction) is too small for a fit to show, so
+# which way it faces is not worth a winding-number query: it follows the mesh as a whole.
+_NEGLIGIBLE_VOLUME = 1e-7
+# How far off its largest face, relative to that face's size, a shell is probed: far above
+# rounding, far below the gap to any other surface.
+_PROBE_OFFSET = 1e-4
+# OBJ statements whose vertex references may count back from the current position.
+_OBJ_REFERENCES = (b"f", b"l", b"p")
+# What those references count, in the order of the parts of a "v/vt/vn" reference.
+_OBJ_COUNTED = {b"v": "vertex", b"vt": "texture coordinate", b"vn": "normal"}
 
 
 @dataclass(frozen=True)
@@ -36,12 +49,92 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     import trimesh
 
     try:
-        loaded = trimesh.load(path, force="mesh", process=False)
+        source, options = _trimesh_source(path)
+        loaded = trimesh.load(source, force="mesh", process=False, **options)
+    except UserError:
+        raise
     except Exception as exc:  # trimesh raises many types for corrupt files
         raise UserError(f"{path}: cannot read mesh ({_read_error(exc)[:200]})") from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
-    return facing_out(consistent_winding(check_mesh(vertices, faces, str(path))))
+    mesh = check_mesh(vertices, faces, str(path))
+    merged = _merge_equal_vertices(mesh.vertices)  # both repairs need it, and it is a sort
+    return facing_out(consistent_winding(mesh, merged), merged)
+
+
+def _trimesh_source(path: Path) -> tuple[Path | io.BytesIO, dict[str, object]]:
+    """What trimesh is given to read ``path``: the file, or an OBJ with absolute indices.
+
+    trimesh counts an OBJ's negative indices back from the end of the file instead of from
+    where they stand, so every part written with them would land on the last part's vertices.
+    """
+    if path.suffix.lower() != ".obj":
+        return path, {}
+    data = path.read_bytes()
+    if not _has_relative_index(data):
+        return path, {}  # the common file is read exactly as before
+    import trimesh
+
+    # The resolver still finds the material files beside the mesh.
+    return io.BytesIO(_absolute_obj_indices(data, str(path))), {
+        "file_type": "obj", "resolver": trimesh.resolvers.FilePathResolver(path)}
+
+
+def _has_relative_index(data: bytes) -> bool:
+    """Whether OBJ text may hold a negative index: a '-' on an f, l or p line.
+
+    Vectorised, as it reads every OBJ (about 4% of trimesh's own time on a 2M-face one). A '-'
+    in a comment there, or on an indented line, says yes too: that only costs the rewrite.
+    """
+    text = np.frombuffer(data, dtype=np.uint8)
+    dash = np.flatnonzero(text == ord("-"))
+    if not len(dash):
+        return False
+    start = np.concatenate([[0], np.flatnonzero(text[:-1] == ord("\n")) + 1])
+    first, second = text[start], text[np.minimum(start + 1, len(text) - 1)]
+    blank = np.frombuffer(b" \t", dtype=np.uint8)
+    keyword = np.frombuffer(b"".join(_OBJ_REFERENCES), dtype=np.uint8)
+    statement = np.isin(first, keyword) & np.isin(second, blank) | np.isin(first, blank)
+    # The runs of such lines as byte ranges, beginnings and ends alternating: a dash lies
+    # in one when an odd number of these bounds come before it.
+    toggles = np.flatnonzero(np.diff(statement, prepend=False, append=False))
+    bounds = np.append(start, len(text))[toggles]
+    return bool((np.searchsorted(bounds, dash, side="right") % 2).any())
+
+
+def _absolute_obj_indices(data: bytes, name: str) -> bytes:
+    """The OBJ text with each negative index replaced by the absolute one it stands for.
+
+    Index -k names the k-th most recent vertex (texture coordinate, normal) at its line, so
+    one pass with a running count of each resolves them all.
+    """
+    count = dict.fromkeys(_OBJ_COUNTED, 0)
+    lines = data.split(b"\n")
+    for number, line in enumerate(lines, 1):
+        keyword = line.split(None, 1)[:1]
+        if keyword and keyword[0] in count:
+            count[keyword[0]] += 1
+        elif keyword and keyword[0] in _OBJ_REFERENCES and b"-" in line:
+            words = line.partition(b"#")[0].split()  # a trailing comment is dropped
+            refs = [_absolute_reference(ref, count, f"{name}: line {number}") for ref in words[1:]]
+            lines[number - 1] = b" ".join([keyword[0], *refs])
+    return b"\n".join(lines)
+
+
+def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> bytes:
+    """One "v/vt/vn" reference (each part optional) with its negative indices made absolute."""
+    parts = ref.split(b"/")
+    for slot, (kind, what) in enumerate(list(_OBJ_COUNTED.items())[: len(parts)]):
+        text = parts[slot]
+        # Anything else (absolute, empty, "-0", garbage) is left for trimesh to judge.
+        if not (text[:1] == b"-" and text[1:].isdigit() and int(text) < 0):
+            continue
+        index = count[kind] + int(text) + 1
+        if index < 1:
+            raise UserError(f"{where}: index {int(text)} points before the first {what} "
+                            f"({count[kind]} so far)")
+        parts[slot] = b"%d" % index
+    return b"/".join(parts)
 
 
 def _read_error(exc: Exception) -> str:
@@ -55,17 +148,20 @@ def _read_error(exc: Exception) -> str:
     return one_line(exc)
 
 
-def consistent_winding(mesh: Mesh) -> Mesh:
+def consistent_winding(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     """Flip the faces whose winding disagrees with their neighbours'.
 
     The distance's sign comes from the winding number, which a flipped face turns wrong
     all around it. Each connected patch keeps the orientation of most of its area, so a
     mostly right mesh is repaired while a patch that is inside out as a whole (the wall of
     a cavity) keeps its own. Needs libigl, so it runs in the worker, not in Blender.
+    ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` when the caller has it already.
     """
     import igl
 
-    faces = _merge_equal_vertices(mesh.vertices)[mesh.faces]
+    if merged is None:
+        merged = _merge_equal_vertices(mesh.vertices)
+    faces = merged[mesh.faces]
     # Consistent neighbours run a shared edge in opposite directions, so when no directed
     # edge occurs twice there is nothing to repair (the common case, and a cheap test).
     directed = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2) @ [len(mesh.vertices), 1])
@@ -87,18 +183,87 @@ def consistent_winding(mesh: Mesh) -> Mesh:
     return Mesh(vertices=mesh.vertices, faces=faces)
 
 
-def facing_out(mesh: Mesh) -> Mesh:
-    """Flip every face of a mesh that is inside out as a whole (negative enclosed volume).
+def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
+    """Turn outwards each shell (connected part) that is inside out; keep cavities' walls.
 
-    Exporters and flipped normals produce such meshes; the winding number is then -1
-    inside, the whole volume would count as outside and the fit would find no surface. A
-    cavity (an inner wall facing in) encloses less than its outer shell, so it stays.
+    Exporters and flipped normals produce inside-out shells: their winding number is -1
+    inside, so their volume would count as outside and the fit would lose them. A shell
+    facing in (negative enclosed volume) is a cavity only where the rest of the mesh is
+    solid around it. ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
     """
-    tri = mesh.triangles - mesh.vertices.mean(axis=0)  # centred: less cancellation
-    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
-    if volume >= 0:
+    if merged is None:
+        merged = _merge_equal_vertices(mesh.vertices)
+    shell, count = _shells(mesh.faces, merged)
+    face_shell = shell[mesh.faces[:, 0]]
+    # An open shell encloses no volume, but measured from its own centre the "volume" still
+    # says which way most of it faces: for a scan with holes it is nearly the real volume,
+    # for a bowl it is positive with the bulge facing out. The whole-mesh test has always
+    # judged open meshes so, and open shells are judged like closed ones.
+    weight = np.maximum(np.bincount(shell, minlength=count), 1)[:, None]
+    centre = np.stack([np.bincount(shell, axis, count) for axis in mesh.vertices.T], 1) / weight
+    tri = mesh.triangles - centre[face_shell][:, None]  # centred: less cancellation
+    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+    del tri
+    volume = np.bincount(face_shell, signed, count) / 6.0
+    size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    judged = np.flatnonzero(np.abs(volume) > _NEGLIGIBLE_VOLUME * size**3)
+    # Shells too small to judge follow the mesh as a whole, as all shells did once; with no
+    # judged shell facing in there is no cavity to tell from a solid, and nothing to query.
+    flip = np.full(count, volume.sum() < 0)
+    flip[judged] = (volume[judged] < 0).any() and _inside_out(
+        mesh, face_shell, judged, volume[judged])
+    if not flip.any():
         return mesh
-    return Mesh(vertices=mesh.vertices, faces=mesh.faces[:, ::-1].copy())
+    faces = mesh.faces.copy()
+    turn = flip[face_shell]
+    faces[turn] = faces[turn][:, ::-1]
+    return Mesh(vertices=mesh.vertices, faces=faces)
+
+
+def _inside_out(
+    mesh: Mesh, face_shell: np.ndarray, shells: np.ndarray, volume: np.ndarray
+) -> np.ndarray:
+    """Whether each of ``shells`` (enclosing ``volume``, signed) is to be turned around.
+
+    Just outside a shell its own winding number is 0, so the winding number there is that
+    of the rest of the mesh: about 1 in solid, 0 in empty space, -1 inside a shell that is
+    itself inside out. A shell facing in is a cavity in solid, an inside-out solid in empty
+    space; a shell facing out inside an inside-out one is that solid's cavity, flipped with
+    it. Turning the whole mesh around turns every answer around, so the order of the shells
+    does not matter, and one batched query decides them all.
+    """
+    from .geometry import winding_number
+
+    if len(shells) == 1:
+        return volume < 0  # alone (a whole mesh inside out, the usual case): nothing around it
+    tri = mesh.triangles
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(normal, axis=1)
+    # The largest face of each shell: sorted by shell, then by area, its last one.
+    order = np.lexsort((area, face_shell))
+    largest = order[np.searchsorted(face_shell[order], shells, side="right") - 1]
+    # Off the face on the shell's outer side: along the normal if it faces out, else against it.
+    offset = np.sign(volume) * _PROBE_OFFSET / np.sqrt(area[largest])
+    probe = tri[largest].mean(axis=1) + offset[:, None] * normal[largest]
+    outside = winding_number(mesh.vertices, mesh.faces, probe)
+    return outside < np.where(volume < 0, 0.5, -0.5)
+
+
+def _shells(faces: np.ndarray, merged: np.ndarray) -> tuple[np.ndarray, int]:
+    """The connected part of each vertex (linked through faces, equal positions as one), and
+    how many there are. Shells touching at a single vertex count as one."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    nodes = int(merged.max()) + 1
+    ends = merged[faces]
+    # Two edges per face link all three corners; weak connectivity needs no symmetric copy.
+    links = coo_matrix(
+        (np.ones(2 * len(faces), dtype=bool), (ends[:, :2].ravel(), ends[:, 1:].ravel())),
+        shape=(nodes, nodes),
+    )
+    count, part = connected_components(links, directed=True, connection="weak")
+    return part[merged], int(count)
 
 
 def _merge_equal_vertices(vertices: np.ndarray) -> np.ndarray:

@@ -1,0 +1,156 @@
+"""Loading repairs: inside-out parts turned outwards, OBJ's relative indices resolved."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh.creation as tc
+
+from core import geometry
+from core.errors import UserError
+from core.geometry import signed_distance
+from core.mesh import _absolute_obj_indices, _has_relative_index, load_mesh
+
+from .helpers import box, write_obj
+
+Part = tuple[np.ndarray, np.ndarray]
+
+
+def combine(parts: list[Part]) -> Part:
+    vertices = np.concatenate([v for v, _ in parts])
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return vertices, np.concatenate([f + k for (_, f), k in zip(parts, offsets, strict=True)])
+
+
+def flipped(part: Part) -> Part:
+    return part[0], part[1][:, ::-1]
+
+
+def sphere(centre: tuple[float, float, float], radius: float) -> Part:
+    s = tc.icosphere(subdivisions=2, radius=radius)
+    return np.asarray(s.vertices) + centre, np.asarray(s.faces)
+
+
+def cube(centre: tuple[float, float, float], half: float) -> Part:
+    c = np.asarray(centre)
+    return box(tuple(c - half), tuple(c + half))
+
+
+def soup(part: Part) -> Part:
+    """The same triangles with no shared vertices, as STL files store them."""
+    vertices, faces = part
+    return vertices[faces].reshape(-1, 3), np.arange(faces.size).reshape(-1, 3)
+
+
+# A solid with a cavity holding an island, and two separate solids; each point is in
+# (True) or out of the solid they make.
+SHELL, CAVITY, ISLAND = cube((0, 0, 0), 1.0), cube((0, 0, 0), 0.6), cube((0, 0, 0), 0.3)
+BALL, BLOCK = sphere((3, 0, 0), 0.5), cube((0, 3, 0), 0.3)
+PROBES = {(0.8, 0, 0): True, (0.45, 0, 0): False, (0, 0, 0): True, (3, 0, 0): True,
+          (0, 3, 0): True, (2, 0, 0): False, (0, 2, 0): False, (3, 3, 0): False}
+
+
+def inside(path: Path) -> list[bool]:
+    mesh = load_mesh(path)
+    return list(signed_distance(mesh.vertices, mesh.faces, np.array(list(PROBES))) < 0)
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, soup], ids=["shared vertices", "soup"])
+@pytest.mark.parametrize("parts", [
+    # The separate block alone inside out: it used to count as a cavity, and vanish.
+    [SHELL, flipped(CAVITY), ISLAND, BALL, flipped(BLOCK)],
+    # The hollow solid inside out as a whole (larger than the rest, so the whole mesh's
+    # volume is negative): it used to turn everything else inside out instead.
+    [flipped(SHELL), CAVITY, flipped(ISLAND), BALL, BLOCK],
+], ids=["one part inside out", "a hollow part inside out"])
+def test_each_inside_out_part_is_turned_outwards_and_cavities_stay(tmp_path, parts, layout):
+    path = write_obj(tmp_path / "parts.obj", *layout(combine(parts)))
+    assert inside(path) == list(PROBES.values())
+
+
+def test_an_open_part_inside_out_is_turned_outwards(tmp_path):
+    # Open, its volume is only a guess from its own centre; a box with one side missing
+    # still has most of its faces turned one way.
+    vertices, faces = BLOCK
+    open_block = (vertices, faces[2:])
+    path = write_obj(tmp_path / "open.obj", *combine([SHELL, BALL, flipped(open_block)]))
+    mesh = load_mesh(path)
+    assert signed_distance(mesh.vertices, mesh.faces, np.array([[0, 3, 0]]))[0] < 0
+
+
+def test_thousands_of_tiny_pieces_cost_one_small_query(tmp_path, monkeypatch):
+    rng = np.random.default_rng(0)
+    # A scan's dust: specks of every orientation, too small for a fit to show.
+    specks = [cube(tuple(rng.uniform(-4, 4, 3)), 1e-3) for _ in range(3000)]
+    specks = [flipped(s) if k % 2 else s for k, s in enumerate(specks)]
+    path = write_obj(tmp_path / "dusty.obj", *combine([BALL, flipped(BLOCK), *specks]))
+    queries: list[int] = []
+
+    def counted(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+        queries.append(len(points))
+        return real(vertices, faces, points)
+
+    real = geometry.winding_number
+    monkeypatch.setattr(geometry, "winding_number", counted)
+    mesh = load_mesh(path)
+    assert signed_distance(mesh.vertices, mesh.faces, np.array([[0, 3, 0]]))[0] < 0
+    assert queries == [2]  # one batch, one point for each of the ball and the block
+
+
+def two_cubes_obj(path: Path, first_face: str = "f -8 -7 -5 -6") -> Path:
+    """Two unit cubes, each written as its 8 vertices and then quads counting back."""
+    corners = [f"v {x} {y} {z}" for x in (0, 1) for y in (0, 1) for z in (0, 1)]
+    quads = [first_face, "f -4 -2 -1 -3", "f -8 -4 -3 -7", "f -6 -5 -1 -2", "f -8 -6 -2 -4",
+             "f -7 -3 -1 -5"]
+    moved = [f"v {x + 3} {y} {z}" for x in (0, 1) for y in (0, 1) for z in (0, 1)]
+    path.write_text("\n".join(corners + quads + moved + quads) + "\n")
+    return path
+
+
+def test_obj_negative_indices_count_back_from_where_they_stand(tmp_path):
+    mesh = load_mesh(two_cubes_obj(tmp_path / "two.obj"))
+    assert mesh.vertices.shape == (16, 3) and mesh.faces.shape == (24, 3)
+    sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[0.5, 0.5, 0.5], [3.5, 0.5, 0.5]]))
+    assert (sdf < 0).all()  # both cubes are there
+
+
+def test_obj_relative_references_of_every_form_are_made_absolute():
+    text = (b"v 0 0 0\nvt 0 0\nvn 0 0 -1\nv 1 0 0\nv 0 1 0\nvt 1 0\nvn 0 0 1\n"
+            b"f -3/-2/-2 -2/-1/-1 -1/-1/-1 # a comment-with-dashes\n"
+            b"  f 1//-1 -2//-2 3 -1\nl -3 -1\np -1\nv -1 -1 -1\nf -4/1 -1/2 2\r\n")
+    assert _absolute_obj_indices(text, "x.obj") == (
+        b"v 0 0 0\nvt 0 0\nvn 0 0 -1\nv 1 0 0\nv 0 1 0\nvt 1 0\nvn 0 0 1\n"
+        b"f 1/1/1 2/2/2 3/2/2\n"
+        b"f 1//2 2//1 3 3\nl 1 3\np 3\nv -1 -1 -1\nf 1/1 4/2 2\n")
+
+
+def test_obj_index_before_the_first_vertex_is_a_one_line_error(tmp_path):
+    path = two_cubes_obj(tmp_path / "bad.obj", first_face="f -9 -7 -5 -6")
+    with pytest.raises(UserError) as failure:
+        load_mesh(path)
+    message = str(failure.value)
+    assert message == f"{path}: line 9: index -9 points before the first vertex (8 so far)"
+
+
+def test_only_objs_with_negative_indices_are_rewritten(tmp_path, monkeypatch):
+    assert not _has_relative_index(b"v -1 -2 -3\nvn 0 -1 0\nvt -0.5 1\nf 1 2 3\n# -1\n")
+    assert not _has_relative_index(b"")
+    for text in (b"f -1 -2 -3", b"v 0 0 0\nf 1 2/-1 3\n", b"v 0 0 0\n\tf 1 -2 3\n",
+                 b"l 1 -1\n", b"v 0 0 0\r\np -1\r\n"):
+        assert _has_relative_index(text), text
+    import trimesh
+
+    given = []
+    real = trimesh.load
+
+    def recorded(source: object, **options: object) -> object:
+        given.append(source)
+        return real(source, **options)
+
+    monkeypatch.setattr(trimesh, "load", recorded)
+    plain = write_obj(tmp_path / "plain.obj", *BLOCK)
+    load_mesh(plain)
+    load_mesh(two_cubes_obj(tmp_path / "two.obj"))
+    assert given[0] == plain and not isinstance(given[1], Path)  # plain read as before
