@@ -24,7 +24,9 @@ if TYPE_CHECKING:
     from .mesh import Mesh
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
+EXIT_CANCELLED = 130  # 128 + SIGINT, what shells report for Ctrl+C
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
+OUT_OF_MEMORY_SAMPLE = "out of memory: try fewer --points"
 
 
 def load_input(spec: str) -> Mesh:
@@ -80,28 +82,44 @@ def _is_pipe(stream: TextIO) -> bool:
 
 
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .fileutil import check_output_dir
+    from .device import check_device_name
+    from .fileutil import check_output_dir, is_fit_output
     from .schedule import check_resolution, check_seed, load_preset
 
     # Everything a typo can break is checked before torch is imported (2-3 s), so the
     # user's mistake comes back at once, and before any folder is made.
     check_seed("--seed", args.seed)
+    check_device_name(args.device)
     schedule = load_preset(args.preset)
-    mesh = load_input(args.mesh)
     for label, value in (("--resolution", args.resolution),
                          ("--stage-resolution", args.stage_resolution)):
         if value is not None:
             check_resolution(label, value)
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
     check_output_dir(out_dir, args.overwrite)
+    source = Path(args.mesh)
+    if (source.is_file() and Path(os.path.abspath(source)).parent == Path(os.path.abspath(out_dir))
+            and is_fit_output(source.name)):
+        raise UserError(f"{source}: is the input mesh, and the fit writes a file of that name "
+                        "in --out; choose another --out")
+    mesh = load_input(args.mesh)
 
     from .pipeline import run_fit  # which checks the device before it makes the folder
 
     cancel = _stdin_cancel_flag() if args.events else None
+    finished: dict = {}
     for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                          precision=args.precision, resolution=args.resolution,
                          stage_resolution=args.stage_resolution, cancel=cancel):
         emit(event)
+        finished = event
+    if finished.get("no_surface") and not args.events:
+        # The event stream says it in `finished`; a script reading only the exit status
+        # must not take a folder without final.ply for a result.
+        print(f"error: the fitted field has no surface at {finished['final']['resolution']}³, "
+              "so there is no final.ply (a part thinner than a grid cell? try a larger "
+              f"--resolution with `extract {Path(finished['model'])}`)", file=sys.stderr)
+        return EXIT_INTERNAL
     return EXIT_OK
 
 
@@ -111,13 +129,13 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
     from .fileutil import check_output_file
     from .samples import sample_sdf, save_samples
-    from .schedule import SamplingSettings, check_seed
+    from .schedule import MAX_SAMPLES, SamplingSettings, check_seed
 
     check_seed("--seed", args.seed)
-    mesh = load_input(args.mesh)
+    if not 100 <= args.points <= MAX_SAMPLES:
+        raise UserError(f"--points must be 100..{MAX_SAMPLES} (got {args.points})")
     check_output_file(Path(args.out), ".npz", Path(args.mesh))
-    if args.points < 100:
-        raise UserError(f"--points must be at least 100 (got {args.points})")
+    mesh = load_input(args.mesh)
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
     t0 = time.perf_counter()
     samples = sample_sdf(mesh, settings, args.seed)
@@ -128,13 +146,14 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    from .device import check_device_name, resolve_device, resolve_precision
     from .fileutil import check_output_file
     from .schedule import check_resolution
 
     check_resolution("--resolution", args.resolution)
+    check_device_name(args.device)
     check_output_file(Path(args.out), ".ply", Path(args.model))
 
-    from .device import resolve_device
     from .extraction import extract_surface
     from .modelfile import load_model
     from .network import sdf_field
@@ -142,7 +161,9 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
     device = resolve_device(args.device)
     model = load_model(args.model, device)
-    surface = extract_surface(sdf_field(model.net, model.active_layers, device),
+    # The fit's own number format by default, so the same resolution gives the same mesh.
+    precision = resolve_precision(args.precision or model.precision, device)
+    surface = extract_surface(sdf_field(model.net, model.active_layers, device, precision),
                               args.resolution, device=device)
     if surface is None:
         raise UserError(f"{args.model}: the field has no surface (no zero crossing)")
@@ -152,7 +173,7 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .schedule import list_presets, load_preset, schedule_to_dict
+    from .schedule import list_presets, load_preset, schedule_to_dict, user_preset_dir
 
     if args.action == "list" and (args.name or args.json):
         raise UserError("presets list takes no name and no --json; use: presets show NAME --json")
@@ -173,6 +194,9 @@ def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     for preset in list_presets():
         kind = "" if preset["builtin"] else " (user)"
         print(f"{preset['name']:<10}{kind} {preset['description']}")
+    user = user_preset_dir()
+    if user is not None and not user.is_dir():
+        print(f"(no user presets: CURRICULUM_SDF_USER_PRESETS names {user}, not a folder)")
     return EXIT_OK
 
 
@@ -208,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     extract.add_argument("model")
     extract.add_argument("--resolution", type=int, default=256)
     extract.add_argument("--device", default="auto")
+    extract.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
+                         help="number format (default: the one the fit used)")
     extract.add_argument("--out", required=True)
     extract.set_defaults(run=cmd_extract)
 
@@ -253,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
 
         emit = ProgressBar().show
 
+    out_of_memory = OUT_OF_MEMORY_SAMPLE if args.command == "sample" else OUT_OF_MEMORY
+
     def fail(kind: str, message: str, code: int) -> int:
         if events:
             emit({"event": "error", "kind": kind, "message": message})
@@ -262,9 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     def stopped() -> int:
         if events:
             emit({"event": "cancelled"})
-            return EXIT_OK
-        print("cancelled", file=sys.stderr)
-        return 130
+        else:
+            print("cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
 
     try:
         if getattr(args, "out", None) is not None and not str(args.out).strip():
@@ -275,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     except (Cancelled, KeyboardInterrupt):
         return stopped()
     except MemoryError:
-        return fail("memory", OUT_OF_MEMORY, EXIT_INTERNAL)
+        return fail("memory", out_of_memory, EXIT_INTERNAL)
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
         return fail("io", f"{where}{exc.strerror or one_line(exc)}", EXIT_INTERNAL)
@@ -287,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                         EXIT_INTERNAL)
         if isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc):
             # torch's CPU allocator fails with a plain RuntimeError, not MemoryError.
-            return fail("memory", OUT_OF_MEMORY, EXIT_INTERNAL)
+            return fail("memory", out_of_memory, EXIT_INTERNAL)
         fd, log = tempfile.mkstemp(prefix="curriculum-sdf-error-", suffix=".log")
         with os.fdopen(fd, "w") as f:
             traceback.print_exc(file=f)

@@ -2,17 +2,30 @@
 
 from __future__ import annotations
 
-import torch
+import re
+from typing import TYPE_CHECKING
 
 from .errors import UserError
+
+# torch is imported in the functions that use it: the command line checks a device name
+# before it pays the seconds torch takes to import.
+if TYPE_CHECKING:
+    import torch
 
 DEVICES = ("auto", "cpu", "cuda")
 
 
+def check_device_name(name: str) -> None:
+    """A device torch could mean (``cuda:1`` too); whether it exists is resolve_device's."""
+    if name not in DEVICES and not re.fullmatch(r"cuda:[0-9]+", name):
+        raise UserError(f"unknown device {name!r} (use auto, cpu or cuda)")
+
+
 def resolve_device(name: str) -> torch.device:
     """``auto`` picks CUDA when torch can use it; asking for CUDA without it is a user error."""
-    if name not in DEVICES and not name.startswith("cuda:"):
-        raise UserError(f"unknown device {name!r} (use auto, cpu or cuda)")
+    check_device_name(name)
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
@@ -25,6 +38,8 @@ def resolve_device(name: str) -> torch.device:
 
 def cpu_has_fast_bf16() -> bool:
     """AMX or AVX512-BF16: where bf16 matmuls run several times faster than fp32."""
+    import torch
+
     cpu = torch.cpu
     return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)()
                 or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
@@ -33,6 +48,8 @@ def cpu_has_fast_bf16() -> bool:
 def resolve_precision(name: str, device: torch.device) -> str:
     """``auto`` uses bf16 autocast only where the hardware makes it pay; else fp32."""
     if name == "auto":
+        import torch
+
         if device.type == "cuda":
             return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
         return "bf16" if cpu_has_fast_bf16() else "fp32"
@@ -42,4 +59,6 @@ def resolve_precision(name: str, device: torch.device) -> str:
 
 
 def autocast(device: torch.device, precision: str) -> torch.autocast:
+    import torch
+
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")

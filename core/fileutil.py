@@ -3,6 +3,7 @@ one, and a new fit never mixes into an earlier one's folder."""
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import tempfile
@@ -11,6 +12,16 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import UserError
+
+# Only on Windows, whose locks need a file (see hold_folder).
+LOCK_NAME = ".curriculum-sdf.lock"
+# What a fit writes into its folder; nothing else there is its to replace or delete.
+FIT_OUTPUTS = ("report.json", "model.pt", "final.ply", "stage_*.ply")
+
+
+def is_fit_output(name: str) -> bool:
+    """Whether a file of this name in a fit's folder is one the fit writes."""
+    return any(fnmatch.fnmatchcase(name, pattern) for pattern in FIT_OUTPUTS)
 
 
 @contextmanager
@@ -36,13 +47,57 @@ def atomic_path(path: str | os.PathLike) -> Iterator[str]:
         raise
 
 
-def remove_temporaries(folder: str | os.PathLike) -> None:
+def remove_temporaries(folder: str | os.PathLike, names: tuple[str, ...] = ("*",)) -> None:
     """Delete what :func:`atomic_path` left in ``folder`` when its writer was killed.
 
-    Only for a folder whose writer is known to be gone: a live one's file would vanish.
+    ``names`` are globs of the files whose temporaries go, so a fit clears only its own and
+    not a user's ``.draft.tmp``. Only for a folder whose writer is known to be gone (see
+    :func:`hold_folder`): a live one's file would vanish.
     """
-    for tmp in Path(folder).glob(".*.tmp"):
-        tmp.unlink(missing_ok=True)
+    for name in names:
+        for tmp in Path(folder).glob(f".{name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def hold_folder(folder: Path) -> Iterator[None]:
+    """Keep ``folder`` to this process while the block runs: a second writer is refused.
+
+    Two fits into one folder would interleave their meshes and delete each other's
+    temporaries. The lock is the operating system's, so a killed holder releases it.
+    """
+    if os.name == "nt":
+        import msvcrt
+
+        # Windows locks byte ranges of files, not folders; the file stays, and is hidden
+        # from check_output_dir's test for an empty folder.
+        handle = open(folder / LOCK_NAME, "a+b")
+        try:
+            msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
+        except OSError:
+            handle.close()
+            raise _busy(folder) from None
+        try:
+            yield
+        finally:
+            handle.close()
+        return
+    import fcntl
+
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _busy(folder) from None
+        yield
+    finally:
+        os.close(fd)  # which releases the lock
+
+
+def _busy(folder: Path) -> UserError:
+    return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
+                     "choose another --out")
 
 
 def _umask() -> int:
@@ -57,12 +112,26 @@ def write_json(path: str | os.PathLike, data: object) -> None:
 
 
 def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
-    """Refuse to mix a new fit into an earlier one's folder."""
+    """Refuse to mix a new fit into an earlier one's folder, or one that cannot be made."""
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
+    entries = ({entry.name for entry in out_dir.iterdir()} - {LOCK_NAME}
+               if out_dir.is_dir() else set())
+    if entries and not overwrite:
         raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
                         "choose another --out or pass --overwrite")
+    _check_writable(out_dir)
+
+
+def _check_writable(path: Path) -> None:
+    """The nearest existing folder at or above ``path`` must take new files."""
+    existing = Path(os.path.abspath(path))
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"{path}: cannot be made, {existing} is a file")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"{path}: cannot write in {existing} (permission denied)")
 
 
 def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
@@ -76,6 +145,7 @@ def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
         raise UserError(f"{path}: is a folder; give a file name")
     if not path.parent.is_dir():
         raise UserError(f"{path.parent}: no such folder")
+    _check_writable(path.parent)
     for source in inputs:
         if path.exists() and source.exists() and os.path.samefile(path, source):
             raise UserError(f"{path}: is the input file; choose another output")

@@ -7,6 +7,7 @@ Only tensors, strings and numbers are stored, so loading uses
 from __future__ import annotations
 
 import json
+import math
 import os
 import warnings
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from .samples import Normalization
 from .schedule import Schedule, schedule_from_dict, schedule_to_dict
 
 FORMAT = "curriculum-sdf-model/1"
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save has written zip archives since torch 1.6
 
 
 @dataclass
@@ -29,12 +31,15 @@ class SavedModel:
     schedule: Schedule
     normalization: Normalization
     active_layers: int
+    precision: str  # the number format its meshes were extracted in, so a re-extract matches
 
 
 def save_model(path: str | os.PathLike, net: SDFNetwork, schedule: Schedule,
-               normalization: Normalization, active_layers: int) -> None:
+               normalization: Normalization, active_layers: int,
+               precision: str = "fp32") -> None:
     payload = {
         "format": FORMAT,
+        "precision": precision,
         "schedule": json.dumps(schedule_to_dict(schedule)),
         "center": torch.as_tensor(np.asarray(normalization.center, dtype=np.float64)),
         "scale": float(normalization.scale),
@@ -47,6 +52,10 @@ def save_model(path: str | os.PathLike, net: SDFNetwork, schedule: Schedule,
 
 def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> SavedModel:
     check_input_file(path)
+    with open(path, "rb") as f:
+        if f.read(4) != _ZIP_MAGIC:
+            raise UserError(f"{path}: not a Curriculum SDF model "
+                            "(not a zip archive as torch.save writes; refused)")
     try:
         # torch warns about pickle protocols before refusing; the refusal below says it all.
         with warnings.catch_warnings():
@@ -67,11 +76,21 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
         net.load_state_dict(payload["state_dict"])
         normalization = Normalization(center=payload["center"].cpu().numpy(),
                                       scale=float(payload["scale"]))
+        center = np.asarray(normalization.center)
+        if center.shape != (3,) or not np.isfinite(center).all():
+            raise ValueError("center")
+        if not (math.isfinite(normalization.scale) and normalization.scale > 0):
+            raise ValueError("scale")
         active = int(payload["active_layers"])
         if not 1 <= active <= schedule.network.depth:
             raise ValueError(f"active_layers {active}")
+        # Files from before the precision was stored were all extracted in fp32.
+        precision = payload.get("precision", "fp32")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision {precision!r}")
     except (KeyError, TypeError, AttributeError, ValueError, RuntimeError) as exc:
-        raise UserError(f"{path}: damaged Curriculum SDF model ({type(exc).__name__})") from None
+        detail = f"bad {exc}" if isinstance(exc, ValueError) else type(exc).__name__
+        raise UserError(f"{path}: damaged Curriculum SDF model ({detail})") from None
     net.to(device).eval()
     return SavedModel(net=net, schedule=schedule, normalization=normalization,
-                      active_layers=active)
+                      active_layers=active, precision=precision)

@@ -7,6 +7,8 @@ a ``status``, so an interrupted fit leaves a consistent folder that says how far
 
 from __future__ import annotations
 
+import json
+import re
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -14,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .device import resolve_device
-from .errors import is_stop
+from .errors import UserError, is_stop
 from .extraction import extract_surface
-from .fileutil import remove_temporaries, write_json
+from .fileutil import FIT_OUTPUTS, hold_folder, remove_temporaries, write_json
 from .mesh import Mesh
 from .metrics import surface_metrics
 from .modelfile import save_model
@@ -25,6 +27,8 @@ from .samples import Normalization, SampleSet, sample_sdf
 from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 
+# The meshes a fit writes, as named in its report.
+_MESH_NAME = re.compile(r"(stage_[0-9]+|final)\.ply")
 LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
 
 
@@ -46,77 +50,104 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     check_resolution("stage resolution", stage_res)
     device = str(resolve_device(device))  # "auto" made concrete for the events and report
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    remove_temporaries(out_dir)  # left by a killed earlier writer
     report: dict = {"status": "running", "preset": schedule.name, "device": device,
                     "precision": None, "seed": seed, "samples": None, "sampling_seconds": None,
                     "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
-                    "final": None}
+                    "final": None, "earlier_meshes": []}
     yield {"event": "started", "preset": schedule.name, "device": device,
            "stages": len(schedule.stages), "total_steps": schedule.total_steps,
            "out_dir": str(out_dir)}
-    try:
-        t0 = time.perf_counter()
-        if samples is None:
-            samples = sample_sdf(mesh, schedule.sampling, seed)
-        report["samples"] = len(samples.sdf)
-        report["sampling_seconds"] = time.perf_counter() - t0
-        yield {"event": "sampled", "samples": report["samples"],
-               "seconds": report["sampling_seconds"]}
-        norm = samples.normalization
-        reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
-        trainer = Trainer(samples, schedule, device=device, seed=seed, precision=precision)
-        report["precision"] = trainer.precision
-        write_json(out_dir / "report.json", report)
+    # Sampled before the folder is made, so a mesh that turns out to enclose nothing leaves
+    # no folder behind, as the other input errors do.
+    t0 = time.perf_counter()
+    if samples is None:
+        samples = sample_sdf(mesh, schedule.sampling, seed)
+    _check_encloses_volume(samples)
+    report["samples"] = len(samples.sdf)
+    report["sampling_seconds"] = time.perf_counter() - t0
+    yield {"event": "sampled", "samples": report["samples"],
+           "seconds": report["sampling_seconds"]}
 
-        for event in trainer.run(cancel):
-            if event["event"] != "stage_trained":
-                yield event
-                continue
-            k = event["stage"]
-            stage = schedule.stages[k - 1]
-            row = {"index": k, "steps": stage.steps, "layers": stage.layers,
-                   "fade_in": stage.fade_in, "epsilon": stage.epsilon, "lambda": stage.lam,
-                   "loss": event["loss"], "train_seconds": event["train_seconds"],
-                   "points_per_second": event["points_per_second"],
-                   "loss_curve": _downsample(event["losses"], LOSS_CURVE_POINTS)}
-            row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply", seed)
-            report["stages"].append(row)
-            write_json(out_dir / "report.json", report)
-            public = {key: value for key, value in row.items() if key != "loss_curve"}
-            yield {"event": "stage_finished", "stage": k, "stages": len(schedule.stages),
-                   "no_surface": row["mesh"] is None,
-                   **public, "mesh": _abs(out_dir, row["mesh"])}
-
-        final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
-        _remove_stale_meshes(out_dir, {row["mesh"] for row in [*report["stages"], final]})
-        save_model(out_dir / "model.pt", trainer.net, schedule, norm, trainer.active_layers)
-        report["final"] = final
-        report["status"] = "complete"
-        report["total_seconds"] = time.perf_counter() - started
-        write_json(out_dir / "report.json", report)
-        yield {"event": "finished", "out_dir": str(out_dir),
-               "report": str(out_dir / "report.json"), "model": str(out_dir / "model.pt"),
-               "final_mesh": _abs(out_dir, final["mesh"]), "no_surface": final["mesh"] is None,
-               "total_seconds": report["total_seconds"], "final": final}
-    except BaseException as exc:
-        stopped = is_stop(exc)
-        report["status"] = "cancelled" if stopped else "failed"
-        report["total_seconds"] = time.perf_counter() - started
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with hold_folder(out_dir):
+        remove_temporaries(out_dir, FIT_OUTPUTS)  # left by a killed earlier writer
+        earlier = _earlier_meshes(out_dir)
+        report["earlier_meshes"] = sorted(earlier)
         try:
+            norm = samples.normalization
+            reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
+            trainer = Trainer(samples, schedule, device=device, seed=seed,
+                              precision=precision)
+            report["precision"] = trainer.precision
             write_json(out_dir / "report.json", report)
-        except OSError:
-            pass  # the folder itself may be what failed; the original error matters more
-        raise
+
+            for event in trainer.run(cancel):
+                if event["event"] != "stage_trained":
+                    yield event
+                    continue
+                k = event["stage"]
+                stage = schedule.stages[k - 1]
+                row = {"index": k, "steps": stage.steps, "layers": stage.layers,
+                       "fade_in": stage.fade_in, "epsilon": stage.epsilon, "lambda": stage.lam,
+                       "loss": event["loss"], "train_seconds": event["train_seconds"],
+                       "points_per_second": event["points_per_second"],
+                       "loss_curve": _downsample(event["losses"], LOSS_CURVE_POINTS)}
+                row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply",
+                                seed)
+                report["stages"].append(row)
+                earlier.discard(row["mesh"])
+                report["earlier_meshes"] = sorted(earlier)
+                write_json(out_dir / "report.json", report)
+                public = {key: value for key, value in row.items() if key != "loss_curve"}
+                yield {"event": "stage_finished", "stage": k, "stages": len(schedule.stages),
+                       "no_surface": row["mesh"] is None,
+                       **public, "mesh": _abs(out_dir, row["mesh"])}
+
+            final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
+            save_model(out_dir / "model.pt", trainer.net, schedule, norm,
+                       trainer.active_layers, trainer.precision)
+            written = {row["mesh"] for row in [*report["stages"], final]}
+            for name in earlier - written:
+                (out_dir / name).unlink(missing_ok=True)
+            report |= {"final": final, "status": "complete", "earlier_meshes": [],
+                       "total_seconds": time.perf_counter() - started}
+            write_json(out_dir / "report.json", report)
+            yield {"event": "finished", "out_dir": str(out_dir),
+                   "report": str(out_dir / "report.json"), "model": str(out_dir / "model.pt"),
+                   "final_mesh": _abs(out_dir, final["mesh"]),
+                   "no_surface": final["mesh"] is None,
+                   "total_seconds": report["total_seconds"], "final": final}
+        except BaseException as exc:
+            report["status"] = "cancelled" if is_stop(exc) else "failed"
+            report["total_seconds"] = time.perf_counter() - started
+            try:
+                write_json(out_dir / "report.json", report)
+            except OSError:
+                pass  # the folder itself may be what failed; the original error matters more
+            raise
 
 
-def _remove_stale_meshes(out_dir: Path, written: set[str]) -> None:
-    """After a complete fit, an overwritten folder holds no mesh of an earlier fit (a
-    longer one's stage_7.ply, say). Until then the earlier results stay, each replaced
-    only when this fit writes its own, so a failed fit loses nothing."""
-    for path in [*out_dir.glob("stage_*.ply"), out_dir / "final.ply"]:
-        if path.name not in written:
-            path.unlink(missing_ok=True)
+def _check_encloses_volume(samples: SampleSet) -> None:
+    """A surface with no inside (every face doubled back to back, say) has no SDF to learn:
+    the network would learn "outside" everywhere and the fit end with no mesh at all."""
+    if not (samples.sdf < 0).any():
+        raise UserError(f"the mesh encloses no volume: none of its {len(samples.sdf):,} "
+                        "samples is inside (are its faces doubled, back to back?)")
+
+
+def _earlier_meshes(out_dir: Path) -> set[str]:
+    """The meshes an earlier fit in this folder wrote, as its report lists them.
+
+    Only those are removed once this fit completes: a user's own files in the folder stay.
+    """
+    try:
+        earlier = json.loads((out_dir / "report.json").read_text(encoding="utf-8"))
+        rows = [*earlier.get("stages", []), earlier.get("final") or {}]
+        names = {row.get("mesh") for row in rows} | set(earlier.get("earlier_meshes", []))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return set()  # no report, or not ours: nothing here is known to be a fit's
+    # A name is trusted only in the shape a fit gives it: a report cannot point elsewhere.
+    return {name for name in names if isinstance(name, str) and _MESH_NAME.fullmatch(name)}
 
 
 def _downsample(values: list[float], n: int) -> list[float]:

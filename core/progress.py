@@ -47,4 +47,7 @@ class ProgressBar:
                        f"({event['train_seconds']:.1f}s train, "
                        f"{event['points_per_second']:,.0f} points/s)")
         elif kind == "finished":
-            self._line(f"done in {format_seconds(event['total_seconds'])}: {event['out_dir']}")
+            # Not "done" without the final mesh: the command line explains it after this.
+            outcome = "trained, with no final mesh," if event["no_surface"] else "done"
+            self._line(f"{outcome} in {format_seconds(event['total_seconds'])}: "
+                       f"{event['out_dir']}")

@@ -23,6 +23,10 @@ BUILTIN_DIR = Path(__file__).resolve().parent.parent / "presets"
 WEIGHT_DIRECTIONS = ("up", "keep", "down")
 PRECISIONS = ("auto", "fp32", "bf16")
 MIN_RESOLUTION, MAX_RESOLUTION = 8, 1024  # marching-cubes grid points per axis
+MAX_SAMPLES = 50_000_000  # about 1 GB of samples; more does not fit a laptop's memory
+# Per stage: 10 M steps of the paper's network take months on a GPU, so a larger count is a
+# typo, and one near 2**63 overflows the loss history's allocation.
+MAX_STEPS = 10_000_000
 MAX_SEED = 2**31 - 1  # a Blender integer property's range, so a seed works everywhere
 
 
@@ -106,22 +110,24 @@ def user_preset_dir() -> Path | None:
 
 
 def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, Any]]:
-    """Built-in presets, then user presets: name, path, description, builtin."""
+    """Built-in presets, then user presets: name, path, description, builtin, usable (False
+    for a user file that a built-in of the same name hides)."""
     found = []
     user = Path(user_dir) if user_dir else user_preset_dir()
     for folder, builtin in ((BUILTIN_DIR, True), (user, False)):
         if folder is None or not folder.is_dir():
             continue
         builtin_names = {p["name"] for p in found}
-        for path in sorted(folder.glob("*.toml")):
+        for path in sorted(p for p in folder.glob("*.toml") if p.is_file()):
             try:
                 description = load_preset(path).description
             except UserError as exc:
                 description = f"(invalid: {exc})"
-            if not builtin and path.stem in builtin_names:
+            usable = builtin or path.stem not in builtin_names
+            if not usable:
                 description = f"(ignored: a built-in preset has this name; rename {path.name})"
             found.append({"name": path.stem, "path": str(path), "description": description,
-                          "builtin": builtin})
+                          "builtin": builtin, "usable": usable})
     return found
 
 
@@ -129,7 +135,7 @@ def resolve_preset_path(name_or_path: str | os.PathLike,
                         user_dir: str | os.PathLike | None = None) -> Path:
     text = str(name_or_path)
     candidate = Path(text)
-    if text.endswith(".toml") or os.sep in text or "/" in text:
+    if text.lower().endswith(".toml") or os.sep in text or "/" in text:
         # Absolute, because the worker that reads it again runs in another folder.
         return check_input_file(candidate, "preset file").resolve()
     user = Path(user_dir) if user_dir else user_preset_dir()
@@ -137,7 +143,7 @@ def resolve_preset_path(name_or_path: str | os.PathLike,
     for folder in (BUILTIN_DIR, user):
         if folder is not None and (folder / f"{text}.toml").is_file():
             return folder / f"{text}.toml"
-    names = ", ".join(p["name"] for p in list_presets(user_dir))
+    names = ", ".join(p["name"] for p in list_presets(user_dir) if p["usable"])
     raise UserError(f"unknown preset {text!r} (available: {names})")
 
 
@@ -308,8 +314,8 @@ def _validate(s: Schedule, where: str) -> None:
                f"must be one of {', '.join(WEIGHT_DIRECTIONS)} (got {value!r})")
     _check(train.precision in PRECISIONS, f"{where}: [training] precision",
            f"must be one of {', '.join(PRECISIONS)} (got {train.precision!r})")
-    _check(100 <= samp.points <= 50_000_000, f"{where}: [sampling] points",
-           f"must be 100..50000000 (got {samp.points})")
+    _check(100 <= samp.points <= MAX_SAMPLES, f"{where}: [sampling] points",
+           f"must be 100..{MAX_SAMPLES} (got {samp.points})")
     _check(len(samp.near_std) >= 1 and all(0 < v <= 1 for v in samp.near_std),
            f"{where}: [sampling] near_std", f"must be 1+ numbers in (0, 1] (got {samp.near_std})")
     _check(0 <= samp.uniform_fraction < 1, f"{where}: [sampling] uniform_fraction",
@@ -320,7 +326,8 @@ def _validate(s: Schedule, where: str) -> None:
     previous = None
     for k, stage in enumerate(s.stages, 1):
         at = f"{where}: stage {k}"
-        _check(stage.steps >= 1, f"{at}: steps", f"must be at least 1 (got {stage.steps})")
+        _check(1 <= stage.steps <= MAX_STEPS, f"{at}: steps",
+               f"must be 1..{MAX_STEPS} (got {stage.steps})")
         _check(1 <= stage.layers <= net.depth, f"{at}: layers",
                f"must be 1..{net.depth} ([network] depth) (got {stage.layers})")
         if net.skip_layer:

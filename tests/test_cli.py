@@ -94,7 +94,7 @@ def test_cancel_through_stdin(tmp_path):
     out = tmp_path / "fit"
     result = run_cli("fit", "builtin:sphere", "--preset", "preview", "--out", out, "--events",
                      "--device", "cpu", stdin="cancel\n")
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 130, result.stderr  # as without --events
     events = [json.loads(line) for line in result.stdout.splitlines()]
     assert events[-1] == {"event": "cancelled"}
     assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
@@ -148,6 +148,11 @@ def test_bad_meshes(tmp_path, content, message):
     (["extract", "{text}", "--out", "x.obj"], "name it *.ply"),
     (["extract", "{text}", "--out", "nowhere/x.ply"], "nowhere: no such folder"),
     (["extract", "{mesh_ply}", "--out", "{mesh_ply}"], "is the input file"),
+    (["extract", "{text}", "--device", "tpu", "--out", "x.ply"], "unknown device"),
+    (["sample", "{mesh}", "--points", "100000000000", "--out", "x.npz"], "--points must be"),
+    (["fit", "{mesh}", "--out", "{text}/sub"], "is a file"),
+    # The fit would write stage_7.ply over its own input, then delete it as stale.
+    (["fit", "{stage_mesh}", "--out", ".", "--overwrite"], "is the input mesh"),
 ])
 def test_usage_errors(tmp_path, args, message):
     mesh = write(tmp_path / "tri.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
@@ -155,11 +160,12 @@ def test_usage_errors(tmp_path, args, message):
     bad_preset = write(tmp_path / "bad.toml", "[[stages]]\nsteps = 1\nlayers = 8\nlambda = 2\n")
     text = write(tmp_path / "notes.txt", "hello")
     mesh_ply = write(tmp_path / "tri.ply", "ply")
+    stage_mesh = write(tmp_path / "stage_7.ply", mesh.read_text())
     folder = tmp_path / "a.obj"
     folder.mkdir()
     subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY,
-            "{mesh_ply}": mesh_ply, "{text_folder}": folder}
-    argv = [str(subs.get(a, a)) for a in args]
+            "{mesh_ply}": mesh_ply, "{text_folder}": folder, "{stage_mesh}": stage_mesh}
+    argv = [str(subs.get(a, a)).replace("{text}", str(text)) for a in args]
     if argv[0] == "fit" and "--out" not in argv:
         argv += ["--out", str(tmp_path / "out")]
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
@@ -170,15 +176,23 @@ def test_usage_errors(tmp_path, args, message):
     assert after == before  # the inputs are untouched
 
 
-def test_overwrite_leaves_no_file_of_the_earlier_fit(tmp_path):
+def test_overwrite_replaces_the_earlier_fit_and_nothing_else(tmp_path):
     target = tmp_path / "again"
     target.mkdir()
-    for name in ("stage_9.ply", "report.json", ".final.ply.x.tmp"):
-        (target / name).write_text("from an earlier, longer fit")
-    (target / "notes.txt").write_text("the user's own file")
+    earlier = {"status": "complete", "final": {"mesh": "final.ply"},
+               # A longer fit's stages, and a name no fit writes (a crafted report).
+               "stages": [{"mesh": "stage_9.ply"}, {"mesh": "../notes.txt"}]}
+    (target / "report.json").write_text(json.dumps(earlier))
+    mine = ("stage_9.ply", ".final.ply.x1y2z3.tmp", "stage_12.ply", ".draft.tmp", "notes.txt")
+    for name in mine:
+        (target / name).write_text("from before")
+    (tmp_path / "notes.txt").write_text("the user's own file")
     result = run_cli("fit", "builtin:capsule", "--preset", TINY, "--out", target,
                      "--overwrite", "--device", "cpu")
     assert result.returncode == 0, result.stderr
     names = sorted(p.name for p in target.iterdir())
-    assert names == ["final.ply", "model.pt", "notes.txt", "report.json", "stage_1.ply",
-                     "stage_2.ply", "stage_3.ply"]
+    # Gone: the mesh the earlier report lists and a temporary of a file a fit writes. Kept:
+    # what no report lists, whatever its name.
+    assert names == [".draft.tmp", "final.ply", "model.pt", "notes.txt", "report.json",
+                     "stage_1.ply", "stage_12.ply", "stage_2.ply", "stage_3.ply"]
+    assert (tmp_path / "notes.txt").exists()

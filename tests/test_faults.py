@@ -23,7 +23,7 @@ import torch
 
 from core import cli, pipeline
 from core.errors import UserError
-from core.fileutil import atomic_path, remove_temporaries, write_json
+from core.fileutil import atomic_path, hold_folder, remove_temporaries, write_json
 from core.mesh import check_mesh, load_mesh
 from core.modelfile import load_model
 from core.ply import read_ply, write_ply
@@ -227,7 +227,7 @@ def test_worker_killed_at_a_random_moment_leaves_a_consistent_folder(tmp_path, s
     time.sleep(rng.uniform(0.0, 0.3))
     process.send_signal(how)
     rest = process.stdout.read().splitlines()
-    assert process.wait(timeout=30) == (0 if how == signal.SIGTERM else -signal.SIGKILL), seen
+    assert process.wait(timeout=30) == (130 if how == signal.SIGTERM else -signal.SIGKILL), seen
     assert process.pid not in live_children()
     report = assert_complete_files(out)
     if how == signal.SIGTERM:
@@ -259,7 +259,7 @@ def test_ctrl_c_inside_a_numba_kernel_is_a_cancel(tmp_path, monkeypatch, capsys)
                        "--device", "cpu"])
     assert status == 130
     assert capsys.readouterr().err.splitlines()[-1] == "cancelled"
-    assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
+    assert not out.exists()  # stopped while sampling: before the folder was made
 
 
 def test_out_of_memory_is_one_line(tmp_path):
@@ -448,6 +448,61 @@ def test_a_mesh_inside_out_as_a_whole_is_turned_outwards(tmp_path, layout):
         vertices, faces = soup(vertices, faces)
     mesh = load_mesh(write_obj(tmp_path / "inverted.obj", vertices, faces[:, ::-1]))
     assert inside_is_negative(mesh.vertices, mesh.faces)
+
+
+def test_a_surface_enclosing_nothing_is_refused_before_any_folder(tmp_path):
+    vertices, faces = box((0, 0, 0), (1, 1, 1))
+    # Every face twice, back to back: each side's winding cancels the other's.
+    mesh = write_obj(tmp_path / "double.obj", vertices, np.vstack([faces, faces[:, ::-1]]))
+    out = tmp_path / "out"
+    line = one_line_error(run_cli("fit", mesh, "--preset", TINY, "--out", out))
+    assert "encloses no volume" in line
+    assert not out.exists()
+
+
+def test_a_second_fit_into_a_folder_in_use_is_refused(tmp_path):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / ".stage_1.ply.abc123.tmp").write_text("being written by the first fit")
+    with hold_folder(out):  # what the first fit holds while it writes
+        result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out,
+                         "--overwrite")
+    assert result.returncode == 2, result.stderr
+    # After "sampled": the folder is taken only once the mesh is known to be fittable.
+    assert "another fit is writing to this folder" in result.stderr.splitlines()[-1]
+    assert [p.name for p in out.iterdir()] == [".stage_1.ply.abc123.tmp"]  # not touched
+
+
+def test_a_fit_with_no_final_surface_says_so_in_its_exit_status(tmp_path):
+    # A plate thinner than the 8³ grid's spacing, and no grid plane through its middle: the
+    # field is positive at every grid point however well it is trained.
+    mesh = write_obj(tmp_path / "plate.obj", *box((-1, -1, -0.01), (1, 1, 0.01)))
+    out = tmp_path / "out"
+    result = run_cli("fit", mesh, "--preset", TINY, "--out", out, "--resolution", "8",
+                     "--stage-resolution", "8")
+    assert result.returncode == 1, result.stderr
+    # After the stage lines, which say "no surface" too.
+    assert result.stderr.strip().splitlines()[-1].startswith(
+        "error: the fitted field has no surface at 8³"), result.stderr
+    assert "Traceback" not in result.stderr
+    assert json.loads((out / "report.json").read_text())["final"]["mesh"] is None
+    assert (out / "model.pt").exists() and not (out / "final.ply").exists()
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda p: p.update(center=torch.tensor([float("nan"), 0.0, 0.0])), "bad center"),
+    (lambda p: p.update(center=torch.zeros(2, dtype=torch.float64)), "bad center"),
+    (lambda p: p.update(scale=0.0), "bad scale"),
+    (lambda p: p.update(precision="fp8"), "bad precision"),
+], ids=["nan center", "2-d center", "zero scale", "unknown precision"])
+def test_a_damaged_model_file_is_named_damaged(tmp_path, awkward_fit, damage, message):
+    payload = torch.load(awkward_fit[0] / "model.pt", weights_only=True)
+    damage(payload)
+    torch.save(payload, tmp_path / "model.pt")
+    line = one_line_error(run_cli("extract", tmp_path / "model.pt", "--resolution", "16",
+                                  "--out", tmp_path / "x.ply"))
+    assert "damaged Curriculum SDF model" in line and message in line
+    assert not (tmp_path / "x.ply").exists()
 
 
 def test_a_cavity_facing_in_stays_a_cavity(tmp_path):

@@ -77,7 +77,8 @@ def test_resolved_dict_round_trip():
     ("[[stages]]\nsteps = 10\nlayers = 6\nfade_in = true\n", "stage 1: fade_in"),
     ("[[stages]]\nsteps = 10\nlayers = 6\n[[stages]]\nsteps = 10\nlayers = 6\nfade_in = true\n",
      "stage 2: fade_in: a fade-in needs exactly one new layer"),
-    ("[[stages]]\nsteps = 0\nlayers = 8\n", "stage 1: steps: must be at least 1"),
+    ("[[stages]]\nsteps = 0\nlayers = 8\n", "stage 1: steps: must be 1..10000000"),
+    ("[[stages]]\nsteps = 9223372036854775807\nlayers = 8\n", "stage 1: steps: must be 1.."),
     ("[[stages]]\nsteps = 10\nlayers = 8\nepslion = 0.1\n", "stage 1: unknown key 'epslion'"),
     ("[[stages]]\nsteps = 10\nlayers = 9\n", "stage 1: layers: must be 1..8"),
     ("[[stages]]\nsteps = 10\nlayers = 3\n", "stage 1: layers: must be above [network] skip"),
@@ -115,3 +116,20 @@ def test_a_user_preset_named_like_a_built_in_cannot_replace_it(tmp_path):
     listed = {(p["name"], p["builtin"]): p["description"] for p in list_presets(tmp_path)}
     assert listed[("paper", False)].startswith("(ignored: a built-in preset has this name")
     assert not listed[("mine", False)].startswith("(ignored")
+
+
+
+def test_a_toml_file_is_a_file_whatever_the_case_of_its_suffix(tmp_path, monkeypatch):
+    (tmp_path / "Mine.TOML").write_text("[[stages]]\nsteps = 7\nlayers = 8\n")
+    monkeypatch.chdir(tmp_path)  # a bare file name, as typed in the folder that holds it
+    assert load_preset("Mine.TOML").total_steps == 7
+
+
+def test_a_folder_named_like_a_preset_is_not_listed(tmp_path):
+    (tmp_path / "folder.toml").mkdir()
+    (tmp_path / "paper.toml").write_text("[[stages]]\nsteps = 5\nlayers = 8\n")
+    assert "folder" not in {p["name"] for p in list_presets(tmp_path)}
+    with pytest.raises(UserError) as err:
+        load_preset("papr", tmp_path)
+    listed = str(err.value).split("available: ")[1]
+    assert listed.count("paper") == 1  # the ignored user file is not offered
