@@ -18,6 +18,7 @@ from typing import IO
 
 import bpy
 
+from ..core.cli import EXIT_CANCELLED
 from ..core.errors import UserError
 from .deps import popen_flags
 
@@ -149,9 +150,10 @@ class Job:
         returncode = self.process.wait()
         if self.process.stdin and not self.process.stdin.closed:
             self.process.stdin.close()
-        # Ctrl+C at a terminal reaches the worker too; one that arrives before its Python
-        # can turn it into a clean cancel kills it. The user stopped it all the same.
-        self.cancelled = self.cancelled or returncode == -signal.SIGINT
+        # Ctrl+C at a terminal reaches the worker too: it exits as cancelled, or is killed
+        # if it arrives before its Python can turn it into a clean cancel. The user
+        # stopped it either way.
+        self.cancelled = self.cancelled or returncode in (EXIT_CANCELLED, -signal.SIGINT)
         if returncode != 0 and not self.cancelled and not self.error:
             tail = self.stderr_tail()
             # Negative: killed by a signal (POSIX), e.g. the out-of-memory killer.
