@@ -15,6 +15,7 @@ import shutil
 import statistics
 import sys
 import tomllib
+import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,13 +25,24 @@ import numpy as np
 
 from .errors import UserError
 from .fileutil import atomic_path, write_json
-from .schedule import Schedule, load_preset, schedule_from_dict, schedule_to_dict
+from .schedule import (
+    Schedule,
+    load_preset,
+    resolve_preset_path,
+    schedule_from_dict,
+    schedule_to_dict,
+)
 
 if TYPE_CHECKING:
     from .mesh import Mesh
 
 DEFAULT_PRESETS = "paper,deepsdf,sur,sur_wo,sam"
 METRICS = ("chamfer_x1e3", "emd", "mesh_accuracy")
+MAX_LABEL = 64
+# Characters Windows refuses in a file name: an evaluation folder must copy to any system.
+_NOT_IN_LABELS = frozenset('/\\:*?"<>|')
+_WINDOWS_DEVICES = frozenset({"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
+                              *(f"lpt{i}" for i in range(10))})
 
 
 @dataclass(frozen=True)
@@ -73,40 +85,100 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
                               default_name=schedule.name)
 
 
+def label_problem(label: str) -> str | None:
+    """Why ``label`` cannot be one folder name under OUT/fits, or None when it can.
+
+    Labels become folders that are removed and refitted, so anything that could name
+    another place (``..``, a separator, an absolute path) or a hidden or unportable name
+    is refused rather than cleaned up: the user should see the name they gave, or an error.
+    """
+    if not label:
+        return "is empty"
+    if any(c in _NOT_IN_LABELS or not c.isprintable() for c in label):
+        return 'contains one of / \\ : * ? " < > | or a control character'
+    if len(label) > MAX_LABEL:
+        return f"is longer than {MAX_LABEL} characters"
+    if label.startswith("."):
+        return "starts with a dot (., .. or a hidden folder)"
+    if label != label.strip() or label.endswith("."):
+        return "starts or ends with a space, or ends with a dot"
+    if label.split(".")[0].casefold() in _WINDOWS_DEVICES:
+        return "is a device name on Windows"
+    return None
+
+
+def folder_key(label: str) -> str:
+    """Labels with the same key share a folder on a case-insensitive file system (macOS,
+    Windows), and macOS stores names decomposed: compare them normalised and case-folded."""
+    return unicodedata.normalize("NFC", label).casefold()
+
+
+def _check_label(label: str, where: str) -> str:
+    problem = label_problem(label)
+    if problem:
+        raise UserError(f"{where}: label {label!r} {problem}; a label names one folder "
+                        f"under OUT/fits (letters, digits, - _ . ^ + and the like)")
+    return label
+
+
 def build_variants(presets: str, variants: list[str], overrides: list[str],
                    scale_steps: float) -> list[Variant]:
-    """``--presets a,b`` plus ``--variant LABEL=PRESET[:key=value...]``, with shared overrides."""
+    """``--presets a,b`` plus ``--variant LABEL=PRESET[:key=value...]``, with shared overrides.
+
+    A ``--presets`` entry is labelled by its file's stem (a built-in's or user preset's name
+    is its stem), never by the file's ``name`` key: the label is what the user typed, and a
+    copy of ``paper.toml`` that still says ``name = "paper"`` does not clash with ``paper``.
+    """
     out = []
-    for name in filter(None, (p.strip() for p in presets.split(","))):
-        schedule = load_preset(name)
-        out.append(Variant(schedule.name, apply_overrides(schedule, overrides, scale_steps)))
+    for entry in filter(None, (p.strip() for p in presets.split(","))):
+        path = resolve_preset_path(entry)
+        hint = f" (give it one with --variant LABEL={entry})"
+        label = _check_label(path.stem, f"--presets {entry!r}{hint}")
+        out.append(Variant(label, apply_overrides(load_preset(path), overrides, scale_steps,
+                                                  label)))
     for text in variants:
         label, sep, spec = text.partition("=")
-        if not sep or not label.strip() or not spec:
+        label = label.strip()
+        if not sep or not label or not spec:
             raise UserError(f"--variant {text!r}: expected LABEL=PRESET[:key=value...]")
+        _check_label(label, f"--variant {text!r}")
         preset, *own = spec.split(":")
         schedule = load_preset(preset)
-        out.append(Variant(label.strip(), apply_overrides(schedule, [*overrides, *own],
-                                                          scale_steps, label.strip())))
-    labels = [v.label for v in out]
-    duplicate = next((x for x in labels if labels.count(x) > 1), None)
-    if duplicate:
-        raise UserError(f"variant {duplicate!r} is named twice")
+        out.append(Variant(label, apply_overrides(schedule, [*overrides, *own], scale_steps,
+                                                  label)))
+    seen: dict[str, str] = {}
+    for label in (v.label for v in out):
+        earlier = seen.get(folder_key(label))
+        if earlier is not None:
+            raise UserError(f"variant {label!r} is named twice" if earlier == label else
+                            f"variants {earlier!r} and {label!r} would share one folder "
+                            "(labels that differ only in case are one folder on macOS and "
+                            "Windows)")
+        seen[folder_key(label)] = label
     if not out:
         raise UserError("nothing to evaluate: give --presets or --variant")
     return out
 
 
 def _mesh_labels(specs: list[str]) -> list[str]:
-    labels = []
+    """A distinct, safe folder name per mesh: its builtin name or file stem, numbered when
+    two would share a folder; a stem that is no safe name (``...obj``) becomes ``mesh``."""
+    labels: list[str] = []
     for spec in specs:
         base = spec.removeprefix("builtin:") if spec.startswith("builtin:") else Path(spec).stem
+        base = base if label_problem(base) is None else "mesh"
         label, n = base, 1
-        while label in labels:
+        while folder_key(label) in map(folder_key, labels):
             n += 1
             label = f"{base}-{n}"
         labels.append(label)
     return labels
+
+
+def _inside(folder: Path, root: Path) -> bool:
+    """Whether ``folder`` is strictly below ``root`` once symbolic links are followed."""
+    folder, root = folder.resolve(), root.resolve()
+    return folder != root and folder.is_relative_to(root)
 
 
 FIT_KEY = "evaluation_key.json"
@@ -163,6 +235,11 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                 report = _reusable_report(folder, key)
                 if report is None:
                     # Our own folder: an unfinished fit, or one made with other settings.
+                    # Labels are checked, but a symbolic link below fits/ could still lead
+                    # elsewhere: never remove anything that is not inside OUT/fits.
+                    if not _inside(folder, out_dir / "fits"):
+                        raise UserError(f"{folder}: leads outside {out_dir / 'fits'} "
+                                        "(a symbolic link?); not removing or writing it")
                     shutil.rmtree(folder, ignore_errors=True)
                     sampling = (seed, variant.schedule.sampling)
                     if sampling not in shared_samples:
@@ -213,14 +290,22 @@ def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: i
         chamfers = [per_mesh[m][variant]["chamfer_x1e3"] for m in meshes]
         chamfers = [c for c in chamfers if c is not None]
         per_variant[variant] = {
+            # A mesh where every seed had no surface drops out of this variant's means;
+            # the count says so, since the rest may be the easy meshes.
+            "meshes_with_surface": len(chamfers),
             "chamfer_mean": _mean(chamfers),
             "chamfer_median": statistics.median(chamfers) if chamfers else None,
             "emd_mean": _mean([per_mesh[m][variant]["emd"] for m in meshes]),
             "mesh_accuracy_mean": _mean([per_mesh[m][variant]["mesh_accuracy"] for m in meshes]),
         }
-    base = per_variant.get(baseline, {}).get("chamfer_mean")
-    for stats in per_variant.values():
-        mean = stats["chamfer_mean"]
+    for variant, stats in per_variant.items():
+        # Paired: only over the meshes both this variant and the baseline have a Chamfer
+        # for, so a variant that fails on the hard meshes does not look better for it.
+        pairs = [(per_mesh[m][variant]["chamfer_x1e3"], per_mesh[m][baseline]["chamfer_x1e3"])
+                 for m in meshes if baseline in per_mesh[m]]
+        pairs = [(v, b) for v, b in pairs if v is not None and b is not None]
+        mean, base = _mean([v for v, _ in pairs]), _mean([b for _, b in pairs])
+        stats["reduction_meshes"] = len(pairs)
         stats["reduction_vs_baseline"] = (None if not base or mean is None
                                           else (base - mean) / base)
     stage_curves = {}
@@ -248,17 +333,25 @@ def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
 
 def markdown_table(results: dict) -> str:
     base = results["baseline"]
+    n_meshes = len(results["meshes"])
     lines = [f"Meshes: {', '.join(results['meshes'])}; seeds per fit: {results['seeds']}.",
              "Final meshes; Chamfer ×10³ (lower is better), EMD, mesh accuracy ×10¹.", "",
-             f"| Variant | CD mean | CD median | EMD mean | Accuracy mean | CD vs {base} |",
-             "|---|---:|---:|---:|---:|---:|"]
+             f"| Variant | Meshes | CD mean | CD median | EMD mean | Accuracy mean "
+             f"| CD vs {base} |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
     for variant, s in results["per_variant"].items():
         reduction = s["reduction_vs_baseline"]
         # + 0.0: the baseline's own -0.0 prints as +0.0%.
         relative = "—" if reduction is None else f"{-reduction * 100 + 0.0:+.1f}%"
-        lines.append(f"| {variant} | {_fmt(s['chamfer_mean'])} | {_fmt(s['chamfer_median'])} | "
+        if reduction is not None and s["reduction_meshes"] < n_meshes:
+            relative += f" on {s['reduction_meshes']}/{n_meshes}"
+        lines.append(f"| {variant} | {s['meshes_with_surface']}/{n_meshes} | "
+                     f"{_fmt(s['chamfer_mean'])} | {_fmt(s['chamfer_median'])} | "
                      f"{_fmt(s['emd_mean'], 1, 4)} | {_fmt(s['mesh_accuracy_mean'], 10)} | "
                      f"{relative} |")
+    if any(s["meshes_with_surface"] < n_meshes for s in results["per_variant"].values()):
+        lines += ["", "Meshes column: how many gave the variant a surface; its means cover only "
+                      f"those. CD vs {base} compares only the meshes both have (\"on k/n\")."]
     several = results["seeds"] > 1
     lines += ["", "Per mesh" + (" (mean ± spread over seeds):" if several else ":"), "",
               "| Mesh | Variant | CD | EMD | Accuracy |", "|---|---|---:|---:|---:|"]
@@ -286,10 +379,15 @@ def plot_results(results: dict, out_dir: Path) -> list[Path]:
         points = [(s, v) for s, v in zip(c["steps"], c["chamfer_x1e3"], strict=True) if v]
         if points:
             ax.plot(*zip(*points, strict=True), marker="o", label=variant)
-    ax.set(xlabel="training step (end of stage)", ylabel="Chamfer ×10³", yscale="log",
+    ax.set(xlabel="training step (end of stage)", ylabel="Chamfer ×10³",
            title="Coarse to fine: Chamfer after each stage")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    if ax.lines:
+        ax.set_yscale("log")
+        ax.legend()
+    else:  # an empty legend or log axis only warns; say why the plot is empty instead
+        ax.text(0.5, 0.5, "no stage of any fit has a surface", ha="center", va="center",
+                transform=ax.transAxes)
     written.append(_save(fig, out_dir / "chamfer_per_stage.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -302,16 +400,21 @@ def plot_results(results: dict, out_dir: Path) -> list[Path]:
     ax.legend()
     written.append(_save(fig, out_dir / "loss.png"))
 
-    variants = list(results["per_variant"])
+    per_variant, n_meshes = results["per_variant"], len(results["meshes"])
+    # A variant's bar covers only the meshes it has a surface for: the tick says how many,
+    # and a variant with none gets no bar (a zero would look like the best).
+    ticks = [v if s["meshes_with_surface"] == n_meshes else f"{v} ({s['meshes_with_surface']}"
+             f"/{n_meshes})" for v, s in per_variant.items()]
     keys = (("chamfer_mean", "Chamfer ×10³"), ("emd_mean", "EMD"),
             ("mesh_accuracy_mean", "mesh accuracy"))
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
     for ax, (key, title) in zip(axes, keys, strict=True):
-        values = [results["per_variant"][v][key] or 0.0 for v in variants]
-        ax.bar(variants, values, color=[f"C{i}" for i in range(len(variants))])
+        values = [math.nan if s[key] is None else s[key] for s in per_variant.values()]
+        ax.bar(ticks, values, color=[f"C{i}" for i in range(len(ticks))])
         ax.set_title(title)
         ax.tick_params(axis="x", rotation=30)
-    fig.suptitle("Final metrics per variant (mean over meshes; lower is better)")
+    fig.suptitle("Final metrics per variant (mean over the meshes with a surface; "
+                 "lower is better)")
     written.append(_save(fig, out_dir / "final_metrics.png"))
     return written
 

@@ -1,20 +1,42 @@
 """`python -m core evaluate`: the paper-style comparison, resumable."""
 
 import json
+import warnings
 
 import pytest
 
 from core.errors import UserError
-from core.evaluate import apply_overrides, build_variants, summarize
+from core.evaluate import (
+    _mesh_labels,
+    apply_overrides,
+    build_variants,
+    markdown_table,
+    plot_results,
+    summarize,
+)
 from core.schedule import load_preset
 
 from .helpers import TINY, run_cli
 
 
+def with_victim(folder):
+    """A preset file ``tiny.toml`` whose name key is the path of a folder of the user's."""
+    victim = folder / "victim"
+    (victim / "seed-0").mkdir(parents=True)
+    (victim / "seed-0" / "thesis.txt").write_text("precious")
+    preset = folder / "tiny.toml"
+    preset.write_text(f"name = {json.dumps(str(victim))}\n" + "".join(
+        line for line in TINY.read_text().splitlines(keepends=True)
+        if not line.startswith("name")))
+    return preset, victim
+
+
 @pytest.fixture(scope="module")
 def evaluation(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
-    args = ["evaluate", "builtin:sphere", "--presets", TINY,
+    # The first preset's name key is a folder elsewhere: it must name nothing on disk.
+    preset, victim = with_victim(tmp_path_factory.mktemp("user"))
+    args = ["evaluate", "builtin:sphere", "--presets", preset,
             "--variant", f"flat={TINY}:stages.epsilon=0:stages.lambda=0", "--baseline", "flat",
             "--seeds", "1", "--out", out, "--device", "cpu"]
     first = run_cli(*args)
@@ -23,14 +45,18 @@ def evaluation(tmp_path_factory):
     changed = [a.replace(":stages.lambda=0", ":stages.lambda=0.05") if isinstance(a, str) else a
                for a in args]
     third = run_cli(*changed)
-    return out, first, second, third
+    return out, first, second, third, victim
 
 
 def test_outputs(evaluation):
-    out, first, _, _ = evaluation
+    out, first, _, _, victim = evaluation
     assert first.returncode == 0, first.stderr
     results = json.loads((out / "results.json").read_text())
+    # A preset file is labelled by its stem, never by its name key.
     assert results["variants"] == ["tiny", "flat"] and results["meshes"] == ["sphere"]
+    assert (victim / "seed-0" / "thesis.txt").read_text() == "precious"
+    assert sorted(p.name for p in victim.rglob("*")) == ["seed-0", "thesis.txt"]
+    assert (out / "fits" / "sphere" / "tiny" / "seed-0" / "report.json").is_file()
     assert len(results["fits"]) == 2
     for fit in results["fits"]:
         assert fit["final"]["chamfer_x1e3"] is not None
@@ -44,7 +70,7 @@ def test_outputs(evaluation):
 
 
 def test_resume_skips_finished_fits_made_with_the_same_settings(evaluation):
-    out, first, second, third = evaluation
+    out, first, second, third, _ = evaluation
     assert second.returncode == 0, second.stderr
     assert first.stderr.count(": fitting") == 2
     assert second.stderr.count(": fitting") == 0
@@ -57,6 +83,12 @@ def test_resume_skips_finished_fits_made_with_the_same_settings(evaluation):
 
 
 def fit(variant, mesh, chamfer, seed=0):
+    """A fit's report; ``chamfer=None``: the fit's field had no surface."""
+    if chamfer is None:
+        final = {"chamfer_x1e3": None, "emd": None, "mesh_accuracy": None, "mesh": None}
+        stage = {"steps": 10, "chamfer_x1e3": None, "loss_curve": [1.0, 0.5]}
+        return {"mesh": mesh, "variant": variant, "seed": seed, "final": final,
+                "stages": [stage]}
     final = {"chamfer_x1e3": chamfer, "emd": chamfer / 10, "mesh_accuracy": chamfer / 100,
              "mesh": "final.ply"}
     stage = {"steps": 10, "chamfer_x1e3": chamfer, "loss_curve": [1.0, 0.5]}
@@ -76,6 +108,53 @@ def test_reduction_is_against_the_baseline_mean():
     assert s["per_variant"]["paper"]["chamfer_median"] == pytest.approx(0.25)
     assert s["per_variant"]["paper"]["reduction_vs_baseline"] == pytest.approx(1 / 6)
     assert s["per_variant"]["deepsdf"]["reduction_vs_baseline"] == pytest.approx(0.0)
+
+
+def test_a_variant_without_surface_on_a_mesh_is_not_compared_on_it():
+    # "coarse" finds no surface on the hard mesh: its mean is over the easy one only.
+    fits = [fit("coarse", "easy", 0.1), fit("coarse", "hard", None),
+            fit("fine", "easy", 0.2), fit("fine", "hard", 0.8)]
+    s = summarize(fits, ["coarse", "fine"], ["easy", "hard"], 1, "fine")
+    coarse = s["per_variant"]["coarse"]
+    assert coarse["meshes_with_surface"] == 1 and coarse["chamfer_mean"] == pytest.approx(0.1)
+    # Against fine on the easy mesh only (0.2), not fine's mean over both (0.5).
+    assert coarse["reduction_meshes"] == 1
+    assert coarse["reduction_vs_baseline"] == pytest.approx(0.5)
+    assert s["per_variant"]["fine"]["meshes_with_surface"] == 2
+    table = markdown_table(s)
+    assert "| coarse | 1/2 | 0.100 |" in table and "-50.0% on 1/2 |" in table
+    assert "| fine | 2/2 | 0.500 |" in table and "compares only the meshes both have" in table
+
+
+def test_plots_without_any_surface_do_not_warn(tmp_path):
+    fits = [fit("a", "m", None), fit("b", "m", None)]
+    results = summarize(fits, ["a", "b"], ["m"], 1, "b")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib's "No artists with labels" among them
+        written = plot_results(results, tmp_path)
+    assert [p.name for p in written] == ["chamfer_per_stage.png", "loss.png",
+                                         "final_metrics.png"]
+    assert all(p.read_bytes().startswith(b"\x89PNG") for p in written)
+
+
+def test_mesh_labels_are_distinct_safe_folder_names():
+    # A stem that is no folder name, and two stems one folder on macOS and Windows.
+    assert _mesh_labels(["x/...obj", "Bunny.obj", "y/bunny.obj", "builtin:sphere"]) == \
+        ["mesh", "Bunny", "bunny-2", "sphere"]
+
+
+def test_nothing_outside_the_fits_folder_is_removed(tmp_path):
+    # Labels are safe, but a link below fits/ leads elsewhere: refused, nothing removed.
+    _, victim = with_victim(tmp_path)
+    out = tmp_path / "eval"
+    (out / "fits" / "sphere").mkdir(parents=True)
+    (out / "fits" / "sphere" / "tiny").symlink_to(victim)
+    result = run_cli("evaluate", "builtin:sphere", "--presets", TINY, "--out", out,
+                     "--device", "cpu")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().startswith("error: ") and "leads outside" in result.stderr
+    assert (victim / "seed-0" / "thesis.txt").read_text() == "precious"
+    assert sorted(p.name for p in victim.rglob("*")) == ["seed-0", "thesis.txt"]
 
 
 def test_overrides_and_sweeps():
@@ -100,15 +179,29 @@ def test_overrides_and_sweeps():
     (["builtin:sphere", "--presets", "nonexistent"], "unknown preset"),
     (["builtin:sphere", "--presets", "preview", "--baseline", "nope"], "not one of the variants"),
     (["builtin:sphere", "--presets", "preview", "--out", "{file}"], "is not a folder"),
+    # A label is one folder under OUT/fits: nothing that leads out of it or hides.
+    *[(["builtin:sphere", "--presets", "", "--variant", f"{label}=preview"], message)
+      for label, message in (("../../../victim", "contains one of /"),
+                             ("{victim}", "contains one of /"), ("a\\b", "contains one of /"),
+                             (".", "starts with a dot"), ("..", "starts with a dot"),
+                             (".hidden", "starts with a dot"), ("a\tb", "control character"),
+                             ("x" * 65, "longer than 64"), ("nul", "device name"),
+                             ("trailing.", "ends with a dot"))],
+    (["builtin:sphere", "--presets", "{hidden}"], "starts with a dot"),
+    (["builtin:sphere", "--presets", "", "--variant", "A=preview", "--variant", "a=preview"],
+     "would share one folder"),
 ])
 def test_mistakes_are_one_line_and_make_no_folder(tmp_path, args, message):
     out = tmp_path / "evaluation"
     (tmp_path / "notes.txt").write_text("the user's")
-    args = [str(tmp_path / "notes.txt") if a == "{file}" else a for a in args]
+    (tmp_path / "victim").mkdir()
+    (tmp_path / ".hidden.toml").write_text(TINY.read_text())
+    args = [a.format(file=tmp_path / "notes.txt", victim=tmp_path / "victim",
+                     hidden=tmp_path / ".hidden.toml") for a in args]
     if "--out" not in args:
         args += ["--out", str(out)]
     result = run_cli("evaluate", *args, cwd=tmp_path)
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().startswith("error: ") and message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-    assert not out.exists()
+    assert not out.exists() and not any((tmp_path / "victim").iterdir())
