@@ -98,8 +98,10 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
     check_output_dir(out_dir, args.overwrite)
     source = Path(args.mesh)
-    if (source.is_file() and Path(os.path.abspath(source)).parent == Path(os.path.abspath(out_dir))
-            and is_fit_output(source.name)):
+    # Compared as files, not as path strings: a linked --out, or a disk that ignores case
+    # (FINAL.PLY), leads to the same file all the same.
+    if (source.is_file() and out_dir.is_dir() and os.path.samefile(source.parent, out_dir)
+            and is_fit_output(source.name.lower())):
         raise UserError(f"{source}: is the input mesh, and the fit writes a file of that name "
                         "in --out; choose another --out")
     mesh = load_input(args.mesh)
@@ -110,7 +112,8 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     finished: dict = {}
     for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                          precision=args.precision, resolution=args.resolution,
-                         stage_resolution=args.stage_resolution, cancel=cancel):
+                         stage_resolution=args.stage_resolution, cancel=cancel,
+                         overwrite=args.overwrite):
         emit(event)
         finished = event
     if finished.get("no_surface") and not args.events:

@@ -16,12 +16,14 @@ from .errors import UserError
 # Only on Windows, whose locks need a file (see hold_folder).
 LOCK_NAME = ".curriculum-sdf.lock"
 # What a fit writes into its folder; nothing else there is its to replace or delete.
-FIT_OUTPUTS = ("report.json", "model.pt", "final.ply", "stage_*.ply")
+FIT_MESHES = ("final.ply", "stage_*.ply")
+FIT_OUTPUTS = ("report.json", "model.pt", *FIT_MESHES)
 
 
-def is_fit_output(name: str) -> bool:
-    """Whether a file of this name in a fit's folder is one the fit writes."""
-    return any(fnmatch.fnmatchcase(name, pattern) for pattern in FIT_OUTPUTS)
+def is_fit_output(name: str, patterns: tuple[str, ...] = FIT_OUTPUTS) -> bool:
+    """Whether ``name`` is a plain file name (no folder) of one of a fit's files."""
+    return ("/" not in name and "\\" not in name
+            and any(fnmatch.fnmatchcase(name, pattern) for pattern in patterns))
 
 
 @contextmanager
@@ -69,10 +71,12 @@ def hold_folder(folder: Path) -> Iterator[None]:
     if os.name == "nt":
         import msvcrt
 
-        # Windows locks byte ranges of files, not folders; the file stays, and is hidden
-        # from check_output_dir's test for an empty folder.
+        # Windows locks byte ranges of files, not folders. The file stays (deleting it would
+        # let a third writer lock a new one while the second holds the old), and
+        # check_output_dir does not count it as content.
         handle = open(folder / LOCK_NAME, "a+b")
         try:
+            handle.seek(0)
             msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
         except OSError:
             handle.close()
@@ -80,6 +84,9 @@ def hold_folder(folder: Path) -> Iterator[None]:
         try:
             yield
         finally:
+            handle.seek(0)
+            # Unlocked before closing: Windows may release a lock left to close() late.
+            msvcrt.locking(handle.fileno(), msvcrt.LK_UNLCK, 1)
             handle.close()
         return
     import fcntl

@@ -8,7 +8,6 @@ a ``status``, so an interrupted fit leaves a consistent folder that says how far
 from __future__ import annotations
 
 import json
-import re
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -18,7 +17,15 @@ import numpy as np
 from .device import resolve_device
 from .errors import UserError, is_stop
 from .extraction import extract_surface
-from .fileutil import FIT_OUTPUTS, hold_folder, remove_temporaries, write_json
+from .fileutil import (
+    FIT_MESHES,
+    FIT_OUTPUTS,
+    check_output_dir,
+    hold_folder,
+    is_fit_output,
+    remove_temporaries,
+    write_json,
+)
 from .mesh import Mesh
 from .metrics import surface_metrics
 from .modelfile import save_model
@@ -27,8 +34,6 @@ from .samples import Normalization, SampleSet, sample_sdf
 from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 
-# The meshes a fit writes, as named in its report.
-_MESH_NAME = re.compile(r"(stage_[0-9]+|final)\.ply")
 LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
 
 
@@ -36,11 +41,12 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             seed: int = 0, precision: str | None = None, resolution: int | None = None,
             stage_resolution: int | None = None,
             cancel: Callable[[], bool] | None = None,
-            samples: SampleSet | None = None) -> Iterator[dict]:
+            samples: SampleSet | None = None, overwrite: bool = False) -> Iterator[dict]:
     """Yield the event stream of one fit (see the README's protocol section).
 
     ``samples`` lets a caller reuse one sample set across fits (evaluations compare presets
     on the same data); by default the mesh is sampled with the preset's settings.
+    ``overwrite`` allows a folder that holds files already (an earlier fit's).
     """
     started = time.perf_counter()
     out_dir = Path(out_dir).resolve()
@@ -70,6 +76,9 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
 
     out_dir.mkdir(parents=True, exist_ok=True)
     with hold_folder(out_dir):
+        # Again, now that no other fit can write here: one may have finished into this
+        # folder while this one was sampling.
+        check_output_dir(out_dir, overwrite)
         remove_temporaries(out_dir, FIT_OUTPUTS)  # left by a killed earlier writer
         earlier = _earlier_meshes(out_dir)
         report["earlier_meshes"] = sorted(earlier)
@@ -147,7 +156,7 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
     except (OSError, ValueError, AttributeError, TypeError):
         return set()  # no report, or not ours: nothing here is known to be a fit's
     # A name is trusted only in the shape a fit gives it: a report cannot point elsewhere.
-    return {name for name in names if isinstance(name, str) and _MESH_NAME.fullmatch(name)}
+    return {name for name in names if isinstance(name, str) and is_fit_output(name, FIT_MESHES)}
 
 
 def _downsample(values: list[float], n: int) -> list[float]:

@@ -176,6 +176,20 @@ def test_usage_errors(tmp_path, args, message):
     assert after == before  # the inputs are untouched
 
 
+@pytest.mark.parametrize("name, out", [("final.ply", "link"), ("FINAL.PLY", "real")],
+                         ids=["through a linked --out", "named in capitals"])
+def test_the_input_mesh_is_never_a_fit_output(tmp_path, name, out):
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    mesh = write(tmp_path / "real" / name, "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
+                 "f 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    before = mesh.read_bytes()
+    line = one_line_error(run_cli("fit", mesh, "--preset", TINY, "--out", tmp_path / out,
+                                  "--overwrite"))
+    assert "is the input mesh" in line
+    assert mesh.read_bytes() == before and [p.name for p in mesh.parent.iterdir()] == [name]
+
+
 def test_overwrite_replaces_the_earlier_fit_and_nothing_else(tmp_path):
     target = tmp_path / "again"
     target.mkdir()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from core.errors import Cancelled
+from core.errors import Cancelled, UserError
 from core.extraction import extract_dense, extract_surface
 from core.modelfile import load_model
 from core.network import sdf_field
@@ -114,6 +114,19 @@ def test_cancel_stops_between_steps_and_says_so(tmp_path):
     assert report["status"] == "cancelled"
     assert len(report["stages"]) == 1  # stage 1 (30 steps) finished, stage 2 did not
     assert not (tmp_path / "model.pt").exists()
+
+
+def test_a_fit_that_finished_into_the_folder_meanwhile_is_not_overwritten(tmp_path):
+    # The command line finds --out empty, then samples; another fit may finish into the
+    # folder meanwhile. Without overwrite, the fit must still refuse it once it holds it.
+    events = run_fit(builtin_mesh("builtin:sphere"), load_preset(TINY), tmp_path / "out",
+                     device="cpu")
+    assert [next(events)["event"], next(events)["event"]] == ["started", "sampled"]
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "report.json").write_text('{"status": "complete"}')
+    with pytest.raises(UserError, match="already holds files"):
+        next(events)
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["report.json"]
 
 
 def test_bf16_training_with_dropout_keeps_the_fp32_quality(tmp_path):
