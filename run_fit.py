@@ -122,12 +122,45 @@ class Outputs:
     export_dir: Path | None
     render: Path | None
     new_folders: tuple[Path, ...] = ()  # output folders this run would create
+    out: Path | None = None
 
     def remove_empty_new_folders(self) -> None:
         """After a failed run: no empty folder of ours is left behind."""
         for folder in self.new_folders:  # innermost first
             with contextlib.suppress(OSError):
                 folder.rmdir()  # only succeeds while it is empty
+
+    @property
+    def folders(self) -> list[tuple[Path, str]]:
+        """(folder, option) of the output folders given."""
+        return [(folder, option) for folder, option in ((self.out, "--out"),
+                                                        (self.export_dir, "--export-dir"))
+                if folder is not None]
+
+    @property
+    def files(self) -> list[tuple[Path, str]]:
+        """(file, option) of the output files given."""
+        return [(file, option) for file, option in ((self.save, "--save"),
+                                                    (self.render, "--render"))
+                if file is not None]
+
+    def check_existing(self, session: Session, overwrite: bool) -> None:
+        """What exists is only replaced when asked to (--overwrite): a non-empty folder, a
+        file (the .blend that was opened, say).
+
+        Folders by the engine's own check, not a copy: its idea of "empty" (a lock file a
+        fit leaves on Windows is no content) must be run_fit's too. It needs the extension's
+        modules, hence after from_args; still before any folder is made.
+        """
+        for folder, option in self.folders:
+            try:
+                session.fileutil.check_output_dir(folder, overwrite)
+            except session.errors.UserError as exc:
+                raise ScriptError(f"{option} {exc}") from None
+        for file, option in self.files:
+            if file.exists() and not overwrite:
+                raise ScriptError(f"{option} {file}: already exists; "
+                                  "choose another file or pass --overwrite")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> Outputs:
@@ -140,32 +173,18 @@ class Outputs:
         export_dir = pick(args.export_dir, "meshes")
         new_folders = tuple(f for f in (export_dir, out) if f is not None and not f.exists())
         outputs = cls(pick(args.save, "scene.blend"), export_dir,
-                      pick(args.render, "contact_sheet.png"), new_folders)
-        for folder, option in ((out, "--out"), (outputs.export_dir, "--export-dir")):
-            if folder is None:
-                continue
-            if folder.exists() and not folder.is_dir():
-                raise ScriptError(f"{option} {folder}: exists and is not a folder")
-            if folder.is_dir() and any(folder.iterdir()) and not args.overwrite:
-                raise ScriptError(f"{option} {folder}: already holds files; "
-                                  "choose another folder or pass --overwrite")
+                      pick(args.render, "contact_sheet.png"), new_folders, out)
+        for folder, option in outputs.folders:
             check_writable(option, folder, folder)
         if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
             raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
         if outputs.render is not None and outputs.render.suffix.lower() != ".png":
             # The sheet is always PNG: a .jpg name would hold PNG data.
             raise ScriptError(f"--render {outputs.render}: the file name must end in .png")
-        # The same rule as for folders: what exists is only replaced when asked to (the
-        # .blend that was opened, say); and a folder that cannot take the file fails now,
-        # not after the fit.
-        for file, option in ((outputs.save, "--save"), (outputs.render, "--render")):
-            if file is None:
-                continue
+        # A folder that cannot take the file fails now, not after the fit.
+        for file, option in outputs.files:
             if file.is_dir():
                 raise ScriptError(f"{option} {file}: is a folder")
-            if file.exists() and not args.overwrite:
-                raise ScriptError(f"{option} {file}: already exists; "
-                                  "choose another file or pass --overwrite")
             check_writable(option, file, file.parent)
         return outputs
 
@@ -353,8 +372,9 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
         targets.append(bpy.context.active_object)
     if targets or args.mesh or args.demo:
         return targets
-    if not args.blend:
-        # The factory startup scene's Cube is nobody's object to fit.
+    # A .blend given here, or opened by Blender itself (`blender -b scene.blend --python
+    # run_fit.py -- ...`): only the factory startup scene's Cube is nobody's object to fit.
+    if not args.blend and not bpy.data.filepath:
         raise ScriptError("nothing to fit: open a .blend, or pass --mesh FILE or --demo")
     is_result = session.results.is_result
     # Earlier results are outputs, not sources: a default run fits what the user made.
@@ -444,6 +464,7 @@ class Session:
             return importlib.import_module(f"{package}.{name}")
 
         self.errors = module("core.errors")
+        self.fileutil = module("core.fileutil")
         self.progress = module("core.progress")
         self.schedule = module("core.schedule")
         self.deps = module("addon.deps")
@@ -539,6 +560,7 @@ def run(argv: list[str]) -> int:
     open_scene(args)
     session = Session(extension_package())
     try:
+        outputs.check_existing(session, args.overwrite)
         return fit_and_write(session, args, outputs)
     except session.errors.UserError as exc:
         outputs.remove_empty_new_folders()

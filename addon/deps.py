@@ -94,14 +94,16 @@ class TrainingPython:
 
 
 def resolve_python(text: str) -> str:
-    """A "Python for training" as typed: spaces around it dropped, ``~`` expanded, a bare
-    command name (``python3.11``) looked up on PATH, ``//`` relative to the .blend."""
+    """A "Python for training" as typed: spaces around it dropped, a bare command name
+    (``python3.11``) looked up on PATH (unchanged when not found there), anything else a
+    path made absolute: ``~`` expanded, ``//`` relative to the .blend, ``./x`` and ``x/y``
+    to the working folder (the worker runs in another folder, so it must be absolute)."""
     text = text.strip()
     if not text:
         return ""
     if os.sep not in text and "/" not in text and not text.startswith("~"):
         return shutil.which(text) or text
-    return bpy.path.abspath(os.path.expanduser(text))
+    return os.path.abspath(bpy.path.abspath(os.path.expanduser(text)))
 
 
 def training_python() -> TrainingPython:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.fileutil import LOCK_NAME
 from core.ply import read_ply
 
 from .conftest import tiny_schedule_toml
@@ -94,10 +95,13 @@ def python(*args: str | Path, cwd: Path = ROOT) -> subprocess.CompletedProcess:
                           text=True, timeout=TIMEOUT, env=os.environ.copy())
 
 
-def blender_style(*args: str | Path) -> list[str]:
-    """``blender -b --python run_fit.py -- ARGS`` as bpy-the-module can emulate it."""
-    argv = ["blender", "-b", "--python", str(SCRIPT), "--", *map(str, args)]
-    code = (f"import sys, runpy; sys.argv = {argv!r}; "
+def blender_style(*args: str | Path, opened: str | Path | None = None) -> list[str]:
+    """``blender -b [OPENED] --python run_fit.py -- ARGS`` as bpy-the-module can emulate it:
+    Blender opens ``OPENED`` itself before it runs the script."""
+    before = ["blender", "-b", *([str(opened)] if opened else [])]
+    argv = [*before, "--python", str(SCRIPT), "--", *map(str, args)]
+    open_first = f"bpy.ops.wm.open_mainfile(filepath={str(opened)!r}); " if opened else ""
+    code = (f"import sys, runpy, bpy; {open_first}sys.argv = {argv!r}; "
             f"runpy.run_path({str(SCRIPT)!r}, run_name='__main__')")
     return ["-c", code]
 
@@ -282,7 +286,8 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
     assert_not_blank(pixels)
 
 
-# name: (arguments, Blender-style?, the expected message's start, exit status)
+# name: (arguments, Blender-style? ("opened": Blender opened the .blend itself, which is
+# not among the arguments), the expected message's start, exit status)
 ERRORS = {
     "no object": (["--object", "Nope"], False, "error: --object Nope: no such object", 2),
     "not a mesh": (["{blend}", "--object", "Camera"], True,
@@ -300,6 +305,9 @@ ERRORS = {
     # Only an earlier result is selected: it is no source.
     "nothing selected": (["{blend}"], True, "error: nothing to fit", 2),
     "no .blend, no target": ([], False, "error: nothing to fit: open a .blend", 2),
+    # `blender -b scene.blend --python run_fit.py --`: the opened .blend's selection counts.
+    "opened by Blender, nothing selected": ([], "opened",
+                                            "error: nothing to fit: select a mesh object", 2),
     "result as object": (["{blend}", "--object", "Gone · final"], True,
                          "error: Gone · final is a result of fitting Gone", 2),
     # Checked up front: Blob is not fitted first.
@@ -311,7 +319,16 @@ ERRORS = {
                        ".png", 2),
     "python not on PATH": (["--demo", "--python", "no-such-python3.99"], False,
                            "error: --python no-such-python3.99: not found on PATH", 2),
+    # A relative path is a path, not a name to look up on PATH: accepted, so the next check
+    # (the preset) is the one that refuses.
+    "python ./relative": (["--demo", "--python", "./{python}", "--preset", "nope"], False,
+                          "error: preset 'nope' not found", 2),
+    "python relative": (["--demo", "--python", "{python}", "--preset", "nope"], False,
+                        "error: preset 'nope' not found", 2),
     "out not empty": (["--demo", "--out", "{dir}"], False, "error: --out", 2),
+    # The engine's rule: the lock file a fit leaves on Windows is no content.
+    "out holds a lock file": (["--demo", "--out", "{dir}/lock-only", "--preset", "nope"], False,
+                              "error: preset 'nope' not found", 2),
     # Existing files are only replaced with --overwrite: here the .blend that was opened.
     "save exists": (["{blend}", "--object", "Blob", "--save", "{blend}"], True,
                     "error: --save {blend}: already exists", 2),
@@ -345,7 +362,9 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
 
 
 def fill(text: str, workdir: Path) -> str:
-    return text.format(blend=workdir / "scene.blend", dir=workdir)
+    # {python}: this Python relative to ROOT, where the runs start.
+    return text.format(blend=workdir / "scene.blend", dir=workdir,
+                       python=os.path.relpath(sys.executable, ROOT))
 
 
 @pytest.fixture(scope="module")
@@ -361,13 +380,18 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
     # Each line of it makes Blender's OBJ importer log a warning.
     (workdir / "garbage.obj").write_text("not a mesh\n" * 30, encoding="utf-8")
     (workdir / "taken.png").write_bytes(b"")
+    (workdir / "lock-only").mkdir()
+    (workdir / "lock-only" / LOCK_NAME).write_bytes(b"")
     broken = workdir / "broken-python"
     broken.write_text(BROKEN_PYTHON, encoding="utf-8")
     broken.chmod(0o755)
     started = {}
     for name, (args, blender, _, _) in ERRORS.items():
         args = [fill(a, workdir) for a in args]
-        argv = blender_style(*args) if blender else [str(SCRIPT), *args]
+        if blender == "opened":
+            argv = blender_style(*args, opened=workdir / "scene.blend")
+        else:
+            argv = blender_style(*args) if blender else [str(SCRIPT), *args]
         started[name] = subprocess.Popen(
             [sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True, env=os.environ.copy())
