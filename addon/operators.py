@@ -17,7 +17,7 @@ import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..core.errors import UserError
-from ..core.fileutil import remove_temporaries
+from ..core.fileutil import FIT_OUTPUTS, hold_folder, remove_temporaries
 from ..core.mesh import Mesh
 from ..core.ply import write_ply
 from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_settings
@@ -142,7 +142,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         "--stage-resolution", str(plan.stage_resolution),
     ]
     run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
-    return _spawn(run.key, argv, python, folder / WORKER_LOG, run)
+    return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS)
 
 
 def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
@@ -160,17 +160,19 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     argv = [python.executable, "-m", "core", "extract", str(model),
             "--resolution", str(resolution), "--out", str(out)]
     run = results.ExtractRun(final, out, resolution)
-    return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run)
+    return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run,
+                  (out.name,))
 
 
 def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
-           run: results.FitRun | results.ExtractRun) -> jobs.Job:
-    """Start the worker for ``run``; a worker that cannot start still closes its progress."""
+           run: results.FitRun | results.ExtractRun, writes: tuple[str, ...]) -> jobs.Job:
+    """Start the worker for ``run``; a worker that cannot start still closes its progress.
+
+    ``writes``: globs of the files the worker writes into its folder (the log's).
+    """
 
     def on_exit(job: jobs.Job) -> None:
-        # A worker killed mid-write (out-of-memory killer, kill -9) leaves its temporary
-        # file; it is gone now, so whatever is temporary in its folder is litter.
-        remove_temporaries(log_path.parent)
+        clear_temporaries(log_path.parent, writes)
         run.close(job.error or run.error, job.cancelled)
 
     try:
@@ -179,6 +181,21 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
     except UserError as exc:
         run.close(str(exc), cancelled=False)
         raise
+
+
+def clear_temporaries(folder: Path, writes: tuple[str, ...]) -> None:
+    """After a worker exited: the temporaries it left (killed mid-write by the out-of-memory
+    killer or kill -9) of the files it writes, ``writes``.
+
+    Only those: the folder may be the user's, with temporary files of their own. And only
+    while no other process holds the folder: a command-line fit writing there (into the
+    model's folder after a Re-extract, say) would lose the file it is writing.
+    """
+    try:
+        with hold_folder(folder):
+            remove_temporaries(folder, writes)
+    except (UserError, OSError):
+        pass  # held by another writer (or gone): its temporaries are not litter
 
 
 class _JobOperator:

@@ -61,8 +61,9 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
     name = re.sub(r"\.toml$", "", name.strip(), flags=re.IGNORECASE)
     if not re.fullmatch(r"[\w.-]+", name) or name.startswith("."):
         raise UserError(f"preset name {name!r}: use letters, digits, '_', '-' or '.'")
-    existing = find(name)
-    if existing and existing["builtin"]:
+    # Ignoring case: on a case-insensitive disk (macOS, Windows) "Paper.toml" is found for
+    # "paper", and a built-in's name always means the built-in, so the file would never load.
+    if any(p["builtin"] and p["name"].casefold() == name.casefold() for p in available()):
         raise UserError(f"{name!r} is a built-in preset; choose another name")
     data = core_schedule.schedule_to_dict(schedule)
     data["name"] = name

@@ -41,12 +41,16 @@ METRIC_KEYS = ("chamfer_x1e3",)
 
 # Blender 5 keeps at most this many bytes of an ID's name (UTF-8) and silently cuts the rest.
 MAX_NAME_BYTES = 255
+# Blender makes a taken name unique with ".001"; where that does not fit, it cuts the name's
+# end instead, which is the suffix's. (The 1000th copy's ".1000" needs one byte more.)
+DEDUPE_BYTES = len(".001")
 
 
 def _fitted_name(prefix: str, source_name: str, suffix: str) -> str:
-    """``prefix + source_name + suffix`` within Blender's limit: the source part is cut (at
-    a character boundary), so " · stage 2" and " · final" always survive."""
-    room = MAX_NAME_BYTES - len(prefix.encode()) - len(suffix.encode())
+    """``prefix + source_name + suffix`` within Blender's limit, with room for its ".001":
+    the source part is cut (at a character boundary), so " · stage 2" and " · final"
+    always survive, also in the second object of that name."""
+    room = MAX_NAME_BYTES - DEDUPE_BYTES - len(prefix.encode()) - len(suffix.encode())
     source = source_name.encode()[:max(room, 0)].decode("utf-8", "ignore")
     return f"{prefix}{source}{suffix}"
 
@@ -316,6 +320,28 @@ class FitRun:
         else:
             item.status, item.error = "Finished" if self.finished else "Stopped", ""
 
+    def _follow_source(self) -> None:
+        """Take the source's current name and library (the user may rename it mid-fit).
+
+        Everything marked with the old name is this source's (this fit's objects, an
+        earlier fit's results, the collection) and is marked with the new one, so it stays
+        together: found by the panel, Re-extract and the next refit, replaced by this one.
+        A deleted source keeps its last name.
+        """
+        source = find_by_uid(self.uid)
+        if source is None:
+            return
+        ref = (source.name, library_of(source))
+        if ref == self.ref:
+            return
+        for data in [*bpy.data.objects, *bpy.data.collections]:
+            if _belongs_to(data, *self.ref):
+                if SOURCE_LIBRARY_KEY in data and not ref[1]:
+                    del data[SOURCE_LIBRARY_KEY]
+                _mark(data, *ref)
+        self.ref, self.source_name = ref, source.name
+        properties.progress(self.key, create=True).label = source.name
+
     def _collection(self) -> bpy.types.Collection:
         """The source's result collection, found by its marker: still the same one after
         the user renamed it, and left where the user moved it."""
@@ -345,6 +371,7 @@ class FitRun:
     def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
         """Create the result object for ``stage`` (None = final); the first one replaces
         every result of the source's earlier fits."""
+        self._follow_source()
         if not self.made:
             for old in [o for o in bpy.data.objects if _belongs_to(o, *self.ref)]:
                 remove_object(old)

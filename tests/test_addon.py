@@ -143,6 +143,10 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     before = source_vertices(suzanne)
     matrix = suzanne.matrix_world.copy()
     out = tmp_path / "job"
+    out.mkdir()
+    # A temporary file of the user's in the chosen folder: only a fit's own ones are cleared.
+    notes = out / ".notes.txt.abc.tmp"
+    notes.write_text("mine", encoding="utf-8")
 
     # Final mesh at 24, the stages at the preset's 32.
     assert bpy.ops.object.curriculum_sdf_fit(
@@ -179,6 +183,7 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     # The source is only read.
     assert np.array_equal(source_vertices(suzanne), before)
     assert suzanne.matrix_world == matrix and len(suzanne.modifiers) == 0
+    assert notes.is_file()
 
     texts = draw_panel(addon)
     assert "Chamfer ×10³ per stage (lower is better)" in texts
@@ -191,6 +196,21 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     assert final["resolution"] == 20 and 0 < len(final.data.polygons) < faces
     assert "chamfer_x1e3" not in final  # it measured the mesh that was replaced
     assert (out / "final_20.ply").is_file()
+    assert notes.is_file()
+
+
+def test_only_a_workers_own_temporaries_go_and_only_from_a_free_folder(addon, tmp_path):
+    operators = addon.addon.operators
+    fileutil = addon.core.fileutil
+    litter, notes = tmp_path / ".model.pt.x1.tmp", tmp_path / ".notes.txt.abc.tmp"
+    for path in (litter, notes):
+        path.write_bytes(b"")
+    # Another process writing there (a command-line fit): its temporary is no litter.
+    with fileutil.hold_folder(tmp_path):
+        operators.clear_temporaries(tmp_path, fileutil.FIT_OUTPUTS)
+    assert litter.is_file()
+    operators.clear_temporaries(tmp_path, fileutil.FIT_OUTPUTS)
+    assert not litter.exists() and notes.is_file()
 
 
 def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny_preset,
@@ -437,6 +457,24 @@ def test_presets_save_load_delete(addon, blank_scene):
         bpy.ops.scene.curriculum_sdf_preset_save(name="paper")
     assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
     assert not path.exists() and settings.preset == "preview"
+
+
+def test_a_built_in_name_in_another_case_is_refused(addon, blank_scene):
+    # On a case-insensitive disk Paper.toml would be found for "paper", and "paper" always
+    # means the built-in: the saved preset could never be loaded.
+    with pytest.raises(RuntimeError, match="'Paper' is a built-in preset"):
+        bpy.ops.scene.curriculum_sdf_preset_save(name="Paper")
+    assert not (addon.addon.presets.user_dir() / "Paper.toml").exists()
+
+
+def test_python_for_training_paths_are_made_absolute(addon, tmp_path, monkeypatch):
+    resolve = addon.addon.deps.resolve_python
+    monkeypatch.chdir(tmp_path)
+    # A path (it has a separator) is taken from the working folder, never looked up on PATH.
+    assert resolve("./venv/bin/python") == str(tmp_path / "venv" / "bin" / "python")
+    assert resolve("venv/bin/python") == str(tmp_path / "venv" / "bin" / "python")
+    assert resolve("~/py/python") == os.path.expanduser("~/py/python")
+    assert resolve("no-such-python3.99") == "no-such-python3.99"  # a name not on PATH
 
 
 def test_panel_and_preferences_draw(addon, suzanne):

@@ -204,3 +204,41 @@ def test_job_follows_a_renamed_source_and_results_land_on_the_linked_one(
     assert run.key != results.source_key(twin)
     assert run._placement(1) == linked_twin.matrix_world
     run.close("", cancelled=True)
+
+
+def test_results_follow_a_source_renamed_mid_fit(addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    ply = tmp_path / "tetra.ply"
+    addon.core.ply.write_ply(ply, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]),
+                             np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    source = monkey("Bunny")
+
+    def stage(run, k: int) -> None:  # the worker's event for a finished stage
+        run.apply({"event": "stage_finished", "stage": k, "stages": 2, "mesh": str(ply)})
+
+    run = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    stage(run, 1)
+    source.name = "Rabbit"  # the user renames the source while it trains
+    stage(run, 2)
+    run.apply({"event": "finished", "final_mesh": str(ply), "model": str(tmp_path / "m.pt"),
+               "report": str(tmp_path / "r.json"), "final": {"resolution": 32}})
+    run.close("", cancelled=False)
+    marked = [o for o in [*bpy.data.objects, *bpy.data.collections] if results.is_result(o)]
+    assert len(marked) == 4  # two stages, the final, the collection
+    assert {o[results.SOURCE_KEY] for o in marked} == {"Rabbit"}
+    assert len(results.result_objects("Rabbit")) == 2
+    assert results.final_for(source) is results.final_object("Rabbit") is not None
+    assert results.job_key(results.result_objects("Rabbit")[0]) == results.source_key(source)
+    assert progress("Rabbit").status == "Finished"
+
+    refit = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    stage(refit, 1)  # replaces every result of the first fit
+    assert [o.name for o in bpy.data.objects if results.is_result(o)] == ["Rabbit · stage 1"]
+    refit.close("", cancelled=True)
+
+
+def test_a_long_named_sources_second_final_keeps_its_suffix(addon, blank_scene):
+    name = addon.addon.results.stage_object_name("é" * 200, None)  # cut to fit
+    first, second = (bpy.data.objects.new(name, None) for _ in range(2))
+    assert first.name == name
+    assert second.name == f"{name}.001"  # Blender's de-duplication cut nothing
