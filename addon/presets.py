@@ -7,7 +7,6 @@ user folder, writing a schedule back to TOML, and the enum items the panel shows
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 from typing import Any
@@ -38,14 +37,9 @@ def load(name_or_path: str) -> core_schedule.Schedule:
     text = str(name_or_path).strip()
     if not text:
         raise UserError("no preset chosen: pick one in the panel")
-    if not _is_path(text) and find(text) is None:
+    if not core_schedule.is_preset_path(text) and find(text) is None:
         raise UserError(f"preset {text!r} not found")
     return core_schedule.load_preset(text, user_dir())
-
-
-def _is_path(text: str) -> bool:
-    """Whether the engine reads ``text`` as a file rather than a preset name."""
-    return text.lower().endswith(".toml") or "/" in text or os.sep in text
 
 
 def find(name: str) -> dict[str, Any] | None:

@@ -131,11 +131,16 @@ def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, An
     return found
 
 
+def is_preset_path(text: str) -> bool:
+    """Whether ``text`` names a preset file rather than a preset by name."""
+    return text.lower().endswith(".toml") or "/" in text or os.sep in text
+
+
 def resolve_preset_path(name_or_path: str | os.PathLike,
                         user_dir: str | os.PathLike | None = None) -> Path:
     text = str(name_or_path)
     candidate = Path(text)
-    if text.lower().endswith(".toml") or os.sep in text or "/" in text:
+    if is_preset_path(text):
         # Absolute, because the worker that reads it again runs in another folder.
         return check_input_file(candidate, "preset file").resolve()
     user = Path(user_dir) if user_dir else user_preset_dir()
