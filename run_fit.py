@@ -154,7 +154,7 @@ class Outputs:
         """
         for folder, option in self.folders:
             try:
-                session.fileutil.check_output_dir(folder, overwrite)
+                session.fileutil.check_output_dir(folder, overwrite, option)
             except session.errors.UserError as exc:
                 raise ScriptError(f"{option} {exc}") from None
         for file, option in self.files:

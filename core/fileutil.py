@@ -118,15 +118,18 @@ def write_json(path: str | os.PathLike, data: object) -> None:
         Path(tmp).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
-def check_output_dir(out_dir: Path, overwrite: bool = False) -> None:
-    """Refuse to mix a new fit into an earlier one's folder, or one that cannot be made."""
+def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--out") -> None:
+    """Refuse to mix a new fit into an earlier one's folder, or one that cannot be made.
+
+    ``option`` names the setting the folder came from, for the message.
+    """
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
     entries = ({entry.name for entry in out_dir.iterdir()} - {LOCK_NAME}
                if out_dir.is_dir() else set())
     if entries and not overwrite:
         raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
-                        "choose another --out or pass --overwrite")
+                        f"choose another {option} or pass --overwrite")
     _check_writable(out_dir)
 
 
