@@ -597,7 +597,9 @@ def discard_unstarted(session: Session, folder: Path, made: bool) -> None:
     before its worker began; that goes, so the folder is a cancelled fit's or gone."""
     if (folder / "report.json").exists():
         return
-    for name in (session.operators.INPUT_MESH, session.operators.WORKER_LOG):
+    # The lock file is Windows' (a worker stopped just after taking the folder made it).
+    for name in (session.operators.INPUT_MESH, session.operators.WORKER_LOG,
+                 session.fileutil.LOCK_NAME):
         (folder / name).unlink(missing_ok=True)
     if made:
         with contextlib.suppress(OSError):
