@@ -37,8 +37,12 @@ def load(name_or_path: str) -> core_schedule.Schedule:
     text = str(name_or_path).strip()
     if not text:
         raise UserError("no preset chosen: pick one in the panel")
-    if not core_schedule.is_preset_path(text) and find(text) is None:
-        raise UserError(f"preset {text!r} not found")
+    if not core_schedule.is_preset_path(text):
+        # Two file tests, not a listing of every preset: the panel loads it on each redraw.
+        try:
+            core_schedule.resolve_preset_path(text, user_dir())
+        except UserError:
+            raise UserError(f"preset {text!r} not found") from None
     return core_schedule.load_preset(text, user_dir())
 
 

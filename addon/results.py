@@ -242,21 +242,20 @@ class FitRun:
     def __init__(self, source: bpy.types.Object, scene: bpy.types.Scene, layout: str) -> None:
         self.key = source_key(source)
         self.uid = source.session_uid
-        self.source_name = source.name
-        self.ref = (source.name, library_of(source))
+        self.ref = (source.name, library_of(source))  # (name, library), as results are marked
         self.scene_name = scene.name
         self.layout = layout
         # Last known transform: objects created after the source is deleted still line up.
         self.matrix = source.matrix_world.copy()
         self.width = world_width(source)
         self.stages: dict[int, dict[str, Any]] = {}
-        self.made: set[int] = set()  # session_uid of the objects this fit created
+        self.replaced_earlier = False  # this fit's first object removed the earlier results
         self.error = ""
         self.finished = False
         self.cancelled = False
         _runs[self.key] = self
         item = properties.progress(self.key, create=True)
-        item.label = self.source_name
+        item.label = source.name
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
         item.done_steps = item.total_steps = item.stage = item.stages = 0
 
@@ -339,7 +338,7 @@ class FitRun:
                 if SOURCE_LIBRARY_KEY in data and not ref[1]:
                     del data[SOURCE_LIBRARY_KEY]
                 _mark(data, *ref)
-        self.ref, self.source_name = ref, source.name
+        self.ref = ref
         properties.progress(self.key, create=True).label = source.name
 
     def _collection(self) -> bpy.types.Collection:
@@ -348,7 +347,7 @@ class FitRun:
         collection = result_collection(*self.ref)
         if collection is None:
             # An unmarked one of that name: made by an add-on version before the marker.
-            name = collection_name(self.source_name)
+            name = collection_name(self.ref[0])
             found = bpy.data.collections.get(name)
             collection = (found if found is not None and found.library is None
                           and SOURCE_KEY not in found else bpy.data.collections.new(name))
@@ -372,13 +371,13 @@ class FitRun:
         """Create the result object for ``stage`` (None = final); the first one replaces
         every result of the source's earlier fits."""
         self._follow_source()
-        if not self.made:
+        if not self.replaced_earlier:
             for old in [o for o in bpy.data.objects if _belongs_to(o, *self.ref)]:
                 remove_object(old)
-        name = stage_object_name(self.source_name, stage)
+            self.replaced_earlier = True
+        name = stage_object_name(self.ref[0], stage)
         collection = self._collection()
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
-        self.made.add(obj.session_uid)
         collection.objects.link(obj)
         obj.matrix_world = self._placement(stage)
         _mark(obj, *self.ref)
