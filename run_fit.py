@@ -145,11 +145,11 @@ class Outputs:
                 if file is not None]
 
     def check_existing(self, session: Session, overwrite: bool) -> None:
-        """What exists is only replaced when asked to (--overwrite): a non-empty folder, a
-        file (the .blend that was opened, say).
+        """Every output can be written, and what exists is only replaced when asked to
+        (--overwrite): a non-empty folder, a file (the .blend that was opened, say).
 
-        Folders by the engine's own check, not a copy: its idea of "empty" (a lock file a
-        fit leaves on Windows is no content) must be run_fit's too. It needs the extension's
+        By the engine's own checks, not copies: its idea of "empty" (a lock file a fit
+        leaves on Windows is no content) must be run_fit's too. They need the extension's
         modules, hence after from_args; still before any folder is made.
         """
         for folder, option in self.folders:
@@ -161,6 +161,11 @@ class Outputs:
             if file.exists() and not overwrite:
                 raise ScriptError(f"{option} {file}: already exists; "
                                   "choose another file or pass --overwrite")
+            # A folder that cannot take the file fails now, not after the fit.
+            try:
+                session.fileutil.check_writable(file, file.parent)
+            except session.errors.UserError as exc:
+                raise ScriptError(f"{option} {exc}") from None
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> Outputs:
@@ -174,32 +179,15 @@ class Outputs:
         new_folders = tuple(f for f in (export_dir, out) if f is not None and not f.exists())
         outputs = cls(pick(args.save, "scene.blend"), export_dir,
                       pick(args.render, "contact_sheet.png"), new_folders, out)
-        for folder, option in outputs.folders:
-            check_writable(option, folder, folder)
         if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
             raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
         if outputs.render is not None and outputs.render.suffix.lower() != ".png":
             # The sheet is always PNG: a .jpg name would hold PNG data.
             raise ScriptError(f"--render {outputs.render}: the file name must end in .png")
-        # A folder that cannot take the file fails now, not after the fit.
         for file, option in outputs.files:
             if file.is_dir():
                 raise ScriptError(f"{option} {file}: is a folder")
-            check_writable(option, file, file.parent)
         return outputs
-
-
-def check_writable(option: str, given: Path, folder: Path) -> None:
-    """``folder`` (made later where missing) can take new files: tried with one now."""
-    existing = next(p for p in (folder, *folder.parents) if os.path.lexists(p))
-    if not existing.is_dir():
-        raise ScriptError(f"{option} {given}: {existing} is a file, not a folder")
-    try:
-        with tempfile.NamedTemporaryFile(dir=existing, prefix=".curriculum-sdf-check-"):
-            pass
-    except OSError as exc:
-        raise ScriptError(f"{option} {given}: cannot write in {existing} "
-                          f"({exc.strerror or exc})") from None
 
 
 class _RepoFinder(importlib.abc.MetaPathFinder):

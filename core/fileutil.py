@@ -3,6 +3,7 @@ one, and a new fit never mixes into an earlier one's folder."""
 
 from __future__ import annotations
 
+import errno
 import fnmatch
 import json
 import os
@@ -130,18 +131,27 @@ def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--ou
     if entries and not overwrite:
         raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
                         f"choose another {option} or pass --overwrite")
-    _check_writable(out_dir)
+    check_writable(out_dir)
 
 
-def _check_writable(path: Path) -> None:
-    """The nearest existing folder at or above ``path`` must take new files."""
-    existing = Path(os.path.abspath(path))
-    while not existing.exists():
-        existing = existing.parent
+def check_writable(path: Path, folder: Path | None = None) -> None:
+    """``folder`` (default ``path``; made later where missing) can take new files.
+
+    Tried with a temporary file in the nearest existing folder, not ``os.access``: that
+    says yes to root in a read-only or virtual file system (/proc), and to a full disk.
+    Errors name ``path``, the name the user gave.
+    """
+    folder = Path(os.path.abspath(path if folder is None else folder))
+    existing = next(p for p in (folder, *folder.parents) if os.path.lexists(p))
     if not existing.is_dir():
         raise UserError(f"{path}: cannot be made, {existing} is a file")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise UserError(f"{path}: cannot write in {existing} (permission denied)")
+    try:
+        with tempfile.NamedTemporaryFile(dir=existing, prefix=".curriculum-sdf-check-"):
+            pass
+    except OSError as exc:
+        # /proc answers "no such file" for a file it will not create.
+        reason = "it takes no new files" if exc.errno == errno.ENOENT else exc.strerror or exc
+        raise UserError(f"{path}: cannot write in {existing} ({reason})") from None
 
 
 def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
@@ -155,7 +165,7 @@ def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
         raise UserError(f"{path}: is a folder; give a file name")
     if not path.parent.is_dir():
         raise UserError(f"{path.parent}: no such folder")
-    _check_writable(path.parent)
+    check_writable(path, path.parent)
     for source in inputs:
         if path.exists() and source.exists() and os.path.samefile(path, source):
             raise UserError(f"{path}: is the input file; choose another output")

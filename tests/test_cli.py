@@ -1,6 +1,7 @@
 """The command line as a user meets it: outputs, the event stream, and every error path."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -151,6 +152,11 @@ def test_bad_meshes(tmp_path, content, message):
     (["extract", "{text}", "--device", "tpu", "--out", "x.ply"], "unknown device"),
     (["sample", "{mesh}", "--points", "100000000000", "--out", "x.npz"], "--points must be"),
     (["fit", "{mesh}", "--out", "{text}/sub"], "is a file"),
+    # Tried with a file, not os.access, which says yes to root here.
+    *[pytest.param(args, "cannot write in /proc", marks=pytest.mark.skipif(
+        not os.path.isdir("/proc/self"), reason="no /proc")) for args in (
+        ["sample", "{mesh}", "--out", "/proc/curriculum-sdf.npz"],
+        ["fit", "{mesh}", "--out", "/proc/curriculum-sdf/out"])],
     # The fit would write stage_7.ply over its own input, then delete it as stale.
     (["fit", "{stage_mesh}", "--out", ".", "--overwrite"], "is the input mesh"),
 ])
