@@ -28,7 +28,6 @@ from .fileutil import atomic_path, write_json
 from .schedule import (
     Schedule,
     load_preset,
-    resolve_preset_path,
     schedule_from_dict,
     schedule_to_dict,
 )
@@ -125,17 +124,14 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
                    scale_steps: float) -> list[Variant]:
     """``--presets a,b`` plus ``--variant LABEL=PRESET[:key=value...]``, with shared overrides.
 
-    A ``--presets`` entry is labelled by its file's stem (a built-in's or user preset's name
-    is its stem), never by the file's ``name`` key: the label is what the user typed, and a
-    copy of ``paper.toml`` that still says ``name = "paper"`` does not clash with ``paper``.
+    A ``--presets`` entry is labelled by its preset's name, its file's stem.
     """
     out = []
     for entry in filter(None, (p.strip() for p in presets.split(","))):
-        path = resolve_preset_path(entry)
+        schedule = load_preset(entry)
         hint = f" (give it one with --variant LABEL={entry})"
-        label = _check_label(path.stem, f"--presets {entry!r}{hint}")
-        out.append(Variant(label, apply_overrides(load_preset(path), overrides, scale_steps,
-                                                  label)))
+        label = _check_label(schedule.name, f"--presets {entry!r}{hint}")
+        out.append(Variant(label, apply_overrides(schedule, overrides, scale_steps, label)))
     for text in variants:
         label, sep, spec = text.partition("=")
         label = label.strip()

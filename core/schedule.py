@@ -162,7 +162,9 @@ def load_preset(name_or_path: str | os.PathLike,
         raise UserError(f"{path}: cannot read preset ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
-    return schedule_from_dict(data, source=str(path), default_name=path.stem)
+    # Named by its file, as it is found and listed: a copy of paper.toml that still says
+    # name = "paper" inside must not report itself as the built-in.
+    return schedule_from_dict({**data, "name": path.stem}, source=str(path))
 
 
 def schedule_from_dict(data: dict[str, Any], source: str = "preset",

@@ -325,7 +325,7 @@ def test_presets_are_data_never_code(tmp_path):
     shell.write_text(text.replace("description = ", f'description = "`touch {marker}`; |&" #'))
     shown = run_cli("presets", "show", shell, "--json")
     assert shown.returncode == 0, shown.stderr
-    assert json.loads(shown.stdout)["name"] == f"$(touch {marker})"
+    assert json.loads(shown.stdout)["description"].startswith(f"`touch {marker}`")
     assert not marker.exists()
 
 

@@ -3,6 +3,7 @@
 import pytest
 
 from core.errors import UserError
+from core.schedule import BUILTIN_DIR as BUILTIN
 from core.schedule import list_presets, load_preset, schedule_to_dict
 
 TABLE_1 = [  # steps, layers, fade-in (residual), epsilon, lambda
@@ -117,6 +118,15 @@ def test_a_user_preset_named_like_a_built_in_cannot_replace_it(tmp_path):
     assert listed[("paper", False)].startswith("(ignored: a built-in preset has this name")
     assert not listed[("mine", False)].startswith("(ignored")
 
+
+def test_a_preset_is_named_by_its_file_not_by_the_name_inside(tmp_path):
+    # A copy of paper.toml, edited but still saying name = "paper", as users make them.
+    copy = (BUILTIN / "paper.toml").read_text().replace("steps = 800", "steps = 80")
+    assert 'name = "paper"' in copy
+    (tmp_path / "mine.toml").write_text(copy)
+    assert load_preset("mine", tmp_path).name == "mine"
+    assert load_preset(tmp_path / "mine.toml").name == "mine"
+    assert schedule_to_dict(load_preset("mine", tmp_path))["name"] == "mine"
 
 
 def test_a_toml_file_is_a_file_whatever_the_case_of_its_suffix(tmp_path, monkeypatch):
