@@ -127,7 +127,10 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                    "no_surface": final["mesh"] is None,
                    "total_seconds": report["total_seconds"], "final": final}
         except BaseException as exc:
-            report["status"] = "cancelled" if is_stop(exc) else "failed"
+            # GeneratorExit: the caller stopped reading, and a stop that lands there (Ctrl+C
+            # while it handles an event) reaches the fit only as that.
+            stopped = is_stop(exc) or isinstance(exc, GeneratorExit)
+            report["status"] = "cancelled" if stopped else "failed"
             report["total_seconds"] = time.perf_counter() - started
             try:
                 write_json(out_dir / "report.json", report)

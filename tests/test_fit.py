@@ -116,6 +116,18 @@ def test_cancel_stops_between_steps_and_says_so(tmp_path):
     assert not (tmp_path / "model.pt").exists()
 
 
+def test_a_stop_between_events_marks_the_report_cancelled(tmp_path):
+    # Ctrl+C (or SIGTERM) lands while the caller handles an event, outside the generator,
+    # which then only sees itself closed: the fit was stopped, not failed.
+    with pytest.raises(KeyboardInterrupt):
+        for event in run_fit(builtin_mesh("builtin:sphere"), load_preset(TINY), tmp_path,
+                             device="cpu"):
+            if event["event"] == "stage_finished":
+                raise KeyboardInterrupt
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["status"] == "cancelled"
+
+
 def test_a_fit_that_finished_into_the_folder_meanwhile_is_not_overwritten(tmp_path):
     # The command line finds --out empty, then samples; another fit may finish into the
     # folder meanwhile. Without overwrite, the fit must still refuse it once it holds it.
