@@ -39,8 +39,16 @@ PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 METRIC_KEYS = ("chamfer_x1e3",)
 
 
-# Blender 5 keeps at most this many bytes of an ID's name (UTF-8) and silently cuts the rest.
-MAX_NAME_BYTES = 255
+
+
+def max_name_bytes(version: tuple[int, ...]) -> int:
+    """How many bytes (UTF-8) of an ID's name Blender ``version`` keeps; it silently cuts
+    the rest. Blender 5.0 raised MAX_ID_NAME from 66 to 258 (two bytes of ID code, one NUL):
+    the manifest allows 4.2, whose names hold 63 bytes."""
+    return 255 if tuple(version[:2]) >= (5, 0) else 63
+
+
+MAX_NAME_BYTES = max_name_bytes(bpy.app.version)
 # Blender makes a taken name unique with ".001"; where that does not fit, it cuts the name's
 # end instead, which is the suffix's. (The 1000th copy's ".1000" needs one byte more.)
 DEDUPE_BYTES = len(".001")
@@ -134,6 +142,25 @@ def type_phrase(obj: bpy.types.Object) -> str:
     return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
 
 
+# The smallest singular value of a transform, relative to its largest, that is still
+# invertible in Blender's single-precision matrices.
+SINGULAR_RATIO = 1e-6
+
+
+def check_transform(source: bpy.types.Object) -> None:
+    """Refuse a world matrix that cannot be inverted (instances are placed through its
+    inverse): one that is singular or not finite. Small scales are fine: relative to its
+    largest, not absolute, so a 1e-4 object (nested 0.01 FBX scales) fits like a 1 m one.
+    """
+    m = np.array(source.matrix_world, dtype=np.float64)
+    if not np.isfinite(m).all():
+        raise UserError(f"{source.name}: its transform holds infinite or NaN values")
+    singular = np.linalg.svd(m[:3, :3], compute_uv=False)
+    if singular[0] == 0.0 or singular[-1] < SINGULAR_RATIO * singular[0]:
+        raise UserError(f"{source.name} has zero scale (on at least one axis); "
+                        "give it a scale on every axis")
+
+
 def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
     """The evaluated mesh (modifiers applied, triangulated, local space), checked.
 
@@ -145,8 +172,7 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
     if is_result(source):
         raise UserError(f"{source.name} is a result of fitting {source[SOURCE_KEY]}; "
                         f"select {source[SOURCE_KEY]} to fit it again")
-    if abs(source.matrix_world.determinant()) < 1e-12:
-        raise UserError(f"{source.name} has zero scale")
+    check_transform(source)
     vertices, faces, offset = [], [], 0
     for evaluated, matrix in _evaluated_parts(context, source):
         mesh = evaluated.to_mesh()
@@ -182,14 +208,55 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
     if not evaluated.is_evaluated and (source.modifiers or source.data.shape_keys):
         # Disabled in viewports (or in an excluded collection): Blender evaluates nothing,
         # so its base mesh would be fitted without modifiers or shape keys.
-        raise UserError(f"{source.name} is disabled in viewports, so Blender does not "
-                        "evaluate its modifiers; enable it (monitor icon) to fit it")
+        raise UserError(_not_evaluated_reason(context, source))
     yield evaluated, None
     inverse = source.matrix_world.inverted()
     for instance in depsgraph.object_instances:
         if (instance.is_instance and instance.parent is not None
                 and instance.parent.original == source and instance.object.type == "MESH"):
             yield instance.object, inverse @ instance.matrix_world
+
+
+def _not_evaluated_reason(context: bpy.types.Context, source: bpy.types.Object) -> str:
+    """Why Blender does not evaluate ``source``: its own monitor icon, or a collection's.
+
+    A collection's icon is a different switch in a different place (the Outliner shows it
+    only once its filter enables it), so the message names the one that is off.
+    """
+    why = "so Blender does not evaluate its modifiers"
+    if source.hide_viewport:
+        return (f"{source.name} is disabled in viewports, {why}; enable it (its monitor "
+                "icon in the Outliner, or Object Properties > Visibility) to fit it")
+    layer = context.view_layer.layer_collection
+    for collection in _collections_above(source, context.scene.collection):
+        if collection.hide_viewport:
+            return (f"{source.name} is in collection '{collection.name}', which is disabled "
+                    f"in viewports, {why}; enable the collection's monitor icon (Outliner > "
+                    "Filter > Restriction Toggles > Disable in Viewports) to fit it")
+        found = _layer_collection(layer, collection)
+        if found is not None and found.exclude:
+            return (f"{source.name} is in collection '{collection.name}', which is excluded "
+                    f"from view layer '{context.view_layer.name}', {why}; tick its checkbox "
+                    "in the Outliner to fit it")
+    return (f"{source.name} is not evaluated in this view layer, {why}; make it visible "
+            "in the viewport to fit it")
+
+
+def _collections_above(obj: bpy.types.Object, root: bpy.types.Collection
+                       ) -> list[bpy.types.Collection]:
+    """Every collection of ``root``'s tree that holds ``obj``, directly or further down."""
+    return [c for c in root.children_recursive if any(o == obj for o in c.all_objects)]
+
+
+def _layer_collection(layer: bpy.types.LayerCollection, collection: bpy.types.Collection
+                      ) -> bpy.types.LayerCollection | None:
+    if layer.collection == collection:
+        return layer
+    for child in layer.children:
+        found = _layer_collection(child, collection)
+        if found is not None:
+            return found
+    return None
 
 
 def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:
