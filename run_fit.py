@@ -476,7 +476,14 @@ class Session:
         bar = self.progress.ProgressBar(sys.stdout)
         schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
         print(f"{name}: fitting with preset {schedule.name}", flush=True)
-        with (watching_events(self.results, bar.show),
+        finished: dict = {}
+
+        def show(event: dict) -> None:
+            bar.show(event)
+            if event.get("event") == "finished":
+                finished.update(event)
+
+        with (watching_events(self.results, show),
               INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):
             try:
                 result = bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""),
@@ -491,6 +498,10 @@ class Session:
         if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
             raise FitCancelled
         item = self.properties.progress(key)
+        if finished.get("no_surface") and item is not None and not item.error:
+            # As `python -m core fit`: a run checked by its exit status must not take a fit
+            # without a final mesh for a result, so nothing is saved or rendered after it.
+            raise FitFailed(self.results.no_surface_message(name, finished, "--resolution"))
         if item is None or item.status != "Finished":
             raise FitFailed(f"{name}: {item.status if item else 'did not run'}")
         ref = self.results.source_of(obj)

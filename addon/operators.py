@@ -225,7 +225,9 @@ class _JobOperator:
         if item is not None and item.error:
             self.report({"ERROR"}, item.error)
             return {"CANCELLED"}
-        if item is not None:
+        if item is not None and item.warning:
+            self.report({"WARNING"}, item.warning)
+        elif item is not None:
             self.report({"INFO"}, f"{item.label}: {item.status}")
             if item.status == "Cancelled":
                 return {"CANCELLED"}

@@ -91,6 +91,8 @@ def _draw_progress(layout: bpy.types.UILayout,
         col = layout.column()
         col.alert = True
         col.label(text=item.error, icon="ERROR")
+    elif item.warning:
+        layout.label(text=item.warning, icon="ERROR")
     else:
         layout.label(text=item.status, icon="INFO")
 

@@ -101,6 +101,7 @@ class CurriculumSDFJobProgress(bpy.types.PropertyGroup):
     eta_seconds: FloatProperty()
     status: StringProperty()
     error: StringProperty()
+    warning: StringProperty()  # a fit that completed with less than asked for
 
     @property
     def factor(self) -> float:

@@ -10,6 +10,7 @@ markers they carry, never by re-deriving a name Blender may have truncated.
 from __future__ import annotations
 
 import json
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,10 @@ STAGE_KEY = "curriculum_sdf_stage"
 FINAL_KEY = "curriculum_sdf_final"
 MODEL_KEY = "curriculum_sdf_model"
 REPORT_KEY = "curriculum_sdf_report"
+# On every object a fit creates: which run made it. A refit removes the source's results
+# that carry another run's id, found anew for every object it adds: undo brings back
+# objects (and kills the references to them) at any moment.
+RUN_KEY = "curriculum_sdf_run"
 # Keys holding file paths: relative to the .blend in a saved file (see _paths_for_save).
 PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 # What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
@@ -300,10 +305,12 @@ listeners: list[Callable[[dict[str, Any]], None]] = []
 class FitRun:
     """Applies one fit's events: progress for the panel, one object per finished stage.
 
-    ``error`` is the worker's own one-line message when it sent one. The earlier fit's
-    result objects of this source are removed when this fit's first object arrives, not
-    before: a refit that fails or is cancelled before producing anything leaves them as
-    they were, and one that produced something leaves no stale stage of the old one.
+    ``error`` is the worker's own one-line message when it sent one; ``warning`` says
+    that the fit completed without a final surface. The earlier fits' result objects of
+    this source are removed when an object of this fit arrives, not before: a refit that
+    fails or is cancelled before producing anything leaves them as they were, and one that
+    produced something leaves no stale stage of the old one, also after an undo brought
+    them back.
     """
 
     def __init__(self, source: bpy.types.Object, scene: bpy.types.Scene, layout: str) -> None:
@@ -316,14 +323,15 @@ class FitRun:
         self.matrix = source.matrix_world.copy()
         self.width = world_width(source)
         self.stages: dict[int, dict[str, Any]] = {}
-        self.replaced_earlier = False  # this fit's first object removed the earlier results
-        self.error = ""
+        self.run_id = uuid.uuid4().hex  # unique also against runs saved in a .blend
+        self.error = self.warning = ""
         self.finished = False
         self.cancelled = False
         _runs[self.key] = self
         item = properties.progress(self.key, create=True)
         item.label = source.name
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
+        item.warning = ""
         item.done_steps = item.total_steps = item.stage = item.stages = 0
 
     def handle_line(self, line: str) -> None:
@@ -360,7 +368,10 @@ class FitRun:
         elif kind == "finished":
             self.finished = True
             item.done_steps = item.total_steps
-            if event.get("final_mesh"):
+            if event.get("no_surface"):
+                self._follow_source()
+                self.warning = no_surface_message(self.ref[0], event)
+            elif event.get("final_mesh"):
                 # The last stage's settings, with the final mesh's own resolution and metrics.
                 last = self.stages[max(self.stages)] if self.stages else {}
                 info = {**last, **event.get("final", {})}
@@ -379,10 +390,14 @@ class FitRun:
         _runs.pop(self.key, None)
         item = properties.progress(self.key, create=True)
         item.running = False
+        item.warning = ""
         if cancelled or self.cancelled:
             item.status, item.error = "Cancelled", ""
         elif self.error or error:
             item.status, item.error = "Failed", self.error or error
+        elif self.warning:
+            item.status, item.error = "Finished without a final surface", ""
+            item.warning = self.warning
         else:
             item.status, item.error = "Finished" if self.finished else "Stopped", ""
 
@@ -435,19 +450,19 @@ class FitRun:
         return Matrix.Translation((self.width * k, 0.0, 0.0)) @ self.matrix
 
     def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
-        """Create the result object for ``stage`` (None = final); the first one replaces
-        every result of the source's earlier fits."""
+        """Create the result object for ``stage`` (None = final), replacing every result
+        of the source that this run did not make."""
         self._follow_source()
-        if not self.replaced_earlier:
-            for old in [o for o in bpy.data.objects if _belongs_to(o, *self.ref)]:
-                remove_object(old)
-            self.replaced_earlier = True
+        for old in [o for o in bpy.data.objects
+                    if _belongs_to(o, *self.ref) and o.get(RUN_KEY) != self.run_id]:
+            remove_object(old)
         name = stage_object_name(self.ref[0], stage)
         collection = self._collection()
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
         collection.objects.link(obj)
         obj.matrix_world = self._placement(stage)
         _mark(obj, *self.ref)
+        obj[RUN_KEY] = self.run_id
         obj[STAGE_KEY] = int(info.get("stage", stage or 0))
         for key in STAGE_KEYS:
             if info.get(key) is not None:
@@ -455,6 +470,16 @@ class FitRun:
         if stage is None:
             obj[FINAL_KEY] = True
         return obj
+
+
+def no_surface_message(name: str, finished: dict[str, Any], option: str = "Final Resolution"
+                       ) -> str:
+    """What a fit that completed without a final surface (event ``finished``) says: the
+    field is thinner than a grid cell somewhere. ``option`` is the setting to raise."""
+    resolution = finished.get("final", {}).get("resolution", "?")
+    return (f"{name}: the fitted field has no surface at {resolution}³, so there is no final "
+            f"object (a part thinner than a grid cell?); fit again with a larger {option} "
+            f"(the model and report are in {finished.get('out_dir', '?')})")
 
 
 # The runs whose worker is running, by job key: a result whose source was deleted still
@@ -591,7 +616,7 @@ class ExtractRun:
         _runs[self.key] = self
         item = properties.progress(self.key, create=True)
         item.label = self.ref[0]
-        item.kind, item.running, item.error = "extract", True, ""
+        item.kind, item.running, item.error, item.warning = "extract", True, "", ""
         item.status = f"Re-extracting at {resolution}³…"
 
     def handle_line(self, line: str) -> None:

@@ -488,3 +488,25 @@ def test_ctrl_c_before_training_leaves_no_folder(workdir: Path, slow_preset: Pat
     assert result.returncode == 130, result.stdout + result.stderr
     assert result.stderr.splitlines() == ["cancelled"], result.stderr
     assert not out.exists()
+
+
+def test_a_fit_without_a_final_surface_fails_and_saves_nothing(workdir: Path) -> None:
+    from core.ply import write_ply
+
+    # A 2 x 2 x 0.004 box: no surface at 8³, as `python -m core fit` reports it.
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-0.002, 0.002)])
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    write_ply(workdir / "thin.ply", corners.astype(float), faces)
+    out = workdir / "thin-out"
+    result = python(SCRIPT, "--mesh", workdir / "thin.ply", "--preset", workdir / "micro.toml",
+                    "--resolution", "8", "--out", out)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and errors[0].startswith(
+        "error: thin: the fitted field has no surface at 8³"), result.stderr
+    assert "--resolution" in errors[0] and str(out / "meshes") in errors[0]
+    # No scene, no contact sheet; the job folder keeps the model and the report.
+    assert [p.name for p in out.iterdir()] == ["meshes"]
+    assert (out / "meshes" / "model.pt").is_file() and not (out / "meshes" / "final.ply").exists()
