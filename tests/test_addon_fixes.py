@@ -6,6 +6,8 @@ Real bpy and the real worker, with the tiny presets of conftest; most checks nee
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import bmesh
@@ -135,3 +137,25 @@ def test_undo_during_a_refit_leaves_one_set_of_results(addon, blank_scene, tmp_p
     refit.close("", cancelled=False)
     assert sorted(o.name for o in bpy.data.objects if results.is_result(o)) == [
         "A · final", "A · stage 2"]
+
+
+def test_a_worker_that_dies_of_a_requested_stop_is_cancelled(addon, tmp_path):
+    jobs = addon.addon.jobs
+    ended = []
+    # Ctrl+C reached the worker while its Python was starting: a KeyboardInterrupt, status 1,
+    # and it exited before run() looked at the stop that run_fit asked for.
+    job = jobs.Job("ctrl-c", [sys.executable, "-c",
+                              "import sys; sys.stderr.write('KeyboardInterrupt\\n'); sys.exit(1)"],
+                   cwd=tmp_path, env=dict(os.environ), log_path=tmp_path / "worker.log",
+                   on_line=lambda line: None, on_exit=ended.append)
+    job.process.wait()
+    job._reader.join(timeout=10)
+    jobs.request_stop()
+    assert job.run() is job and ended == [job]
+    assert job.cancelled and job.error == ""
+
+    # Without a stop asked for, the same exit is a failure with its reason.
+    failed = jobs.Job("fails", [sys.executable, "-c", "import sys; sys.exit('broken')"],
+                      cwd=tmp_path, env=dict(os.environ), log_path=tmp_path / "other.log",
+                      on_line=lambda line: None, on_exit=ended.append).run()
+    assert not failed.cancelled and failed.error.endswith("exit status 1: broken")
