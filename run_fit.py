@@ -467,7 +467,8 @@ class Session:
             output_dir: Path | None) -> None:
         """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
-        ``options`` are the operator's own overrides (preset, resolution, seed, device).
+        ``options`` are the operator's own overrides (preset, resolution, seed, device,
+        overwrite).
         """
         import bpy
 
@@ -630,6 +631,9 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         "resolution": args.resolution or 0,
         "seed": -1 if args.seed is None else args.seed,
         "device": args.device.upper() if args.device else "SETTINGS",
+        # The output checks above refused a non-empty folder unless --overwrite: the
+        # operator may write where they let it.
+        "overwrite": args.overwrite,
     }
     if args.layout:
         bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")

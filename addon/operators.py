@@ -6,6 +6,7 @@ carries that line from wherever the problem is found.
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import tempfile
@@ -14,42 +15,92 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..core.errors import UserError
-from ..core.fileutil import FIT_OUTPUTS, hold_folder, remove_temporaries
+from ..core.fileutil import (
+    FIT_OUTPUTS,
+    LOCK_NAME,
+    check_output_dir,
+    hold_folder,
+    is_fit_output,
+    remove_temporaries,
+)
 from ..core.mesh import Mesh
 from ..core.ply import write_ply
 from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_settings
 from . import deps, jobs, presets, properties, results
 
+# "//" is the .blend's folder (output_folder); Blender 5 warns about it unless told so, and
+# older versions do not know the option.
+_BLEND_RELATIVE = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (5, 0) else set()
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
 # What a fit's job folder holds before its worker writes anything.
 INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
+# Everything a job folder of this add-on can hold: what the add-on and the worker write, a
+# Re-extract's mesh and log, and the temporaries of a writer that was killed.
+JOB_FILES = (INPUT_MESH, WORKER_LOG, *FIT_OUTPUTS, "final_*.ply", "extract_*.log", LOCK_NAME,
+             ".*.tmp")
 
 
-def job_folder(source_name: str, output_dir: str = "") -> Path:
-    """``output_dir`` when given, else a fresh folder per fit under the user folder."""
+def output_folder(output_dir: str) -> Path | None:
+    """The Fit operator's Output Folder as an absolute path; None when none is given.
+
+    The worker runs in the extension's folder, so a relative path would mean another place
+    there: "//" is the .blend's folder, anything else relative is the working folder's.
+    """
     if not output_dir:
+        return None
+    if output_dir.startswith("//") and not bpy.data.filepath:
+        raise UserError(f"Output Folder {output_dir}: relative to the .blend ('//'), but this "
+                        "file is not saved yet; save it first or give an absolute folder")
+    return Path(os.path.abspath(os.path.expanduser(bpy.path.abspath(output_dir))))
+
+
+def check_output_folder(folder: Path, overwrite: bool) -> None:
+    """``folder`` can be made and written, and holds nothing the fit could replace unless
+    it is an earlier job folder of this add-on's or ``overwrite`` says so.
+
+    The worker writes there with --overwrite, which would silently replace a final.ply or
+    model.pt of the user's own.
+    """
+    try:
+        check_output_dir(folder, overwrite=True, option="Output Folder")
+        names = {entry.name for entry in folder.iterdir()} if folder.is_dir() else set()
+    except OSError as exc:  # a folder that cannot be listed
+        raise UserError(f"{folder}: cannot read it ({exc.strerror or exc})") from None
+    ours = {INPUT_MESH, WORKER_LOG} <= names and all(is_fit_output(n, JOB_FILES) for n in names)
+    if names - {LOCK_NAME} and not ours and not overwrite:
+        raise UserError(f"{folder}: already holds files that are not an earlier fit's of this "
+                        "add-on (the fit would replace any final.ply, model.pt, report.json or "
+                        "stage_N.ply there); choose another Output Folder, or allow Overwrite")
+
+
+def job_folder(source_name: str, folder: Path | None = None) -> Path:
+    """``folder`` (made if missing) when given, else a fresh folder per fit under the user
+    folder."""
+    if folder is None:
         # Cut: a 255-byte object name would make a folder name longer than file systems allow.
         safe = re.sub(r"[^\w.-]+", "_", source_name).strip("._")[:40] or "object"
         # mkdtemp: unique even for two fits started within the same second.
         return Path(tempfile.mkdtemp(prefix=f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}-",
                                      dir=deps.user_folder("jobs")))
-    folder = Path(bpy.path.abspath(output_dir))
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{folder}: cannot make it ({exc.strerror or exc})") from None
     return folder
 
 
-def check_folder_free(source: bpy.types.Object, output_dir: str) -> None:
-    """``output_dir`` holds no other source's fit, running or imported.
+def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
+    """``folder`` holds no other source's fit, running or imported.
 
     The worker writes into it with --overwrite: another source's model.pt there would be
     replaced, and that source's Re-extract would then build this one's shape.
     """
-    if not output_dir:
+    if folder is None:
         return
-    folder = Path(bpy.path.abspath(output_dir)).resolve()
+    folder = folder.resolve()
     key, ref = results.source_key(source), results.source_of(source)
     for job in jobs.running():
         if job.key != key and job.log_path.parent.resolve() == folder:
@@ -71,7 +122,8 @@ def _ensure_idle(key: str, name: str) -> None:
 
 @dataclass(frozen=True)
 class FitPlan:
-    """A fit's settings resolved against the scene's, and the checked mesh to fit."""
+    """A fit's settings resolved against the scene's, the checked mesh to fit and the
+    output folder (None: a new job folder)."""
 
     schedule: Schedule
     stage_resolution: int
@@ -79,22 +131,27 @@ class FitPlan:
     device: str
     seed: int
     mesh: Mesh
+    folder: Path | None
 
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
               preset: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1, output_dir: str = "") -> FitPlan:
+              seed: int = -1, output_dir: str = "", overwrite: bool = False) -> FitPlan:
     """Everything that can refuse a fit of ``source``, checked before anything is made.
 
     Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings"; a ``preset`` given here
-    also brings its own preview and final resolutions. run_fit.py calls this for every
-    object before it fits the first one.
+    also brings its own preview and final resolutions; ``overwrite`` allows an
+    ``output_dir`` holding files that are not an earlier fit's. run_fit.py calls this for
+    every object before it fits the first one.
     """
     settings = context.scene.curriculum_sdf
     if source is None:
         raise UserError("select a mesh object to fit")
     _ensure_idle(results.source_key(source), source.name)
-    check_folder_free(source, output_dir)
+    folder = output_folder(output_dir)
+    check_folder_free(source, folder)
+    if folder is not None:
+        check_output_folder(folder, overwrite)
     status = deps.status()
     if not status.ok:
         raise UserError(status.problem)
@@ -108,23 +165,24 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     check_resolution("preview resolution", stage_resolution)
     return FitPlan(schedule, stage_resolution, resolution,
                    settings.device if device == "SETTINGS" else device,
-                   settings.seed if seed < 0 else seed, results.source_mesh(context, source))
+                   settings.seed if seed < 0 else seed, results.source_mesh(context, source),
+                   folder)
 
 
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
               output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1) -> jobs.Job:
+              seed: int = -1, overwrite: bool = False) -> jobs.Job:
     """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
     plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
-                     seed=seed, output_dir=output_dir)
-    folder = job_folder(source.name, output_dir)
+                     seed=seed, output_dir=output_dir, overwrite=overwrite)
+    folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
     try:
         write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
     except BaseException as exc:
         # Nothing of a fit that never started stays: our own job folder goes, a given one
         # if still empty.
-        if not output_dir:
+        if plan.folder is None:
             shutil.rmtree(folder, ignore_errors=True)
         elif not any(folder.iterdir()):
             folder.rmdir()
@@ -134,7 +192,8 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
 
     python = deps.training_python()
     argv = [
-        # --overwrite: the folder already holds the input mesh and the log written here.
+        # --overwrite: the folder already holds the input mesh and the log written here
+        # (and anything else check_output_folder let through).
         python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
         "--events", "--overwrite",
         "--preset", plan.schedule.source, "--device", plan.device.lower(),
@@ -252,11 +311,16 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
 
     preset: StringProperty(name="Preset", description="Preset name or TOML path ('' = panel)")
     output_dir: StringProperty(name="Output Folder", subtype="DIR_PATH",
-                               description="Where the worker writes ('' = a new job folder)")
+                               description="Where the worker writes ('' = a new job folder)",
+                               options=_BLEND_RELATIVE)
     resolution: IntProperty(name="Final Resolution", default=0, min=0, max=MAX_RESOLUTION,
                             description="Final mesh grid (0 = settings)")
     device: EnumProperty(name="Device", items=_OVERRIDE_DEVICE, default="SETTINGS")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="-1 = settings")
+    overwrite: BoolProperty(
+        name="Overwrite", default=False,
+        description="Let the fit write into an Output Folder that holds other files, "
+                    "replacing any final.ply, model.pt, report.json and stage meshes there")
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
@@ -277,6 +341,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             job = start_fit(
                 context, context.active_object, preset=self.preset, output_dir=self.output_dir,
                 resolution=self.resolution, device=self.device, seed=self.seed,
+                overwrite=self.overwrite,
             )
         except UserError as exc:
             self.report({"ERROR"}, str(exc))

@@ -145,12 +145,14 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     out = tmp_path / "job"
     out.mkdir()
     # A temporary file of the user's in the chosen folder: only a fit's own ones are cleared.
+    # (Overwrite: a folder holding the user's files is refused without it.)
     notes = out / ".notes.txt.abc.tmp"
     notes.write_text("mine", encoding="utf-8")
 
     # Final mesh at 24, the stages at the preset's 32.
     assert bpy.ops.object.curriculum_sdf_fit(
-        preset=str(tiny_preset), output_dir=str(out), device="CPU", resolution=24
+        preset=str(tiny_preset), output_dir=str(out), device="CPU", resolution=24,
+        overwrite=True,
     ) == {"FINISHED"}
 
     collection = bpy.data.collections["Curriculum SDF: Suzanne"]
