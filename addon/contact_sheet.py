@@ -166,7 +166,13 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
             if panel.obj is not None:
                 copy = panel.obj.copy()
                 made.append(copy)
-                if panel.color is STAGE_COLOR:
+                if panel.color is SOURCE_COLOR and copy.type == "MESH":
+                    # What was fitted, without the modifiers: on a moved copy they would be
+                    # evaluated again against operands that stay put (a Boolean's cutter).
+                    copy.modifiers.clear()
+                    copy.data = results.evaluated_mesh(bpy.context, panel.obj, copy.name)
+                    made.append(copy.data)
+                elif panel.color is STAGE_COLOR:
                     # Marching-cubes facets shaded flat read as noise; the smooth normals go
                     # on a temporary copy of the mesh, never on the result itself.
                     copy.data = panel.obj.data.copy()

@@ -17,6 +17,8 @@ from ..core.fileutil import atomic_path
 from .deps import user_folder
 
 DEFAULT = "preview"
+# A file name of this plus ".toml" fits every file system (255 bytes), also in UTF-8.
+MAX_NAME_CHARS = 64
 
 
 def user_dir() -> Path:
@@ -54,11 +56,19 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
     """Write ``schedule`` as user preset ``name``; checked by loading it back by name.
 
     A ".toml" the user typed is dropped: the name must load as a name, and a name ending
-    in .toml would be read as a file path.
+    in .toml would be read as a file path. Everything that could refuse the name is
+    checked before the file is written, and a file that does not load back goes again.
     """
-    name = re.sub(r"\.toml$", "", name.strip(), flags=re.IGNORECASE)
+    typed = name.strip()
+    name = re.sub(r"\.toml$", "", typed, flags=re.IGNORECASE)
     if not re.fullmatch(r"[\w.-]+", name) or name.startswith("."):
         raise UserError(f"preset name {name!r}: use letters, digits, '_', '-' or '.'")
+    if core_schedule.is_preset_path(name):
+        raise UserError(f"preset name {typed!r}: a name, not a file name; leave out "
+                        "the .toml")
+    if len(name) > MAX_NAME_CHARS:
+        raise UserError(f"preset name {name[:20]}…: at most {MAX_NAME_CHARS} characters "
+                        f"(got {len(name)})")
     # Ignoring case: on a case-insensitive disk (macOS, Windows) "Paper.toml" is found for
     # "paper", and a built-in's name always means the built-in, so the file would never load.
     if any(p["builtin"] and p["name"].casefold() == name.casefold() for p in available()):
@@ -66,9 +76,18 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
     data = core_schedule.schedule_to_dict(schedule)
     data["name"] = name
     path = user_dir() / f"{name}.toml"
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text(to_toml(data), encoding="utf-8")
-    load(name)
+    try:
+        with atomic_path(path) as tmp:
+            Path(tmp).write_text(to_toml(data), encoding="utf-8")
+            # Before it replaces anything: a same-named preset stays if this one is bad.
+            core_schedule.load_preset(tmp)
+    except OSError as exc:
+        raise UserError(f"cannot write preset {path}: {exc.strerror or exc}") from None
+    try:
+        load(name)
+    except BaseException:
+        path.unlink(missing_ok=True)  # the menu would list a preset that cannot load
+        raise
     return path
 
 

@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import bmesh
 import bpy
 import numpy as np
 from mathutils import Matrix, Vector
@@ -262,6 +263,29 @@ def _layer_collection(layer: bpy.types.LayerCollection, collection: bpy.types.Co
         if found is not None:
             return found
     return None
+
+
+def evaluated_mesh(context: bpy.types.Context, source: bpy.types.Object, name: str
+                   ) -> bpy.types.Mesh:
+    """A new mesh of what a fit of ``source`` uses (modifiers applied, instances in place,
+    the source's local frame): for a copy that must look like it without its modifiers,
+    whose operands (a Boolean's cutter) stay where the original is."""
+    bm = bmesh.new()
+    try:
+        for evaluated, matrix in _evaluated_parts(context, source):
+            start = len(bm.verts)
+            try:
+                bm.from_mesh(evaluated.to_mesh())  # appends to what bm holds
+            finally:
+                evaluated.to_mesh_clear()
+            if matrix is not None:
+                bm.verts.ensure_lookup_table()
+                bmesh.ops.transform(bm, matrix=matrix, verts=bm.verts[start:])
+        mesh = bpy.data.meshes.new(name)
+        bm.to_mesh(mesh)
+    finally:
+        bm.free()
+    return mesh
 
 
 def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:

@@ -159,3 +159,116 @@ def test_a_worker_that_dies_of_a_requested_stop_is_cancelled(addon, tmp_path):
                       cwd=tmp_path, env=dict(os.environ), log_path=tmp_path / "other.log",
                       on_line=lambda line: None, on_exit=ended.append).run()
     assert not failed.cancelled and failed.error.endswith("exit status 1: broken")
+
+
+def fit_error(**kwargs) -> str:
+    with pytest.raises(RuntimeError) as refused:
+        bpy.ops.object.curriculum_sdf_fit(**kwargs)
+    message = str(refused.value)
+    assert "Traceback" not in message and message.count("\n") <= 1, message
+    return message
+
+
+def test_output_folders_are_checked_up_front_and_made_absolute(addon, blank_scene, tiny_preset,
+                                                                 tmp_path, monkeypatch):
+    operators = addon.addon.operators
+    activate(monkey("Out"))
+    preset = str(tiny_preset)
+    file = tmp_path / "file"
+    file.write_text("mine", encoding="utf-8")
+    assert "exists and is not a folder" in fit_error(preset=preset, output_dir=str(file))
+    assert "cannot be made" in fit_error(preset=preset, output_dir=str(file / "sub"))
+    if Path("/proc").is_dir():
+        assert "cannot write in /proc" in fit_error(preset=preset, output_dir="/proc/nope")
+    assert not bpy.data.filepath
+    assert "not saved yet" in fit_error(preset=preset, output_dir="//rel_out")
+
+    # A user's own fit (python -m core fit) or files: the worker's --overwrite would
+    # replace them, so only Overwrite lets a fit in.
+    own = tmp_path / "own"
+    own.mkdir()
+    (own / "final.ply").write_text("mine", encoding="utf-8")
+    assert "already holds files" in fit_error(preset=preset, output_dir=str(own))
+    assert (own / "final.ply").read_text(encoding="utf-8") == "mine"
+    plan = operators.check_fit(bpy.context, bpy.context.active_object, preset=preset,
+                               output_dir=str(own), overwrite=True)
+    assert plan.folder == own
+    # An earlier job folder of the add-on's (a refit, after a Re-extract) is reused as it is.
+    job = tmp_path / "job"
+    job.mkdir()
+    for name in ("input.ply", "worker.log", "report.json", "model.pt", "stage_1.ply",
+                 "final.ply", "final_20.ply", "extract_20.log"):
+        (job / name).write_bytes(b"")
+    assert operators.check_fit(bpy.context, bpy.context.active_object, preset=preset,
+                               output_dir=str(job)).folder == job
+
+    # Relative: the working folder's, made absolute for the worker, which runs elsewhere.
+    monkeypatch.chdir(tmp_path)
+    plan = operators.check_fit(bpy.context, bpy.context.active_object, preset=preset,
+                               output_dir="rel_out")
+    assert plan.folder == tmp_path / "rel_out" and not plan.folder.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "job", "own"]
+
+
+def test_save_preset_refuses_before_writing_and_reports_write_errors(addon, blank_scene):
+    presets = addon.addon.presets
+    folder = presets.user_dir()
+    before = set(folder.iterdir())
+    bpy.context.scene.curriculum_sdf.preset = "preview"
+    for name, message in (("x" * 300, "at most 64 characters"),
+                          ("x.toml.toml", "leave out the .toml")):
+        with pytest.raises(RuntimeError, match=message) as refused:
+            bpy.ops.scene.curriculum_sdf_preset_save(name=name)
+        assert "Traceback" not in str(refused.value)
+        assert set(folder.iterdir()) == before  # nothing the menu would list and not load
+    # A write that fails (here: a folder where the file goes) is a report too.
+    (folder / "clash.toml").mkdir()
+    try:
+        with pytest.raises(RuntimeError, match="cannot write preset .*clash.toml") as failed:
+            bpy.ops.scene.curriculum_sdf_preset_save(name="clash")
+        assert "Traceback" not in str(failed.value)
+    finally:
+        (folder / "clash.toml").rmdir()
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="x" * 64) == {"FINISHED"}
+    assert presets.load("x" * 64).name == "x" * 64
+    (folder / f"{'x' * 64}.toml").unlink()
+
+
+def cube(name: str, size: float = 2.0) -> bpy.types.Object:
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=size)
+    bm.to_mesh(mesh)
+    bm.free()
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def test_contact_sheet_shows_the_fitted_mesh_not_a_moved_copy_of_its_modifiers(addon,
+                                                                               blank_scene):
+    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
+
+    results = addon.addon.results
+    source, cutter = cube("Cut"), cube("Cutter", 1.0)
+    cutter.location = (1.0, 1.0, 1.0)  # takes a corner off; it stays put in the sheet
+    boolean = source.modifiers.new("cut", "BOOLEAN")
+    boolean.operation, boolean.object = "DIFFERENCE", cutter
+    stage = bpy.data.objects.new("Cut · stage 1", source.data.copy())
+    stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "Cut", 1
+    bpy.context.view_layer.update()
+    faces = results.evaluated_face_count(bpy.context, source)
+    assert faces > 6
+
+    scene, made = bpy.data.scenes.new("sheet"), []
+    try:
+        contact_sheet._build(scene, [contact_sheet.panels_of(source)], 2, 1.5, made)
+        copy = next(o for o in scene.objects
+                    if tuple(o.color) == pytest.approx(contact_sheet.SOURCE_COLOR))
+        assert not copy.modifiers and copy.data is not source.data
+        assert len(copy.data.polygons) == faces
+    finally:
+        contact_sheet._remove(scene, made)
+    # The user's object is as it was, and nothing of the sheet is left.
+    assert len(source.modifiers) == 1 and len(source.data.polygons) == 6
+    assert sorted(m.name for m in bpy.data.meshes) == ["Cut", "Cut.001", "Cutter"]
