@@ -403,13 +403,11 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
     return obj
 
 
-def job_folders(objects: Sequence[bpy.types.Object], export_dir: Path | None
-                ) -> list[Path | None]:
+def job_folders(session: Session, objects: Sequence[bpy.types.Object],
+                export_dir: Path | None) -> list[Path | None]:
     """Each object's job folder: --export-dir itself for one object, else one subfolder
-    each, unique even where names clean up alike (Cube.001, Cube_001) or differ only in
-    case (a case-insensitive file system)."""
-    import bpy
-
+    each, named as the object (in any script), unique even where names clean up alike
+    (Cube.001, Cube:001) or differ only in case (a case-insensitive file system)."""
     if export_dir is None:
         return [None] * len(objects)
     if len(objects) == 1:
@@ -417,13 +415,12 @@ def job_folders(objects: Sequence[bpy.types.Object], export_dir: Path | None
     used: set[str] = set()
     folders = []
     for obj in objects:
-        # Cut: a 255-byte object name would make a folder name longer than file systems allow.
-        base = bpy.path.clean_name(obj.name)[:100]
+        base = session.operators.folder_name(obj.name)
         name, k = base, 1
-        while name.lower() in used:
+        while name.casefold() in used:
             k += 1
             name = f"{base}_{k}"
-        used.add(name.lower())
+        used.add(name.casefold())
         folders.append(export_dir / name)
     return folders
 
@@ -638,7 +635,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     if args.layout:
         bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")
     targets = fit_targets(session, args)
-    folders = job_folders(targets, outputs.export_dir)
+    folders = job_folders(session, targets, outputs.export_dir)
     # Every object's evaluated mesh and the device, before the first fit: a run must not
     # fit one object for minutes and then refuse the next.
     for obj, folder in zip(targets, folders, strict=True):

@@ -11,6 +11,7 @@ import re
 import shutil
 import tempfile
 import time
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,12 +77,19 @@ def check_output_folder(folder: Path, overwrite: bool) -> None:
                         "stage_N.ply there); choose another Output Folder, or allow Overwrite")
 
 
+def folder_name(name: str, max_bytes: int = 100) -> str:
+    """``name`` as one folder name on any file system: letters and digits of any script
+    stay, anything else but "." and "-" becomes "_", cut to ``max_bytes`` of UTF-8 (an
+    object's name may have 255 bytes, more than a folder name with a suffix may)."""
+    safe = re.sub(r"[^\w.-]+", "_", unicodedata.normalize("NFC", name)).strip("._")
+    return safe.encode()[:max_bytes].decode("utf-8", "ignore").rstrip("._") or "object"
+
+
 def job_folder(source_name: str, folder: Path | None = None) -> Path:
     """``folder`` (made if missing) when given, else a fresh folder per fit under the user
     folder."""
     if folder is None:
-        # Cut: a 255-byte object name would make a folder name longer than file systems allow.
-        safe = re.sub(r"[^\w.-]+", "_", source_name).strip("._")[:40] or "object"
+        safe = folder_name(source_name, 40)
         # mkdtemp: unique even for two fits started within the same second.
         return Path(tempfile.mkdtemp(prefix=f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}-",
                                      dir=deps.user_folder("jobs")))

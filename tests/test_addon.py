@@ -109,8 +109,10 @@ def test_zip_builds_validates_and_installs_as_extension(tmp_path):
     names = set(zipfile.ZipFile(zip_path).namelist())
     assert {"blender_manifest.toml", "__init__.py", "addon/__init__.py", "core/cli.py",
             "presets/preview.toml", "requirements.txt"} <= names
-    assert not [n for n in names if n.split("/")[0] in (
-        "tests", "bench", "tools", ".venv", ".git", "dist", "out") or n.endswith(".pyc")]
+    # Only what runs: no tests, benchmark, docs (their PNG plots), CI or build outputs.
+    assert {n.split("/")[0] for n in names} == {
+        "blender_manifest.toml", "__init__.py", "requirements.txt", "addon", "core", "presets"}
+    assert not [n for n in names if n.endswith(".pyc") or "__pycache__" in n]
 
     # A fresh Python with its own Blender user folder, so this process stays clean.
     script = textwrap.dedent(f"""

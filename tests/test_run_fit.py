@@ -432,15 +432,22 @@ def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path,
     assert (workdir / "scene.blend").stat().st_mtime_ns == scene_written
 
 
-def test_job_folders_are_unique_per_object(tmp_path: Path) -> None:
+def test_job_folders_are_unique_per_object(addon, tmp_path: Path) -> None:
     from types import SimpleNamespace
 
     import run_fit
 
-    objects = [SimpleNamespace(name=n) for n in ("Cube.001", "Cube_001", "cube_001", "Cube")]
-    folders = run_fit.job_folders(objects, tmp_path)
-    assert len({f.name.lower() for f in folders}) == 4
-    assert run_fit.job_folders(objects[:1], tmp_path) == [tmp_path]
+    session = run_fit.Session(addon.__name__)
+    names = ("Cube.001", "Cube:001", "Cube_001", "cube_001", "Cube", "Ünïcødé/slash.dots.v2",
+             "ünïcødé/slash.dots.v2", "..", "é" * 200)
+    folders = run_fit.job_folders(session, [SimpleNamespace(name=n) for n in names], tmp_path)
+    assert len({f.name.casefold() for f in folders}) == len(names)
+    assert [f.name for f in folders[5:8]] == [
+        "Ünïcødé_slash.dots.v2", "ünïcødé_slash.dots.v2_2", "object"]
+    assert all(len(f.name.encode()) <= 100 for f in folders)
+    for folder in folders:
+        folder.mkdir()  # every one is a single, valid folder name
+    assert run_fit.job_folders(session, [SimpleNamespace(name="Cube")], tmp_path) == [tmp_path]
 
 
 # --- Ctrl+C -----------------------------------------------------------------------------
