@@ -72,9 +72,10 @@ def check_output_folder(folder: Path, overwrite: bool) -> None:
         raise UserError(f"{folder}: cannot read it ({exc.strerror or exc})") from None
     ours = {INPUT_MESH, WORKER_LOG} <= names and all(is_fit_output(n, JOB_FILES) for n in names)
     if names - {LOCK_NAME} and not ours and not overwrite:
-        raise UserError(f"{folder}: already holds files that are not an earlier fit's of this "
-                        "add-on (the fit would replace any final.ply, model.pt, report.json or "
-                        "stage_N.ply there); choose another Output Folder, or allow Overwrite")
+        raise UserError(f"{folder}: already holds files and is not an earlier job folder of "
+                        "this add-on (the fit would replace any final.ply, model.pt, "
+                        "report.json or stage_N.ply there); choose another Output Folder, or "
+                        "tick Overwrite")
 
 
 def folder_name(name: str, max_bytes: int = 100) -> str:
