@@ -84,13 +84,20 @@ def _is_pipe(stream: TextIO) -> bool:
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .device import check_device_name
     from .fileutil import check_output_dir, is_fit_output
-    from .schedule import check_resolution, check_seed, load_preset
+    from .schedule import (
+        apply_overrides,
+        check_resolution,
+        check_scale_steps,
+        check_seed,
+        load_preset,
+    )
 
     # Everything a typo can break is checked before torch is imported (2-3 s), so the
     # user's mistake comes back at once, and before any folder is made.
     check_seed("--seed", args.seed)
     check_device_name(args.device)
-    schedule = load_preset(args.preset)
+    check_scale_steps(args.scale_steps)
+    schedule = apply_overrides(load_preset(args.preset), args.overrides, args.scale_steps)
     for label, value in (("--resolution", args.resolution),
                          ("--stage-resolution", args.stage_resolution)):
         if value is not None:
@@ -248,8 +255,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .evaluate import add_parser as add_evaluate
 
-    add_evaluate(sub)
+    for parser_, what in ((fit, "the preset"), (add_evaluate(sub), "every variant")):
+        add_schedule_options(parser_, what)
     return parser
+
+
+def add_schedule_options(parser: argparse.ArgumentParser, what: str) -> None:
+    """--set and --scale-steps: a preset changed for one run without editing its file."""
+    parser.add_argument("--set", action="append", default=[], dest="overrides",
+                        metavar="SECTION.KEY=V",
+                        help=f"override a setting of {what}, e.g. training.batch=4096 or "
+                             "stages.lambda=0.2 for every stage (repeatable)")
+    parser.add_argument("--scale-steps", type=float, default=1.0,
+                        help="multiply every stage's steps (keeps the schedule's shape)")
 
 
 def _stop_on_sigterm() -> None:

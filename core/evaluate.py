@@ -14,12 +14,11 @@ import math
 import shutil
 import statistics
 import sys
-import tomllib
 import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,8 +26,9 @@ from .errors import UserError
 from .fileutil import atomic_path, write_json
 from .schedule import (
     Schedule,
+    apply_overrides,
+    check_scale_steps,
     load_preset,
-    schedule_from_dict,
     schedule_to_dict,
 )
 
@@ -48,40 +48,6 @@ _WINDOWS_DEVICES = frozenset({"con", "prn", "aux", "nul", *(f"com{i}" for i in r
 class Variant:
     label: str
     schedule: Schedule
-
-
-def parse_override(text: str) -> tuple[str, str, Any]:
-    """``section.key=value`` (``stages.key`` sets every stage); values are TOML literals."""
-    if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise UserError(f"override {text!r}: expected section.key=value, e.g. training.easy=keep")
-    path, raw = text.split("=", 1)
-    section, key = path.split(".", 1)
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw  # a bare word such as keep or up
-    return section.strip(), key.strip(), value
-
-
-def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float = 1.0,
-                    label: str | None = None) -> Schedule:
-    data = schedule_to_dict(schedule)
-    for text in overrides:
-        section, key, value = parse_override(text)
-        if section == "stages":
-            for stage in data["stages"]:
-                stage[key] = value
-        elif section in data and isinstance(data[section], dict):
-            data[section][key] = value
-        else:
-            raise UserError(f"override {text!r}: unknown section {section!r}")
-    if scale_steps != 1.0:
-        for stage in data["stages"]:
-            stage["steps"] = max(1, round(stage["steps"] * scale_steps))
-    if label:
-        data["name"] = label
-    return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)",
-                              default_name=schedule.name)
 
 
 def label_problem(label: str) -> str | None:
@@ -425,29 +391,25 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="compare presets on meshes (paper-style table)")
     p.add_argument("meshes", nargs="+", help="mesh files or builtin:NAME")
     p.add_argument("--presets", default=DEFAULT_PRESETS, help="comma-separated names or files")
     p.add_argument("--variant", action="append", default=[], metavar="LABEL=PRESET[:k=v...]",
                    help="an extra variant, e.g. 'lam0.2=sur:stages.lambda=0.2' (repeatable)")
-    p.add_argument("--set", action="append", default=[], dest="overrides", metavar="SECTION.KEY=V",
-                   help="override for every variant, e.g. training.batch=4096 (repeatable)")
-    p.add_argument("--scale-steps", type=float, default=1.0,
-                   help="multiply every stage's steps (keeps the schedule's shape)")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--baseline", help="variant the reduction is against (default: deepsdf, "
                                       "where it is one of them)")
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default="out/evaluation")
     p.set_defaults(run=cmd_evaluate)
+    return p
 
 
 def cmd_evaluate(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     if args.seeds < 1:
         raise UserError(f"--seeds must be at least 1 (got {args.seeds})")
-    if not 0 < args.scale_steps <= 100:
-        raise UserError(f"--scale-steps must be in (0, 100] (got {args.scale_steps})")
+    check_scale_steps(args.scale_steps)
     variants = build_variants(args.presets, args.variant, args.overrides, args.scale_steps)
     labels = [v.label for v in variants]
     if args.baseline is not None and args.baseline not in labels:

@@ -210,6 +210,49 @@ def replace_settings(schedule: Schedule, section: str, **changes: Any) -> Schedu
                               default_name=schedule.name)
 
 
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``section.key=value`` (``stages.key`` sets every stage); values are TOML literals."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise UserError(f"override {text!r}: expected section.key=value, e.g. training.easy=keep")
+    path, raw = text.split("=", 1)
+    section, key = path.split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word such as keep or up
+    return section.strip(), key.strip(), value
+
+
+def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float = 1.0,
+                    label: str | None = None) -> Schedule:
+    """``schedule`` with ``--set`` overrides and every stage's steps scaled, validated like
+    a file; ``label`` renames it."""
+    if not overrides and scale_steps == 1.0 and not label:
+        return schedule
+    data = schedule_to_dict(schedule)
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section == "stages":
+            for stage in data["stages"]:
+                stage[key] = value
+        elif section in data and isinstance(data[section], dict):
+            data[section][key] = value
+        else:
+            raise UserError(f"override {text!r}: unknown section {section!r}")
+    if scale_steps != 1.0:
+        for stage in data["stages"]:
+            stage["steps"] = max(1, round(stage["steps"] * scale_steps))
+    if label:
+        data["name"] = label
+    return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)",
+                              default_name=schedule.name)
+
+
+def check_scale_steps(scale: float) -> None:
+    if not 0 < scale <= 100:
+        raise UserError(f"--scale-steps must be in (0, 100] (got {scale})")
+
+
 def _reject_unknown(data: dict[str, Any], allowed: set[str], where: str) -> None:
     unknown = sorted(set(data) - allowed)
     if unknown:

@@ -69,6 +69,20 @@ def test_fit_refuses_to_overwrite(fitted):
     assert (out / "report.json").read_bytes() == before
 
 
+def test_fit_changes_a_preset_for_one_run_with_set_and_scale_steps(tmp_path):
+    tiny = json.loads(run_cli("presets", "show", TINY, "--json").stdout)
+    out = tmp_path / "fit"
+    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu",
+                     "--set", "sampling.points=20000", "--set", "stages.lambda=0.1",
+                     "--scale-steps", "0.5")
+    assert result.returncode == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["preset"] == "tiny" and report["samples"] == 20_000
+    assert [s["lambda"] for s in report["schedule"]["stages"]] == [0.1] * len(tiny["stages"])
+    assert [s["steps"] for s in report["stages"]] == [
+        max(1, round(s["steps"] * 0.5)) for s in tiny["stages"]]
+
+
 def test_extract_again_at_another_resolution(fitted, tmp_path):
     out, _ = fitted
     target = tmp_path / "again.ply"
@@ -133,6 +147,9 @@ def test_bad_meshes(tmp_path, content, message):
     (["fit", "{mesh}", "--resolution", "3", "--preset", "{tiny}"], "--resolution must be"),
     (["fit", "{mesh}", "--stage-resolution", "2000"], "--stage-resolution must be"),
     (["fit", "{mesh}", "--seed", "-1"], "--seed must be"),
+    (["fit", "{mesh}", "--set", "sampling.points=abc"], "[sampling] points: must be a whole"),
+    (["fit", "{mesh}", "--set", "optimizer.lr=1"], "unknown section 'optimizer'"),
+    (["fit", "{mesh}", "--scale-steps", "0"], "--scale-steps must be"),
     (["fit", "{mesh}", "--seed", "99999999999999999999"], "--seed must be"),
     (["sample", "{mesh}", "--seed", "-1", "--out", "x.npz"], "--seed must be"),
     (["fit", "{text}"], "unsupported mesh format"),

@@ -8,13 +8,12 @@ import pytest
 from core.errors import UserError
 from core.evaluate import (
     _mesh_labels,
-    apply_overrides,
     build_variants,
     markdown_table,
     plot_results,
     summarize,
 )
-from core.schedule import load_preset
+from core.schedule import apply_overrides, load_preset
 
 from .helpers import TINY, run_cli
 
