@@ -9,7 +9,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import warnings
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +49,11 @@ def save_model(path: str | os.PathLike, net: SDFNetwork, schedule: Schedule,
         "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
     }
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        # Given a path, torch names the archive's entries after it (the random temporary
+        # name here), so two saves of the same network would differ; given a file object it
+        # names them "archive", and the file depends only on what it holds.
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
 
 
 def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> SavedModel:
@@ -56,6 +62,13 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
         if f.read(4) != _ZIP_MAGIC:
             raise UserError(f"{path}: not a Curriculum SDF model "
                             "(not a zip archive as torch.save writes; refused)")
+    try:
+        # A file cut short (an interrupted copy) keeps the zip signature but loses the
+        # directory at the end; torch's reader says so in a paragraph about miniz.
+        zipfile.ZipFile(path).close()
+    except (zipfile.BadZipFile, OSError):
+        raise UserError(f"{path}: damaged or incomplete Curriculum SDF model "
+                        "(not a whole torch archive; was it cut short?)") from None
     try:
         # torch warns about pickle protocols before refusing; the refusal below says it all.
         with warnings.catch_warnings():
@@ -67,11 +80,17 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
         if text.startswith("Weights only load failed"):
             # torch goes on to suggest weights_only=False: exactly what must never happen.
             first_line = "it holds Python objects, not only tensors and numbers; refused"
-        raise UserError(f"{path}: not a Curriculum SDF model ({first_line[:160]})") from None
+        raise UserError(f"{path}: not a Curriculum SDF model ({_shortened(first_line)})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise UserError(f"{path}: not a Curriculum SDF model (format {FORMAT!r} expected)")
     try:
-        schedule = schedule_from_dict(json.loads(payload["schedule"]), source=str(path))
+        try:
+            schedule = schedule_from_dict(json.loads(payload["schedule"]), source=str(path))
+        except UserError as exc:
+            # The schedule's checks speak of a preset's tables; here the file is at fault.
+            reason = str(exc).removeprefix(f"{path}: ")
+            raise UserError(f"{path}: damaged Curriculum SDF model "
+                            f"(its stored schedule is invalid: {reason})") from None
         net = SDFNetwork(schedule.network)
         net.load_state_dict(payload["state_dict"])
         normalization = Normalization(center=payload["center"].cpu().numpy(),
@@ -94,3 +113,11 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
     net.to(device).eval()
     return SavedModel(net=net, schedule=schedule, normalization=normalization,
                       active_layers=active, precision=precision)
+
+
+def _shortened(text: str, limit: int = 160) -> str:
+    """``text`` without torch's C++ source location, cut at a word if longer than ``limit``."""
+    text = re.sub(r"\[enforce fail at [^\]]*\]\s*\.?\s*", "", text)
+    if len(text) <= limit:
+        return text
+    return text[:limit].rsplit(" ", 1)[0] + " …"

@@ -1,0 +1,78 @@
+"""Fixes from a new user's trial: model files, the fit's progress lines, the benchmark's checks."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from core.errors import UserError
+from core.modelfile import load_model, save_model
+from core.network import SDFNetwork
+from core.samples import Normalization
+from core.schedule import load_preset
+
+from .helpers import TINY
+
+
+@pytest.fixture
+def saved(tmp_path):
+    """A tiny untrained network saved as model.pt, and its payload as torch stores it."""
+    schedule = load_preset(TINY)
+    torch.manual_seed(0)
+    net = SDFNetwork(schedule.network)
+    norm = Normalization(center=np.array([0.5, -1.0, 2.0]), scale=0.25)
+    path = tmp_path / "model.pt"
+    save_model(path, net, schedule, norm, active_layers=3)
+    return path, net, schedule, norm
+
+
+# --- model.pt ---------------------------------------------------------------------------
+
+
+def test_the_same_network_saves_to_the_same_bytes_wherever_it_goes(saved, tmp_path):
+    path, net, schedule, norm = saved
+    other = tmp_path / "elsewhere" / "copy.pt"
+    other.parent.mkdir()
+    save_model(other, net, schedule, norm, active_layers=3)
+    assert path.read_bytes() == other.read_bytes()
+    model = load_model(other)
+    assert model.active_layers == 3 and model.normalization.scale == 0.25
+    for key, value in net.state_dict().items():
+        assert torch.equal(model.net.state_dict()[key], value)
+
+
+def test_a_stored_schedule_that_is_invalid_is_a_damaged_model(saved, tmp_path):
+    path = saved[0]
+    payload = torch.load(path, weights_only=True)
+    payload["schedule"] = json.dumps({**json.loads(payload["schedule"]), "stages": []})
+    bad = tmp_path / "badsched.pt"
+    torch.save(payload, bad)
+    with pytest.raises(UserError) as caught:
+        load_model(bad)
+    assert str(caught.value) == (f"{bad}: damaged Curriculum SDF model (its stored schedule "
+                                 "is invalid: needs at least one [[stages]] table)")
+
+
+def test_a_model_cut_short_says_so_in_one_whole_sentence(saved, tmp_path):
+    data = saved[0].read_bytes()
+    half = tmp_path / "half.pt"
+    half.write_bytes(data[: len(data) // 2])
+    with pytest.raises(UserError) as caught:
+        load_model(half)
+    assert str(caught.value) == (f"{half}: damaged or incomplete Curriculum SDF model "
+                                 "(not a whole torch archive; was it cut short?)")
+
+
+def test_a_whole_zip_that_torch_did_not_write_gets_torch_reason_without_its_source_line(
+        tmp_path):
+    other = tmp_path / "notes.pt"
+    with zipfile.ZipFile(other, "w") as archive:
+        archive.writestr("notes.txt", "not a model")
+    with pytest.raises(UserError) as caught:
+        load_model(other)
+    assert str(caught.value) == (f"{other}: not a Curriculum SDF model (RuntimeError: file in "
+                                 "archive is not in a subdirectory: notes.txt)")
