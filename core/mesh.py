@@ -14,7 +14,8 @@ from .fileutil import check_input_file
 
 READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
-# Below this thickness relative to its size a mesh encloses no volume, so "inside" is undefined.
+# Below this thickness relative to its size (the diagonal of its bounding box) a mesh encloses
+# no volume, so "inside" is undefined.
 _FLAT_RATIO = 1e-6
 # A shell enclosing less than this times the cube of the mesh's diagonal (a cube about 1/200 of
 # the diagonal wide: a cell of the final 256^3 extraction) is too small for a fit to show, so
@@ -314,7 +315,7 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     keep = area2 > (1e-12 * size) ** 2
     if not keep.any():
         raise UserError(f"{name}: every face has zero area")
-    if (hi - lo).min() <= _FLAT_RATIO * size:
+    if _thinnest_extent(vertices[used]) <= _FLAT_RATIO * size:
         raise UserError(
             f"{name}: the mesh is flat and encloses no volume, so it has no inside; "
             "give it thickness (e.g. a Solidify modifier)"
@@ -323,3 +324,16 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     # Compact so that loose vertices do not stretch the normalisation box.
     used, inverse = np.unique(faces, return_inverse=True)
     return Mesh(vertices=vertices[used].copy(), faces=inverse.reshape(-1, 3).astype(np.int64))
+
+
+def _thinnest_extent(points: np.ndarray) -> float:
+    """The extent of ``points`` along their least principal direction.
+
+    A planar mesh has no extent across its plane whichever way the plane is tilted, where the
+    bounding box sees only a plane that is square to an axis. The direction cannot make a
+    solid look flat: a solid is at least as wide along any direction as at its thinnest.
+    """
+    centred = points - points.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    across = centred @ vectors[:, 0]  # eigh sorts ascending: the direction of least spread
+    return float(across.max() - across.min())

@@ -154,3 +154,48 @@ def test_only_objs_with_negative_indices_are_rewritten(tmp_path, monkeypatch):
     load_mesh(plain)
     load_mesh(two_cubes_obj(tmp_path / "two.obj"))
     assert given[0] == plain and not isinstance(given[1], Path)  # plain read as before
+
+
+# --- flat meshes ------------------------------------------------------------------------
+
+FLAT = "the mesh is flat and encloses no volume"
+# 30° about x, then 20° about y: no face, edge or plane of these meshes is square to an axis.
+_cx, _sx, _cy, _sy = np.cos(np.pi / 6), np.sin(np.pi / 6), np.cos(np.pi / 9), np.sin(np.pi / 9)
+TILT = np.array([[_cy, 0, _sy], [0, 1, 0], [-_sy, 0, _cy]]) @ np.array(
+    [[1, 0, 0], [0, _cx, -_sx], [0, _sx, _cx]])
+
+
+def disk() -> Part:
+    angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    rim = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+    faces = [(0, 1 + k, 1 + (k + 1) % 32) for k in range(32)]
+    return np.vstack([[0, 0, 0], rim]), np.array(faces)
+
+
+def plate(thickness: float) -> Part:
+    return box((-0.5, -0.5, -thickness / 2), (0.5, 0.5, thickness / 2))
+
+
+def thin_torus() -> Part:
+    torus = tc.torus(major_radius=1.0, minor_radius=0.005)
+    return np.asarray(torus.vertices), np.asarray(torus.faces)
+
+
+def tilted(part: Part) -> Part:
+    return part[0] @ TILT.T + (3.0, -2.0, 1.0), part[1]
+
+
+@pytest.mark.parametrize("orient", [lambda p: p, tilted], ids=["square to the axes", "tilted"])
+@pytest.mark.parametrize("part", [disk(), plate(1e-7)], ids=["disk", "plate 1e-7 thick"])
+def test_a_flat_mesh_is_refused_as_flat_however_it_is_turned(tmp_path, part, orient):
+    path = write_obj(tmp_path / "flat.obj", *orient(part))
+    with pytest.raises(UserError, match=FLAT):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize("orient", [lambda p: p, tilted], ids=["square to the axes", "tilted"])
+@pytest.mark.parametrize("part", [plate(0.01), plate(1e-5), thin_torus()],
+                         ids=["plate 1% thick", "plate 1e-5 thick", "thin torus"])
+def test_a_thin_solid_is_not_taken_for_flat(tmp_path, part, orient):
+    path = write_obj(tmp_path / "thin.obj", *orient(part))
+    assert len(load_mesh(path).faces) == len(part[1])
