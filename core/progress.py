@@ -39,14 +39,25 @@ class ProgressBar:
             self.stream.flush()
             self._open = True
         elif kind == "stage_finished":
-            chamfer = event["chamfer_x1e3"]
-            quality = "no surface" if chamfer is None else f"chamfer x1e3 {chamfer:.4f}"
+            at = f"at {event['resolution']}^3"
+            quality = (f"no surface {at}" if event["chamfer_x1e3"] is None
+                       else f"chamfer x1e3 {event['chamfer_x1e3']:.4f} {at}")
             self._line(f"stage {event['stage']}/{event['stages']}: {event['layers']} layers, "
                        f"eps {event['epsilon']:g}, lambda {event['lambda']:g}, "
                        f"loss {event['loss']:.5f}, {quality} "
                        f"({event['train_seconds']:.1f}s train, "
                        f"{event['points_per_second']:,.0f} points/s)")
         elif kind == "finished":
+            # The result is meshed at the final resolution, finer than the stages', so its
+            # Chamfer is not the last stage's; without this line it shows only in report.json.
+            final = event["final"]
+            label = f"final mesh at {final['resolution']}^3"
+            if final["chamfer_x1e3"] is None:
+                self._line(f"{label}: no surface")
+            else:
+                self._line(f"{label}: {final['faces']:,} faces, "
+                           f"chamfer x1e3 {final['chamfer_x1e3']:.4f}, "
+                           f"mesh accuracy {final['mesh_accuracy']:.5f}, emd {final['emd']:.5f}")
             # Not "done" without the final mesh: the command line explains it after this.
             outcome = "trained, with no final mesh," if event["no_surface"] else "done"
             self._line(f"{outcome} in {format_seconds(event['total_seconds'])}: "
