@@ -225,8 +225,9 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
                         f"({model or 'no path stored'})")
     out = model.parent / f"final_{resolution}.ply"
     python = deps.training_python()
+    # The job folder's own file: Re-extract at a resolution again replaces it.
     argv = [python.executable, "-m", "core", "extract", str(model),
-            "--resolution", str(resolution), "--out", str(out)]
+            "--resolution", str(resolution), "--out", str(out), "--overwrite"]
     run = results.ExtractRun(final, out, resolution)
     return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run,
                   (out.name,))

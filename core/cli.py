@@ -144,7 +144,7 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     check_seed("--seed", args.seed)
     if not 100 <= args.points <= MAX_SAMPLES:
         raise UserError(f"--points must be 100..{MAX_SAMPLES} (got {args.points})")
-    check_output_file(Path(args.out), ".npz", Path(args.mesh))
+    check_output_file(Path(args.out), ".npz", Path(args.mesh), overwrite=args.overwrite)
     mesh = load_input(args.mesh)
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
     t0 = time.perf_counter()
@@ -162,7 +162,7 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
     check_resolution("--resolution", args.resolution)
     check_device_name(args.device)
-    check_output_file(Path(args.out), ".ply", Path(args.model))
+    check_output_file(Path(args.out), ".ply", Path(args.model), overwrite=args.overwrite)
 
     from .extraction import extract_surface
     from .modelfile import load_model
@@ -236,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--points", type=int, default=500_000)
     sample.add_argument("--seed", type=int, default=0)
     sample.add_argument("--out", required=True)
+    sample.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     sample.set_defaults(run=cmd_sample)
 
     extract = sub.add_parser("extract", help="mesh a saved model again")
@@ -245,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     extract.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                          help="number format (default: the one the fit used)")
     extract.add_argument("--out", required=True)
+    extract.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     extract.set_defaults(run=cmd_extract)
 
     presets = sub.add_parser("presets", help="list presets, or show one resolved")

@@ -154,8 +154,9 @@ def check_writable(path: Path, folder: Path | None = None) -> None:
         raise UserError(f"{path}: cannot write in {existing} ({reason})") from None
 
 
-def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
-    """Refuse an output file that cannot be written or would replace one of the inputs.
+def check_output_file(path: Path, suffix: str, *inputs: Path, overwrite: bool = False) -> None:
+    """Refuse an output file that cannot be written, would replace one of the inputs, or
+    would replace any other file unless ``overwrite``.
 
     Checked before the work, so a long extraction does not end in a failed write.
     """
@@ -169,6 +170,9 @@ def check_output_file(path: Path, suffix: str, *inputs: Path) -> None:
     for source in inputs:
         if path.exists() and source.exists() and os.path.samefile(path, source):
             raise UserError(f"{path}: is the input file; choose another output")
+    if path.exists() and not overwrite:
+        # A fit's own final.ply, say, whose report.json would then describe another mesh.
+        raise UserError(f"{path}: already exists; choose another --out or pass --overwrite")
 
 
 def check_input_file(path: str | os.PathLike, what: str = "") -> Path:

@@ -201,6 +201,10 @@ def test_background_fit_imports_every_stage(addon, suzanne, tiny_preset, tmp_pat
     assert "chamfer_x1e3" not in final  # it measured the mesh that was replaced
     assert (out / "final_20.ply").is_file()
     assert notes.is_file()
+    # Again at that resolution: its own final_20.ply is replaced, not refused as existing.
+    bpy.context.view_layer.objects.active = final
+    assert bpy.ops.object.curriculum_sdf_reextract(resolution=20) == {"FINISHED"}
+    assert result("Suzanne · final")["resolution"] == 20
 
 
 def test_only_a_workers_own_temporaries_go_and_only_from_a_free_folder(addon, tmp_path):

@@ -93,6 +93,12 @@ def test_extract_again_at_another_resolution(fitted, tmp_path):
     assert len(faces) > 50
     # Same shape in the same (input) coordinates, just coarser.
     assert np.allclose(vertices.mean(0), final_vertices.mean(0), atol=0.05)
+    # An existing file (the fit's own final.ply, say) is replaced only when asked to.
+    finer = ("extract", out / "model.pt", "--resolution", "32", "--out", target)
+    assert "already exists" in one_line_error(run_cli(*finer))
+    assert len(read_ply(target)[1]) == len(faces)
+    assert run_cli(*finer, "--overwrite").returncode == 0
+    assert len(read_ply(target)[1]) > len(faces)
 
 
 def test_sample_writes_npz(tmp_path):
@@ -166,6 +172,8 @@ def test_bad_meshes(tmp_path, content, message):
     (["extract", "{text}", "--out", "x.obj"], "name it *.ply"),
     (["extract", "{text}", "--out", "nowhere/x.ply"], "nowhere: no such folder"),
     (["extract", "{mesh_ply}", "--out", "{mesh_ply}"], "is the input file"),
+    (["extract", "{text}", "--out", "{mesh_ply}"], "already exists"),
+    (["sample", "{mesh}", "--out", "{mesh_npz}"], "already exists"),
     (["extract", "{text}", "--device", "tpu", "--out", "x.ply"], "unknown device"),
     (["sample", "{mesh}", "--points", "100000000000", "--out", "x.npz"], "--points must be"),
     (["fit", "{mesh}", "--out", "{text}/sub"], "is a file"),
@@ -183,11 +191,13 @@ def test_usage_errors(tmp_path, args, message):
     bad_preset = write(tmp_path / "bad.toml", "[[stages]]\nsteps = 1\nlayers = 8\nlambda = 2\n")
     text = write(tmp_path / "notes.txt", "hello")
     mesh_ply = write(tmp_path / "tri.ply", "ply")
+    mesh_npz = write(tmp_path / "samples.npz", "not yet")
     stage_mesh = write(tmp_path / "stage_7.ply", mesh.read_text())
     folder = tmp_path / "a.obj"
     folder.mkdir()
     subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY,
-            "{mesh_ply}": mesh_ply, "{text_folder}": folder, "{stage_mesh}": stage_mesh}
+            "{mesh_ply}": mesh_ply, "{text_folder}": folder, "{stage_mesh}": stage_mesh,
+            "{mesh_npz}": mesh_npz}
     argv = [str(subs.get(a, a)).replace("{text}", str(text)) for a in args]
     if argv[0] == "fit" and "--out" not in argv:
         argv += ["--out", str(tmp_path / "out")]
