@@ -104,6 +104,10 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                 row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply",
                                 seed)
                 report["stages"].append(row)
+                if k == 1:
+                    # An earlier fit's model matched its meshes; from this fit's first mesh
+                    # on it does not, and extracting it would look like this fit's result.
+                    (out_dir / "model.pt").unlink(missing_ok=True)
                 earlier.discard(row["mesh"])
                 report["earlier_meshes"] = sorted(earlier)
                 write_json(out_dir / "report.json", report)

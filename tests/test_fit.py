@@ -116,6 +116,25 @@ def test_cancel_stops_between_steps_and_says_so(tmp_path):
     assert not (tmp_path / "model.pt").exists()
 
 
+def test_a_refit_stopped_part_way_leaves_no_model_of_the_earlier_fit(tmp_path):
+    sphere, tiny = builtin_mesh("builtin:sphere"), load_preset(TINY)
+    for _ in run_fit(sphere, tiny, tmp_path, device="cpu"):
+        pass
+    assert (tmp_path / "model.pt").is_file()
+    calls = {"n": 0}
+
+    def cancel():
+        calls["n"] += 1
+        return calls["n"] > 40  # after stage 1 (30 steps)
+
+    with pytest.raises(Cancelled):
+        for _ in run_fit(sphere, tiny, tmp_path, device="cpu", cancel=cancel, overwrite=True):
+            pass
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["status"] == "cancelled" and len(report["stages"]) == 1
+    assert not (tmp_path / "model.pt").exists()
+
+
 def test_a_stop_between_events_marks_the_report_cancelled(tmp_path):
     # Ctrl+C (or SIGTERM) lands while the caller handles an event, outside the generator,
     # which then only sees itself closed: the fit was stopped, not failed.
