@@ -13,13 +13,16 @@ import math
 import statistics
 import time
 from collections.abc import Callable
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from core.extraction import Surface, extract_dense, extract_surface
 from core.mesh import Mesh
 from core.metrics import surface_metrics
+
+if TYPE_CHECKING:
+    from core.modelfile import SavedModel
 
 
 def bench_extraction(net_sdf: Callable[[torch.Tensor], torch.Tensor], device: torch.device | str,
@@ -87,19 +90,21 @@ def stand_in_field(device: torch.device) -> Callable[[torch.Tensor], torch.Tenso
     return sdf_field(net, net.settings.depth, device)
 
 
-def bench_trained(model_path: str | Path, device: torch.device) -> list[dict]:
+def bench_trained(model: SavedModel, device: torch.device) -> list[dict]:
     """Extraction of a fit's saved network (``model.pt``), against dense at 128³ (2 minutes).
 
-    The stand-in ball has little surface and is exactly 1-Lipschitz, so it flatters the
-    sparse extraction; a trained network of a scanned mesh needs several times the
-    evaluations at the same resolution, and is steeper than an SDF near its surface.
+    In the number format the fit meshed in, as ``python -m core extract`` does, so the time
+    is that of the fit's own meshes; each row names it. The stand-in ball has little surface
+    and is exactly 1-Lipschitz, so it flatters the sparse extraction; a trained network of a
+    scanned mesh needs several times the evaluations at the same resolution, and is steeper
+    than an SDF near its surface.
     """
-    from core.modelfile import load_model
+    from core.device import resolve_precision
     from core.network import sdf_field
 
-    model = load_model(model_path, device)
-    field = sdf_field(model.net, model.active_layers, device)
-    return bench_extraction(field, device)
+    precision = resolve_precision(model.precision, device)
+    field = sdf_field(model.net, model.active_layers, device, precision)
+    return [{"precision": precision, **row} for row in bench_extraction(field, device)]
 
 
 def main() -> None:

@@ -16,19 +16,37 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import os
 import platform
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench import ROOT, child_env  # noqa: E402  (run as a script, the root is not on the path)
 
+if TYPE_CHECKING:
+    import torch
+
+    from core.mesh import Mesh
+    from core.modelfile import SavedModel
+
 SECTIONS = ("sampling", "training", "extraction", "fits")
+
+
+@dataclass
+class Plan:
+    """What the options ask for, checked and loaded before anything is measured."""
+
+    sections: list[str]
+    specs: list[str]  # the meshes as given (paths made absolute), for the fits
+    meshes: list[tuple[str, Mesh]]
+    device: torch.device
+    model: SavedModel | None  # --model's network
 
 
 def environment(device_name: str) -> dict:
@@ -80,6 +98,7 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], li
     """Rows of the whole fits, and extraction rows of the paper fit's trained network."""
     from bench.extraction import bench_trained
     from core.device import resolve_device
+    from core.modelfile import load_model
 
     rows, extraction = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -98,7 +117,9 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], li
                                       "paper", "--device", device, "--out", f"{tmp}/paper"])
             rows.append({"fit": f"paper on {Path(mesh).name}", **paper})
             if paper["status"] == 0:
-                extraction = bench_trained(f"{tmp}/paper/model.pt", resolve_device(device))
+                resolved = resolve_device(device)
+                extraction = bench_trained(load_model(f"{tmp}/paper/model.pt", resolved),
+                                           resolved)
     return rows, extraction
 
 
@@ -109,37 +130,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                         help="where training, extraction and the fits run")
     parser.add_argument("--model", metavar="MODEL.pt",
-                        help="also time extracting this fit's trained network")
+                        help="also time extracting this fit's trained network (in the fit's "
+                             "number format; needs the extraction section)")
     parser.add_argument("--mesh", action="append", metavar="PATH",
                         help="a mesh to sample and fit, repeatable (default: the two meshes in "
                              "../shared/meshes where present, else builtin:torus)")
-    parser.add_argument("--json", help="also write every figure to this file")
+    parser.add_argument("--json", metavar="FILE.json", help="also write every figure to this file")
     args = parser.parse_args(argv)
-    chosen = [s.strip() for s in args.only.split(",") if s.strip()]
-    unknown = set(chosen) - set(SECTIONS)
-    if unknown:
-        parser.error(f"unknown section {sorted(unknown)[0]!r} (choose from {', '.join(SECTIONS)})")
 
-    from bench.sampling import bench_sampling, default_meshes
-    from core.cli import load_input
     from core.errors import UserError, one_line
-    from core.shapes import is_builtin
 
-    # Fits run from the repository root, so paths given relative to here are made absolute.
-    specs = [spec if is_builtin(spec) else str(Path(spec).resolve())
-             for spec in args.mesh or default_meshes() or ["builtin:torus"]]
     try:
-        meshes = [(Path(spec).name, load_input(spec)) for spec in specs]
+        plan = _plan(args)
     except UserError as exc:
-        parser.error(one_line(exc))
+        # Before any measuring: a bad option must not cost the minutes of a section first.
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        return 2
+
+    from bench.sampling import bench_sampling
+    from core.fileutil import write_json
 
     results: dict = {"environment": environment(args.device)}
     print("## Environment\n" + table([results["environment"]]), flush=True)
-    if "sampling" in chosen:
-        results["sampling"] = bench_sampling(meshes)
+    if "sampling" in plan.sections:
+        results["sampling"] = bench_sampling(plan.meshes)
         print("\n## Sampling (500k samples, exact distance + winding-number sign)\n"
               + table(results["sampling"]), flush=True)
-    if "training" in chosen:
+    if "training" in plan.sections:
         from bench.training import bench_training, quality_check
 
         results["training"] = [bench_training(args.device)]
@@ -148,28 +165,65 @@ def main(argv: list[str] | None = None) -> int:
         results["training_quality"] = [quality_check(device_name=args.device)]
         print("\n## Fast path quality (same schedule, final Chamfer x1e3)\n"
               + table(results["training_quality"]), flush=True)
-    if "extraction" in chosen:
+    if "extraction" in plan.sections:
         from bench.extraction import bench_extraction, bench_trained, stand_in_field
-        from core.device import resolve_device
 
-        device = resolve_device(args.device)
-        results["extraction"] = bench_extraction(stand_in_field(device), device)
+        results["extraction"] = bench_extraction(stand_in_field(plan.device), plan.device)
         print("\n## Extraction (8x512 stand-in ball): sparse vs dense marching cubes\n"
               + table(results["extraction"]), flush=True)
-        if args.model:
-            results["extraction_trained"] = bench_trained(args.model, device)
-            print(f"\n## Extraction of the trained {args.model}\n"
+        if plan.model is not None:
+            results["extraction_trained"] = bench_trained(plan.model, plan.device)
+            print(f"\n## Extraction of the trained {args.model} "
+                  f"({results['extraction_trained'][0]['precision']})\n"
                   + table(results["extraction_trained"]), flush=True)
-    if "fits" in chosen:
-        results["fits"], trained = bench_fits(args.skip_paper, specs[0], args.device)
+    if "fits" in plan.sections:
+        results["fits"], trained = bench_fits(args.skip_paper, plan.specs[0], args.device)
         print("\n## Whole fits (wall time, peak memory)\n" + table(results["fits"]), flush=True)
         if trained:
             results["extraction_paper_fit"] = trained
             print("\n## Extraction of the paper fit's trained network\n" + table(trained),
                   flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        write_json(args.json, results)
     return 0
+
+
+def _plan(args: argparse.Namespace) -> Plan:
+    """Every option checked and what the sections need loaded; a UserError for a mistake."""
+    from bench.sampling import default_meshes
+    from core.cli import load_input
+    from core.errors import UserError
+    from core.fileutil import check_input_file, check_output_file
+    from core.shapes import is_builtin
+
+    chosen = [s.strip() for s in args.only.split(",") if s.strip()]
+    unknown = set(chosen) - set(SECTIONS)
+    if unknown:
+        raise UserError(f"--only: unknown section {sorted(unknown)[0]!r} "
+                        f"(choose from {', '.join(SECTIONS)})")
+    if args.model and "extraction" not in chosen:
+        # Refused rather than ignored: a run that silently left the model out would look
+        # like a measurement of it.
+        raise UserError("--model is timed in the extraction section, which --only leaves "
+                        "out; add extraction to --only or drop --model")
+    # Fits run from the repository root, so paths given relative to here are made absolute.
+    specs = [spec if is_builtin(spec) else str(Path(spec).resolve())
+             for spec in args.mesh or default_meshes() or ["builtin:torus"]]
+    if args.model:
+        check_input_file(args.model, "--model")
+    if args.json:
+        inputs = [Path(spec) for spec in specs if not is_builtin(spec)]
+        check_output_file(Path(args.json), ".json", *inputs,
+                          *([Path(args.model)] if args.model else []))
+    meshes = [(Path(spec).name, load_input(spec)) for spec in specs]
+
+    from core.device import resolve_device
+    from core.modelfile import load_model
+
+    device = resolve_device(args.device)
+    # A few megabytes: loaded now, so a file that is not a model stops the run at once.
+    model = load_model(args.model, device) if args.model else None
+    return Plan(chosen, specs, meshes, device, model)
 
 
 if __name__ == "__main__":

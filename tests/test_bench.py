@@ -3,13 +3,15 @@
 import subprocess
 import sys
 
+import numpy as np
+import pytest
 import torch
 
 from bench.training import PlainSDFNetwork, schedule_floor_seconds, step_gflop
 from core.network import SDFNetwork
 from core.schedule import NetworkSettings, load_preset
 
-from .helpers import ROOT
+from .helpers import ROOT, TINY
 
 
 def test_reference_network_is_the_same_function():
@@ -41,3 +43,49 @@ def test_a_mesh_that_cannot_be_read_stops_the_benchmark_with_one_line(tmp_path):
     assert result.returncode == 2
     assert result.stderr.strip().splitlines()[-1].endswith("no.obj: no such file")
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--only", "extraction", "--model", "{tmp}/none.pt"], "--model {tmp}/none.pt: no such file"),
+    (["--only", "extraction", "--model", "{tiny}"], "not a Curriculum SDF model"),
+    (["--only", "sampling", "--model", "{tmp}/none.pt"],
+     "--model is timed in the extraction section, which --only leaves out"),
+    (["--only", "sampling", "--json", "{tmp}/no/such/b.json"], "{tmp}/no/such: no such folder"),
+    (["--only", "sampling", "--json", "{tmp}/b.txt"], "name it *.json"),
+    (["--only", "sampling,extract"], "--only: unknown section 'extract'"),
+], ids=["missing model", "not a model", "model without extraction", "json folder missing",
+        "json suffix", "unknown section"])
+def test_a_bad_option_stops_the_benchmark_before_it_measures(tmp_path, options, message):
+    fill = {"tmp": tmp_path, "tiny": TINY}
+    argv = [option.format(**fill) for option in options]
+    # A timeout, not minutes of measuring first: the options are checked before anything runs.
+    result = subprocess.run([sys.executable, "bench/run.py", "--mesh", "builtin:torus", *argv],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines == [lines[0]] and lines[0].startswith("error: "), result.stderr
+    assert message.format(**fill) in lines[0]
+    assert result.stdout == ""  # not even the environment table
+
+
+def test_a_trained_network_is_timed_in_the_number_format_it_was_meshed_in(
+        tmp_path, monkeypatch):
+    import bench.extraction as extraction
+    from core.modelfile import load_model, save_model
+    from core.network import sdf_field
+    from core.samples import Normalization
+
+    schedule = load_preset(TINY)
+    torch.manual_seed(0)
+    net = SDFNetwork(schedule.network)
+    save_model(tmp_path / "model.pt", net, schedule,
+               Normalization(center=np.zeros(3), scale=1.0), 3, precision="bf16")
+    timed = []
+    monkeypatch.setattr(extraction, "bench_extraction",
+                        lambda field, device: timed.append(field) or [{"resolution": 8}])
+    rows = extraction.bench_trained(load_model(tmp_path / "model.pt"), torch.device("cpu"))
+    assert rows == [{"precision": "bf16", "resolution": 8}]
+    points = torch.rand(500, 3) * 2 - 1
+    bf16 = sdf_field(net, 3, torch.device("cpu"), "bf16")(points)
+    assert torch.equal(timed[0](points), bf16)
+    assert not torch.equal(bf16, sdf_field(net, 3, torch.device("cpu"))(points))
