@@ -233,8 +233,14 @@ def _mean(values: list[float]) -> float | None:
 
 
 def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: int,
-              baseline: str) -> dict:
-    """Per mesh: each metric as mean and spread over seeds; per variant: over meshes."""
+              baseline: str | None) -> dict:
+    """Per mesh: each metric as mean and spread over seeds; per variant: over meshes.
+
+    A ``baseline`` that is not one of the ``variants`` (the default deepsdf, not evaluated)
+    is None in the results: there is nothing to compare against.
+    """
+    if baseline not in variants:
+        baseline = None
     per_mesh: dict[str, dict[str, dict]] = {}
     for mesh in meshes:
         per_mesh[mesh] = {}
@@ -261,6 +267,8 @@ def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: i
             "mesh_accuracy_mean": _mean([per_mesh[m][variant]["mesh_accuracy"] for m in meshes]),
         }
     for variant, stats in per_variant.items():
+        if baseline is None:
+            continue
         # Paired: only over the meshes both this variant and the baseline have a Chamfer
         # for, so a variant that fails on the hard meshes does not look better for it.
         pairs = [(per_mesh[m][variant]["chamfer_x1e3"], per_mesh[m][baseline]["chamfer_x1e3"])
@@ -296,24 +304,28 @@ def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
 def markdown_table(results: dict) -> str:
     base = results["baseline"]
     n_meshes = len(results["meshes"])
+    # No baseline among the variants, no column of dashes against it.
     lines = [f"Meshes: {', '.join(results['meshes'])}; seeds per fit: {results['seeds']}.",
              "Final meshes; Chamfer ×10³ (lower is better), EMD, mesh accuracy ×10¹.", "",
-             f"| Variant | Meshes | CD mean | CD median | EMD mean | Accuracy mean "
-             f"| CD vs {base} |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+             "| Variant | Meshes | CD mean | CD median | EMD mean | Accuracy mean |"
+             + (f" CD vs {base} |" if base else ""),
+             "|---|---:|---:|---:|---:|---:|" + ("---:|" if base else "")]
     for variant, s in results["per_variant"].items():
-        reduction = s["reduction_vs_baseline"]
-        # + 0.0: the baseline's own -0.0 prints as +0.0%.
-        relative = "—" if reduction is None else f"{-reduction * 100 + 0.0:+.1f}%"
-        if reduction is not None and s["reduction_meshes"] < n_meshes:
-            relative += f" on {s['reduction_meshes']}/{n_meshes}"
-        lines.append(f"| {variant} | {s['meshes_with_surface']}/{n_meshes} | "
-                     f"{_fmt(s['chamfer_mean'])} | {_fmt(s['chamfer_median'])} | "
-                     f"{_fmt(s['emd_mean'], 1, 4)} | {_fmt(s['mesh_accuracy_mean'], 10)} | "
-                     f"{relative} |")
+        row = (f"| {variant} | {s['meshes_with_surface']}/{n_meshes} | "
+               f"{_fmt(s['chamfer_mean'])} | {_fmt(s['chamfer_median'])} | "
+               f"{_fmt(s['emd_mean'], 1, 4)} | {_fmt(s['mesh_accuracy_mean'], 10)} |")
+        if base:
+            reduction = s["reduction_vs_baseline"]
+            # + 0.0: the baseline's own -0.0 prints as +0.0%.
+            relative = "—" if reduction is None else f"{-reduction * 100 + 0.0:+.1f}%"
+            if reduction is not None and s["reduction_meshes"] < n_meshes:
+                relative += f" on {s['reduction_meshes']}/{n_meshes}"
+            row += f" {relative} |"
+        lines.append(row)
     if any(s["meshes_with_surface"] < n_meshes for s in results["per_variant"].values()):
         lines += ["", "Meshes column: how many gave the variant a surface; its means cover only "
-                      f"those. CD vs {base} compares only the meshes both have (\"on k/n\")."]
+                      "those." + (f" CD vs {base} compares only the meshes both have "
+                                  "(\"on k/n\")." if base else "")]
     several = results["seeds"] > 1
     lines += ["", "Per mesh" + (" (mean ± spread over seeds):" if several else ":"), "",
               "| Mesh | Variant | CD | EMD | Accuracy |", "|---|---|---:|---:|---:|"]

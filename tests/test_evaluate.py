@@ -125,6 +125,16 @@ def test_a_variant_without_surface_on_a_mesh_is_not_compared_on_it():
     assert "| fine | 2/2 | 0.500 |" in table and "compares only the meshes both have" in table
 
 
+def test_no_baseline_column_when_the_baseline_was_not_evaluated():
+    # The default baseline, deepsdf, is not among these variants.
+    fits = [fit("preview", "m", 0.3), fit("mine", "m", 0.2)]
+    s = summarize(fits, ["preview", "mine"], ["m"], 1, "deepsdf")
+    assert s["baseline"] is None
+    assert "reduction_vs_baseline" not in s["per_variant"]["mine"]
+    header = markdown_table(s).splitlines()[3]
+    assert header == "| Variant | Meshes | CD mean | CD median | EMD mean | Accuracy mean |"
+
+
 def test_plots_without_any_surface_do_not_warn(tmp_path):
     fits = [fit("a", "m", None), fit("b", "m", None)]
     results = summarize(fits, ["a", "b"], ["m"], 1, "b")
