@@ -120,7 +120,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                          precision=args.precision, resolution=args.resolution,
                          stage_resolution=args.stage_resolution, cancel=cancel,
-                         overwrite=args.overwrite):
+                         overwrite=args.overwrite, mesh_name=args.mesh):
         emit(event)
         finished = event
     if finished.get("no_surface") and not args.events:

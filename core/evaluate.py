@@ -175,49 +175,60 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     from .cli import load_input
 
     # The user's mistakes (a mesh, the device) are reported before any folder is made.
-    meshes = {label: load_input(spec) for label, spec in
-              zip(_mesh_labels(mesh_specs), mesh_specs, strict=True)}
+    specs = dict(zip(_mesh_labels(mesh_specs), mesh_specs, strict=True))
+    meshes = {label: load_input(spec) for label, spec in specs.items()}
 
     from .device import resolve_device
-    from .pipeline import run_fit
+    from .pipeline import check_encloses_volume, run_fit
     from .samples import sample_sdf
 
     resolve_device(device)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    fits = []
-    total = len(meshes) * len(variants) * seeds
+    plan = []  # (mesh label, seed, variant, folder, key, report of a reusable earlier fit)
     for label, mesh in meshes.items():
         digest = _mesh_digest(mesh)  # once per mesh: hashing a big one takes a while
-        shared_samples: dict = {}  # same mesh, seed and sampling settings → same samples
         for seed in range(seeds):
             for variant in variants:
                 folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
-                n = len(fits) + 1
                 key = _fit_key(digest, variant.schedule, seed)
-                report = _reusable_report(folder, key)
-                if report is None:
-                    # Our own folder: an unfinished fit, or one made with other settings.
-                    # Labels are checked, but a symbolic link below fits/ could still lead
-                    # elsewhere: never remove anything that is not inside OUT/fits.
-                    if not _inside(folder, out_dir / "fits"):
-                        raise UserError(f"{folder}: leads outside {out_dir / 'fits'} "
-                                        "(a symbolic link?); not removing or writing it")
-                    shutil.rmtree(folder, ignore_errors=True)
-                    sampling = (seed, variant.schedule.sampling)
-                    if sampling not in shared_samples:
-                        shared_samples[sampling] = sample_sdf(mesh, variant.schedule.sampling,
-                                                              seed)
-                    log(f"[{n}/{total}] {label} · {variant.label} · seed {seed}: fitting")
-                    for _ in run_fit(mesh, variant.schedule, folder, device=device, seed=seed,
-                                     samples=shared_samples[sampling]):
-                        pass
-                    write_json(folder / FIT_KEY, key)
-                    report = _reusable_report(folder, key)
-                else:
-                    log(f"[{n}/{total}] {label} · {variant.label} · seed {seed}: done earlier")
-                fits.append({"mesh": label, "variant": variant.label, "seed": seed,
-                             "folder": str(folder), "final": report["final"],
-                             "stages": report["stages"]})
+                plan.append((label, seed, variant, folder, key, _reusable_report(folder, key)))
+    # Same mesh, seed and sampling settings → same samples. Each mesh still to fit is
+    # sampled before any fit, so one that encloses no volume is refused before hours of
+    # fitting the others, not when its turn comes.
+    samples: dict = {}
+    for label, seed, variant, _, _, report in plan:
+        sampling = (label, seed, variant.schedule.sampling)
+        if report is None and not any(k[0] == label for k in samples):
+            samples[sampling] = sample_sdf(meshes[label], variant.schedule.sampling, seed)
+            check_encloses_volume(samples[sampling], specs[label])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fits = []
+    for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
+        step = f"[{n}/{len(plan)}] {label} · {variant.label} · seed {seed}"
+        if report is None:
+            # Our own folder: an unfinished fit, or one made with other settings. Labels
+            # are checked, but a symbolic link below fits/ could still lead elsewhere:
+            # never remove anything that is not inside OUT/fits.
+            if not _inside(folder, out_dir / "fits"):
+                raise UserError(f"{folder}: leads outside {out_dir / 'fits'} "
+                                "(a symbolic link?); not removing or writing it")
+            shutil.rmtree(folder, ignore_errors=True)
+            sampling = (label, seed, variant.schedule.sampling)
+            if sampling not in samples:
+                samples[sampling] = sample_sdf(meshes[label], variant.schedule.sampling, seed)
+            log(f"{step}: fitting")
+            for _ in run_fit(meshes[label], variant.schedule, folder, device=device,
+                             seed=seed, samples=samples[sampling], mesh_name=specs[label]):
+                pass
+            write_json(folder / FIT_KEY, key)
+            report = _reusable_report(folder, key)
+        else:
+            log(f"{step}: done earlier")
+        fits.append({"mesh": label, "variant": variant.label, "seed": seed,
+                     "folder": str(folder), "final": report["final"],
+                     "stages": report["stages"]})
+        if n == len(plan) or plan[n][0] != label:  # the plan goes mesh by mesh
+            for done in [k for k in samples if k[0] == label]:
+                del samples[done]
     results = summarize(fits, [v.label for v in variants], list(meshes), seeds, baseline)
     results["schedules"] = {v.label: schedule_to_dict(v.schedule) for v in variants}
     write_json(out_dir / "results.json", results)

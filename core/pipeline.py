@@ -41,12 +41,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             seed: int = 0, precision: str | None = None, resolution: int | None = None,
             stage_resolution: int | None = None,
             cancel: Callable[[], bool] | None = None,
-            samples: SampleSet | None = None, overwrite: bool = False) -> Iterator[dict]:
+            samples: SampleSet | None = None, overwrite: bool = False,
+            mesh_name: str = "mesh") -> Iterator[dict]:
     """Yield the event stream of one fit (see the README's protocol section).
 
     ``samples`` lets a caller reuse one sample set across fits (evaluations compare presets
     on the same data); by default the mesh is sampled with the preset's settings.
     ``overwrite`` allows a folder that holds files already (an earlier fit's).
+    ``mesh_name`` (its file, say) names the mesh in errors.
     """
     started = time.perf_counter()
     out_dir = Path(out_dir).resolve()
@@ -68,7 +70,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     t0 = time.perf_counter()
     if samples is None:
         samples = sample_sdf(mesh, schedule.sampling, seed)
-    _check_encloses_volume(samples)
+    check_encloses_volume(samples, mesh_name)
     report["samples"] = len(samples.sdf)
     report["sampling_seconds"] = time.perf_counter() - t0
     yield {"event": "sampled", "samples": report["samples"],
@@ -143,12 +145,13 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             raise
 
 
-def _check_encloses_volume(samples: SampleSet) -> None:
+def check_encloses_volume(samples: SampleSet, mesh_name: str) -> None:
     """A surface with no inside (every face doubled back to back, say) has no SDF to learn:
     the network would learn "outside" everywhere and the fit end with no mesh at all."""
     if not (samples.sdf < 0).any():
-        raise UserError(f"the mesh encloses no volume: none of its {len(samples.sdf):,} "
-                        "samples is inside (are its faces doubled, back to back?)")
+        raise UserError(f"{mesh_name}: the mesh encloses no volume: none of its "
+                        f"{len(samples.sdf):,} samples is inside (are its faces doubled, "
+                        "back to back?)")
 
 
 def _earlier_meshes(out_dir: Path) -> set[str]:

@@ -456,7 +456,12 @@ def test_a_surface_enclosing_nothing_is_refused_before_any_folder(tmp_path):
     mesh = write_obj(tmp_path / "double.obj", vertices, np.vstack([faces, faces[:, ::-1]]))
     out = tmp_path / "out"
     line = one_line_error(run_cli("fit", mesh, "--preset", TINY, "--out", out))
-    assert "encloses no volume" in line
+    assert line.startswith(f"error: {mesh}: the mesh encloses no volume")
+    assert not out.exists()
+    # An evaluation refuses it before fitting the meshes named before it, not at its turn.
+    line = one_line_error(run_cli("evaluate", "builtin:sphere", mesh, "--presets", TINY,
+                                  "--out", out))
+    assert line.startswith(f"error: {mesh}: the mesh encloses no volume")
     assert not out.exists()
 
 
