@@ -127,8 +127,9 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         # The event stream says it in `finished`; a script reading only the exit status
         # must not take a folder without final.ply for a result.
         print(f"error: the fitted field has no surface at {finished['final']['resolution']}³, "
-              "so there is no final.ply (a part thinner than a grid cell? try a larger "
-              f"--resolution with `extract {Path(finished['model'])}`)", file=sys.stderr)
+              "so there is no final.ply (a part thinner than a grid cell, or tiny beside the "
+              "whole mesh, or a fit too short to form one? try a larger --resolution with "
+              f"`extract {Path(finished['model'])}`)", file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
 
