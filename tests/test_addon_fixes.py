@@ -59,13 +59,7 @@ def test_a_collection_disabled_in_viewports_is_named_as_the_collection(addon, bl
     message = str(refused.value)
     assert "collection 'MonitorCol'" in message and "Restriction Toggles" in message
     assert not message.startswith("MonitorCol")
-
-    own = monkey("OwnFlag")
-    own.modifiers.new("sub", "SUBSURF").levels = 1
-    own.hide_viewport = True
-    bpy.context.view_layer.update()
-    with pytest.raises(UserErrorType(addon), match="OwnFlag is disabled in viewports"):
-        results.source_mesh(bpy.context, own)
+    # The object's own flag: test_trial_addon's instances test.
 
 
 def test_name_limit_follows_the_blender_version(addon):

@@ -171,7 +171,7 @@ def test_instances_are_fitted_and_a_viewport_disabled_modifier_is_refused(addon,
     disabled.modifiers.new("sub", "SUBSURF").levels = 1
     disabled.hide_viewport = True
     bpy.context.view_layer.update()
-    with pytest.raises(UserErrorType(addon), match="disabled in viewports"):
+    with pytest.raises(UserErrorType(addon), match="DisabledVP is disabled in viewports"):
         results.source_mesh(bpy.context, disabled)
 
 
