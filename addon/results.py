@@ -20,7 +20,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..core.errors import UserError
+from ..core.errors import UserError, no_surface
 from ..core.mesh import Mesh, check_mesh
 from ..core.ply import read_ply
 from . import properties
@@ -43,8 +43,6 @@ RUN_KEY = "curriculum_sdf_run"
 PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 # What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
 METRIC_KEYS = ("chamfer_x1e3",)
-
-
 
 
 def max_name_bytes(version: tuple[int, ...]) -> int:
@@ -498,12 +496,11 @@ class FitRun:
 
 def no_surface_message(name: str, finished: dict[str, Any], option: str = "Final Resolution"
                        ) -> str:
-    """What a fit that completed without a final surface (event ``finished``) says: the
-    field is thinner than a grid cell somewhere. ``option`` is the setting to raise."""
+    """What a fit that completed without a final surface (event ``finished``) says.
+    ``option`` is the setting to raise."""
     resolution = finished.get("final", {}).get("resolution", "?")
-    return (f"{name}: the fitted field has no surface at {resolution}³, so there is no final "
-            f"object (a part thinner than a grid cell?); fit again with a larger {option} "
-            f"(the model and report are in {finished.get('out_dir', '?')})")
+    return (f"{name}: {no_surface(resolution)}, so there is no final object; fit again with "
+            f"a larger {option} (the model and report are in {finished.get('out_dir', '?')})")
 
 
 # The runs whose worker is running, by job key: a result whose source was deleted still

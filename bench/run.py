@@ -213,8 +213,9 @@ def _plan(args: argparse.Namespace) -> Plan:
         check_input_file(args.model, "--model")
     if args.json:
         inputs = [Path(spec) for spec in specs if not is_builtin(spec)]
+        # A rerun replaces its own figures, as a benchmark's output is expected to.
         check_output_file(Path(args.json), ".json", *inputs,
-                          *([Path(args.model)] if args.model else []))
+                          *([Path(args.model)] if args.model else []), overwrite=True)
     meshes = [(Path(spec).name, load_input(spec)) for spec in specs]
 
     from core.device import resolve_device

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from .errors import Cancelled, UserError, is_stop, one_line
+from .errors import Cancelled, UserError, is_stop, no_surface, one_line
 
 if TYPE_CHECKING:
     from .mesh import Mesh
@@ -62,12 +62,15 @@ def _stdin_cancel_flag() -> Callable[[], bool]:
         is_pipe = False
 
     def watch() -> None:
-        for line in stream:
-            if line.strip() == "cancel":
-                break
-        else:
-            if not is_pipe:
-                return
+        try:
+            for line in stream:
+                if line.strip() == "cancel":
+                    break
+            else:
+                if not is_pipe:
+                    return
+        except (OSError, ValueError):
+            return  # a stdin that cannot be read (closed, a test's capture) cancels nothing
         flag.set()
 
     if stream is not None:
@@ -117,19 +120,24 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
     cancel = _stdin_cancel_flag() if args.events else None
     finished: dict = {}
-    for event in run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
-                         precision=args.precision, resolution=args.resolution,
-                         stage_resolution=args.stage_resolution, cancel=cancel,
-                         overwrite=args.overwrite, mesh_name=args.mesh):
-        emit(event)
+    events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
+                     precision=args.precision, resolution=args.resolution,
+                     stage_resolution=args.stage_resolution, cancel=cancel,
+                     overwrite=args.overwrite, mesh_name=args.mesh)
+    for event in events:
+        try:
+            emit(event)
+        except BaseException as exc:
+            # Into the fit, which records its end by what happened (a Ctrl+C here is a
+            # cancel, a broken pipe a failure) and raises it on.
+            events.throw(exc)
         finished = event
     if finished.get("no_surface") and not args.events:
         # The event stream says it in `finished`; a script reading only the exit status
         # must not take a folder without final.ply for a result.
-        print(f"error: the fitted field has no surface at {finished['final']['resolution']}³, "
-              "so there is no final.ply (a part thinner than a grid cell, or tiny beside the "
-              "whole mesh, or a fit too short to form one? try a larger --resolution with "
-              f"`extract {Path(finished['model'])}`)", file=sys.stderr)
+        print(f"error: {no_surface(finished['final']['resolution'])}, so there is no "
+              f"final.ply; try a larger --resolution with `extract {Path(finished['model'])}`",
+              file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
 

@@ -23,3 +23,10 @@ def is_stop(exc: BaseException) -> bool:
 def one_line(exc: BaseException) -> str:
     """An exception's message folded onto one line (its type name when it has none)."""
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def no_surface(resolution: int | str) -> str:
+    """How a fit whose final field has no zero level at ``resolution`` says so, with the
+    likely causes; each caller adds what its user can do about it."""
+    return (f"the fitted field has no surface at {resolution}³ (a part thinner than a grid "
+            "cell, or tiny beside the whole mesh, or a fit too short to form one?)")

@@ -48,7 +48,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     ``samples`` lets a caller reuse one sample set across fits (evaluations compare presets
     on the same data); by default the mesh is sampled with the preset's settings.
     ``overwrite`` allows a folder that holds files already (an earlier fit's).
-    ``mesh_name`` (its file, say) names the mesh in errors.
+    ``mesh_name`` (its file, say) names the mesh in errors. A caller that stops iterating
+    leaves a report marked cancelled; to mark it failed, it throws its error in.
     """
     started = time.perf_counter()
     out_dir = Path(out_dir).resolve()
@@ -106,9 +107,10 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                 row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply",
                                 seed)
                 report["stages"].append(row)
-                if k == 1:
+                if row["mesh"] is not None:
                     # An earlier fit's model matched its meshes; from this fit's first mesh
                     # on it does not, and extracting it would look like this fit's result.
+                    # (This fit writes its own only at the end.)
                     (out_dir / "model.pt").unlink(missing_ok=True)
                 earlier.discard(row["mesh"])
                 report["earlier_meshes"] = sorted(earlier)
@@ -133,8 +135,9 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                    "no_surface": final["mesh"] is None,
                    "total_seconds": report["total_seconds"], "final": final}
         except BaseException as exc:
-            # GeneratorExit: the caller stopped reading, and a stop that lands there (Ctrl+C
-            # while it handles an event) reaches the fit only as that.
+            # GeneratorExit: the caller stopped reading without saying why (a Ctrl+C that
+            # landed while it handled an event). A caller whose own failure should count
+            # as the fit's throws it in instead, as the command line does.
             stopped = is_stop(exc) or isinstance(exc, GeneratorExit)
             report["status"] = "cancelled" if stopped else "failed"
             report["total_seconds"] = time.perf_counter() - started

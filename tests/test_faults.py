@@ -243,6 +243,26 @@ def test_worker_killed_at_a_random_moment_leaves_a_consistent_folder(tmp_path, s
         assert not temporaries(out)
 
 
+def test_a_reader_gone_mid_fit_is_a_failure_not_a_cancel(tmp_path, monkeypatch):
+    class GoneAfterStageOne:
+        """--events' stdout whose reader (the add-on, a pipe) goes away."""
+
+        def write(self, text: str) -> int:
+            if '"stage_finished"' in text:
+                raise BrokenPipeError(32, "Broken pipe")
+            return len(text)
+
+        def flush(self) -> None:
+            pass
+
+    monkeypatch.setattr(sys, "stdout", GoneAfterStageOne())
+    out = tmp_path / "fit"
+    status = cli.main(["fit", "builtin:sphere", "--preset", str(TINY), "--out", str(out),
+                       "--device", "cpu", "--events"])
+    assert status == cli.EXIT_INTERNAL
+    assert json.loads((out / "report.json").read_text())["status"] == "failed"
+
+
 def test_ctrl_c_inside_a_numba_kernel_is_a_cancel(tmp_path, monkeypatch, capsys):
     # numba re-raises a KeyboardInterrupt that lands as a kernel starts as the direct
     # cause of a SystemError; the moment is too narrow to hit with a real signal.

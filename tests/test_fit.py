@@ -116,6 +116,15 @@ def test_cancel_stops_between_steps_and_says_so(tmp_path):
     assert not (tmp_path / "model.pt").exists()
 
 
+def test_a_caller_that_fails_and_says_so_marks_the_report_failed(tmp_path):
+    events = run_fit(builtin_mesh("builtin:sphere"), load_preset(TINY), tmp_path, device="cpu")
+    with pytest.raises(ValueError):
+        for event in events:
+            if event["event"] == "stage_finished":
+                events.throw(ValueError("the caller's own bug"))
+    assert json.loads((tmp_path / "report.json").read_text())["status"] == "failed"
+
+
 def test_a_refit_stopped_part_way_leaves_no_model_of_the_earlier_fit(tmp_path):
     sphere, tiny = builtin_mesh("builtin:sphere"), load_preset(TINY)
     for _ in run_fit(sphere, tiny, tmp_path, device="cpu"):
