@@ -415,7 +415,7 @@ def job_folders(session: Session, objects: Sequence[bpy.types.Object],
     used: set[str] = set()
     folders = []
     for obj in objects:
-        base = session.operators.folder_name(obj.name)
+        base = session.fileutil.folder_name(obj.name)
         name, k = base, 1
         while name.casefold() in used:
             k += 1

@@ -7,11 +7,9 @@ carries that line from wherever the problem is found.
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import tempfile
 import time
-import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +21,8 @@ from ..core.fileutil import (
     FIT_OUTPUTS,
     LOCK_NAME,
     check_output_dir,
+    folder_content,
+    folder_name,
     hold_folder,
     is_fit_output,
     remove_temporaries,
@@ -67,23 +67,15 @@ def check_output_folder(folder: Path, overwrite: bool) -> None:
     """
     try:
         check_output_dir(folder, overwrite=True, option="Output Folder")
-        names = {entry.name for entry in folder.iterdir()} if folder.is_dir() else set()
+        names = folder_content(folder)
     except OSError as exc:  # a folder that cannot be listed
         raise UserError(f"{folder}: cannot read it ({exc.strerror or exc})") from None
     ours = {INPUT_MESH, WORKER_LOG} <= names and all(is_fit_output(n, JOB_FILES) for n in names)
-    if names - {LOCK_NAME} and not ours and not overwrite:
+    if names and not ours and not overwrite:
         raise UserError(f"{folder}: already holds files and is not an earlier job folder of "
                         "this add-on (the fit would replace any final.ply, model.pt, "
                         "report.json or stage_N.ply there); choose another Output Folder, or "
-                        "tick Overwrite")
-
-
-def folder_name(name: str, max_bytes: int = 100) -> str:
-    """``name`` as one folder name on any file system: letters and digits of any script
-    stay, anything else but "." and "-" becomes "_", cut to ``max_bytes`` of UTF-8 (an
-    object's name may have 255 bytes, more than a folder name with a suffix may)."""
-    safe = re.sub(r"[^\w.-]+", "_", unicodedata.normalize("NFC", name)).strip("._")
-    return safe.encode()[:max_bytes].decode("utf-8", "ignore").rstrip("._") or "object"
+                        "set the operator's overwrite (run_fit: --overwrite)")
 
 
 def job_folder(source_name: str, folder: Path | None = None) -> Path:

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import UserError
-from .fileutil import atomic_path, write_json
+from .fileutil import WINDOWS_DEVICES, atomic_path, write_json
 from .schedule import (
     Schedule,
     apply_overrides,
@@ -40,8 +40,6 @@ METRICS = ("chamfer_x1e3", "emd", "mesh_accuracy")
 MAX_LABEL = 64
 # Characters Windows refuses in a file name: an evaluation folder must copy to any system.
 _NOT_IN_LABELS = frozenset('/\\:*?"<>|')
-_WINDOWS_DEVICES = frozenset({"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
-                              *(f"lpt{i}" for i in range(10))})
 
 
 @dataclass(frozen=True)
@@ -67,7 +65,7 @@ def label_problem(label: str) -> str | None:
         return "starts with a dot (., .. or a hidden folder)"
     if label != label.strip() or label.endswith("."):
         return "starts or ends with a space, or ends with a dot"
-    if label.split(".")[0].casefold() in _WINDOWS_DEVICES:
+    if label.split(".")[0].casefold() in WINDOWS_DEVICES:
         return "is a device name on Windows"
     return None
 

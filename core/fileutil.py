@@ -7,7 +7,9 @@ import errno
 import fnmatch
 import json
 import os
+import re
 import tempfile
+import unicodedata
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -119,6 +121,31 @@ def write_json(path: str | os.PathLike, data: object) -> None:
         Path(tmp).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
+# What a file manager leaves in any folder it shows: no content of the user's.
+_SYSTEM_FILES = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
+# Names Windows gives to devices, whatever the suffix: no file or folder may have them.
+WINDOWS_DEVICES = frozenset({"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
+                             *(f"lpt{i}" for i in range(10))})
+
+
+def folder_content(folder: Path) -> set[str]:
+    """The names in ``folder`` (none if it is missing) that are content: not the fit's lock
+    file (Windows), not a file manager's .DS_Store, Thumbs.db or desktop.ini."""
+    if not folder.is_dir():
+        return set()
+    return {entry.name for entry in folder.iterdir()} - {LOCK_NAME} - _SYSTEM_FILES
+
+
+def folder_name(name: str, max_bytes: int = 100) -> str:
+    """``name`` as one folder name on any file system: letters and digits of any script
+    stay, anything else but "." and "-" becomes "_", cut to ``max_bytes`` of UTF-8 (an
+    object's name may have 255 bytes, more than a folder name with a suffix may); a
+    Windows device name (CON, aux.1) gets a "_"."""
+    safe = re.sub(r"[^\w.-]+", "_", unicodedata.normalize("NFC", name)).strip("._")
+    safe = safe.encode()[:max_bytes].decode("utf-8", "ignore").rstrip("._") or "object"
+    return f"{safe}_" if safe.split(".")[0].casefold() in WINDOWS_DEVICES else safe
+
+
 def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--out") -> None:
     """Refuse to mix a new fit into an earlier one's folder, or one that cannot be made.
 
@@ -126,9 +153,7 @@ def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--ou
     """
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
-    entries = ({entry.name for entry in out_dir.iterdir()} - {LOCK_NAME}
-               if out_dir.is_dir() else set())
-    if entries and not overwrite:
+    if folder_content(out_dir) and not overwrite:
         raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
                         f"choose another {option} or pass --overwrite")
     check_writable(out_dir)

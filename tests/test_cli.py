@@ -83,6 +83,15 @@ def test_fit_changes_a_preset_for_one_run_with_set_and_scale_steps(tmp_path):
         max(1, round(s["steps"] * 0.5)) for s in tiny["stages"]]
 
 
+def test_a_file_managers_litter_is_no_content(tmp_path):
+    out = tmp_path / "fit"
+    out.mkdir()
+    (out / ".DS_Store").write_bytes(b"\0")  # the user looked at the empty folder in Finder
+    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu")
+    assert result.returncode == 0, result.stderr
+    assert (out / "final.ply").is_file()
+
+
 def test_extract_again_at_another_resolution(fitted, tmp_path):
     out, _ = fitted
     target = tmp_path / "again.ply"

@@ -439,11 +439,11 @@ def test_job_folders_are_unique_per_object(addon, tmp_path: Path) -> None:
 
     session = run_fit.Session(addon.__name__)
     names = ("Cube.001", "Cube:001", "Cube_001", "cube_001", "Cube", "Ünïcødé/slash.dots.v2",
-             "ünïcødé/slash.dots.v2", "..", "é" * 200)
+             "ünïcødé/slash.dots.v2", "..", "CON", "aux.1", "é" * 200)
     folders = run_fit.job_folders(session, [SimpleNamespace(name=n) for n in names], tmp_path)
     assert len({f.name.casefold() for f in folders}) == len(names)
-    assert [f.name for f in folders[5:8]] == [
-        "Ünïcødé_slash.dots.v2", "ünïcødé_slash.dots.v2_2", "object"]
+    assert [f.name for f in folders[5:10]] == [
+        "Ünïcødé_slash.dots.v2", "ünïcødé_slash.dots.v2_2", "object", "CON_", "aux.1_"]
     assert all(len(f.name.encode()) <= 100 for f in folders)
     for folder in folders:
         folder.mkdir()  # every one is a single, valid folder name
