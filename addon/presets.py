@@ -17,8 +17,11 @@ from ..core.fileutil import atomic_path
 from .deps import user_folder
 
 DEFAULT = "preview"
-# A file name of this plus ".toml" fits every file system (255 bytes), also in UTF-8.
+# A name of at most this many characters, and this many bytes of UTF-8: its file name, and
+# the temporary one it is written through (".NAME.toml.XXXXXXXX.tmp"), fit every file
+# system's 255 bytes even in a script of 4-byte characters.
 MAX_NAME_CHARS = 64
+MAX_NAME_BYTES = 200
 
 
 def user_dir() -> Path:
@@ -66,9 +69,10 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
     if core_schedule.is_preset_path(name):
         raise UserError(f"preset name {typed!r}: a name, not a file name; leave out "
                         "the .toml")
-    if len(name) > MAX_NAME_CHARS:
+    if len(name) > MAX_NAME_CHARS or len(name.encode()) > MAX_NAME_BYTES:
         raise UserError(f"preset name {name[:20]}…: at most {MAX_NAME_CHARS} characters "
-                        f"(got {len(name)})")
+                        f"and {MAX_NAME_BYTES} bytes (got {len(name)} and "
+                        f"{len(name.encode())})")
     # Ignoring case: on a case-insensitive disk (macOS, Windows) "Paper.toml" is found for
     # "paper", and a built-in's name always means the built-in, so the file would never load.
     if any(p["builtin"] and p["name"].casefold() == name.casefold() for p in available()):

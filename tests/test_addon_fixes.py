@@ -210,6 +210,7 @@ def test_save_preset_refuses_before_writing_and_reports_write_errors(addon, blan
     before = set(folder.iterdir())
     bpy.context.scene.curriculum_sdf.preset = "preview"
     for name, message in (("x" * 300, "at most 64 characters"),
+                          ("\U0001d400" * 64, "and 200 bytes"),  # 4 bytes each in UTF-8
                           ("x.toml.toml", "leave out the .toml")):
         with pytest.raises(RuntimeError, match=message) as refused:
             bpy.ops.scene.curriculum_sdf_preset_save(name=name)
