@@ -161,7 +161,8 @@ def check_transform(source: bpy.types.Object) -> None:
         raise UserError(f"{source.name}: its transform holds infinite or NaN values")
     singular = np.linalg.svd(m[:3, :3], compute_uv=False)
     if singular[0] == 0.0 or singular[-1] < SINGULAR_RATIO * singular[0]:
-        raise UserError(f"{source.name} has zero scale (on at least one axis); "
+        raise UserError(f"{source.name} has zero scale, or almost (below "
+                        f"{SINGULAR_RATIO:g} of its largest), on at least one axis; "
                         "give it a scale on every axis")
 
 

@@ -90,7 +90,6 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .schedule import (
         apply_overrides,
         check_resolution,
-        check_scale_steps,
         check_seed,
         load_preset,
     )
@@ -99,7 +98,6 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     # user's mistake comes back at once, and before any folder is made.
     check_seed("--seed", args.seed)
     check_device_name(args.device)
-    check_scale_steps(args.scale_steps)
     schedule = apply_overrides(load_preset(args.preset), args.overrides, args.scale_steps)
     for label, value in (("--resolution", args.resolution),
                          ("--stage-resolution", args.stage_resolution)):
@@ -266,8 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .evaluate import add_parser as add_evaluate
 
-    for parser_, what in ((fit, "the preset"), (add_evaluate(sub), "every variant")):
-        add_schedule_options(parser_, what)
+    add_schedule_options(fit, "the preset")
+    add_evaluate(sub)
     return parser
 
 

@@ -27,7 +27,6 @@ from .fileutil import WINDOWS_DEVICES, atomic_path, write_json
 from .schedule import (
     Schedule,
     apply_overrides,
-    check_scale_steps,
     load_preset,
     schedule_to_dict,
 )
@@ -275,18 +274,18 @@ def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: i
             "emd_mean": _mean([per_mesh[m][variant]["emd"] for m in meshes]),
             "mesh_accuracy_mean": _mean([per_mesh[m][variant]["mesh_accuracy"] for m in meshes]),
         }
-    for variant, stats in per_variant.items():
-        if baseline is None:
-            continue
-        # Paired: only over the meshes both this variant and the baseline have a Chamfer
-        # for, so a variant that fails on the hard meshes does not look better for it.
-        pairs = [(per_mesh[m][variant]["chamfer_x1e3"], per_mesh[m][baseline]["chamfer_x1e3"])
-                 for m in meshes if baseline in per_mesh[m]]
-        pairs = [(v, b) for v, b in pairs if v is not None and b is not None]
-        mean, base = _mean([v for v, _ in pairs]), _mean([b for _, b in pairs])
-        stats["reduction_meshes"] = len(pairs)
-        stats["reduction_vs_baseline"] = (None if not base or mean is None
-                                          else (base - mean) / base)
+    if baseline is not None:
+        for variant, stats in per_variant.items():
+            # Paired: only over the meshes both this variant and the baseline have a Chamfer
+            # for, so a variant that fails on the hard meshes does not look better for it.
+            pairs = [(per_mesh[m][variant]["chamfer_x1e3"],
+                      per_mesh[m][baseline]["chamfer_x1e3"])
+                     for m in meshes if baseline in per_mesh[m]]
+            pairs = [(v, b) for v, b in pairs if v is not None and b is not None]
+            mean, base = _mean([v for v, _ in pairs]), _mean([b for _, b in pairs])
+            stats["reduction_meshes"] = len(pairs)
+            stats["reduction_vs_baseline"] = (None if not base or mean is None
+                                              else (base - mean) / base)
     stage_curves = {}
     for variant in variants:
         runs = [f for f in fits if f["variant"] == variant]
@@ -412,7 +411,9 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from .cli import add_schedule_options
+
     p = sub.add_parser("evaluate", help="compare presets on meshes (paper-style table)")
     p.add_argument("meshes", nargs="+", help="mesh files or builtin:NAME")
     p.add_argument("--presets", default=DEFAULT_PRESETS, help="comma-separated names or files")
@@ -423,14 +424,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                                       "where it is one of them)")
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default="out/evaluation")
+    add_schedule_options(p, "every variant")
     p.set_defaults(run=cmd_evaluate)
-    return p
 
 
 def cmd_evaluate(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     if args.seeds < 1:
         raise UserError(f"--seeds must be at least 1 (got {args.seeds})")
-    check_scale_steps(args.scale_steps)
     variants = build_variants(args.presets, args.variant, args.overrides, args.scale_steps)
     labels = [v.label for v in variants]
     if args.baseline is not None and args.baseline not in labels:

@@ -168,6 +168,8 @@ def check_writable(path: Path, folder: Path | None = None) -> None:
     """
     folder = Path(os.path.abspath(path if folder is None else folder))
     existing = next(p for p in (folder, *folder.parents) if os.path.lexists(p))
+    if not existing.exists():
+        raise UserError(f"{path}: cannot be made, {existing} is a broken link")
     if not existing.is_dir():
         raise UserError(f"{path}: cannot be made, {existing} is a file")
     try:

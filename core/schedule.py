@@ -206,8 +206,7 @@ def replace_settings(schedule: Schedule, section: str, **changes: Any) -> Schedu
     """A copy with some settings of one section changed, validated like a file."""
     data = schedule_to_dict(schedule)
     data[section].update(changes)
-    return schedule_from_dict(data, source=schedule.source or schedule.name,
-                              default_name=schedule.name)
+    return schedule_from_dict(data, source=schedule.source or schedule.name)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -226,7 +225,9 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float = 1.0,
                     label: str | None = None) -> Schedule:
     """``schedule`` with ``--set`` overrides and every stage's steps scaled, validated like
-    a file; ``label`` renames it."""
+    a file; ``label`` renames it. ``scale_steps`` must be in (0, 100]."""
+    if not 0 < scale_steps <= 100:
+        raise UserError(f"--scale-steps must be in (0, 100] (got {scale_steps})")
     if not overrides and scale_steps == 1.0 and not label:
         return schedule
     data = schedule_to_dict(schedule)
@@ -244,13 +245,7 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
             stage["steps"] = max(1, round(stage["steps"] * scale_steps))
     if label:
         data["name"] = label
-    return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)",
-                              default_name=schedule.name)
-
-
-def check_scale_steps(scale: float) -> None:
-    if not 0 < scale <= 100:
-        raise UserError(f"--scale-steps must be in (0, 100] (got {scale})")
+    return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
 
 
 def _reject_unknown(data: dict[str, Any], allowed: set[str], where: str) -> None:

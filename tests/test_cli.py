@@ -186,6 +186,7 @@ def test_bad_meshes(tmp_path, content, message):
     (["extract", "{text}", "--device", "tpu", "--out", "x.ply"], "unknown device"),
     (["sample", "{mesh}", "--points", "100000000000", "--out", "x.npz"], "--points must be"),
     (["fit", "{mesh}", "--out", "{text}/sub"], "is a file"),
+    (["fit", "{mesh}", "--out", "{broken}/sub", "--preset", "{tiny}"], "is a broken link"),
     # Tried with a file, not os.access, which says yes to root here.
     *[pytest.param(args, "cannot write in /proc", marks=pytest.mark.skipif(
         not os.path.isdir("/proc/self"), reason="no /proc")) for args in (
@@ -201,13 +202,17 @@ def test_usage_errors(tmp_path, args, message):
     text = write(tmp_path / "notes.txt", "hello")
     mesh_ply = write(tmp_path / "tri.ply", "ply")
     mesh_npz = write(tmp_path / "samples.npz", "not yet")
+    broken = tmp_path / "gone"
+    broken.symlink_to(tmp_path / "nowhere")
     stage_mesh = write(tmp_path / "stage_7.ply", mesh.read_text())
     folder = tmp_path / "a.obj"
     folder.mkdir()
     subs = {"{mesh}": mesh, "{bad_preset}": bad_preset, "{text}": text, "{tiny}": TINY,
             "{mesh_ply}": mesh_ply, "{text_folder}": folder, "{stage_mesh}": stage_mesh,
-            "{mesh_npz}": mesh_npz}
-    argv = [str(subs.get(a, a)).replace("{text}", str(text)) for a in args]
+            "{mesh_npz}": mesh_npz, "{broken}": broken}
+    argv = list(args)
+    for key, value in subs.items():  # also inside an argument: "{text}/sub"
+        argv = [str(a).replace(key, str(value)) for a in argv]
     if argv[0] == "fit" and "--out" not in argv:
         argv += ["--out", str(tmp_path / "out")]
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}

@@ -76,8 +76,10 @@ def test_a_whole_zip_that_torch_did_not_write_gets_torch_reason_without_its_sour
         archive.writestr("notes.txt", "not a model")
     with pytest.raises(UserError) as caught:
         load_model(other)
-    assert str(caught.value) == (f"{other}: not a Curriculum SDF model (RuntimeError: file in "
-                                 "archive is not in a subdirectory: notes.txt)")
+    # torch's reason, whatever its wording, on one line and without its C++ source line.
+    message = str(caught.value)
+    assert message.startswith(f"{other}: not a Curriculum SDF model (RuntimeError: ")
+    assert "\n" not in message and "enforce fail" not in message
 
 
 # --- progress lines -----------------------------------------------------------------------
