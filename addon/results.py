@@ -394,6 +394,7 @@ class FitRun:
             if event.get("no_surface"):
                 self._follow_source()
                 self.warning = no_surface_message(self.ref[0], event)
+                self._forget_replaced_model(event["model"])
             elif event.get("final_mesh"):
                 # The last stage's settings, with the final mesh's own resolution and metrics.
                 last = self.stages[max(self.stages)] if self.stages else {}
@@ -471,6 +472,18 @@ class FitRun:
             return self.matrix
         k = stage if stage is not None else max(self.stages, default=0) + 1
         return Matrix.Translation((self.width * k, 0.0, 0.0)) @ self.matrix
+
+    def _forget_replaced_model(self, model: str) -> None:
+        """Earlier results that this run left (it made no object) lose their model and
+        report paths where it has just replaced those files (a refit into the same Output
+        Folder): Re-extract would mesh the new, surface-less field as theirs."""
+        replaced = Path(model).resolve()
+        for old in [o for o in bpy.data.objects
+                    if _belongs_to(o, *self.ref) and o.get(RUN_KEY) != self.run_id]:
+            path = stored_path(old, MODEL_KEY)
+            if path is not None and path.resolve() == replaced:
+                for key in PATH_KEYS:
+                    old.pop(key, None)
 
     def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
         """Create the result object for ``stage`` (None = final), replacing every result

@@ -98,6 +98,28 @@ def test_a_fit_without_a_final_surface_is_a_warning_that_says_what_to_do(
     assert "no surface at 8³" in " ".join(draw_panel(addon))
 
 
+def test_a_refit_into_the_same_folder_without_any_surface_leaves_no_stale_model(
+        addon, blank_scene, tiny_preset, tmp_path):
+    results = addon.addon.results
+    source = monkey("Thin")
+    activate(source)
+    job = str(tmp_path / "job")
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), output_dir=job,
+                                             device="CPU") == {"FINISHED"}
+    earlier = results.final_object("Thin")
+    assert results.stored_path(earlier, results.MODEL_KEY) == tmp_path / "job" / "model.pt"
+    # The same object, now thinner than any grid cell: no stage or final surface, so no
+    # object replaces the earlier ones, but model.pt in the folder is the new field's.
+    source.data = thin_box("Plate").data
+    activate(source)
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), resolution=8,
+                                             output_dir=job, device="CPU") == {"FINISHED"}
+    assert "no surface at 8³" in progress("Thin").warning
+    assert results.final_object("Thin") == earlier  # its mesh stays
+    assert results.stored_path(earlier, results.MODEL_KEY) is None
+    assert results.stored_path(earlier, results.REPORT_KEY) is None
+
+
 def tetra(path: Path) -> str:
     write_ply(path, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]),
               np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
