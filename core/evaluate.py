@@ -188,15 +188,22 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                 folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
                 key = _fit_key(digest, variant.schedule, seed)
                 plan.append((label, seed, variant, folder, key, _reusable_report(folder, key)))
-    # Same mesh, seed and sampling settings → same samples. Each mesh still to fit is
-    # sampled before any fit, so one that encloses no volume is refused before hours of
-    # fitting the others, not when its turn comes.
-    samples: dict = {}
-    for label, seed, variant, _, _, report in plan:
+    samples: dict = {}  # same mesh, seed and sampling settings → same samples
+
+    def samples_for(label: str, seed: int, variant: Variant):
         sampling = (label, seed, variant.schedule.sampling)
-        if report is None and not any(k[0] == label for k in samples):
+        if sampling not in samples:
             samples[sampling] = sample_sdf(meshes[label], variant.schedule.sampling, seed)
-            check_encloses_volume(samples[sampling], specs[label])
+        return samples[sampling]
+
+    # Each mesh still to fit is sampled before any fit, so one that encloses no volume is
+    # refused before hours of fitting the others, not when its turn comes.
+    first_to_fit = {}
+    for label, seed, variant, _, _, report in plan:
+        if report is None:
+            first_to_fit.setdefault(label, (seed, variant))
+    for label, (seed, variant) in first_to_fit.items():
+        check_encloses_volume(samples_for(label, seed, variant), specs[label])
     out_dir.mkdir(parents=True, exist_ok=True)
     fits = []
     for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
@@ -209,12 +216,10 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                 raise UserError(f"{folder}: leads outside {out_dir / 'fits'} "
                                 "(a symbolic link?); not removing or writing it")
             shutil.rmtree(folder, ignore_errors=True)
-            sampling = (label, seed, variant.schedule.sampling)
-            if sampling not in samples:
-                samples[sampling] = sample_sdf(meshes[label], variant.schedule.sampling, seed)
             log(f"{step}: fitting")
             for _ in run_fit(meshes[label], variant.schedule, folder, device=device,
-                             seed=seed, samples=samples[sampling], mesh_name=specs[label]):
+                             seed=seed, samples=samples_for(label, seed, variant),
+                             mesh_name=specs[label]):
                 pass
             write_json(folder / FIT_KEY, key)
             report = _reusable_report(folder, key)
