@@ -167,13 +167,12 @@ def load_preset(name_or_path: str | os.PathLike,
     return schedule_from_dict({**data, "name": path.stem}, source=str(path))
 
 
-def schedule_from_dict(data: dict[str, Any], source: str = "preset",
-                       default_name: str = "custom") -> Schedule:
+def schedule_from_dict(data: dict[str, Any], source: str = "preset") -> Schedule:
     """Build and validate a Schedule from parsed TOML (or the JSON of ``schedule_to_dict``)."""
     where = source
     allowed = {"name", "description", "stages", *_SECTIONS}
     _reject_unknown(data, allowed, where)
-    name = data.get("name", default_name)
+    name = data.get("name", "custom")
     description = data.get("description", "")
     if not isinstance(name, str) or not isinstance(description, str):
         raise UserError(f"{where}: name and description must be strings")
