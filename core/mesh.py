@@ -301,13 +301,12 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     faces = faces.astype(np.int64)
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise UserError(f"{name}: face indices out of range (0..{len(vertices) - 1})")
-    used = np.unique(faces)
-    if not np.isfinite(vertices[used]).all():
-        bad = int((~np.isfinite(vertices[used]).all(axis=1)).sum())
+    points = vertices[np.unique(faces)]  # loose vertices take no part in any test
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points).all(axis=1)).sum())
         raise UserError(f"{name}: {bad} vertices have NaN or infinite coordinates")
 
-    lo, hi = vertices[used].min(axis=0), vertices[used].max(axis=0)
-    size = float(np.linalg.norm(hi - lo))
+    size = float(np.linalg.norm(np.ptp(points, axis=0)))
     if size == 0.0:
         raise UserError(f"{name}: all vertices are at one point")
     tri = vertices[faces]
@@ -315,7 +314,7 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     keep = area2 > (1e-12 * size) ** 2
     if not keep.any():
         raise UserError(f"{name}: every face has zero area")
-    if _thinnest_extent(vertices[used]) <= _FLAT_RATIO * size:
+    if _thinnest_extent(points) <= _FLAT_RATIO * size:
         raise UserError(
             f"{name}: the mesh is flat and encloses no volume, so it has no inside; "
             "give it thickness (e.g. a Solidify modifier)"
