@@ -153,7 +153,7 @@ def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--ou
     """
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
-    if folder_content(out_dir) and not overwrite:
+    if not overwrite and folder_content(out_dir):  # listed only when it matters
         raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
                         f"choose another {option} or pass --overwrite")
     check_writable(out_dir)
