@@ -56,11 +56,11 @@ def find(name: str) -> dict[str, Any] | None:
 
 
 def save(schedule: core_schedule.Schedule, name: str) -> Path:
-    """Write ``schedule`` as user preset ``name``; checked by loading it back by name.
+    """Write ``schedule`` as user preset ``name``, checked by loading it back.
 
     A ".toml" the user typed is dropped: the name must load as a name, and a name ending
     in .toml would be read as a file path. Everything that could refuse the name is
-    checked before the file is written, and a file that does not load back goes again.
+    checked before the file is written, and the file is loaded before it replaces one.
     """
     typed = name.strip()
     name = re.sub(r"\.toml$", "", typed, flags=re.IGNORECASE)
@@ -87,11 +87,6 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
             core_schedule.load_preset(tmp)
     except OSError as exc:
         raise UserError(f"cannot write preset {path}: {exc.strerror or exc}") from None
-    try:
-        load(name)
-    except BaseException:
-        path.unlink(missing_ok=True)  # the menu would list a preset that cannot load
-        raise
     return path
 
 
