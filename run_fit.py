@@ -375,7 +375,7 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
         return [active]
     if active is not None and active.type != "MESH":
         raise ScriptError(f"the active object {active.name} is "
-                          f"{session.results.type_phrase(active)}, not a mesh")
+                          f"{session.source.type_phrase(active)}, not a mesh")
     raise ScriptError("nothing to fit: select a mesh object, or pass --object NAME, "
                       "--mesh FILE or --demo")
 
@@ -398,7 +398,7 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
                           "collection)")
     obj = visible[0]
     if obj.type != "MESH":
-        raise ScriptError(f"--object {name}: it is {session.results.type_phrase(obj)}, "
+        raise ScriptError(f"--object {name}: it is {session.source.type_phrase(obj)}, "
                           "not a mesh")
     return obj
 
@@ -456,6 +456,7 @@ class Session:
         self.presets = module("addon.presets")
         self.properties = module("addon.properties")
         self.results = module("addon.results")
+        self.source = module("addon.source")
         self.jobs = module("addon.jobs")
         self.operators = module("addon.operators")
         self.contact_sheet = module("addon.contact_sheet")

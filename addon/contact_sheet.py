@@ -24,6 +24,7 @@ from mathutils import Euler, Matrix, Vector
 from ..core.errors import UserError
 from ..core.fileutil import atomic_path
 from . import results
+from .source import evaluated_face_count, evaluated_mesh
 
 # Nothing to register: run_fit.py calls render() directly.
 CLASSES: list[type] = []
@@ -88,7 +89,7 @@ def panels_of(source: bpy.types.Object | str) -> list[Panel]:
     ref = results.source_of(source)
     source_name = source.name
     # The faces the fit used: a Subdivision modifier's, not the base mesh's.
-    faces = results.evaluated_face_count(bpy.context, source) if source.type == "MESH" else 0
+    faces = evaluated_face_count(bpy.context, source) if source.type == "MESH" else 0
     panels = [Panel(source, f"source\n{source_name}\n{faces:,} faces", SOURCE_COLOR)]
     objects = {o[results.STAGE_KEY]: o for o in results.result_objects(*ref)}
     final = results.final_object(*ref)
@@ -170,7 +171,7 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
                     # What was fitted, without the modifiers: on a moved copy they would be
                     # evaluated again against operands that stay put (a Boolean's cutter).
                     copy.modifiers.clear()
-                    copy.data = results.evaluated_mesh(bpy.context, panel.obj, copy.name)
+                    copy.data = evaluated_mesh(bpy.context, panel.obj, copy.name)
                     made.append(copy.data)
                 elif panel.color is STAGE_COLOR:
                     # Marching-cubes facets shaded flat read as noise; the smooth normals go

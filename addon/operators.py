@@ -31,6 +31,7 @@ from ..core.mesh import Mesh
 from ..core.ply import write_ply
 from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_settings
 from . import deps, jobs, presets, properties, results
+from .source import source_mesh
 
 # "//" is the .blend's folder (output_folder); Blender 5 warns about it unless told so, and
 # older versions do not know the option.
@@ -166,7 +167,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     check_resolution("preview resolution", stage_resolution)
     return FitPlan(schedule, stage_resolution, resolution,
                    settings.device if device == "SETTINGS" else device,
-                   settings.seed if seed < 0 else seed, results.source_mesh(context, source),
+                   settings.seed if seed < 0 else seed, source_mesh(context, source),
                    folder)
 
 

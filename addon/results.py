@@ -1,4 +1,4 @@
-"""Blender data in and out: the source mesh to a file, worker events to objects.
+"""A fit's results in Blender: worker events become stage objects, marked as the source's.
 
 No bpy references are kept between events: the user may delete things while a fit runs,
 and a stale reference crashes Blender where a lookup just misses. The source is found by
@@ -11,17 +11,15 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import bmesh
 import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..core.errors import UserError, no_surface
-from ..core.mesh import Mesh, check_mesh
+from ..core.errors import no_surface
 from ..core.ply import read_ply
 from . import properties
 
@@ -138,158 +136,6 @@ def job_key(obj: bpy.types.Object | None) -> str:
     if source is not None:
         return source_key(source)
     return next((key for key, run in _runs.items() if run.ref == ref), f"gone:{ref}")
-
-
-def type_phrase(obj: bpy.types.Object) -> str:
-    """The object's type as Blender names it, with its article: "a camera", "an empty"."""
-    name = obj.bl_rna.properties["type"].enum_items[obj.type].name.lower()
-    return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
-
-
-# The smallest singular value of a transform, relative to its largest, that is still
-# invertible in Blender's single-precision matrices.
-SINGULAR_RATIO = 1e-6
-
-
-def check_transform(source: bpy.types.Object) -> None:
-    """Refuse a world matrix that cannot be inverted (instances are placed through its
-    inverse): one that is singular or not finite. Small scales are fine: relative to its
-    largest, not absolute, so a 1e-4 object (nested 0.01 FBX scales) fits like a 1 m one.
-    """
-    m = np.array(source.matrix_world, dtype=np.float64)
-    if not np.isfinite(m).all():
-        raise UserError(f"{source.name}: its transform holds infinite or NaN values")
-    singular = np.linalg.svd(m[:3, :3], compute_uv=False)
-    if singular[0] == 0.0 or singular[-1] < SINGULAR_RATIO * singular[0]:
-        raise UserError(f"{source.name} has zero scale, or almost (below "
-                        f"{SINGULAR_RATIO:g} of its largest), on at least one axis; "
-                        "give it a scale on every axis")
-
-
-def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
-    """The evaluated mesh (modifiers applied, triangulated, local space), checked.
-
-    Raises UserError, in one line, for anything that cannot be fitted; the source object
-    and its mesh are only read.
-    """
-    if source.type != "MESH":
-        raise UserError(f"{source.name} is {type_phrase(source)}, not a mesh")
-    if is_result(source):
-        raise UserError(f"{source.name} is a result of fitting {source[SOURCE_KEY]}; "
-                        f"select {source[SOURCE_KEY]} to fit it again")
-    check_transform(source)
-    vertices, faces, offset = [], [], 0
-    for evaluated, matrix in _evaluated_parts(context, source):
-        mesh = evaluated.to_mesh()
-        try:
-            mesh.calc_loop_triangles()
-            co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
-            mesh.vertices.foreach_get("co", co)
-            tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
-            mesh.loop_triangles.foreach_get("vertices", tris)
-        finally:
-            evaluated.to_mesh_clear()
-        co = co.reshape(-1, 3)
-        if matrix is not None:
-            m = np.array(matrix)
-            co = co @ m[:3, :3].T + m[:3, 3]
-        vertices.append(co)
-        faces.append(tris.reshape(-1, 3) + offset)
-        offset += len(co)
-    return check_mesh(np.concatenate(vertices), np.concatenate(faces), source.name)
-
-
-def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
-                     ) -> Iterator[tuple[bpy.types.Object, Matrix | None]]:
-    """The evaluated object, plus the instances its geometry nodes make, each with its
-    matrix relative to the source (None: the source's own frame).
-
-    Instances are not part of the object's own mesh: without them a field of instanced
-    geometry would look empty. A generator because an instance's object is only valid
-    while the depsgraph iteration stands on it.
-    """
-    depsgraph = context.evaluated_depsgraph_get()
-    evaluated = source.evaluated_get(depsgraph)
-    if not evaluated.is_evaluated and (source.modifiers or source.data.shape_keys):
-        # Disabled in viewports (or in an excluded collection): Blender evaluates nothing,
-        # so its base mesh would be fitted without modifiers or shape keys.
-        raise UserError(_not_evaluated_reason(context, source))
-    yield evaluated, None
-    inverse = source.matrix_world.inverted()
-    for instance in depsgraph.object_instances:
-        if (instance.is_instance and instance.parent is not None
-                and instance.parent.original == source and instance.object.type == "MESH"):
-            yield instance.object, inverse @ instance.matrix_world
-
-
-def _not_evaluated_reason(context: bpy.types.Context, source: bpy.types.Object) -> str:
-    """Why Blender does not evaluate ``source``: its own monitor icon, or a collection's.
-
-    A collection's icon is a different switch in a different place (the Outliner shows it
-    only once its filter enables it), so the message names the one that is off.
-    """
-    why = "so Blender does not evaluate its modifiers"
-    if source.hide_viewport:
-        return (f"{source.name} is disabled in viewports, {why}; enable it (its monitor "
-                "icon in the Outliner, or Object Properties > Visibility) to fit it")
-    layer = context.view_layer.layer_collection
-    for collection in _collections_above(source, context.scene.collection):
-        if collection.hide_viewport:
-            return (f"{source.name} is in collection '{collection.name}', which is disabled "
-                    f"in viewports, {why}; enable the collection's monitor icon (Outliner > "
-                    "Filter > Restriction Toggles > Disable in Viewports) to fit it")
-        found = _layer_collection(layer, collection)
-        if found is not None and found.exclude:
-            return (f"{source.name} is in collection '{collection.name}', which is excluded "
-                    f"from view layer '{context.view_layer.name}', {why}; tick its checkbox "
-                    "in the Outliner to fit it")
-    return (f"{source.name} is not evaluated in this view layer, {why}; make it visible "
-            "in the viewport to fit it")
-
-
-def _collections_above(obj: bpy.types.Object, root: bpy.types.Collection
-                       ) -> list[bpy.types.Collection]:
-    """Every collection of ``root``'s tree that holds ``obj``, directly or further down."""
-    return [c for c in root.children_recursive if any(o == obj for o in c.all_objects)]
-
-
-def _layer_collection(layer: bpy.types.LayerCollection, collection: bpy.types.Collection
-                      ) -> bpy.types.LayerCollection | None:
-    if layer.collection == collection:
-        return layer
-    for child in layer.children:
-        found = _layer_collection(child, collection)
-        if found is not None:
-            return found
-    return None
-
-
-def evaluated_mesh(context: bpy.types.Context, source: bpy.types.Object, name: str
-                   ) -> bpy.types.Mesh:
-    """A new mesh of what a fit of ``source`` uses (modifiers applied, instances in place,
-    the source's local frame): for a copy that must look like it without its modifiers,
-    whose operands (a Boolean's cutter) stay where the original is."""
-    bm = bmesh.new()
-    try:
-        for evaluated, matrix in _evaluated_parts(context, source):
-            start = len(bm.verts)
-            try:
-                bm.from_mesh(evaluated.to_mesh())  # appends to what bm holds
-            finally:
-                evaluated.to_mesh_clear()
-            if matrix is not None:
-                bm.verts.ensure_lookup_table()
-                bmesh.ops.transform(bm, matrix=matrix, verts=bm.verts[start:])
-        mesh = bpy.data.meshes.new(name)
-        bm.to_mesh(mesh)
-    finally:
-        bm.free()
-    return mesh
-
-
-def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:
-    """Faces of the mesh a fit uses (modifiers applied, instances too), not of the base mesh."""
-    return sum(len(obj.data.polygons) for obj, _ in _evaluated_parts(context, source))
 
 
 def mesh_from_ply(path: str | Path, name: str) -> bpy.types.Mesh:

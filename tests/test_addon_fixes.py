@@ -29,25 +29,25 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 
 def test_tiny_objects_fit_and_only_a_singular_transform_is_refused(addon, blank_scene):
-    results = addon.addon.results
+    source = addon.addon.source
     tiny = monkey("Tiny")
     tiny.scale = (1e-4, 1e-4, 1e-4)  # nested 0.01 x 0.01 scales of an FBX import
     bpy.context.view_layer.update()
-    assert len(results.source_mesh(bpy.context, tiny).faces) > 0
+    assert len(source.source_mesh(bpy.context, tiny).faces) > 0
     flat = monkey("Flat")
     flat.scale = (1.0, 1.0, 0.0)
     bpy.context.view_layer.update()
     with pytest.raises(UserErrorType(addon), match="Flat has zero scale"):
-        results.source_mesh(bpy.context, flat)
+        source.source_mesh(bpy.context, flat)
     broken = monkey("Broken")
     broken.scale = (1.0, float("nan"), 1.0)
     bpy.context.view_layer.update()
     with pytest.raises(UserErrorType(addon), match="Broken: its transform holds"):
-        results.source_mesh(bpy.context, broken)
+        source.source_mesh(bpy.context, broken)
 
 
 def test_a_collection_disabled_in_viewports_is_named_as_the_collection(addon, blank_scene):
-    results = addon.addon.results
+    source = addon.addon.source
     collection = bpy.data.collections.new("MonitorCol")
     bpy.context.scene.collection.children.link(collection)
     inside = monkey("Inside", collection)
@@ -55,7 +55,7 @@ def test_a_collection_disabled_in_viewports_is_named_as_the_collection(addon, bl
     collection.hide_viewport = True
     bpy.context.view_layer.update()
     with pytest.raises(UserErrorType(addon)) as refused:
-        results.source_mesh(bpy.context, inside)
+        source.source_mesh(bpy.context, inside)
     message = str(refused.value)
     assert "collection 'MonitorCol'" in message and "Restriction Toggles" in message
     assert not message.startswith("MonitorCol")
@@ -274,7 +274,7 @@ def test_contact_sheet_shows_the_fitted_mesh_not_a_moved_copy_of_its_modifiers(a
     stage = bpy.data.objects.new("Cut · stage 1", source.data.copy())
     stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "Cut", 1
     bpy.context.view_layer.update()
-    faces = results.evaluated_face_count(bpy.context, source)
+    faces = addon.addon.source.evaluated_face_count(bpy.context, source)
     assert faces > 6
 
     scene, made = bpy.data.scenes.new("sheet"), []

@@ -146,7 +146,7 @@ def UserErrorType(addon):
 
 
 def test_instances_are_fitted_and_a_viewport_disabled_modifier_is_refused(addon, blank_scene):
-    results = addon.addon.results
+    fit_input = addon.addon.source
     source = monkey("GNInstances")
     tree = bpy.data.node_groups.new("instances", "GeometryNodeTree")
     tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
@@ -161,8 +161,8 @@ def test_instances_are_fitted_and_a_viewport_disabled_modifier_is_refused(addon,
     source.location = (5.0, 0.0, 0.0)
     bpy.context.view_layer.update()
     one = len(source.data.polygons)
-    mesh = results.source_mesh(bpy.context, source)
-    assert results.evaluated_face_count(bpy.context, source) == 9 * one
+    mesh = fit_input.source_mesh(bpy.context, source)
+    assert fit_input.evaluated_face_count(bpy.context, source) == 9 * one
     assert len(mesh.faces) >= 9 * one  # triangulated
     # Local frame: instances around the object's origin, not at its world location.
     assert np.abs(mesh.vertices[:, 0]).max() < 4.0
@@ -172,7 +172,7 @@ def test_instances_are_fitted_and_a_viewport_disabled_modifier_is_refused(addon,
     disabled.hide_viewport = True
     bpy.context.view_layer.update()
     with pytest.raises(UserErrorType(addon), match="DisabledVP is disabled in viewports"):
-        results.source_mesh(bpy.context, disabled)
+        fit_input.source_mesh(bpy.context, disabled)
 
 
 def test_job_follows_a_renamed_source_and_results_land_on_the_linked_one(
