@@ -15,68 +15,26 @@ import textwrap
 import time
 import zipfile
 from pathlib import Path
-from types import ModuleType, SimpleNamespace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from .addon_helpers import (
+    StubLayout,
+    cube,
+    draw_panel,
+    progress,
+    result,
+    set_training_python,
+    source_vertices,
+    tick_until,
+)
 from .conftest import ADDON_MODULE, TINY_STEPS
 
 bpy = pytest.importorskip("bpy")
 
 pytestmark = pytest.mark.blender
-
-
-class StubLayout:
-    """Records what a draw() call puts on screen; every sub-layout is another stub."""
-
-    def __init__(self, texts: list[str] | None = None) -> None:
-        self.texts = [] if texts is None else texts
-
-    def __getattr__(self, name: str):
-        def call(*args, **kwargs):
-            text = kwargs.get("text")
-            if text:
-                self.texts.append(text)
-            return StubLayout(self.texts)
-
-        return call
-
-
-def draw_panel(addon: ModuleType) -> list[str]:
-    layout = StubLayout()
-    addon.addon.panel.VIEW3D_PT_curriculum_sdf.draw(SimpleNamespace(layout=layout), bpy.context)
-    return layout.texts
-
-
-def source_vertices(obj) -> np.ndarray:
-    co = np.empty(len(obj.data.vertices) * 3)
-    obj.data.vertices.foreach_get("co", co)
-    return co
-
-
-def progress(name: str):
-    """The progress entry of the job of the source named ``name`` (entries are keyed by a
-    session id, so that a rename does not lose the job)."""
-    return next(i for i in bpy.context.window_manager.curriculum_sdf.jobs if i.label == name)
-
-
-def result(name: str):
-    return bpy.data.objects.get(name)
-
-
-def tick_until(addon: ModuleType, done, timeout: float = 120.0) -> None:
-    """Call the add-on's timer function like Blender would, until ``done()``."""
-    deadline = time.monotonic() + timeout
-    while not done():
-        assert time.monotonic() < deadline, "timed out waiting for the worker"
-        addon.addon.jobs.tick()
-        time.sleep(0.05)
-
-
-def set_training_python(addon: ModuleType, path: str) -> None:
-    prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
-    prefs.python_path = path  # its update callback forgets the cached status
 
 
 # --- registration and packaging -------------------------------------------------------
@@ -448,33 +406,6 @@ def test_install_refuses_offline_and_reports_pip_failure(addon, monkeypatch, tmp
     assert argv[:4] == [sys.executable, "-m", "pip", "install"]
 
 
-def test_presets_save_load_delete(addon, blank_scene):
-    settings = bpy.context.scene.curriculum_sdf
-    settings.preset = "preview"
-    settings.stage_resolution, settings.resolution = 48, 64
-    assert not bpy.ops.scene.curriculum_sdf_preset_delete.poll()  # a built-in
-    assert bpy.ops.scene.curriculum_sdf_preset_save(name="mine") == {"FINISHED"}
-    assert settings.preset == "mine"
-    from curriculum_sdf.core.schedule import load_preset
-
-    path = addon.addon.presets.user_dir() / "mine.toml"
-    schedule = load_preset(path)
-    assert (schedule.extraction.resolution, schedule.extraction.final_resolution) == (48, 64)
-    assert schedule.stages == load_preset("preview").stages
-    with pytest.raises(RuntimeError, match="built-in"):
-        bpy.ops.scene.curriculum_sdf_preset_save(name="paper")
-    assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
-    assert not path.exists() and settings.preset == "preview"
-
-
-def test_a_built_in_name_in_another_case_is_refused(addon, blank_scene):
-    # On a case-insensitive disk Paper.toml would be found for "paper", and "paper" always
-    # means the built-in: the saved preset could never be loaded.
-    with pytest.raises(RuntimeError, match="'Paper' is a built-in preset"):
-        bpy.ops.scene.curriculum_sdf_preset_save(name="Paper")
-    assert not (addon.addon.presets.user_dir() / "Paper.toml").exists()
-
-
 def test_python_for_training_paths_are_made_absolute(addon, tmp_path, monkeypatch):
     resolve = addon.addon.deps.resolve_python
     monkeypatch.chdir(tmp_path)
@@ -492,3 +423,32 @@ def test_panel_and_preferences_draw(addon, suzanne):
     prefs = addon.addon.preferences.CurriculumSDFPreferences
     prefs.draw(SimpleNamespace(layout=layout, python_path=""), bpy.context)
     assert any(t.startswith("Training runs with") for t in layout.texts)
+
+
+def test_contact_sheet_shows_the_fitted_mesh_not_a_moved_copy_of_its_modifiers(addon,
+                                                                               blank_scene):
+    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
+
+    results = addon.addon.results
+    source, cutter = cube("Cut"), cube("Cutter", 1.0)
+    cutter.location = (1.0, 1.0, 1.0)  # takes a corner off; it stays put in the sheet
+    boolean = source.modifiers.new("cut", "BOOLEAN")
+    boolean.operation, boolean.object = "DIFFERENCE", cutter
+    stage = bpy.data.objects.new("Cut · stage 1", source.data.copy())
+    stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "Cut", 1
+    bpy.context.view_layer.update()
+    faces = addon.addon.source.evaluated_face_count(bpy.context, source)
+    assert faces > 6
+
+    scene, made = bpy.data.scenes.new("sheet"), []
+    try:
+        contact_sheet._build(scene, [contact_sheet.panels_of(source)], 2, 1.5, made)
+        copy = next(o for o in scene.objects
+                    if tuple(o.color) == pytest.approx(contact_sheet.SOURCE_COLOR))
+        assert not copy.modifiers and copy.data is not source.data
+        assert len(copy.data.polygons) == faces
+    finally:
+        contact_sheet._remove(scene, made)
+    # The user's object is as it was, and nothing of the sheet is left.
+    assert len(source.modifiers) == 1 and len(source.data.polygons) == 6
+    assert sorted(m.name for m in bpy.data.meshes) == ["Cut", "Cut.001", "Cutter"]

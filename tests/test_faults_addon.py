@@ -18,6 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from .addon_helpers import (
+    mesh_object,
+    progress,
+    result,
+    set_training_python,
+    source_vertices,
+    tick_until,
+)
 from .conftest import tiny_schedule_toml
 from .helpers import (
     SHELL_MARKER,
@@ -28,28 +36,10 @@ from .helpers import (
     plant_malicious_pickle,
     temporaries,
 )
-from .test_addon import result, set_training_python, source_vertices, tick_until
 
 bpy = pytest.importorskip("bpy")
 
 pytestmark = pytest.mark.blender
-
-
-def mesh_object(name: str, vertices, faces, edges=()) -> bpy.types.Object:
-    """A linked, active, selected mesh object."""
-    mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata([tuple(v) for v in vertices], list(edges), [tuple(f) for f in faces])
-    obj = bpy.data.objects.new(name, mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-    return obj
-
-
-def progress(name: str):
-    """The progress entry of the job of the source named ``name`` (entries are keyed by a
-    session id, so that a rename does not lose the job)."""
-    return next(i for i in bpy.context.window_manager.curriculum_sdf.jobs if i.label == name)
 
 
 def start(addon, obj, preset: Path, folder: Path | str = ""):

@@ -76,7 +76,6 @@ def test_saved_model_reproduces_the_field(torus_fit):
     assert values.abs().median() < 0.02
 
 
-
 def test_sparse_extraction_of_the_trained_network_equals_dense(torus_fit):
     # A trained network is only roughly Lipschitz, unlike the analytic fields of
     # test_extraction: the sparse extraction must still find every cell dense marching does.

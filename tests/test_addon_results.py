@@ -1,5 +1,5 @@
-"""Fixes from a new-user trial of the Blender side: tiny objects, disabled collections,
-name limits, output folders, presets, undo mid-refit, fits without a final surface.
+"""A fit's results in Blender: refits replacing them, renames, undo, names at Blender's
+limits, output folders, fits that end without a final surface or by a stop.
 
 Real bpy and the real worker, with the tiny presets of conftest; most checks need no fit.
 """
@@ -14,52 +14,162 @@ import bmesh
 import numpy as np
 import pytest
 
-from .test_addon import draw_panel, progress
-from .test_trial_addon import UserErrorType, activate, monkey
+from .addon_helpers import (
+    UserErrorType,
+    activate,
+    draw_panel,
+    fake_final,
+    monkey,
+    progress,
+    tick_until,
+)
+from .conftest import tiny_schedule_toml
 
 bpy = pytest.importorskip("bpy")
 
 pytestmark = pytest.mark.blender
 
 
+def test_refit_replaces_every_earlier_result_of_a_long_named_source(addon, blank_scene,
+                                                                     tiny_preset, tmp_path):
+    results = addon.addon.results
+    three = tmp_path / "three.toml"
+    three.write_text(tiny_schedule_toml() + "\n[[stages]]\nsteps = 5\nlayers = 4\n",
+                     encoding="utf-8")
+    name = "L" * 250  # Blender 5 keeps 255 bytes of a name
+    source = monkey(name)
+    activate(source)
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(three), output_dir=str(tmp_path / "a"),
+                                             device="CPU") == {"FINISHED"}
+    stages = results.result_objects(name)
+    assert [o.name.endswith(f" · stage {k}") for k, o in enumerate(stages, 1)] == [True] * 3
+    assert results.final_object(name).name.endswith(" · final")
+    (collection,) = bpy.data.collections
+    # The user renames the result collection and moves it under a collection of theirs.
+    parent = bpy.data.collections.new("Mine")
+    bpy.context.scene.collection.children.link(parent)
+    bpy.context.scene.collection.children.unlink(collection)
+    parent.children.link(collection)
+    collection.name = "My results"
+    user_object = monkey("Keep me")
+
+    activate(source)
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU",
+                                             output_dir=str(tmp_path / "b")) == {"FINISHED"}
+    stages = results.result_objects(name)
+    assert [o[results.STAGE_KEY] for o in stages] == [1, 2]  # no stage 3 of the old fit
+    assert len([o for o in bpy.data.objects if o.get(results.FINAL_KEY)]) == 1
+    assert set(bpy.data.collections) == {collection, parent}
+    assert collection.name not in bpy.context.scene.collection.children
+    assert len(collection.objects) == 3
+    assert bpy.data.objects.get("Keep me") is user_object
+
+    # Shift+D of the final object, then Re-extract with the copy active: the copy changes.
+    final = results.final_object(name)
+    copy = final.copy()
+    copy.data = final.data.copy()
+    collection.objects.link(copy)
+    activate(copy)
+    faces = len(final.data.polygons)
+    assert bpy.ops.object.curriculum_sdf_reextract(resolution=16) == {"FINISHED"}
+    assert copy["resolution"] == 16 and len(copy.data.polygons) < faces
+    assert len(final.data.polygons) == faces
+
+
+def test_result_objects_are_not_sources_and_reextract_checks_its_resolution(
+        addon, blank_scene, tmp_path):
+    model = tmp_path / "job" / "model.pt"
+    model.parent.mkdir()
+    model.write_bytes(b"")
+    final = fake_final("Gone", model)
+    activate(final)
+    assert not bpy.ops.object.curriculum_sdf_fit.poll()
+    with pytest.raises(UserErrorType(addon), match="is a result of fitting Gone"):
+        addon.addon.operators.check_fit(bpy.context, final)
+    with pytest.raises(RuntimeError, match="resolution must be 8..1024"):
+        bpy.ops.object.curriculum_sdf_reextract(resolution=4)
+    assert not list(model.parent.glob("extract_*.log"))
+
+    # Another source's fit lives in that folder: a second source may not write there.
+    other = monkey("Other")
+    activate(other)
+    with pytest.raises(RuntimeError, match="holds the fit of Gone"):
+        bpy.ops.object.curriculum_sdf_fit(output_dir=str(model.parent))
+
+
+def test_job_follows_a_renamed_source_and_results_land_on_the_linked_one(
+        addon, blank_scene, slow_preset, tmp_path):
+    jobs, operators, results = addon.addon.jobs, addon.addon.operators, addon.addon.results
+    source = monkey("Alpha")
+    activate(source)
+    job = jobs.start(operators.start_fit(bpy.context, source, preset=str(slow_preset),
+                                         output_dir=str(tmp_path / "a")))
+    source.name = "Alpha renamed"
+    assert bpy.ops.object.curriculum_sdf_cancel.poll()
+    with pytest.raises(RuntimeError, match="already fitting"):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(slow_preset))
+    assert bpy.ops.object.curriculum_sdf_cancel() == {"FINISHED"}
+    tick_until(addon, lambda: not progress("Alpha").running, timeout=10)
+    assert job.process.poll() is not None and not jobs.running()
+
+    # A linked object and a local one of the same name: the linked one is the source.
+    library = tmp_path / "library.blend"
+    twin = monkey("Twin")
+    bpy.data.libraries.write(str(library), {twin})
+    twin.location = (9.0, 0.0, 0.0)  # the local one, elsewhere
+    with bpy.data.libraries.load(str(library), link=True) as (_, linked):
+        linked.objects = ["Twin"]
+    (linked_twin,) = linked.objects
+    bpy.context.scene.collection.objects.link(linked_twin)
+    bpy.context.view_layer.update()
+    run = results.FitRun(linked_twin, bpy.context.scene, "OVERLAY")
+    assert run.key != results.source_key(twin)
+    assert run._placement(1) == linked_twin.matrix_world
+    run.close("", cancelled=True)
+
+
+def test_results_follow_a_source_renamed_mid_fit(addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    ply = tmp_path / "tetra.ply"
+    addon.core.ply.write_ply(ply, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]),
+                             np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    source = monkey("Bunny")
+
+    def stage(run, k: int) -> None:  # the worker's event for a finished stage
+        run.apply({"event": "stage_finished", "stage": k, "stages": 2, "mesh": str(ply)})
+
+    run = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    stage(run, 1)
+    source.name = "Rabbit"  # the user renames the source while it trains
+    stage(run, 2)
+    run.apply({"event": "finished", "final_mesh": str(ply), "model": str(tmp_path / "m.pt"),
+               "report": str(tmp_path / "r.json"), "final": {"resolution": 32}})
+    run.close("", cancelled=False)
+    marked = [o for o in [*bpy.data.objects, *bpy.data.collections] if results.is_result(o)]
+    assert len(marked) == 4  # two stages, the final, the collection
+    assert {o[results.SOURCE_KEY] for o in marked} == {"Rabbit"}
+    assert len(results.result_objects("Rabbit")) == 2
+    assert results.final_for(source) is results.final_object("Rabbit") is not None
+    assert results.job_key(results.result_objects("Rabbit")[0]) == results.source_key(source)
+    assert progress("Rabbit").status == "Finished"
+
+    refit = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    stage(refit, 1)  # replaces every result of the first fit
+    assert [o.name for o in bpy.data.objects if results.is_result(o)] == ["Rabbit · stage 1"]
+    refit.close("", cancelled=True)
+
+
+def test_a_long_named_sources_second_final_keeps_its_suffix(addon, blank_scene):
+    name = addon.addon.results.stage_object_name("é" * 200, None)  # cut to fit
+    first, second = (bpy.data.objects.new(name, None) for _ in range(2))
+    assert first.name == name
+    assert second.name == f"{name}.001"  # Blender's de-duplication cut nothing
+
+
 def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     from curriculum_sdf.core.ply import write_ply as write
 
     write(path, vertices, faces)
-
-
-def test_tiny_objects_fit_and_only_a_singular_transform_is_refused(addon, blank_scene):
-    source = addon.addon.source
-    tiny = monkey("Tiny")
-    tiny.scale = (1e-4, 1e-4, 1e-4)  # nested 0.01 x 0.01 scales of an FBX import
-    bpy.context.view_layer.update()
-    assert len(source.source_mesh(bpy.context, tiny).faces) > 0
-    flat = monkey("Flat")
-    flat.scale = (1.0, 1.0, 0.0)
-    bpy.context.view_layer.update()
-    with pytest.raises(UserErrorType(addon), match="Flat has zero scale"):
-        source.source_mesh(bpy.context, flat)
-    broken = monkey("Broken")
-    broken.scale = (1.0, float("nan"), 1.0)
-    bpy.context.view_layer.update()
-    with pytest.raises(UserErrorType(addon), match="Broken: its transform holds"):
-        source.source_mesh(bpy.context, broken)
-
-
-def test_a_collection_disabled_in_viewports_is_named_as_the_collection(addon, blank_scene):
-    source = addon.addon.source
-    collection = bpy.data.collections.new("MonitorCol")
-    bpy.context.scene.collection.children.link(collection)
-    inside = monkey("Inside", collection)
-    inside.modifiers.new("sub", "SUBSURF").levels = 1
-    collection.hide_viewport = True
-    bpy.context.view_layer.update()
-    with pytest.raises(UserErrorType(addon)) as refused:
-        source.source_mesh(bpy.context, inside)
-    message = str(refused.value)
-    assert "collection 'MonitorCol'" in message and "Restriction Toggles" in message
-    assert not message.startswith("MonitorCol")
-    # The object's own flag: test_trial_addon's instances test.
 
 
 def test_name_limit_follows_the_blender_version(addon):
@@ -177,14 +287,6 @@ def test_a_worker_that_dies_of_a_requested_stop_is_cancelled(addon, tmp_path):
     assert not failed.cancelled and failed.error.endswith("exit status 1: broken")
 
 
-def fit_error(**kwargs) -> str:
-    with pytest.raises(RuntimeError) as refused:
-        bpy.ops.object.curriculum_sdf_fit(**kwargs)
-    message = str(refused.value)
-    assert "Traceback" not in message and message.count("\n") <= 1, message
-    return message
-
-
 def test_output_folders_are_checked_up_front_and_made_absolute(addon, blank_scene, tiny_preset,
                                                                  tmp_path, monkeypatch):
     operators = addon.addon.operators
@@ -226,66 +328,9 @@ def test_output_folders_are_checked_up_front_and_made_absolute(addon, blank_scen
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "job", "own"]
 
 
-def test_save_preset_refuses_before_writing_and_reports_write_errors(addon, blank_scene):
-    presets = addon.addon.presets
-    folder = presets.user_dir()
-    before = set(folder.iterdir())
-    bpy.context.scene.curriculum_sdf.preset = "preview"
-    for name, message in (("x" * 300, "at most 64 characters"),
-                          ("\U0001d400" * 64, "and 200 bytes"),  # 4 bytes each in UTF-8
-                          ("x.toml.toml", "leave out the .toml")):
-        with pytest.raises(RuntimeError, match=message) as refused:
-            bpy.ops.scene.curriculum_sdf_preset_save(name=name)
-        assert "Traceback" not in str(refused.value)
-        assert set(folder.iterdir()) == before  # nothing the menu would list and not load
-    # A write that fails (here: a folder where the file goes) is a report too.
-    (folder / "clash.toml").mkdir()
-    try:
-        with pytest.raises(RuntimeError, match="cannot write preset .*clash.toml") as failed:
-            bpy.ops.scene.curriculum_sdf_preset_save(name="clash")
-        assert "Traceback" not in str(failed.value)
-    finally:
-        (folder / "clash.toml").rmdir()
-    assert bpy.ops.scene.curriculum_sdf_preset_save(name="x" * 64) == {"FINISHED"}
-    assert presets.load("x" * 64).name == "x" * 64
-    (folder / f"{'x' * 64}.toml").unlink()
-
-
-def cube(name: str, size: float = 2.0) -> bpy.types.Object:
-    mesh = bpy.data.meshes.new(name)
-    bm = bmesh.new()
-    bmesh.ops.create_cube(bm, size=size)
-    bm.to_mesh(mesh)
-    bm.free()
-    obj = bpy.data.objects.new(name, mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
-
-
-def test_contact_sheet_shows_the_fitted_mesh_not_a_moved_copy_of_its_modifiers(addon,
-                                                                               blank_scene):
-    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
-
-    results = addon.addon.results
-    source, cutter = cube("Cut"), cube("Cutter", 1.0)
-    cutter.location = (1.0, 1.0, 1.0)  # takes a corner off; it stays put in the sheet
-    boolean = source.modifiers.new("cut", "BOOLEAN")
-    boolean.operation, boolean.object = "DIFFERENCE", cutter
-    stage = bpy.data.objects.new("Cut · stage 1", source.data.copy())
-    stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "Cut", 1
-    bpy.context.view_layer.update()
-    faces = addon.addon.source.evaluated_face_count(bpy.context, source)
-    assert faces > 6
-
-    scene, made = bpy.data.scenes.new("sheet"), []
-    try:
-        contact_sheet._build(scene, [contact_sheet.panels_of(source)], 2, 1.5, made)
-        copy = next(o for o in scene.objects
-                    if tuple(o.color) == pytest.approx(contact_sheet.SOURCE_COLOR))
-        assert not copy.modifiers and copy.data is not source.data
-        assert len(copy.data.polygons) == faces
-    finally:
-        contact_sheet._remove(scene, made)
-    # The user's object is as it was, and nothing of the sheet is left.
-    assert len(source.modifiers) == 1 and len(source.data.polygons) == 6
-    assert sorted(m.name for m in bpy.data.meshes) == ["Cut", "Cut.001", "Cutter"]
+def fit_error(**kwargs) -> str:
+    with pytest.raises(RuntimeError) as refused:
+        bpy.ops.object.curriculum_sdf_fit(**kwargs)
+    message = str(refused.value)
+    assert "Traceback" not in message and message.count("\n") <= 1, message
+    return message

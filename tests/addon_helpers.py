@@ -1,0 +1,121 @@
+"""What the Blender tests share: scene objects made without operators, the add-on's progress
+entries, its timer ticked by hand, and its panel drawn into a stub layout.
+
+bpy as a module has no event loop: timers never fire and panels are never drawn, so the
+tests call ``jobs.tick`` themselves and read what a panel would show from the stub.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+
+import bmesh
+import numpy as np
+import pytest
+
+from .conftest import ADDON_MODULE
+
+bpy = pytest.importorskip("bpy")
+
+
+class StubLayout:
+    """Records what a draw() call puts on screen; every sub-layout is another stub."""
+
+    def __init__(self, texts: list[str] | None = None) -> None:
+        self.texts = [] if texts is None else texts
+
+    def __getattr__(self, name: str):
+        def call(*args, **kwargs):
+            text = kwargs.get("text")
+            if text:
+                self.texts.append(text)
+            return StubLayout(self.texts)
+
+        return call
+
+
+def draw_panel(addon: ModuleType) -> list[str]:
+    layout = StubLayout()
+    addon.addon.panel.VIEW3D_PT_curriculum_sdf.draw(SimpleNamespace(layout=layout), bpy.context)
+    return layout.texts
+
+
+def source_vertices(obj) -> np.ndarray:
+    co = np.empty(len(obj.data.vertices) * 3)
+    obj.data.vertices.foreach_get("co", co)
+    return co
+
+
+def progress(name: str):
+    """The progress entry of the job of the source named ``name`` (entries are keyed by a
+    session id, so that a rename does not lose the job)."""
+    return next(i for i in bpy.context.window_manager.curriculum_sdf.jobs if i.label == name)
+
+
+def result(name: str):
+    return bpy.data.objects.get(name)
+
+
+def tick_until(addon: ModuleType, done, timeout: float = 120.0) -> None:
+    """Call the add-on's timer function like Blender would, until ``done()``."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        assert time.monotonic() < deadline, "timed out waiting for the worker"
+        addon.addon.jobs.tick()
+        time.sleep(0.05)
+
+
+def set_training_python(addon: ModuleType, path: str) -> None:
+    prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
+    prefs.python_path = path  # its update callback forgets the cached status
+
+
+def monkey(name: str, collection=None) -> bpy.types.Object:
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_monkey(bm)
+    bm.to_mesh(mesh)
+    bm.free()
+    obj = bpy.data.objects.new(name, mesh)
+    (collection or bpy.context.scene.collection).objects.link(obj)
+    return obj
+
+
+def activate(obj) -> None:
+    bpy.context.view_layer.objects.active = obj
+
+
+def fake_final(source_name: str, model: Path) -> bpy.types.Object:
+    """A result object as a fit leaves it, without fitting."""
+    obj = monkey(f"{source_name} · final")
+    obj["curriculum_sdf_source"], obj["curriculum_sdf_stage"] = source_name, 2
+    obj["curriculum_sdf_final"], obj["curriculum_sdf_model"] = True, str(model)
+    return obj
+
+
+def UserErrorType(addon):
+    return addon.core.errors.UserError
+
+
+def mesh_object(name: str, vertices, faces, edges=()) -> bpy.types.Object:
+    """A linked, active, selected mesh object."""
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(v) for v in vertices], list(edges), [tuple(f) for f in faces])
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    return obj
+
+
+def cube(name: str, size: float = 2.0) -> bpy.types.Object:
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=size)
+    bm.to_mesh(mesh)
+    bm.free()
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj

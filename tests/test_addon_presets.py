@@ -1,0 +1,95 @@
+"""Presets in Blender: kept by name, saved, loaded, deleted, refused before anything is written."""
+
+from __future__ import annotations
+
+import pytest
+
+from .addon_helpers import draw_panel
+
+bpy = pytest.importorskip("bpy")
+
+pytestmark = pytest.mark.blender
+
+
+def test_preset_is_kept_by_name_and_a_missing_one_is_named(addon, suzanne):
+    settings = bpy.context.scene.curriculum_sdf
+    for name in ("alpha", "beta", "gamma"):
+        assert bpy.ops.scene.curriculum_sdf_preset_save(name=name) == {"FINISHED"}
+    settings.preset = "beta"
+    settings.preset = "alpha"
+    assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
+    settings.preset = "beta"
+    assert bpy.ops.scene.curriculum_sdf_preset_delete.poll()
+    assert settings.preset_menu == "beta"  # the menu follows the name, not a position
+    settings.preset_menu = "gamma"
+    assert settings.preset == "gamma"
+
+    settings.preset = "beta"
+    (addon.addon.presets.user_dir() / "beta.toml").unlink()  # gone from disk
+    assert settings.preset == "beta"
+    with pytest.raises(RuntimeError, match="preset 'beta' not found"):
+        bpy.ops.object.curriculum_sdf_fit()
+    assert settings.preset_menu == addon.addon.presets.MISSING
+    assert "preset 'beta' not found" in draw_panel(addon)
+
+    # A typed ".toml" is not part of the name: the preset saved loads, and saves again.
+    settings.preset = "preview"
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="x.toml") == {"FINISHED"}
+    assert settings.preset == "x"
+    assert (addon.addon.presets.user_dir() / "x.toml").is_file()
+    assert not (addon.addon.presets.user_dir() / "x.toml.toml").exists()
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="y") == {"FINISHED"}
+    for name in ("gamma", "x", "y"):
+        addon.addon.presets.delete(name)
+
+
+def test_save_preset_refuses_before_writing_and_reports_write_errors(addon, blank_scene):
+    presets = addon.addon.presets
+    folder = presets.user_dir()
+    before = set(folder.iterdir())
+    bpy.context.scene.curriculum_sdf.preset = "preview"
+    for name, message in (("x" * 300, "at most 64 characters"),
+                          ("\U0001d400" * 64, "and 200 bytes"),  # 4 bytes each in UTF-8
+                          ("x.toml.toml", "leave out the .toml")):
+        with pytest.raises(RuntimeError, match=message) as refused:
+            bpy.ops.scene.curriculum_sdf_preset_save(name=name)
+        assert "Traceback" not in str(refused.value)
+        assert set(folder.iterdir()) == before  # nothing the menu would list and not load
+    # A write that fails (here: a folder where the file goes) is a report too.
+    (folder / "clash.toml").mkdir()
+    try:
+        with pytest.raises(RuntimeError, match="cannot write preset .*clash.toml") as failed:
+            bpy.ops.scene.curriculum_sdf_preset_save(name="clash")
+        assert "Traceback" not in str(failed.value)
+    finally:
+        (folder / "clash.toml").rmdir()
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="x" * 64) == {"FINISHED"}
+    assert presets.load("x" * 64).name == "x" * 64
+    (folder / f"{'x' * 64}.toml").unlink()
+
+
+def test_presets_save_load_delete(addon, blank_scene):
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = "preview"
+    settings.stage_resolution, settings.resolution = 48, 64
+    assert not bpy.ops.scene.curriculum_sdf_preset_delete.poll()  # a built-in
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="mine") == {"FINISHED"}
+    assert settings.preset == "mine"
+    from curriculum_sdf.core.schedule import load_preset
+
+    path = addon.addon.presets.user_dir() / "mine.toml"
+    schedule = load_preset(path)
+    assert (schedule.extraction.resolution, schedule.extraction.final_resolution) == (48, 64)
+    assert schedule.stages == load_preset("preview").stages
+    with pytest.raises(RuntimeError, match="built-in"):
+        bpy.ops.scene.curriculum_sdf_preset_save(name="paper")
+    assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
+    assert not path.exists() and settings.preset == "preview"
+
+
+def test_a_built_in_name_in_another_case_is_refused(addon, blank_scene):
+    # On a case-insensitive disk Paper.toml would be found for "paper", and "paper" always
+    # means the built-in: the saved preset could never be loaded.
+    with pytest.raises(RuntimeError, match="'Paper' is a built-in preset"):
+        bpy.ops.scene.curriculum_sdf_preset_save(name="Paper")
+    assert not (addon.addon.presets.user_dir() / "Paper.toml").exists()
