@@ -107,7 +107,7 @@ def hold_folder(folder: Path) -> Iterator[None]:
 
 def _busy(folder: Path) -> UserError:
     return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
-                     "choose another --out")
+                     "choose another folder")
 
 
 def _umask() -> int:

@@ -7,6 +7,7 @@ a ``status``, so an interrupted fit leaves a consistent folder that says how far
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Callable, Iterator
@@ -66,21 +67,28 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     yield {"event": "started", "preset": schedule.name, "device": device,
            "stages": len(schedule.stages), "total_steps": schedule.total_steps,
            "out_dir": str(out_dir)}
-    # Sampled before the folder is made, so a mesh that turns out to enclose nothing leaves
-    # no folder behind, as the other input errors do.
-    t0 = time.perf_counter()
-    if samples is None:
-        samples = sample_sdf(mesh, schedule.sampling, seed)
-    check_encloses_volume(samples, mesh_name)
-    report["samples"] = len(samples.sdf)
-    report["sampling_seconds"] = time.perf_counter() - t0
-    yield {"event": "sampled", "samples": report["samples"],
-           "seconds": report["sampling_seconds"]}
+    with contextlib.ExitStack() as held:
+        holding = out_dir.is_dir()
+        if holding:
+            # Held from the start: a second fit into it is refused before it samples, and
+            # whatever its caller put there (the add-on's input mesh) stays the one read.
+            held.enter_context(hold_folder(out_dir))
+        # A new folder is made only after sampling, so a mesh that turns out to enclose
+        # nothing leaves no folder behind, as the other input errors do.
+        t0 = time.perf_counter()
+        if samples is None:
+            samples = sample_sdf(mesh, schedule.sampling, seed)
+        check_encloses_volume(samples, mesh_name)
+        report["samples"] = len(samples.sdf)
+        report["sampling_seconds"] = time.perf_counter() - t0
+        yield {"event": "sampled", "samples": report["samples"],
+               "seconds": report["sampling_seconds"]}
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with hold_folder(out_dir):
-        # Again, now that no other fit can write here: one may have finished into this
-        # folder while this one was sampling.
+        if not holding:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            held.enter_context(hold_folder(out_dir))
+        # Again, now that no other fit can write here: one may have made this folder and
+        # finished into it while this one was sampling.
         check_output_dir(out_dir, overwrite)
         remove_temporaries(out_dir, FIT_OUTPUTS)  # left by a killed earlier writer
         earlier = _earlier_meshes(out_dir)

@@ -493,8 +493,9 @@ def test_a_second_fit_into_a_folder_in_use_is_refused(tmp_path):
         result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out,
                          "--overwrite")
     assert result.returncode == 2, result.stderr
-    # After "sampled": the folder is taken only once the mesh is known to be fittable.
+    # An existing folder is taken before sampling: the refusal comes at once.
     assert "another fit is writing to this folder" in result.stderr.splitlines()[-1]
+    assert "sampled" not in result.stderr
     assert [p.name for p in out.iterdir()] == [".stage_1.ply.abc123.tmp"]  # not touched
 
 
