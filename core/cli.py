@@ -107,11 +107,13 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     check_output_dir(out_dir, args.overwrite)
     source = Path(args.mesh)
     # Compared as files, not as path strings: a linked --out, or a disk that ignores case
-    # (FINAL.PLY), leads to the same file all the same.
-    if (source.is_file() and out_dir.is_dir() and os.path.samefile(source.parent, out_dir)
-            and is_fit_output(source.name.lower())):
-        raise UserError(f"{source}: is the input mesh, and the fit writes a file of that name "
-                        "in --out; choose another --out")
+    # (FINAL.PLY), leads to the same file all the same. A linked input is checked where it
+    # points too: the fit's final.ply replaces the file the link names.
+    for named in {source, source.resolve()}:
+        if (named.is_file() and out_dir.is_dir() and os.path.samefile(named.parent, out_dir)
+                and is_fit_output(named.name.lower())):
+            raise UserError(f"{source}: is the input mesh, and the fit writes a file of that "
+                            "name in --out; choose another --out")
     mesh = load_input(args.mesh)
 
     from .pipeline import run_fit  # which checks the device before it makes the folder

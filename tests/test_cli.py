@@ -223,15 +223,20 @@ def test_usage_errors(tmp_path, args, message):
     assert after == before  # the inputs are untouched
 
 
-@pytest.mark.parametrize("name, out", [("final.ply", "link"), ("FINAL.PLY", "real")],
-                         ids=["through a linked --out", "named in capitals"])
-def test_the_input_mesh_is_never_a_fit_output(tmp_path, name, out):
+@pytest.mark.parametrize("name, out, linked_input", [
+    ("final.ply", "link", False), ("FINAL.PLY", "real", False), ("final.ply", "real", True)],
+    ids=["through a linked --out", "named in capitals", "through a linked input"])
+def test_the_input_mesh_is_never_a_fit_output(tmp_path, name, out, linked_input):
     (tmp_path / "real").mkdir()
     (tmp_path / "link").symlink_to(tmp_path / "real")
     mesh = write(tmp_path / "real" / name, "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
                  "f 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    given = mesh
+    if linked_input:  # elsewhere, under another name: the fit's final.ply would replace it
+        given = tmp_path / "mine.obj"
+        given.symlink_to(mesh)
     before = mesh.read_bytes()
-    line = one_line_error(run_cli("fit", mesh, "--preset", TINY, "--out", tmp_path / out,
+    line = one_line_error(run_cli("fit", given, "--preset", TINY, "--out", tmp_path / out,
                                   "--overwrite"))
     assert "is the input mesh" in line
     assert mesh.read_bytes() == before and [p.name for p in mesh.parent.iterdir()] == [name]
