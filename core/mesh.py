@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import codecs
 import io
 import os
 from dataclasses import dataclass
@@ -55,7 +56,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     except UserError:
         raise
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise UserError(f"{path}: cannot read mesh ({_read_error(exc)[:200]})") from None
+        where = _vertex_past_the_end(path) if isinstance(exc, IndexError) else None
+        raise UserError(where or f"{path}: cannot read mesh ({_read_error(exc)[:200]})"
+                        ) from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     mesh = check_mesh(vertices, faces, str(path))
@@ -64,47 +67,61 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
 
 def _trimesh_source(path: Path) -> tuple[Path | io.BytesIO, dict[str, object]]:
-    """What trimesh is given to read ``path``: the file, or an OBJ with absolute indices.
+    """What trimesh is given to read ``path``: the file, or an OBJ with its indices checked
+    and made absolute.
 
     trimesh counts an OBJ's negative indices back from the end of the file instead of from
-    where they stand, so every part written with them would land on the last part's vertices.
+    where they stand, so every part written with them would land on the last part's vertices;
+    it reads index 0, which OBJ does not have, as the last vertex; and an editor's byte-order
+    mark hides the first line's keyword from it.
     """
     if path.suffix.lower() != ".obj":
         return path, {}
     data = path.read_bytes()
-    if not _has_relative_index(data):
+    text = data.removeprefix(codecs.BOM_UTF8)
+    if text is data and not _has_unusual_index(data):
         return path, {}  # the common file is read exactly as before
     import trimesh
 
     # The resolver still finds the material files beside the mesh.
-    return io.BytesIO(_absolute_obj_indices(data, str(path))), {
+    return io.BytesIO(_absolute_obj_indices(text, str(path))), {
         "file_type": "obj", "resolver": trimesh.resolvers.FilePathResolver(path)}
 
 
-def _has_relative_index(data: bytes) -> bool:
-    """Whether OBJ text may hold a negative index: a '-' on an f, l or p line.
+def _has_unusual_index(data: bytes) -> bool:
+    """Whether OBJ text may hold a negative index or an index 0: a '-', or a '0' standing
+    alone in a reference, on an f, l or p line.
 
-    Vectorised, as it reads every OBJ (about 4% of trimesh's own time on a 2M-face one). A '-'
-    in a comment there, or on an indented line, says yes too: that only costs the rewrite.
+    Vectorised, as it reads every OBJ (about 4% of trimesh's own time on a 2M-face one). A
+    match in a comment there, or on an indented line, says yes too: that only costs the
+    rewrite.
     """
     text = np.frombuffer(data, dtype=np.uint8)
-    dash = np.flatnonzero(text == ord("-"))
-    if not len(dash):
+    zero = np.flatnonzero(text == ord("0"))
+    # A "0" that is a whole index: no digit (or '.') on either side of it.
+    before = np.frombuffer(b" \t/", dtype=np.uint8)
+    after = np.frombuffer(b" \t/\r\n#", dtype=np.uint8)
+    whole = (np.isin(text[np.maximum(zero - 1, 0)], before) & (zero > 0)
+             & (np.isin(text[np.minimum(zero + 1, len(text) - 1)], after)
+                | (zero == len(text) - 1)))
+    marks = np.union1d(np.flatnonzero(text == ord("-")), zero[whole])
+    if not len(marks):
         return False
     start = np.concatenate([[0], np.flatnonzero(text[:-1] == ord("\n")) + 1])
     first, second = text[start], text[np.minimum(start + 1, len(text) - 1)]
     blank = np.frombuffer(b" \t", dtype=np.uint8)
     keyword = np.frombuffer(b"".join(_OBJ_REFERENCES), dtype=np.uint8)
     statement = np.isin(first, keyword) & np.isin(second, blank) | np.isin(first, blank)
-    # The runs of such lines as byte ranges, beginnings and ends alternating: a dash lies
+    # The runs of such lines as byte ranges, beginnings and ends alternating: a mark lies
     # in one when an odd number of these bounds come before it.
     toggles = np.flatnonzero(np.diff(statement, prepend=False, append=False))
     bounds = np.append(start, len(text))[toggles]
-    return bool((np.searchsorted(bounds, dash, side="right") % 2).any())
+    return bool((np.searchsorted(bounds, marks, side="right") % 2).any())
 
 
 def _absolute_obj_indices(data: bytes, name: str) -> bytes:
-    """The OBJ text with each negative index replaced by the absolute one it stands for.
+    """The OBJ text with each negative index replaced by the absolute one it stands for, and
+    index 0 refused.
 
     Index -k names the k-th most recent vertex (texture coordinate, normal) at its line, so
     one pass with a running count of each resolves them all.
@@ -115,7 +132,7 @@ def _absolute_obj_indices(data: bytes, name: str) -> bytes:
         keyword = line.split(None, 1)[:1]
         if keyword and keyword[0] in count:
             count[keyword[0]] += 1
-        elif keyword and keyword[0] in _OBJ_REFERENCES and b"-" in line:
+        elif keyword and keyword[0] in _OBJ_REFERENCES and (b"-" in line or b"0" in line):
             words = line.partition(b"#")[0].split()  # a trailing comment is dropped
             refs = [_absolute_reference(ref, count, f"{name}: line {number}") for ref in words[1:]]
             lines[number - 1] = b" ".join([keyword[0], *refs])
@@ -127,6 +144,9 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
     parts = ref.split(b"/")
     for slot, (kind, what) in enumerate(list(_OBJ_COUNTED.items())[: len(parts)]):
         text = parts[slot]
+        if text.isdigit() and int(text) == 0:
+            raise UserError(f"{where}: index 0, but OBJ counts from 1 (the first {what} is "
+                            "1); was it written counting from 0?")
         # Anything else (absolute, empty, "-0", garbage) is left for trimesh to judge.
         if not (text[:1] == b"-" and text[1:].isdigit() and int(text) < 0):
             continue
@@ -136,6 +156,28 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
                             f"({count[kind]} so far)")
         parts[slot] = b"%d" % index
     return b"/".join(parts)
+
+
+def _vertex_past_the_end(path: Path) -> str | None:
+    """The first OBJ reference to a vertex the file does not have, in the file's terms
+    (its line, its 1-based index); None when there is none or the file is not an OBJ.
+
+    trimesh reports it as numpy's 0-based IndexError, without a line. Only read after a
+    failure, so it can afford a line-by-line pass.
+    """
+    if path.suffix.lower() != ".obj":
+        return None
+    lines = path.read_bytes().removeprefix(codecs.BOM_UTF8).split(b"\n")
+    total = sum(1 for line in lines if line.split(None, 1)[:1] == [b"v"])
+    for number, line in enumerate(lines, 1):
+        words = line.partition(b"#")[0].split()
+        if words[:1] and words[0] in _OBJ_REFERENCES:
+            for ref in words[1:]:
+                index = ref.split(b"/")[0]
+                if index.isdigit() and int(index) > total:
+                    return (f"{path}: line {number}: vertex {int(index)}, but the file has "
+                            f"{total} vertices")
+    return None
 
 
 def _read_error(exc: Exception) -> str:

@@ -11,7 +11,7 @@ import trimesh.creation as tc
 from core import geometry
 from core.errors import UserError
 from core.geometry import signed_distance
-from core.mesh import _absolute_obj_indices, _has_relative_index, load_mesh
+from core.mesh import _absolute_obj_indices, _has_unusual_index, load_mesh
 
 from .helpers import box, write_obj
 
@@ -134,12 +134,40 @@ def test_obj_index_before_the_first_vertex_is_a_one_line_error(tmp_path):
     assert message == f"{path}: line 9: index -9 points before the first vertex (8 so far)"
 
 
-def test_only_objs_with_negative_indices_are_rewritten(tmp_path, monkeypatch):
-    assert not _has_relative_index(b"v -1 -2 -3\nvn 0 -1 0\nvt -0.5 1\nf 1 2 3\n# -1\n")
-    assert not _has_relative_index(b"")
+TETRA_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+
+
+@pytest.mark.parametrize("faces, message", [
+    # Written counting from 0: trimesh would take 0 for the last vertex.
+    ("f 0 2 1\nf 0 1 3\nf 0 3 2\nf 1 2 3\n", "line 5: index 0, but OBJ counts from 1"),
+    ("f 1/0 3 2\n", "line 5: index 0, but OBJ counts from 1 (the first texture coordinate"),
+    ("f 1 3 2\nf 1 2 40\n", "line 6: vertex 40, but the file has 4 vertices"),
+], ids=["from zero", "texture coordinate zero", "past the end"])
+def test_obj_indices_the_file_cannot_mean_are_named_with_their_line(tmp_path, faces, message):
+    path = tmp_path / "bad.obj"
+    path.write_text(TETRA_OBJ.split("f ")[0] + faces)
+    with pytest.raises(UserError) as failure:
+        load_mesh(path)
+    assert str(failure.value).startswith(f"{path}: {message}")
+
+
+def test_an_obj_with_a_byte_order_mark_reads_as_without(tmp_path):
+    plain = tmp_path / "plain.obj"
+    plain.write_text(TETRA_OBJ)
+    marked = tmp_path / "marked.obj"
+    marked.write_bytes(b"\xef\xbb\xbf" + TETRA_OBJ.encode())
+    a, b = load_mesh(plain), load_mesh(marked)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+
+
+def test_only_objs_with_negative_or_zero_indices_are_rewritten(tmp_path, monkeypatch):
+    assert not _has_unusual_index(b"v -1 -2 -3\nvn 0 -1 0\nvt -0.5 1\nf 1 2 3\n# -1\n")
+    assert not _has_unusual_index(b"")
+    assert not _has_unusual_index(b"v 0 0 0\nv 10 0.0 0\nf 10 20 30\nf 1/10/100 2 3\n")
     for text in (b"f -1 -2 -3", b"v 0 0 0\nf 1 2/-1 3\n", b"v 0 0 0\n\tf 1 -2 3\n",
-                 b"l 1 -1\n", b"v 0 0 0\r\np -1\r\n"):
-        assert _has_relative_index(text), text
+                 b"l 1 -1\n", b"v 0 0 0\r\np -1\r\n", b"f 0 1 2", b"f 1 2 0", b"f 1/0 2 3\n",
+                 b"f 1 0\r\n"):
+        assert _has_unusual_index(text), text
     import trimesh
 
     given = []
