@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import signal
 import sys
 import tempfile
@@ -135,11 +136,22 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     if finished.get("no_surface") and not args.events:
         # The event stream says it in `finished`; a script reading only the exit status
         # must not take a folder without final.ply for a result.
-        print(f"error: {no_surface(finished['final']['resolution'])}, so there is no "
-              f"final.ply; try a larger --resolution with `extract {Path(finished['model'])}`",
+        resolution = finished["final"]["resolution"]
+        print(f"error: {no_surface(resolution)}, so there is no final.ply; try a larger "
+              f"resolution: `{_extract_command(Path(finished['model']), resolution)}`",
               file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
+
+
+def _extract_command(model: Path, resolution: int) -> str:
+    """The command that meshes ``model`` at twice ``resolution``, ready to paste."""
+    from .schedule import MAX_RESOLUTION
+
+    larger = min(2 * resolution, MAX_RESOLUTION)
+    argv = [sys.executable, "-m", "core", "extract", str(model), "--resolution", str(larger),
+            "--out", str(model.parent / f"final_{larger}.ply")]
+    return " ".join(shlex.quote(arg) for arg in argv)
 
 
 def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:

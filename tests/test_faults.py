@@ -503,16 +503,22 @@ def test_a_fit_with_no_final_surface_says_so_in_its_exit_status(tmp_path):
     # A plate thinner than the 8³ grid's spacing, and no grid plane through its middle: the
     # field is positive at every grid point however well it is trained.
     mesh = write_obj(tmp_path / "plate.obj", *box((-1, -1, -0.01), (1, 1, 0.01)))
-    out = tmp_path / "out"
+    out = tmp_path / "my out"
     result = run_cli("fit", mesh, "--preset", TINY, "--out", out, "--resolution", "8",
                      "--stage-resolution", "8")
     assert result.returncode == 1, result.stderr
     # After the stage lines, which say "no surface" too.
-    assert result.stderr.strip().splitlines()[-1].startswith(
-        "error: the fitted field has no surface at 8³"), result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: the fitted field has no surface at 8³"), result.stderr
     assert "Traceback" not in result.stderr
     assert json.loads((out / "report.json").read_text())["final"]["mesh"] is None
     assert (out / "model.pt").exists() and not (out / "final.ply").exists()
+    # The command it suggests runs as pasted in the project folder: quoted, with its --out.
+    command = last.split("`")[1]
+    again = subprocess.run(command, shell=True, cwd=ROOT, capture_output=True, text=True)
+    assert "usage" not in again.stderr and "Traceback" not in again.stderr, again.stderr
+    assert ((out / "final_16.ply").is_file()
+            or again.stderr.startswith(f"error: {out / 'model.pt'}: the field has no surface"))
 
 
 @pytest.mark.parametrize("damage, message", [
