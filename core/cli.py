@@ -7,6 +7,7 @@ traceback in a log file, and exits 1. With ``fit --events`` stdout carries only 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -17,7 +18,7 @@ import threading
 import traceback
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, NoReturn, TextIO
 
 from .errors import Cancelled, UserError, is_stop, no_surface, one_line
 
@@ -26,6 +27,7 @@ if TYPE_CHECKING:
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
 EXIT_CANCELLED = 130  # 128 + SIGINT, what shells report for Ctrl+C
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a tool killed by a closed pipe reports
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
 OUT_OF_MEMORY_SAMPLE = "out of memory: try fewer --points"
 
@@ -231,9 +233,20 @@ def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     return EXIT_OK
 
 
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a mistake in one line, as every other error is, not with the
+    usage block; the subcommands' parsers are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        raise _UsageError(f"{message} (see {self.prog} --help)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m core",
-                                     description="Curriculum DeepSDF on one mesh.")
+    parser = _Parser(prog="python -m core", description="Curriculum DeepSDF on one mesh.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     fit = sub.add_parser("fit", help="fit a mesh stage by stage")
@@ -307,7 +320,15 @@ def _stop_on_sigterm() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = build_parser().parse_args(argv)
+    except _UsageError as exc:
+        if "--events" in argv:  # a reader of events only must hear of it too
+            print(json.dumps({"event": "error", "kind": "user", "message": str(exc)}),
+                  flush=True)
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USER
     _stop_on_sigterm()
     events = getattr(args, "events", False)
     real_stdout = sys.stdout
@@ -327,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def fail(kind: str, message: str, code: int) -> int:
         if events:
-            emit({"event": "error", "kind": kind, "message": message})
+            with contextlib.suppress(OSError):  # the reader may be what failed
+                emit({"event": "error", "kind": kind, "message": message})
         print(f"error: {message}", file=sys.stderr)
         return code
 
@@ -348,6 +370,14 @@ def main(argv: list[str] | None = None) -> int:
         return stopped()
     except MemoryError:
         return fail("memory", out_of_memory, EXIT_INTERNAL)
+    except BrokenPipeError:
+        # Whoever read stdout went away (`presets show paper | head -1`); Python's own
+        # flush at exit must not complain about it again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), real_stdout.fileno())
+        if events:  # a fit's reader gone is a failure, and report.json says so
+            return fail("io", "the reader of the events went away (broken pipe)",
+                        EXIT_INTERNAL)
+        return EXIT_BROKEN_PIPE
     except OSError as exc:
         where = f"{exc.filename}: " if exc.filename else ""
         return fail("io", f"{where}{exc.strerror or one_line(exc)}", EXIT_INTERNAL)

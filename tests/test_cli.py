@@ -2,6 +2,7 @@
 
 import json
 import os
+import subprocess
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import torch
 
 from core.ply import read_ply
 
-from .helpers import TINY, run_cli
+from .helpers import ROOT, TINY, cli_argv, cli_env, run_cli
 
 
 def one_line_error(result, status=2):
@@ -262,3 +263,28 @@ def test_overwrite_replaces_the_earlier_fit_and_nothing_else(tmp_path):
     assert names == [".draft.tmp", "final.ply", "model.pt", "notes.txt", "report.json",
                      "stage_1.ply", "stage_12.ply", "stage_2.ply", "stage_3.ply"]
     assert (tmp_path / "notes.txt").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fit", "builtin:sphere", "--resolution", "abc"],
+     "argument --resolution: invalid int value: 'abc' (see python -m core fit --help)"),
+    (["fit"], "the following arguments are required: mesh (see python -m core fit --help)"),
+    (["bogus"], "argument command: invalid choice: 'bogus'"),
+], ids=["bad value", "missing argument", "unknown command"])
+def test_argument_mistakes_are_one_line_and_an_event_too(args, message):
+    assert message in one_line_error(run_cli(*args))
+    with_events = run_cli(*args, "--events")
+    assert message in one_line_error(with_events)
+    event = json.loads(with_events.stdout)
+    assert event["event"] == "error" and event["kind"] == "user" and message in event["message"]
+
+
+def test_a_reader_that_goes_away_ends_the_output_quietly():
+    read, write = os.pipe()
+    os.close(read)  # like `| head -1` once it has its line
+    try:
+        result = subprocess.run(cli_argv("presets", "show", "paper"), cwd=ROOT, env=cli_env(),
+                                stdout=write, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(write)
+    assert result.returncode == 141 and result.stderr == "", result.stderr
