@@ -3,6 +3,8 @@ same samples and seeds, then tabulate like the paper's Table 2 and plot the stag
 
 Each fit is an ordinary fit folder under ``OUT/fits/<mesh>/<variant>/seed-<n>``; a folder
 whose report says ``complete`` is reused, so an interrupted evaluation resumes where it was.
+``OUT/evaluation.json`` marks OUT as an evaluation's: a folder of other files is refused
+unless ``--overwrite``, since its results.md would be replaced.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import argparse
 import hashlib
 import json
 import math
+import os
 import shutil
 import statistics
 import sys
@@ -23,7 +26,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import UserError
-from .fileutil import WINDOWS_DEVICES, atomic_path, write_json
+from .fileutil import (
+    WINDOWS_DEVICES,
+    atomic_path,
+    check_output_dir,
+    folder_content,
+    write_json,
+)
 from .schedule import (
     Schedule,
     apply_overrides,
@@ -141,6 +150,46 @@ def _inside(folder: Path, root: Path) -> bool:
 
 
 FIT_KEY = "evaluation_key.json"
+# Written into OUT before the first fit: it tells a rerun that the folder is an evaluation's
+# to resume and write results in, not a folder of the user's that happens to hold a results.md.
+EVALUATION_MARK = "evaluation.json"
+_MARK = {"written_by": "python -m core evaluate", "format": 1}
+
+
+def is_evaluation_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds an earlier evaluation: its mark, or, in one made before there
+    was a mark, a finished fit's key where an evaluation puts them."""
+    try:
+        if json.loads((folder / EVALUATION_MARK).read_text(encoding="utf-8")) == _MARK:
+            return True
+    except (OSError, ValueError):
+        pass
+    return any((folder / "fits").glob(f"*/*/seed-*/{FIT_KEY}"))
+
+
+def check_evaluation_folder(out_dir: Path, overwrite: bool = False) -> None:
+    """Refuse an OUT whose files are the user's (results.md would be replaced) unless
+    ``overwrite``, and one that cannot be written, before hours of fitting end in either."""
+    if not overwrite and folder_content(out_dir) and not is_evaluation_folder(out_dir):
+        raise UserError(f"{out_dir}: already holds files that are not an earlier evaluation's; "
+                        "choose another --out or pass --overwrite")
+    check_output_dir(out_dir, overwrite=True)  # only its other checks: a file, not writable
+
+
+def check_distinct_meshes(specs: list[str]) -> None:
+    """Each mesh once: one file named twice, or through a link, would be fitted again and
+    weigh twice in every mean. Files that only have the same content are the user's choice."""
+    from .shapes import is_builtin
+
+    for i, spec in enumerate(specs):
+        for earlier in specs[:i]:
+            if spec == earlier:
+                raise UserError(f"mesh {spec!r} is named twice; name each mesh once")
+            # A missing file, or a folder, is for loading it to report.
+            if (not is_builtin(spec) and not is_builtin(earlier) and Path(spec).is_file()
+                    and Path(earlier).is_file() and os.path.samefile(spec, earlier)):
+                raise UserError(f"meshes {earlier!r} and {spec!r} are the same file (a link?); "
+                                "name each mesh once")
 
 
 def _mesh_digest(mesh: Mesh) -> str:
@@ -167,11 +216,13 @@ def _reusable_report(folder: Path, key: dict) -> dict | None:
 
 
 def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, out_dir: Path, *,
-                   device: str = "auto", baseline: str = "deepsdf",
+                   device: str = "auto", baseline: str = "deepsdf", overwrite: bool = False,
                    log: Callable[[str], None] = print) -> dict:
     from .cli import load_input
 
-    # The user's mistakes (a mesh, the device) are reported before any folder is made.
+    # The user's mistakes (a mesh, OUT, the device) are reported before any folder is made.
+    check_distinct_meshes(mesh_specs)
+    check_evaluation_folder(out_dir, overwrite)
     specs = dict(zip(_mesh_labels(mesh_specs), mesh_specs, strict=True))
     meshes = {label: load_input(spec) for label, spec in specs.items()}
 
@@ -205,6 +256,7 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     for label, (seed, variant) in first_to_fit.items():
         check_encloses_volume(samples_for(label, seed, variant), specs[label])
     out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / EVALUATION_MARK, _MARK)
     fits = []
     for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
         step = f"[{n}/{len(plan)}] {label} · {variant.label} · seed {seed}"
@@ -429,6 +481,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                       "where it is one of them)")
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default="out/evaluation")
+    p.add_argument("--overwrite", action="store_true",
+                   help="use an --out that holds other files than an earlier evaluation's "
+                        "(results.* and the plots there are replaced)")
     add_schedule_options(p, "every variant")
     p.set_defaults(run=cmd_evaluate)
 
@@ -442,10 +497,8 @@ def cmd_evaluate(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         raise UserError(f"--baseline {args.baseline!r} is not one of the variants "
                         f"({', '.join(labels)})")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
     run_evaluation(args.meshes, variants, args.seeds, out, device=args.device,
-                   baseline=args.baseline or "deepsdf",
+                   baseline=args.baseline or "deepsdf", overwrite=args.overwrite,
                    log=lambda line: print(line, file=sys.stderr))
     print(f"results: {out / 'results.md'}, {out / 'results.json'} and plots in {out}",
           file=sys.stderr)

@@ -1,14 +1,20 @@
 """`python -m core evaluate`: the paper-style comparison, resumable."""
 
 import json
+import os
+import re
 import warnings
 
 import pytest
 
 from core.errors import UserError
 from core.evaluate import (
+    _MARK,
+    EVALUATION_MARK,
+    FIT_KEY,
     _mesh_labels,
     build_variants,
+    check_distinct_meshes,
     markdown_table,
     plot_results,
     summarize,
@@ -16,6 +22,8 @@ from core.evaluate import (
 from core.schedule import apply_overrides, load_preset
 
 from .helpers import TINY, run_cli
+
+TETRAHEDRON = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
 
 
 def with_victim(folder):
@@ -158,6 +166,8 @@ def test_nothing_outside_the_fits_folder_is_removed(tmp_path):
     out = tmp_path / "eval"
     (out / "fits" / "sphere").mkdir(parents=True)
     (out / "fits" / "sphere" / "tiny").symlink_to(victim)
+    # An earlier evaluation's folder, or it would be refused before the link mattered.
+    (out / EVALUATION_MARK).write_text(json.dumps(_MARK))
     result = run_cli("evaluate", "builtin:sphere", "--presets", TINY, "--out", out,
                      "--device", "cpu")
     assert result.returncode == 2, result.stderr
@@ -199,14 +209,23 @@ def test_overrides_and_sweeps():
     (["builtin:sphere", "--presets", "{hidden}"], "starts with a dot"),
     (["builtin:sphere", "--presets", "", "--variant", "A=preview", "--variant", "a=preview"],
      "would share one folder"),
+    # One file named twice would be fitted twice and count twice in every mean.
+    *[([*meshes, "--presets", "{tiny}", "--scale-steps", "0.05"], message)
+      for meshes, message in ((["{mesh}", "{mesh}"], "'{mesh}' is named twice"),
+                              (["{mesh}", "{link}"], "'{mesh}' and '{link}' are the same file"),
+                              (["builtin:sphere", "builtin:sphere"], "is named twice"))],
 ])
 def test_mistakes_are_one_line_and_make_no_folder(tmp_path, args, message):
     out = tmp_path / "evaluation"
     (tmp_path / "notes.txt").write_text("the user's")
     (tmp_path / "victim").mkdir()
     (tmp_path / ".hidden.toml").write_text(TINY.read_text())
-    args = [a.format(file=tmp_path / "notes.txt", victim=tmp_path / "victim",
-                     hidden=tmp_path / ".hidden.toml") for a in args]
+    (tmp_path / "tet.obj").write_text(TETRAHEDRON)
+    (tmp_path / "link.obj").symlink_to(tmp_path / "tet.obj")
+    names = {"file": tmp_path / "notes.txt", "victim": tmp_path / "victim",
+             "hidden": tmp_path / ".hidden.toml", "tiny": TINY, "mesh": tmp_path / "tet.obj",
+             "link": tmp_path / "link.obj"}
+    args, message = [a.format(**names) for a in args], message.format(**names)
     if "--out" not in args:
         args += ["--out", str(out)]
     result = run_cli("evaluate", *args, cwd=tmp_path)
@@ -214,3 +233,58 @@ def test_mistakes_are_one_line_and_make_no_folder(tmp_path, args, message):
     assert result.stderr.strip().startswith("error: ") and message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert not out.exists() and not any((tmp_path / "victim").iterdir())
+
+
+def test_the_same_mesh_file_is_refused_however_it_is_named(tmp_path):
+    mesh = tmp_path / "a.obj"
+    mesh.write_text(TETRAHEDRON)
+    (tmp_path / "copy.obj").write_text(TETRAHEDRON)  # the same content is the user's choice
+    (tmp_path / "link.obj").symlink_to(mesh)
+    os.link(mesh, tmp_path / "hard.obj")
+    check_distinct_meshes([str(mesh), str(tmp_path / "copy.obj"), "builtin:sphere"])
+    for other in (tmp_path / "link.obj", tmp_path / "hard.obj", f"{tmp_path}/./a.obj"):
+        with pytest.raises(UserError, match=re.escape(f"'{mesh}' and '{other}' are the same")):
+            check_distinct_meshes([str(mesh), "builtin:torus", str(other)])
+
+
+def test_a_folder_of_the_users_is_no_evaluation_to_resume(tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "results.md").write_text("notes")
+    args = ["evaluate", "builtin:sphere", "--presets", TINY, "--scale-steps", "0.05",
+            "--out", out, "--device", "cpu"]
+    refused = run_cli(*args)
+    assert refused.returncode == 2, refused.stderr
+    assert refused.stderr.splitlines() == [
+        f"error: {out}: already holds files that are not an earlier evaluation's; "
+        "choose another --out or pass --overwrite"]
+    assert [p.name for p in out.iterdir()] == ["results.md"]
+    assert (out / "results.md").read_text() == "notes"
+    overwritten = run_cli(*args, "--overwrite")
+    assert overwritten.returncode == 0, overwritten.stderr
+    assert "| tiny |" in (out / "results.md").read_text()
+    # Now an evaluation's folder: resumed without --overwrite, and so is one an evaluation
+    # made before it marked its folders, recognised by its fits' keys.
+    for mark in (True, False):
+        if not mark:
+            (out / EVALUATION_MARK).unlink()
+            assert (out / "fits" / "sphere" / "tiny" / "seed-0" / FIT_KEY).is_file()
+        resumed = run_cli(*args)
+        assert resumed.returncode == 0, resumed.stderr
+        assert "tiny · seed 0: done earlier" in resumed.stderr
+
+
+def test_an_out_that_cannot_be_written_is_refused_before_any_work(tmp_path):
+    if os.geteuid() == 0:  # root writes in a folder chmod made read-only
+        if not os.path.isdir("/proc/self"):
+            pytest.skip("running as root, and no /proc: no folder root cannot write in")
+        out, where = "/proc/curriculum-sdf/evaluation", "/proc"
+    else:
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o555)
+        out, where = locked / "evaluation", locked
+    result = run_cli("evaluate", "builtin:sphere", "--presets", TINY, "--scale-steps", "0.05",
+                     "--out", out, "--device", "cpu")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {out}: cannot write in {where} (")
