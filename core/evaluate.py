@@ -31,6 +31,7 @@ from .fileutil import (
     atomic_path,
     check_output_dir,
     folder_content,
+    hold_folder,
     write_json,
 )
 from .schedule import (
@@ -256,39 +257,41 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     for label, (seed, variant) in first_to_fit.items():
         check_encloses_volume(samples_for(label, seed, variant), specs[label])
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / EVALUATION_MARK, _MARK)
-    fits = []
-    for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
-        step = f"[{n}/{len(plan)}] {label} · {variant.label} · seed {seed}"
-        if report is None:
-            # Our own folder: an unfinished fit, or one made with other settings. Labels
-            # are checked, but a symbolic link below fits/ could still lead elsewhere:
-            # never remove anything that is not inside OUT/fits.
-            if not _inside(folder, out_dir / "fits"):
-                raise UserError(f"{folder}: leads outside {out_dir / 'fits'} "
-                                "(a symbolic link?); not removing or writing it")
-            shutil.rmtree(folder, ignore_errors=True)
-            log(f"{step}: fitting")
-            for _ in run_fit(meshes[label], variant.schedule, folder, device=device,
-                             seed=seed, samples=samples_for(label, seed, variant),
-                             mesh_name=specs[label]):
-                pass
-            write_json(folder / FIT_KEY, key)
-            report = _reusable_report(folder, key)
-        else:
-            log(f"{step}: done earlier")
-        fits.append({"mesh": label, "variant": variant.label, "seed": seed,
-                     "folder": str(folder), "final": report["final"],
-                     "stages": report["stages"]})
-        if n == len(plan) or plan[n][0] != label:  # the plan goes mesh by mesh
-            for done in [k for k in samples if k[0] == label]:
-                del samples[done]
-    results = summarize(fits, [v.label for v in variants], list(meshes), seeds, baseline)
-    results["schedules"] = {v.label: schedule_to_dict(v.schedule) for v in variants}
-    write_json(out_dir / "results.json", results)
-    with atomic_path(out_dir / "results.md") as tmp:
-        Path(tmp).write_text(markdown_table(results), encoding="utf-8")
-    plot_results(results, out_dir)
+    # A second evaluation into OUT would remove the fits this one is making.
+    with hold_folder(out_dir):
+        write_json(out_dir / EVALUATION_MARK, _MARK)
+        fits = []
+        for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
+            step = f"[{n}/{len(plan)}] {label} · {variant.label} · seed {seed}"
+            if report is None:
+                # Our own folder: an unfinished fit, or one made with other settings. Labels
+                # are checked, but a symbolic link below fits/ could still lead elsewhere:
+                # never remove anything that is not inside OUT/fits.
+                if not _inside(folder, out_dir / "fits"):
+                    raise UserError(f"{folder}: leads outside {out_dir / 'fits'} "
+                                    "(a symbolic link?); not removing or writing it")
+                shutil.rmtree(folder, ignore_errors=True)
+                log(f"{step}: fitting")
+                for _ in run_fit(meshes[label], variant.schedule, folder, device=device,
+                                 seed=seed, samples=samples_for(label, seed, variant),
+                                 mesh_name=specs[label]):
+                    pass
+                write_json(folder / FIT_KEY, key)
+                report = _reusable_report(folder, key)
+            else:
+                log(f"{step}: done earlier")
+            fits.append({"mesh": label, "variant": variant.label, "seed": seed,
+                         "folder": str(folder), "final": report["final"],
+                         "stages": report["stages"]})
+            if n == len(plan) or plan[n][0] != label:  # the plan goes mesh by mesh
+                for done in [k for k in samples if k[0] == label]:
+                    del samples[done]
+        results = summarize(fits, [v.label for v in variants], list(meshes), seeds, baseline)
+        results["schedules"] = {v.label: schedule_to_dict(v.schedule) for v in variants}
+        write_json(out_dir / "results.json", results)
+        with atomic_path(out_dir / "results.md") as tmp:
+            Path(tmp).write_text(markdown_table(results), encoding="utf-8")
+        plot_results(results, out_dir)
     return results
 
 

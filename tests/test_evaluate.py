@@ -19,6 +19,7 @@ from core.evaluate import (
     plot_results,
     summarize,
 )
+from core.fileutil import hold_folder
 from core.schedule import apply_overrides, load_preset
 
 from .helpers import TINY, run_cli
@@ -288,3 +289,14 @@ def test_an_out_that_cannot_be_written_is_refused_before_any_work(tmp_path):
     assert result.returncode == 2, result.stderr
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {out}: cannot write in {where} (")
+
+
+def test_a_second_evaluation_into_the_same_out_is_refused(tmp_path):
+    out = tmp_path / "evaluation"
+    out.mkdir()
+    with hold_folder(out):  # what the first evaluation holds while it fits
+        result = run_cli("evaluate", "builtin:sphere", "--presets", TINY, "--scale-steps",
+                         "0.05", "--out", out, "--device", "cpu")
+    assert result.returncode == 2, result.stderr
+    assert "another fit is writing to this folder" in result.stderr.splitlines()[-1]
+    assert not any(out.iterdir())
