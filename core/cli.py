@@ -119,8 +119,10 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
                             "name in --out; choose another --out")
     mesh = load_input(args.mesh)
 
+    from .device import resolve_device, warn_if_emulated
     from .pipeline import run_fit  # which checks the device before it makes the folder
 
+    warn_if_emulated(args.precision or schedule.training.precision, resolve_device(args.device))
     cancel = _stdin_cancel_flag() if args.events else None
     finished: dict = {}
     events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
@@ -179,7 +181,7 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .device import check_device_name, resolve_device, resolve_precision
+    from .device import check_device_name, resolve_device, resolve_precision, warn_if_emulated
     from .fileutil import check_output_file
     from .schedule import check_resolution
 
@@ -196,6 +198,7 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     model = load_model(args.model, device)
     # The fit's own number format by default, so the same resolution gives the same mesh.
     precision = resolve_precision(args.precision or model.precision, device)
+    warn_if_emulated(precision, device)
     surface = extract_surface(sdf_field(model.net, model.active_layers, device, precision),
                               args.resolution, device=device)
     if surface is None:
@@ -206,14 +209,24 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .schedule import list_presets, load_preset, schedule_to_dict, user_preset_dir
+    from .schedule import (
+        apply_overrides,
+        list_presets,
+        load_preset,
+        schedule_to_dict,
+        user_preset_dir,
+    )
 
-    if args.action == "list" and (args.name or args.json):
-        raise UserError("presets list takes no name and no --json; use: presets show NAME --json")
+    if args.action == "list" and (args.name or args.json or args.overrides
+                                  or args.scale_steps != 1.0):
+        raise UserError("presets list takes no name, --json, --set or --scale-steps; use: "
+                        "presets show NAME [--set ...] [--json]")
     if args.action == "show":
         if not args.name:
             raise UserError("presets show needs a preset name or file")
-        data = schedule_to_dict(load_preset(args.name))
+        # As a fit with the same options would run it.
+        data = schedule_to_dict(apply_overrides(load_preset(args.name), args.overrides,
+                                                args.scale_steps))
         if args.json:
             print(json.dumps(data, indent=2))
         else:
@@ -258,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--device", default="auto", help="auto, cpu or cuda")
     fit.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                      help="number format for training (default: the preset's, auto)")
-    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--seed", type=int, default=0,
+                     help="seed of the samples and the network's start (default: 0)")
     fit.add_argument("--resolution", type=int, help="final mesh resolution (default: preset)")
     fit.add_argument("--stage-resolution", type=int, help="per-stage mesh resolution")
     fit.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
@@ -266,20 +280,22 @@ def build_parser() -> argparse.ArgumentParser:
     fit.set_defaults(run=cmd_fit)
 
     sample = sub.add_parser("sample", help="write SDF training samples of a mesh as .npz")
-    sample.add_argument("mesh")
-    sample.add_argument("--points", type=int, default=500_000)
-    sample.add_argument("--seed", type=int, default=0)
-    sample.add_argument("--out", required=True)
+    sample.add_argument("mesh", help="a mesh file or builtin:NAME, as for fit")
+    sample.add_argument("--points", type=int, default=500_000,
+                        help="how many samples (default: 500000, as DeepSDF)")
+    sample.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    sample.add_argument("--out", required=True, help="the .npz to write")
     sample.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     sample.set_defaults(run=cmd_sample)
 
     extract = sub.add_parser("extract", help="mesh a saved model again")
-    extract.add_argument("model")
-    extract.add_argument("--resolution", type=int, default=256)
-    extract.add_argument("--device", default="auto")
+    extract.add_argument("model", help="a fit's model.pt")
+    extract.add_argument("--resolution", type=int, default=256,
+                         help="grid points per axis (default: 256)")
+    extract.add_argument("--device", default="auto", help="auto, cpu or cuda")
     extract.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                          help="number format (default: the one the fit used)")
-    extract.add_argument("--out", required=True)
+    extract.add_argument("--out", required=True, help="the .ply to write")
     extract.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     extract.set_defaults(run=cmd_extract)
 
@@ -292,6 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .evaluate import add_parser as add_evaluate
 
     add_schedule_options(fit, "the preset")
+    add_schedule_options(presets, "the preset shown")
     add_evaluate(sub)
     return parser
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import sys
 from typing import TYPE_CHECKING
 
 from .errors import UserError
@@ -56,6 +57,15 @@ def resolve_precision(name: str, device: torch.device) -> str:
     if name not in ("fp32", "bf16"):
         raise UserError(f"unknown precision {name!r} (use auto, fp32 or bf16)")
     return name
+
+
+def warn_if_emulated(precision: str, device: torch.device) -> None:
+    """Say so when bf16 was asked for on a CPU that only emulates it: it runs several times
+    slower than fp32 there, which ``auto`` would have picked."""
+    if precision == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
+        print("warning: this CPU has no AMX or AVX512-BF16, so bf16 is emulated and runs "
+              "several times slower than fp32; --precision fp32 (or auto) is faster here",
+              file=sys.stderr)
 
 
 def autocast(device: torch.device, precision: str) -> torch.autocast:

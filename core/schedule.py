@@ -209,7 +209,8 @@ def replace_settings(schedule: Schedule, section: str, **changes: Any) -> Schedu
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
-    """``section.key=value`` (``stages.key`` sets every stage); values are TOML literals."""
+    """``section.key=value`` (``stages.key`` sets every stage, ``stages.N.key`` the N-th);
+    values are TOML literals."""
     if "=" not in text or "." not in text.split("=", 1)[0]:
         raise UserError(f"override {text!r}: expected section.key=value, e.g. training.easy=keep")
     path, raw = text.split("=", 1)
@@ -233,8 +234,8 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     for text in overrides:
         section, key, value = parse_override(text)
         if section == "stages":
-            for stage in data["stages"]:
-                stage[key] = value
+            for stage in _stages_named(data["stages"], key, text):
+                stage[key.rpartition(".")[2]] = value
         elif section in data and isinstance(data[section], dict):
             data[section][key] = value
         else:
@@ -245,6 +246,18 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     if label:
         data["name"] = label
     return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
+
+
+def _stages_named(stages: list[dict[str, Any]], key: str, text: str) -> list[dict[str, Any]]:
+    """The stages a ``stages.`` override sets: ``stages.KEY`` every one, ``stages.N.KEY``
+    the N-th (from 1, as ``presets show`` numbers them)."""
+    number, dot, _ = key.rpartition(".")
+    if not dot:
+        return stages
+    if not (number.isdigit() and 1 <= int(number) <= len(stages)):
+        raise UserError(f"override {text!r}: no stage {number!r} (the preset has stages 1 to "
+                        f"{len(stages)})")
+    return [stages[int(number) - 1]]
 
 
 def _reject_unknown(data: dict[str, Any], allowed: set[str], where: str) -> None:

@@ -288,3 +288,23 @@ def test_a_reader_that_goes_away_ends_the_output_quietly():
     finally:
         os.close(write)
     assert result.returncode == 141 and result.stderr == "", result.stderr
+
+
+def test_bf16_where_it_is_only_emulated_says_so(tmp_path):
+    from core.device import cpu_has_fast_bf16
+
+    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
+                     "--device", "cpu", "--out", tmp_path / "fit")
+    assert result.returncode == 0, result.stderr
+    warned = "bf16 is emulated" in result.stderr
+    assert warned != cpu_has_fast_bf16(), result.stderr
+
+
+def test_presets_show_applies_overrides_as_a_fit_would():
+    result = run_cli("presets", "show", "paper", "--set", "stages.2.lambda=0.3",
+                     "--scale-steps", "0.5", "--json")
+    assert result.returncode == 0, result.stderr
+    stages = json.loads(result.stdout)["stages"]
+    assert stages[1]["lambda"] == 0.3 and stages[0]["lambda"] == 0.0
+    assert [s["steps"] for s in stages] == [100] * 6 + [400]
+    assert "takes no name" in one_line_error(run_cli("presets", "--set", "stages.lambda=0"))

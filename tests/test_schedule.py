@@ -143,3 +143,16 @@ def test_a_folder_named_like_a_preset_is_not_listed(tmp_path):
         load_preset("papr", tmp_path)
     listed = str(err.value).split("available: ")[1]
     assert listed.count("paper") == 1  # the ignored user file is not offered
+
+
+def test_an_override_sets_one_stage_by_its_number():
+    from core.schedule import apply_overrides
+
+    paper = load_preset("paper")
+    changed = apply_overrides(paper, ["stages.2.lambda=0.3", "stages.epsilon=0.01"])
+    assert [s.lam for s in changed.stages] == [
+        0.3 if k == 1 else s.lam for k, s in enumerate(paper.stages)]
+    assert {s.epsilon for s in changed.stages} == {0.01}
+    for number in ("0", "8", "x"):
+        with pytest.raises(UserError, match=f"no stage '{number}' \\(the preset has stages 1 to 7"):
+            apply_overrides(paper, [f"stages.{number}.lambda=0.1"])
