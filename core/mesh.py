@@ -367,6 +367,24 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     return Mesh(vertices=vertices[used].copy(), faces=inverse.reshape(-1, 3).astype(np.int64))
 
 
+def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> list[float]:
+    """How thin, at their thinnest, the parts of ``mesh`` narrower than ``width`` are,
+    thinnest first; only parts holding at least ``share`` of its area count.
+
+    A fit cannot show a part thinner than a grid cell or two (it comes out holed, or not at
+    all), and learning that after the training is an hour too late. Specks, the loose
+    fragments of a scan, are too small to matter either way.
+    """
+    shell, count = _shells(mesh.faces, _merge_equal_vertices(mesh.vertices))
+    tri = mesh.triangles
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face_shell = shell[mesh.faces[:, 0]]
+    shares = np.bincount(face_shell, weights=area, minlength=count) / max(area.sum(), 1e-300)
+    extents = [_thinnest_extent(mesh.vertices[np.unique(mesh.faces[face_shell == k])])
+               for k in np.flatnonzero(shares >= share)]
+    return sorted(e for e in extents if e < width)
+
+
 def _thinnest_extent(points: np.ndarray) -> float:
     """The extent of ``points`` along their least principal direction.
 

@@ -27,7 +27,8 @@ from .fileutil import (
     remove_temporaries,
     write_json,
 )
-from .mesh import Mesh
+from .geometry import normalization_for
+from .mesh import Mesh, thin_parts
 from .metrics import surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
@@ -36,6 +37,8 @@ from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 
 LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
+# Parts thinner than this many cells of the final grid are warned about before training.
+THIN_CELLS = 2.0
 
 
 def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
@@ -67,6 +70,9 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     yield {"event": "started", "preset": schedule.name, "device": device,
            "stages": len(schedule.stages), "total_steps": schedule.total_steps,
            "out_dir": str(out_dir)}
+    warning = _thin_part_warning(mesh, final_res)
+    if warning:
+        yield {"event": "warning", "message": warning}
     with contextlib.ExitStack() as held:
         holding = out_dir.is_dir()
         if holding:
@@ -190,6 +196,18 @@ def _downsample(values: list[float], n: int) -> list[float]:
 
 def _abs(out_dir: Path, name: str | None) -> str | None:
     return str(out_dir / name) if name else None
+
+
+def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
+    """A warning when parts of ``mesh`` are thinner than two cells of the final grid."""
+    cell = 2.0 / (resolution - 1) / normalization_for(mesh.vertices).scale  # in mesh units
+    thin = thin_parts(mesh, THIN_CELLS * cell)
+    if not thin:
+        return None
+    what = "a part of the mesh is" if len(thin) == 1 else f"{len(thin)} parts of the mesh are"
+    return (f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} cells of "
+            f"the {resolution}³ grid ({cell:.3g} each): expect holes there, or no surface; a "
+            "larger resolution helps, and parts far apart fit better one by one")
 
 
 def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normalization,

@@ -27,7 +27,9 @@ class ProgressBar:
 
     def show(self, event: dict) -> None:
         kind = event["event"]
-        if kind == "sampled":
+        if kind == "warning":
+            self._line(f"warning: {event['message']}")
+        elif kind == "sampled":
             self._line(f"sampled {event['samples']:,} points in {event['seconds']:.1f}s")
         elif kind == "progress" and self.live:
             done = event["done_steps"] / max(1, event["total_steps"])

@@ -510,6 +510,9 @@ def test_a_fit_with_no_final_surface_says_so_in_its_exit_status(tmp_path):
     # After the stage lines, which say "no surface" too.
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith("error: the fitted field has no surface at 8³"), result.stderr
+    # Said before any training: the plate is a fraction of a cell of that grid.
+    first = result.stderr.splitlines()[0]
+    assert first.startswith("warning: a part of the mesh is only 0.02 thick"), result.stderr
     assert "Traceback" not in result.stderr
     assert json.loads((out / "report.json").read_text())["final"]["mesh"] is None
     assert (out / "model.pt").exists() and not (out / "final.ply").exists()

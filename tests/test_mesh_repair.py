@@ -11,7 +11,7 @@ import trimesh.creation as tc
 from core import geometry
 from core.errors import UserError
 from core.geometry import signed_distance
-from core.mesh import _absolute_obj_indices, _has_unusual_index, load_mesh
+from core.mesh import Mesh, _absolute_obj_indices, _has_unusual_index, load_mesh, thin_parts
 
 from .helpers import box, write_obj
 
@@ -227,3 +227,38 @@ def test_a_flat_mesh_is_refused_as_flat_however_it_is_turned(tmp_path, part, ori
 def test_a_thin_solid_is_not_taken_for_flat(tmp_path, part, orient):
     path = write_obj(tmp_path / "thin.obj", *orient(part))
     assert len(load_mesh(path).faces) == len(part[1])
+
+
+# --- parts too thin for the grid ---------------------------------------------------------
+
+
+def parts(*boxes: tuple) -> Mesh:
+    vertices, faces, offset = [], [], 0
+    for lo, hi in boxes:
+        v, f = box(lo, hi)
+        vertices.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    return Mesh(np.concatenate(vertices), np.concatenate(faces))
+
+
+def test_thin_parts_are_found_by_their_thinnest_extent_and_specks_are_not():
+    cube = ((0, 0, 0), (1, 1, 1))
+    plate = ((3, 0, 0), (4, 1, 0.01))  # 0.01 thick
+    speck = ((9, 9, 9), (9.001, 9.001, 9.001))  # well under 1% of the area
+    assert thin_parts(parts(cube), 0.05) == []
+    found = thin_parts(parts(cube, plate, speck), 0.05)
+    assert len(found) == 1 and found[0] == pytest.approx(0.01)
+    assert thin_parts(parts(cube, plate), 0.005) == []  # wider than the plate is thin
+
+
+def test_a_fit_warns_of_thin_parts_before_it_samples():
+    from core.pipeline import _thin_part_warning
+
+    plate = parts(((-1, -1, -0.01), (1, 1, 0.01)))
+    message = _thin_part_warning(plate, 64)
+    assert message.startswith("a part of the mesh is only 0.02 thick at the thinnest")
+    assert "of the 64³ grid" in message
+    assert _thin_part_warning(plate, 1024) is None  # 0.02 is 7 cells of that grid
+    far_apart = parts(((0, 0, 0), (1, 1, 1)), ((1000, 0, 0), (1001, 1, 1)))
+    assert _thin_part_warning(far_apart, 256).startswith("2 parts of the mesh are only 1 thick")
