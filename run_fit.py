@@ -77,8 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("blend", nargs="?", help=".blend file to open first")
     parser.add_argument("--object", action="append", default=[], metavar="NAME",
-                        help="mesh object to fit (repeatable; default: the selected meshes, "
-                             "else the active object)")
+                        help="object to fit: a mesh, or a curve, surface, text or metaball "
+                             "(repeatable; default: the selected meshes, else the active "
+                             "object)")
     parser.add_argument("--mesh", action="append", default=[], metavar="PATH",
                         help="import OBJ, PLY, STL or GLB/glTF and fit its meshes (repeatable)")
     parser.add_argument("--demo", action="store_true",
@@ -371,11 +372,13 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
     active = view_layer.objects.active
     if selected:
         return selected
-    if active is not None and active.type == "MESH" and not is_result(active):
-        return [active]
-    if active is not None and active.type != "MESH":
+    fittable = session.source.FITTABLE_TYPES
+    if active is not None and active.type in fittable and not is_result(active):
+        return [active]  # a curve or text too, as the Fit button takes it
+    if active is not None and active.type not in fittable:
         raise ScriptError(f"the active object {active.name} is "
-                          f"{session.source.type_phrase(active)}, not a mesh")
+                          f"{session.source.type_phrase(active)}, which has no surface to "
+                          "fit; select a mesh, or pass --object NAME, --mesh FILE or --demo")
     raise ScriptError("nothing to fit: select a mesh object, or pass --object NAME, "
                       "--mesh FILE or --demo")
 
@@ -397,9 +400,9 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
                           f"'{bpy.context.scene.name}' (another scene, or an excluded "
                           "collection)")
     obj = visible[0]
-    if obj.type != "MESH":
+    if obj.type not in session.source.FITTABLE_TYPES:
         raise ScriptError(f"--object {name}: it is {session.source.type_phrase(obj)}, "
-                          "not a mesh")
+                          "which has no surface to fit")
     return obj
 
 

@@ -89,7 +89,7 @@ def panels_of(source: bpy.types.Object | str) -> list[Panel]:
     ref = results.source_of(source)
     source_name = source.name
     # The faces the fit used: a Subdivision modifier's, not the base mesh's.
-    faces = evaluated_face_count(bpy.context, source) if source.type == "MESH" else 0
+    faces = evaluated_face_count(bpy.context, source)
     panels = [Panel(source, f"source\n{source_name}\n{faces:,} faces", SOURCE_COLOR)]
     objects = {o[results.STAGE_KEY]: o for o in results.result_objects(*ref)}
     final = results.final_object(*ref)

@@ -31,7 +31,7 @@ from ..core.mesh import Mesh
 from ..core.ply import write_ply
 from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_settings
 from . import deps, jobs, presets, properties, results
-from .source import source_mesh
+from .source import refusal, source_mesh
 
 # "//" is the .blend's folder (output_folder); Blender 5 warns about it unless told so, and
 # older versions do not know the option.
@@ -147,8 +147,9 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     every object before it fits the first one.
     """
     settings = context.scene.curriculum_sdf
-    if source is None:
-        raise UserError("select a mesh object to fit")
+    problem = refusal(source)
+    if problem:
+        raise UserError(problem)
     _ensure_idle(results.source_key(source), source.name)
     folder = output_folder(output_dir)
     check_folder_free(source, folder)
@@ -331,11 +332,11 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
         if not status.ok:
             cls.poll_message_set(status.problem)
             return False
-        active = context.active_object
-        if results.is_result(active):
-            # Fitting a fit is almost surely a slip; execute() would refuse it anyway.
-            cls.poll_message_set(f"{active.name} is a result; select "
-                                 f"{active[results.SOURCE_KEY]} to fit it again")
+        # What execute() would refuse without reading the mesh: no object, a camera, a
+        # result (fitting a fit is almost surely a slip).
+        problem = refusal(context.active_object)
+        if problem:
+            cls.poll_message_set(problem)
             return False
         return True
 

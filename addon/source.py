@@ -15,13 +15,36 @@ from mathutils import Matrix
 
 from ..core.errors import UserError
 from ..core.mesh import Mesh, check_mesh
-from .results import SOURCE_KEY, is_result
+from .results import SOURCE_KEY, find_source, is_result, source_of
 
 
 def type_phrase(obj: bpy.types.Object) -> str:
     """The object's type as Blender names it, with its article: "a camera", "an empty"."""
     name = obj.bl_rna.properties["type"].enum_items[obj.type].name.lower()
     return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
+
+
+# The object types whose evaluated geometry can have faces: a mesh, and those Blender turns
+# into one (a curve with depth, a surface, text, a metaball). The others never can.
+FITTABLE_TYPES = ("MESH", "CURVE", "SURFACE", "FONT", "META")
+_FITTABLE = "a mesh, curve, surface, text or metaball"
+
+
+def refusal(obj: bpy.types.Object | None) -> str:
+    """Why ``obj`` cannot be fitted, as far as it shows without reading its geometry (one
+    line), or "": for the Fit button's poll, which runs on every redraw, and its execute.
+    """
+    if obj is None:
+        return f"Select {_FITTABLE} to fit"
+    if obj.type not in FITTABLE_TYPES:
+        return f"{obj.name} is {type_phrase(obj)}, which has no surface; select {_FITTABLE}"
+    if is_result(obj):
+        name = obj[SOURCE_KEY]
+        if find_source(*source_of(obj)) is None:
+            return (f"{obj.name} is a result of fitting {name}, which is no longer in this "
+                    "file (deleted or renamed)")
+        return f"{obj.name} is a result of fitting {name}; select {name} to fit it again"
+    return ""
 
 
 # The smallest singular value of a transform, relative to its largest, that is still
@@ -50,11 +73,9 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
     Raises UserError, in one line, for anything that cannot be fitted; the source object
     and its mesh are only read.
     """
-    if source.type != "MESH":
-        raise UserError(f"{source.name} is {type_phrase(source)}, not a mesh")
-    if is_result(source):
-        raise UserError(f"{source.name} is a result of fitting {source[SOURCE_KEY]}; "
-                        f"select {source[SOURCE_KEY]} to fit it again")
+    problem = refusal(source)
+    if problem:
+        raise UserError(problem)
     check_transform(source)
     vertices, faces, offset = [], [], 0
     for evaluated, matrix in _evaluated_parts(context, source):
@@ -74,7 +95,12 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
         vertices.append(co)
         faces.append(tris.reshape(-1, 3) + offset)
         offset += len(co)
-    return check_mesh(np.concatenate(vertices), np.concatenate(faces), source.name)
+    faces = np.concatenate(faces)
+    if not len(faces) and source.type in ("CURVE", "FONT"):
+        # check_mesh would speak of points and loose edges, which the user never made.
+        raise UserError(f"{source.name} is {type_phrase(source)} without faces; give it an "
+                        "Extrude or Bevel Depth (Object Data Properties > Geometry) to fit it")
+    return check_mesh(np.concatenate(vertices), faces, source.name)
 
 
 def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
@@ -88,7 +114,9 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
     """
     depsgraph = context.evaluated_depsgraph_get()
     evaluated = source.evaluated_get(depsgraph)
-    if not evaluated.is_evaluated and (source.modifiers or source.data.shape_keys):
+    # A metaball's data has no shape keys; a curve's geometry exists only once evaluated.
+    shape_keys = getattr(source.data, "shape_keys", None)
+    if not evaluated.is_evaluated and (source.type != "MESH" or source.modifiers or shape_keys):
         # Disabled in viewports (or in an excluded collection): Blender evaluates nothing,
         # so its base mesh would be fitted without modifiers or shape keys.
         raise UserError(_not_evaluated_reason(context, source))
@@ -167,4 +195,10 @@ def evaluated_mesh(context: bpy.types.Context, source: bpy.types.Object, name: s
 
 def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:
     """Faces of the mesh a fit uses (modifiers applied, instances too), not of the base mesh."""
-    return sum(len(obj.data.polygons) for obj, _ in _evaluated_parts(context, source))
+    count = 0
+    for evaluated, _ in _evaluated_parts(context, source):
+        try:
+            count += len(evaluated.to_mesh().polygons)  # a curve's faces exist only so
+        finally:
+            evaluated.to_mesh_clear()
+    return count

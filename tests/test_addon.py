@@ -272,7 +272,7 @@ def test_disabling_the_addon_or_loading_a_file_stops_running_jobs(addon, suzanne
 
 
 @pytest.mark.parametrize("case, message", [
-    ("camera", "not a mesh"),
+    ("camera", "Thing is a camera, which has no surface"),
     ("empty_mesh", "no faces"),
     ("edges_only", "no faces"),
     ("zero_scale", "zero scale"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from .addon_helpers import UserErrorType, monkey
+from .addon_helpers import UserErrorType, activate, monkey
 
 bpy = pytest.importorskip("bpy")
 
@@ -74,3 +74,77 @@ def test_instances_are_fitted_and_a_viewport_disabled_modifier_is_refused(addon,
     bpy.context.view_layer.update()
     with pytest.raises(UserErrorType(addon), match="DisabledVP is disabled in viewports"):
         fit_input.source_mesh(bpy.context, disabled)
+
+
+def bezier(name: str) -> bpy.types.Object:
+    """An open 3D Bézier curve, active: a line until it gets a bevel depth."""
+    data = bpy.data.curves.new(name, "CURVE")
+    data.dimensions = "3D"
+    spline = data.splines.new("BEZIER")
+    spline.bezier_points.add(1)
+    spline.bezier_points[1].co = (2.0, 0.0, 0.5)
+    for point in spline.bezier_points:
+        point.handle_left_type = point.handle_right_type = "AUTO"
+    obj = bpy.data.objects.new(name, data)
+    bpy.context.scene.collection.objects.link(obj)
+    activate(obj)
+    bpy.context.view_layer.update()
+    return obj
+
+
+def fit_poll_message() -> str:
+    assert not bpy.ops.object.curriculum_sdf_fit.poll()
+    with pytest.raises(RuntimeError) as refused:
+        bpy.ops.object.curriculum_sdf_fit()
+    return str(refused.value)
+
+
+def test_fit_is_disabled_with_a_reason_where_no_surface_can_come(addon, blank_scene):
+    activate(None)
+    assert "Select a mesh, curve, surface, text or metaball to fit" in fit_poll_message()
+    for name, data in (("Cam", bpy.data.cameras.new("Cam")), ("Nothing", None),
+                       ("Lamp", bpy.data.lights.new("Lamp", "POINT"))):
+        obj = bpy.data.objects.new(name, data)
+        bpy.context.scene.collection.objects.link(obj)
+        activate(obj)
+        assert f"{name} is a" in fit_poll_message()
+        assert "which has no surface" in fit_poll_message()
+    # A result whose source is gone: selecting that source is no advice.
+    gone = monkey("Gone · final")
+    gone["curriculum_sdf_source"] = "Gone"
+    activate(gone)
+    message = fit_poll_message()
+    assert "of fitting Gone, which is no longer in this file" in message
+    assert "select Gone" not in message
+    assert not bpy.data.collections  # the refusals made nothing
+
+
+def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, tiny_preset,
+                                                             tmp_path):
+    source, results = addon.addon.source, addon.addon.results
+    curve = bezier("Line")
+    assert bpy.ops.object.curriculum_sdf_fit.poll()  # it may get faces, so Fit says why not
+    with pytest.raises(RuntimeError, match="Line is a curve without faces; give it an "
+                                           "Extrude or Bevel Depth"):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset))
+    curve.data.bevel_depth = 0.3
+    bpy.context.view_layer.update()
+    assert len(source.source_mesh(bpy.context, curve).faces) > 100
+    text = bpy.data.curves.new("Text", "FONT")
+    text.body, text.extrude = "Hi", 0.1
+    metaball = bpy.data.metaballs.new("Ball")
+    metaball.elements.new().radius = 1.0  # MetaBall data has no shape keys
+    for data in (text, metaball):
+        obj = bpy.data.objects.new(data.name, data)
+        bpy.context.scene.collection.objects.link(obj)
+        bpy.context.view_layer.update()
+        assert len(source.source_mesh(bpy.context, obj).faces) > 50
+        assert source.evaluated_face_count(bpy.context, obj) > 0
+    # The whole way, worker included; the curve itself is not touched.
+    points = [tuple(p.co) for p in curve.data.splines[0].bezier_points]
+    activate(curve)
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU",
+                                             output_dir=str(tmp_path / "job")) == {"FINISHED"}
+    assert len(results.final_object("Line").data.polygons) > 0
+    assert [tuple(p.co) for p in curve.data.splines[0].bezier_points] == points
+    assert curve.type == "CURVE" and not results.is_result(curve)

@@ -291,9 +291,9 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
 ERRORS = {
     "no object": (["--object", "Nope"], False, "error: --object Nope: no such object", 2),
     "not a mesh": (["{blend}", "--object", "Camera"], True,
-                   "error: --object Camera: it is a camera, not a mesh", 2),
+                   "error: --object Camera: it is a camera, which has no surface to fit", 2),
     "an empty": (["{blend}", "--object", "Empty"], True,
-                 "error: --object Empty: it is an empty, not a mesh", 2),
+                 "error: --object Empty: it is an empty, which has no surface to fit", 2),
     "file missing": (["--mesh", "{dir}/missing.obj"], False, "error: --mesh", 2),
     "unreadable": (["--mesh", "{dir}/garbage.ply"], False, "error: --mesh", 2),
     "no mesh in file": (["--mesh", "{dir}/garbage.obj"], True,
