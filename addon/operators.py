@@ -213,6 +213,8 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     check_resolution("resolution", resolution)
     key = results.job_key(final)
     _ensure_idle(key, final[results.SOURCE_KEY])
+    if final.mode == "EDIT":
+        raise UserError(reextract_in_edit_mode(final))
     model = results.stored_path(final, results.MODEL_KEY)
     if model is None or not model.is_file():
         raise UserError(f"{final.name}: its model file is missing "
@@ -225,6 +227,13 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     run = results.ExtractRun(final, out, resolution)
     return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run,
                   (out.name,))
+
+
+def reextract_in_edit_mode(final: bpy.types.Object) -> str:
+    """Why Re-extract refuses ``final`` in Edit Mode (its poll and its start)."""
+    # Blender writes the edit data back over whatever mesh the object has when Edit Mode
+    # ends: a mesh swapped in meanwhile would silently become the old one again.
+    return f"{final.name} is in Edit Mode; leave Edit Mode first to re-extract it"
 
 
 def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
@@ -285,16 +294,16 @@ class _JobOperator:
         """FINISHED, or CANCELLED: with an error report when it failed, without one when the
         user stopped it (what run_fit.py reads as Ctrl+C)."""
         item = properties.progress(key)
-        if item is not None and item.error:
+        if item is None:
+            return {"FINISHED"}
+        if item.error:
             self.report({"ERROR"}, item.error)
             return {"CANCELLED"}
-        if item is not None and item.warning:
+        if item.warning:
             self.report({"WARNING"}, item.warning)
-        elif item is not None:
+        else:
             self.report({"INFO"}, f"{item.label}: {item.status}")
-            if item.status == "Cancelled":
-                return {"CANCELLED"}
-        return {"FINISHED"}
+        return {"CANCELLED"} if item.status == "Cancelled" else {"FINISHED"}
 
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
         job = jobs.get(self._key)
@@ -333,7 +342,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             cls.poll_message_set(status.problem)
             return False
         # What execute() would refuse without reading the mesh: no object, a camera, a
-        # result (fitting a fit is almost surely a slip).
+        # result (fitting a fit is almost surely a slip), a result in Edit Mode.
         problem = refusal(context.active_object)
         if problem:
             cls.poll_message_set(problem)
@@ -365,8 +374,12 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        if results.final_for(context.active_object) is None:
+        final = results.final_for(context.active_object)
+        if final is None:
             cls.poll_message_set("Fit the active object first (no final result with a model)")
+            return False
+        if final.mode == "EDIT":
+            cls.poll_message_set(reextract_in_edit_mode(final))
             return False
         return True
 

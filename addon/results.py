@@ -116,6 +116,17 @@ def find_source(source_name: str, library: str = "") -> bpy.types.Object | None:
                  and library_of(o) == library and not is_result(o)), None)
 
 
+def in_edit_mode(source_name: str, library: str = "") -> bpy.types.Object | None:
+    """A result object of this source that is in Edit Mode, if any.
+
+    Its mesh must be neither replaced nor removed: Blender writes the edit data back over
+    the object's mesh when Edit Mode ends, and frees it only then, so a swapped mesh is lost
+    and a removed object leaks it.
+    """
+    return next((o for o in bpy.data.objects
+                 if o.mode == "EDIT" and _belongs_to(o, source_name, library)), None)
+
+
 def result_collection(source_name: str, library: str = "") -> bpy.types.Collection | None:
     """The collection a fit of this source put its results in (found by its marker)."""
     return next((c for c in bpy.data.collections if _belongs_to(c, source_name, library)),
@@ -194,6 +205,7 @@ class FitRun:
         self.stages: dict[int, dict[str, Any]] = {}
         self.run_id = uuid.uuid4().hex  # unique also against runs saved in a .blend
         self.error = self.warning = ""
+        self.kept: list[str] = []  # earlier results left alone: they were in Edit Mode
         self.finished = False
         self.cancelled = False
         _runs[self.key] = self
@@ -270,6 +282,10 @@ class FitRun:
             item.warning = self.warning
         else:
             item.status, item.error = "Finished" if self.finished else "Stopped", ""
+        if self.kept and not item.error:
+            note = (f"{', '.join(self.kept)} stayed as your own (in Edit Mode when this fit's "
+                    "results arrived), no longer a result")
+            item.warning = f"{item.warning}; {note}" if item.warning else note
 
     def _follow_source(self) -> None:
         """Take the source's current name and library (the user may rename it mid-fit).
@@ -337,7 +353,14 @@ class FitRun:
         self._follow_source()
         for old in [o for o in bpy.data.objects
                     if _belongs_to(o, *self.ref) and o.get(RUN_KEY) != self.run_id]:
-            remove_object(old)
+            if old.mode == "EDIT":
+                # The user is editing it (Fit refuses to start then; this one entered Edit
+                # Mode mid-fit): removing it would leak its edit data. It becomes the
+                # user's object, like a copy whose mark they deleted.
+                unmark(old)
+                self.kept.append(old.name)
+            else:
+                remove_object(old)
         name = stage_object_name(self.ref[0], stage)
         collection = self._collection()
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
@@ -376,6 +399,12 @@ def push_undo(what: str) -> None:
     """
     if bpy.ops.ed.undo_push.poll():  # no undo stack in some background sessions
         bpy.ops.ed.undo_push(message=f"Curriculum SDF: {what}")
+
+
+def unmark(obj: bpy.types.Object) -> None:
+    """Make a result object an ordinary one: no fit finds, replaces or re-extracts it."""
+    for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, RUN_KEY, STAGE_KEY, FINAL_KEY, *PATH_KEYS):
+        obj.pop(key, None)
 
 
 def remove_object(obj: bpy.types.Object) -> None:
@@ -510,7 +539,14 @@ class ExtractRun:
         item = properties.progress(self.key, create=True)
         item.running = False
         obj = find_by_uid(self.uid)
-        if not (cancelled or self.error or error) and obj is not None and self.out.is_file():
+        if not (cancelled or self.error or error) and obj is not None and obj.mode == "EDIT":
+            # It entered Edit Mode while the worker ran: leaving it would write the old mesh
+            # back over the new one, under the new resolution's label.
+            self.error = (f"{obj.name} is in Edit Mode, so its mesh is unchanged; the "
+                          f"{self.resolution}³ mesh is in {self.out} (leave Edit Mode and "
+                          "Re-extract again to use it)")
+            item.status, item.error = "Not applied", self.error
+        elif not (cancelled or self.error or error) and obj is not None and self.out.is_file():
             replace_mesh(obj, self.out, self.resolution)
             push_undo(f"{obj.name} at {self.resolution}³")
             item.status, item.error = f"Re-extracted at {self.resolution}³", ""

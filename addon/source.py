@@ -15,7 +15,7 @@ from mathutils import Matrix
 
 from ..core.errors import UserError
 from ..core.mesh import Mesh, check_mesh
-from .results import SOURCE_KEY, find_source, is_result, source_of
+from .results import SOURCE_KEY, find_source, in_edit_mode, is_result, source_of
 
 
 def type_phrase(obj: bpy.types.Object) -> str:
@@ -44,6 +44,10 @@ def refusal(obj: bpy.types.Object | None) -> str:
             return (f"{obj.name} is a result of fitting {name}, which is no longer in this "
                     "file (deleted or renamed)")
         return f"{obj.name} is a result of fitting {name}; select {name} to fit it again"
+    editing = in_edit_mode(*source_of(obj))
+    if editing is not None:
+        # A refit replaces it, and Blender cannot free an object's edit data from here.
+        return f"{editing.name} is in Edit Mode; leave Edit Mode first, a refit replaces it"
     return ""
 
 

@@ -334,3 +334,68 @@ def fit_error(**kwargs) -> str:
     message = str(refused.value)
     assert "Traceback" not in message and message.count("\n") <= 1, message
     return message
+
+
+def edit(obj) -> None:
+    """Enter Edit Mode on ``obj`` as the Tab key does (it becomes the active object)."""
+    activate(obj)
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert obj.mode == "EDIT"
+
+
+def leave_edit_mode() -> None:
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_results_in_edit_mode_are_neither_swapped_nor_removed(addon, blank_scene, tiny_preset,
+                                                               tmp_path):
+    jobs, operators, results = addon.addon.jobs, addon.addon.operators, addon.addon.results
+    source = monkey("Ed")
+    activate(source)
+    out = tmp_path / "job"
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), output_dir=str(out),
+                                             device="CPU") == {"FINISHED"}
+    final = results.final_object("Ed")
+    faces = len(final.data.polygons)
+
+    # Edit Mode first: Re-extract and Fit (from the source too) are disabled and say why.
+    edit(final)
+    with pytest.raises(RuntimeError, match="Ed · final is in Edit Mode; leave Edit Mode"):
+        bpy.ops.object.curriculum_sdf_reextract(resolution=16)
+    with pytest.raises(UserErrorType(addon), match="in Edit Mode"):
+        operators.start_reextract(final, 16)
+    bpy.context.view_layer.objects.active = source
+    with pytest.raises(RuntimeError, match="Ed · final is in Edit Mode; leave Edit Mode"):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset))
+    with pytest.raises(UserErrorType(addon), match="in Edit Mode"):
+        operators.check_fit(bpy.context, source, preset=str(tiny_preset))
+    activate(final)
+    leave_edit_mode()
+    assert not list(out.glob("extract_*.log"))
+
+    # Edit Mode entered while the worker re-extracts: the mesh stays, and so does its label.
+    job = jobs.start(operators.start_reextract(final, 16))
+    edit(final)
+    tick_until(addon, lambda: jobs.get(job.key) is None)
+    item = progress("Ed")
+    assert item.status == "Not applied" and "in Edit Mode" in item.error
+    assert str(out / "final_16.ply") in item.error
+    leave_edit_mode()
+    assert final["resolution"] == 32 and len(final.data.polygons) == faces
+
+    # Edit Mode entered mid-refit: the edited object stays, as the user's own, whole.
+    job = jobs.start(operators.start_fit(bpy.context, source, preset=str(tiny_preset),
+                                         output_dir=str(out), device="CPU"))
+    edit(final)
+    tick_until(addon, lambda: jobs.get(job.key) is None)
+    assert final.mode == "EDIT" and not results.is_result(final)
+    assert results.MODEL_KEY not in final and len(final.data.polygons) == faces
+    assert "Ed · final stayed as your own" in progress("Ed").warning
+    new_final = results.final_object("Ed")
+    assert new_final is not None and new_final != final
+    assert [o[results.STAGE_KEY] for o in results.result_objects("Ed")] == [1, 2]
+    assert not [m.name for m in bpy.data.meshes if m.users == 0]
+    leave_edit_mode()
+    assert len(final.data.polygons) == faces
+
+
