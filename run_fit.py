@@ -291,16 +291,22 @@ def first_complaint(log: str) -> str:
 
 
 class Interrupt:
-    """Ctrl+C: a KeyboardInterrupt, but never inside a Blender operator.
+    """Ctrl+C or SIGTERM: a KeyboardInterrupt, but never inside a Blender operator.
+
+    SIGTERM is what `timeout`, a render farm or a shutdown sends; it stops the run as
+    Ctrl+C does (`python -m core fit` does the same), so the job folder is a cancelled
+    fit's or gone, and a retry into it is not refused.
 
     Blender runs an operator's Python (poll, execute, file handlers) in callbacks that print
     an exception escaping them as a traceback and turn it into an unrelated error. Inside
-    :meth:`deferred`, Ctrl+C is only recorded (and ``on_request`` asks the running fit to
-    stop); it is raised once the operator has returned. After the first Ctrl+C, SIGINT is
-    ignored: a second one, or the copy `timeout -s INT` sends the whole process group, must
-    not interrupt the clean-up. Installed by run_fit itself, so that plain Python and
-    background Blender, which has a SIGINT handler of its own, behave the same.
+    :meth:`deferred`, a stop is only recorded (and ``on_request`` asks the running fit to
+    stop); it is raised once the operator has returned. After the first stop, both signals
+    are ignored: a second one, or the copy `timeout -s INT` sends the whole process group,
+    must not interrupt the clean-up. Installed by run_fit itself, so that plain Python and
+    background Blender, which has handlers of its own, behave the same.
     """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.requested = False
@@ -308,10 +314,12 @@ class Interrupt:
         self._on_request: Callable[[], None] | None = None
 
     def install(self) -> None:
-        signal.signal(signal.SIGINT, self._handle)
+        for signum in self.SIGNALS:
+            signal.signal(signum, self._handle)
 
     def _handle(self, _signum: int, _frame: object) -> None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for signum in self.SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
         self.requested = True
         if not self._deferring:
             raise KeyboardInterrupt

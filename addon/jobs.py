@@ -150,12 +150,14 @@ class Job:
         returncode = self.process.wait()
         if self.process.stdin and not self.process.stdin.closed:
             self.process.stdin.close()
-        # Ctrl+C at a terminal reaches the worker too: it exits as cancelled, or is killed
-        # or stops with a KeyboardInterrupt (status 1) if it arrives before its Python can
-        # turn it into a clean cancel, maybe before run() has seen the stop it asked for.
-        # The user stopped it either way.
-        self.cancelled = (self.cancelled or returncode in (EXIT_CANCELLED, -signal.SIGINT)
-                          or (returncode != 0 and _stop_requested))
+        # Ctrl+C at a terminal reaches the worker too (as SIGTERM does where a farm or a
+        # shutdown stops the process group): it exits as cancelled, or is killed or stops
+        # with a KeyboardInterrupt (status 1) if it arrives before its Python can turn it
+        # into a clean cancel, maybe before run() has seen the stop it asked for. The user
+        # stopped it either way; not so a worker that stop() ended after a failure.
+        stopped_by = (EXIT_CANCELLED, -signal.SIGINT, -signal.SIGTERM)
+        self.cancelled = self.cancelled or (not self.error and (
+            returncode in stopped_by or (returncode != 0 and _stop_requested)))
         if returncode != 0 and not self.cancelled and not self.error:
             tail = self.stderr_tail()
             # Negative: killed by a signal (POSIX), e.g. the out-of-memory killer.

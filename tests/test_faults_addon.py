@@ -161,6 +161,18 @@ def test_ctrl_c_reaching_the_worker_is_a_cancel_not_a_failure(addon, suzanne, sl
     assert_nothing_left(out)
 
 
+def test_sigterm_reaching_a_starting_worker_is_a_cancel(addon, suzanne, slow_preset,
+                                                        tmp_path):
+    # A farm or a shutdown stops the process group: the worker may get SIGTERM before its
+    # Python can turn it into a clean cancel, and dies of it.
+    job = start(addon, suzanne, slow_preset, tmp_path / "job")
+    job.process.send_signal(signal.SIGTERM)
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
+    assert job.process.returncode == -signal.SIGTERM
+    assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
+    assert_nothing_left(tmp_path / "job")
+
+
 @pytest.fixture
 def limited_python(addon, tmp_path):
     """Make a "Python for training" that runs this Python under given rlimits."""

@@ -453,9 +453,11 @@ def test_job_folders_are_unique_per_object(addon, tmp_path: Path) -> None:
 # --- Ctrl+C -----------------------------------------------------------------------------
 
 
-def interrupted_run(out: Path, when: str, slow_preset: Path) -> subprocess.CompletedProcess:
-    """run_fit --demo, sent SIGINT as `timeout -s INT` does (the process group, then the
-    process itself) once a stdout line starts with ``when``."""
+def interrupted_run(out: Path, when: str, slow_preset: Path,
+                    how: signal.Signals = signal.SIGINT) -> subprocess.CompletedProcess:
+    """run_fit --demo, stopped once a stdout line starts with ``when``: SIGINT as
+    `timeout -s INT` sends it (the process group, then the process itself), SIGTERM as
+    `kill PID` or a render farm does (the process only)."""
     process = subprocess.Popen(
         [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
@@ -464,8 +466,9 @@ def interrupted_run(out: Path, when: str, slow_preset: Path) -> subprocess.Compl
     for line in process.stdout:
         seen.append(line)
         if line.startswith(when):
-            os.killpg(process.pid, signal.SIGINT)
-            os.kill(process.pid, signal.SIGINT)
+            if how == signal.SIGINT:
+                os.killpg(process.pid, signal.SIGINT)
+            os.kill(process.pid, how)
             break
     stdout, stderr = process.communicate(timeout=TIMEOUT)
     # The worker went with it: nothing is left in the process group.
@@ -475,9 +478,14 @@ def interrupted_run(out: Path, when: str, slow_preset: Path) -> subprocess.Compl
                                        "".join(seen) + stdout, stderr)
 
 
-def test_ctrl_c_mid_fit_keeps_a_cancelled_job_folder(workdir: Path, slow_preset: Path) -> None:
-    out = workdir / "interrupted"
-    result = interrupted_run(out, "stage 1/", slow_preset)
+STOPS = pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM], ids=["int", "term"])
+
+
+@STOPS
+def test_ctrl_c_mid_fit_keeps_a_cancelled_job_folder(workdir: Path, slow_preset: Path,
+                                                     how: signal.Signals) -> None:
+    out = workdir / f"interrupted-{how.name}"
+    result = interrupted_run(out, "stage 1/", slow_preset, how)
     assert result.returncode == 130, result.stdout + result.stderr
     assert result.stderr.splitlines() == ["cancelled"], result.stderr
     assert "Traceback" not in result.stdout
@@ -488,10 +496,12 @@ def test_ctrl_c_mid_fit_keeps_a_cancelled_job_folder(workdir: Path, slow_preset:
     assert (out / "meshes" / "stage_1.ply").is_file() and not temporaries(out)
 
 
-def test_ctrl_c_before_training_leaves_no_folder(workdir: Path, slow_preset: Path) -> None:
-    out = workdir / "interrupted-early"
+@STOPS
+def test_ctrl_c_before_training_leaves_no_folder(workdir: Path, slow_preset: Path,
+                                                 how: signal.Signals) -> None:
+    out = workdir / f"interrupted-early-{how.name}"
     # The worker is only starting (importing torch): it has not written anything yet.
-    result = interrupted_run(out, "Suzanne: fitting", slow_preset)
+    result = interrupted_run(out, "Suzanne: fitting", slow_preset, how)
     assert result.returncode == 130, result.stdout + result.stderr
     assert result.stderr.splitlines() == ["cancelled"], result.stderr
     assert not out.exists()
