@@ -124,6 +124,7 @@ class Outputs:
     render: Path | None
     new_folders: tuple[Path, ...] = ()  # output folders this run would create
     out: Path | None = None
+    folder_option: str = "--out"  # the option export_dir comes from, for messages
 
     def remove_empty_new_folders(self) -> None:
         """After a failed run: no empty folder of ours is left behind."""
@@ -179,7 +180,8 @@ class Outputs:
         export_dir = pick(args.export_dir, "meshes")
         new_folders = tuple(f for f in (export_dir, out) if f is not None and not f.exists())
         outputs = cls(pick(args.save, "scene.blend"), export_dir,
-                      pick(args.render, "contact_sheet.png"), new_folders, out)
+                      pick(args.render, "contact_sheet.png"), new_folders, out,
+                      "--export-dir" if args.export_dir else "--out")
         if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
             raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
         if outputs.render is not None and outputs.render.suffix.lower() != ".png":
@@ -473,11 +475,12 @@ class Session:
         self.contact_sheet = module("addon.contact_sheet")
 
     def fit(self, obj: bpy.types.Object, options: dict[str, object],
-            output_dir: Path | None) -> None:
+            output_dir: Path | None, option: str = "--out") -> None:
         """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
         ``options`` are the operator's own overrides (preset, resolution, seed, device,
-        overwrite).
+        overwrite); ``option`` is the one ``output_dir`` came from, named in messages
+        where the add-on says Output Folder.
         """
         import bpy
 
@@ -499,7 +502,7 @@ class Session:
                 result = bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""),
                                                            **options)
             except RuntimeError as exc:
-                message = _one_line(exc)
+                message = _one_line(exc).replace(self.operators.OUTPUT_FOLDER, option)
                 if not message.startswith(f"{name}:"):
                     message = f"{name}: {message}"
                 # No progress entry: the operator refused the input before any worker ran.
@@ -658,7 +661,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     for obj, folder in zip(targets, folders, strict=True):
         made = folder is not None and not folder.exists()
         try:
-            session.fit(obj, options, folder)
+            session.fit(obj, options, folder, outputs.folder_option)
         except (KeyboardInterrupt, FitCancelled):
             if folder is not None:
                 discard_unstarted(session, folder, made)

@@ -6,6 +6,7 @@ carries that line from wherever the problem is found.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -33,6 +34,8 @@ from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_
 from . import deps, jobs, presets, properties, results
 from .source import refusal, source_mesh
 
+# The Fit operator's name for output_dir, in messages; run_fit.py puts its own option there.
+OUTPUT_FOLDER = "Output Folder"
 # "//" is the .blend's folder (output_folder); Blender 5 warns about it unless told so, and
 # older versions do not know the option.
 _BLEND_RELATIVE = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (5, 0) else set()
@@ -54,29 +57,37 @@ def output_folder(output_dir: str) -> Path | None:
     if not output_dir:
         return None
     if output_dir.startswith("//") and not bpy.data.filepath:
-        raise UserError(f"Output Folder {output_dir}: relative to the .blend ('//'), but this "
+        raise UserError(f"{OUTPUT_FOLDER} {output_dir}: relative to the .blend ('//'), but this "
                         "file is not saved yet; save it first or give an absolute folder")
     return Path(os.path.abspath(os.path.expanduser(bpy.path.abspath(output_dir))))
 
 
-def check_output_folder(folder: Path, overwrite: bool) -> None:
+def check_output_folder(folder: Path, overwrite: bool) -> frozenset[str]:
     """``folder`` can be made and written, and holds nothing the fit could replace unless
-    it is an earlier job folder of this add-on's or ``overwrite`` says so.
+    it is an earlier job folder of this add-on's or ``overwrite`` says so. Returns the
+    names it holds.
 
     The worker writes there with --overwrite, which would silently replace a final.ply or
     model.pt of the user's own.
     """
     try:
-        check_output_dir(folder, overwrite=True, option="Output Folder")
-        names = folder_content(folder)
+        check_output_dir(folder, overwrite=True, option=OUTPUT_FOLDER)
+        names = frozenset(folder_content(folder))
     except OSError as exc:  # a folder that cannot be listed
         raise UserError(f"{folder}: cannot read it ({exc.strerror or exc})") from None
     ours = {INPUT_MESH, WORKER_LOG} <= names and all(is_fit_output(n, JOB_FILES) for n in names)
     if names and not ours and not overwrite:
         raise UserError(f"{folder}: already holds files and is not an earlier job folder of "
                         "this add-on (the fit would replace any final.ply, model.pt, "
-                        "report.json or stage_N.ply there); choose another Output Folder, or "
-                        "set the operator's overwrite (run_fit: --overwrite)")
+                        f"report.json or stage_N.ply there); choose another {OUTPUT_FOLDER}, "
+                        "or set the operator's overwrite (run_fit: --overwrite)")
+    return names
+
+
+def folder_busy(folder: Path) -> UserError:
+    """The refusal of a folder that another fit is writing to (in this Blender or not)."""
+    return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
+                     f"choose another {OUTPUT_FOLDER}")
 
 
 def job_folder(source_name: str, folder: Path | None = None) -> Path:
@@ -106,7 +117,7 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
     key, ref = results.source_key(source), results.source_of(source)
     for job in jobs.running():
         if job.key != key and job.log_path.parent.resolve() == folder:
-            raise UserError(f"{folder}: another fit is writing there; choose another folder")
+            raise folder_busy(folder)
     for obj in bpy.data.objects:
         if not results.is_result(obj) or results.source_of(obj) == ref:
             continue
@@ -134,6 +145,10 @@ class FitPlan:
     seed: int
     mesh: Mesh
     folder: Path | None
+    # What ``folder`` held when checked: anything new there when the fit takes it was
+    # written by another fit meanwhile.
+    content: frozenset[str] = frozenset()
+    overwrite: bool = False
 
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
@@ -153,8 +168,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     _ensure_idle(results.source_key(source), source.name)
     folder = output_folder(output_dir)
     check_folder_free(source, folder)
-    if folder is not None:
-        check_output_folder(folder, overwrite)
+    content = check_output_folder(folder, overwrite) if folder is not None else frozenset()
     status = deps.status()
     if not status.ok:
         raise UserError(status.problem)
@@ -169,7 +183,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     return FitPlan(schedule, stage_resolution, resolution,
                    settings.device if device == "SETTINGS" else device,
                    settings.seed if seed < 0 else seed, source_mesh(context, source),
-                   folder)
+                   folder, content, overwrite)
 
 
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
@@ -178,16 +192,29 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
     """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
     plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
                      seed=seed, output_dir=output_dir, overwrite=overwrite)
+    made = plan.folder is not None and not plan.folder.exists()
     folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
     try:
-        write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
+        # Held while the input is written: another fit's worker holds the folder as long as
+        # it runs, and another add-on or run_fit holds it while it writes its own input.
+        with contextlib.ExitStack() as held:
+            try:
+                held.enter_context(hold_folder(folder))
+            except UserError:
+                raise folder_busy(folder) from None
+            if plan.folder is not None and not plan.overwrite:
+                # A fit that began after the check and already released the folder (its
+                # worker done, or not yet started): this one would replace its files.
+                if folder_content(folder) - plan.content:
+                    raise folder_busy(folder)
+            write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
     except BaseException as exc:
         # Nothing of a fit that never started stays: our own job folder goes, a given one
-        # if still empty.
+        # made here if still empty (not one that existed: another fit may have just made it).
         if plan.folder is None:
             shutil.rmtree(folder, ignore_errors=True)
-        elif not any(folder.iterdir()):
+        elif made and not any(folder.iterdir()):
             folder.rmdir()
         if isinstance(exc, OSError):
             raise UserError(f"cannot write {mesh_path}: {exc.strerror or exc}") from None
@@ -323,7 +350,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     bl_options = {"REGISTER"}
 
     preset: StringProperty(name="Preset", description="Preset name or TOML path ('' = panel)")
-    output_dir: StringProperty(name="Output Folder", subtype="DIR_PATH",
+    output_dir: StringProperty(name=OUTPUT_FOLDER, subtype="DIR_PATH",
                                description="Where the worker writes ('' = a new job folder)",
                                options=_BLEND_RELATIVE)
     resolution: IntProperty(name="Final Resolution", default=0, min=0, max=MAX_RESOLUTION,

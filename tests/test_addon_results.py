@@ -399,3 +399,36 @@ def test_results_in_edit_mode_are_neither_swapped_nor_removed(addon, blank_scene
     assert len(final.data.polygons) == faces
 
 
+def test_a_folder_another_fit_holds_or_wrote_meanwhile_is_refused_untouched(
+        addon, blank_scene, tiny_preset, tmp_path, monkeypatch):
+    from curriculum_sdf.core.fileutil import hold_folder
+
+    operators = addon.addon.operators
+    activate(monkey("Late"))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "input.ply").write_bytes(b"the other fit's mesh")
+    # Another process's fit (its worker, run_fit, another Blender) holds the folder.
+    with hold_folder(other):
+        message = fit_error(preset=str(tiny_preset), output_dir=str(other), overwrite=True)
+    assert message.strip().endswith(f"{other}: another fit is writing to this folder; wait "
+                                    "for it or choose another Output Folder")
+    assert sorted(p.name for p in other.iterdir()) == ["input.ply"]  # no worker.log either
+    assert (other / "input.ply").read_bytes() == b"the other fit's mesh"
+
+    # Another fit wrote its input after this one's checks and let go of the folder again
+    # (its worker not yet started, or already done).
+    empty = tmp_path / "empty"
+    check_fit = operators.check_fit
+
+    def then_another_fit_writes(*args, **kwargs):
+        plan = check_fit(*args, **kwargs)
+        empty.mkdir()
+        (empty / "input.ply").write_bytes(b"the other fit's mesh")
+        return plan
+
+    monkeypatch.setattr(operators, "check_fit", then_another_fit_writes)
+    message = fit_error(preset=str(tiny_preset), output_dir=str(empty))
+    assert "another fit is writing to this folder" in message
+    assert (empty / "input.ply").read_bytes() == b"the other fit's mesh"
+    assert not bpy.context.window_manager.curriculum_sdf.jobs  # nothing ever started

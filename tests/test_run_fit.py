@@ -527,3 +527,28 @@ def test_a_fit_without_a_final_surface_fails_and_saves_nothing(workdir: Path) ->
     # No scene, no contact sheet; the job folder keeps the model and the report.
     assert [p.name for p in out.iterdir()] == ["meshes"]
     assert (out / "meshes" / "model.pt").is_file() and not (out / "meshes" / "final.ply").exists()
+def test_a_folder_another_fit_holds_is_refused_by_its_option(workdir: Path) -> None:
+    from core.fileutil import hold_folder
+
+    # Another run's fit writes there (a farm retrying a task that still runs).
+    export = workdir / "held-export"
+    export.mkdir()
+    (workdir / "held-out" / "meshes").mkdir(parents=True)
+    runs = {}
+    with hold_folder(export), hold_folder(workdir / "held-out" / "meshes"):
+        for option, folder, extra in (("--export-dir", export, []),
+                                      ("--out", workdir / "held-out", ["--overwrite"])):
+            runs[option] = subprocess.Popen(
+                [sys.executable, SCRIPT, "--demo", "--preset", workdir / "micro.toml",
+                 option, folder, *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+        done = {option: (p.communicate(timeout=TIMEOUT), p.returncode)
+                for option, p in runs.items()}
+    for option, ((stdout, stderr), status) in done.items():
+        # Nothing ran and nothing was written: a mistake found before any fit (2).
+        assert status == 2, stdout + stderr
+        assert stderr.splitlines()[-1].endswith(
+            f"another fit is writing to this folder; wait for it or choose another {option}")
+    assert not list(export.iterdir())
+    assert [p.name for p in (workdir / "held-out").iterdir()] == ["meshes"]
+    assert not list((workdir / "held-out" / "meshes").iterdir())
