@@ -57,7 +57,8 @@ class ScriptError(Exception):
 
 
 class FitFailed(Exception):
-    """A fit that started and did not finish (exit 1, not a usage problem)."""
+    """A fit that started and did not finish, or its results that could not be written
+    (exit 1, not a usage problem: the checks before any fit passed)."""
 
 
 class FitCancelled(Exception):
@@ -439,7 +440,10 @@ def job_folders(session: Session, objects: Sequence[bpy.types.Object],
 
 
 def _one_line(exc: BaseException) -> str:
-    """bpy.ops turns an operator's error report into "Error: message\\n"."""
+    """bpy.ops turns an operator's error report into "Error: message\\n"; an OSError says
+    why without its errno and file name, which the message gives already."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
     return (lines[-1] if lines else type(exc).__name__).removeprefix("Error: ")
 
@@ -532,17 +536,50 @@ def save_blend(path: Path) -> None:
     """Save to a temporary file beside ``path``, then replace it: never a half-written file."""
     import bpy
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.blend")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         # copy=True: the session keeps its own file path; the temp name never becomes it.
         with INTERRUPT.deferred(), quiet_reports():
             bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
+            readable = _reads_back(tmp)
+        if not readable:
+            raise FitFailed(f"--save {path}: cannot write it (the file came out cut short; "
+                            "is the disk full?)")
         os.replace(tmp, path)
     except (RuntimeError, OSError) as exc:
-        raise ScriptError(f"--save {path}: cannot write it ({_one_line(exc)})") from None
+        # After the fits (a disk that filled up meanwhile): a failed run, not a mistake.
+        raise FitFailed(f"--save {path}: cannot write it ({_one_line(exc)})") from None
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+
+
+def _reads_back(blend: Path) -> bool:
+    """Whether Blender can read the .blend it has just written.
+
+    Blender reports success for a file that a write cut short (a full disk, a file size
+    limit: a short write is no error to it), which then opens as "Missing DNA block".
+    """
+    import bpy
+
+    try:
+        with bpy.data.libraries.load(str(blend)):  # the file's index only; links nothing
+            pass
+    except OSError:
+        return False
+    return True
+
+
+def render_sheet(session: Session, targets: Sequence[bpy.types.Object], path: Path
+                 ) -> tuple[int, int]:
+    """The contact sheet of the fitted ``targets``; one that cannot be rendered or written
+    fails the run (exit 1, as --save)."""
+    try:
+        with INTERRUPT.deferred():  # a render runs Python callbacks too: seconds at most
+            return session.contact_sheet.render(targets, path)
+    except (RuntimeError, OSError, session.errors.UserError) as exc:
+        raise FitFailed(f"--render {path}: cannot write it ({_one_line(exc)})") from None
 
 
 def open_scene(args: argparse.Namespace) -> None:
@@ -669,8 +706,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     # Fitting makes each source active in turn; the user's choice comes back.
     view_layer.objects.active = active
     if outputs.render is not None:
-        with INTERRUPT.deferred():  # a render runs Python callbacks too: seconds at most
-            width, height = session.contact_sheet.render(targets, outputs.render)
+        width, height = render_sheet(session, targets, outputs.render)
         print(f"contact sheet ({width}x{height}): {outputs.render}", flush=True)
     if outputs.save is not None:
         save_blend(outputs.save)

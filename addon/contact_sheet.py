@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,8 @@ TEXT_COLOR = (0.08, 0.08, 0.08, 1.0)
 MARGIN = 1.18  # panel width / widest mesh, as seen by the camera
 LABEL_SIZE = 0.075  # text height / panel width
 LABEL_LINES = 4
+# The last 12 bytes of every PNG: the empty IEND chunk and its CRC.
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,12 @@ def render(sources: Sequence[bpy.types.Object | str], path: str | Path) -> tuple
         with atomic_path(path) as tmp:
             # save_render: the scene's PNG settings, and no "Saved: <temporary name>" line.
             bpy.data.images["Render Result"].save_render(tmp, scene=scene)
+            # It reports no error for a file a write cut short (a full disk, a file size
+            # limit); a PNG ends with its IEND chunk.
+            with open(tmp, "rb") as png:
+                png.seek(max(0, os.path.getsize(tmp) - len(_PNG_END)))
+                if png.read() != _PNG_END:
+                    raise UserError("the image came out cut short; is the disk full?")
     finally:
         _remove(scene, made)
     return width, height

@@ -23,7 +23,7 @@ from core.fileutil import LOCK_NAME
 from core.ply import read_ply
 
 from .conftest import tiny_schedule_toml
-from .helpers import ROOT, temporaries
+from .helpers import ROOT, temporaries, with_limits
 
 pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
@@ -527,6 +527,33 @@ def test_a_fit_without_a_final_surface_fails_and_saves_nothing(workdir: Path) ->
     # No scene, no contact sheet; the job folder keeps the model and the report.
     assert [p.name for p in out.iterdir()] == ["meshes"]
     assert (out / "meshes" / "model.pt").is_file() and not (out / "meshes" / "final.ply").exists()
+
+
+def test_outputs_that_cannot_be_written_after_the_fit_fail_the_run(workdir: Path) -> None:
+    import resource
+
+    # 150 KB per file: every file of the fit fits, the .blend (~270 KB) and the contact
+    # sheet (~600 KB) do not, and Blender reports no error for a file cut short.
+    out = workdir / "write-fails"
+    outputs = {"save": (out / "scene.blend", "file"), "render": (out / "sheet.png", "image")}
+    runs = {option: subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", workdir / "micro.toml", "--resolution",
+         "16", "--export-dir", out / option, f"--{option}", path],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=os.environ.copy(), preexec_fn=with_limits({resource.RLIMIT_FSIZE: 150_000}))
+        for option, (path, _) in outputs.items()}
+    for option, process in runs.items():
+        stdout, stderr = process.communicate(timeout=TIMEOUT)
+        # The checks before the fit passed: a failed run (1), not a mistake (2).
+        assert process.returncode == 1, stdout + stderr
+        path, what = outputs[option]
+        assert stderr.splitlines()[-1] == (f"error: --{option} {path}: cannot write it (the "
+                                           f"{what} came out cut short; is the disk full?)")
+        assert "Traceback" not in stdout + stderr
+        assert (out / option / "final.ply").is_file()  # the fit itself is kept
+    assert sorted(p.name for p in out.iterdir()) == ["render", "save"]  # nothing cut short
+
+
 def test_a_folder_another_fit_holds_is_refused_by_its_option(workdir: Path) -> None:
     from core.fileutil import hold_folder
 
