@@ -635,7 +635,8 @@ def check_device(session: Session, args: argparse.Namespace) -> None:
     if device != "CUDA":
         return
     python = session.deps.training_python()
-    if not any(d.startswith("cuda") for d in session.deps.torch_devices(python)):
+    # Before check_fit, which asks the same (cached) question in the panel's words.
+    if not session.deps.has_cuda(python):
         where = "--device cuda" if args.device else "device CUDA (the scene's setting)"
         raise ScriptError(f"{where}: the torch of {python.executable} sees no CUDA device; "
                           "use --device cpu or auto")
@@ -688,11 +689,11 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         bpy.context.scene.curriculum_sdf.layout = args.layout.upper().replace("-", "_")
     targets = fit_targets(session, args)
     folders = job_folders(session, targets, outputs.export_dir)
-    # Every object's evaluated mesh and the device, before the first fit: a run must not
+    # The device and every object's evaluated mesh, before the first fit: a run must not
     # fit one object for minutes and then refuse the next.
+    check_device(session, args)
     for obj, folder in zip(targets, folders, strict=True):
         session.operators.check_fit(bpy.context, obj, output_dir=str(folder or ""), **options)
-    check_device(session, args)
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
     for obj, folder in zip(targets, folders, strict=True):

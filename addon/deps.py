@@ -138,20 +138,26 @@ class Status:
 
 
 _status_cache: dict[tuple[str, str], Status] = {}
+_devices_cache: dict[tuple[str, str], list[str]] = {}  # torch_devices' answers
 
 
 def forget_status() -> None:
     """Drop cached answers after the interpreter or the installed packages changed."""
     _status_cache.clear()
+    _devices_cache.clear()
 
 
 def status() -> Status:
     """Whether the training Python can run the worker; cached because poll() asks on redraws."""
     python = training_python()
-    key = (python.executable, python.env.get("PYTHONPATH", ""))
+    key = _cache_key(python)
     if key not in _status_cache:
         _status_cache[key] = _probe_missing(python)
     return _status_cache[key]
+
+
+def _cache_key(python: TrainingPython) -> tuple[str, str]:
+    return python.executable, python.env.get("PYTHONPATH", "")
 
 
 def _probe_missing(python: TrainingPython) -> Status:
@@ -202,9 +208,22 @@ def describe_check(stdout: str) -> str:
 def torch_devices(python: TrainingPython) -> list[str]:
     """The devices the training Python's torch can use ("cpu", "cuda:0 <name>", …).
 
-    Blocks while that Python imports torch (seconds): for headless runs, which check a
-    device before training rather than after the worker started.
+    The first answer for an interpreter blocks while it imports torch (seconds); it is
+    cached until the interpreter or its packages change (:func:`forget_status`).
     """
+    key = _cache_key(python)
+    if key not in _devices_cache:
+        _devices_cache[key] = _probe_devices(python)
+    return list(_devices_cache[key])
+
+
+def has_cuda(python: TrainingPython) -> bool:
+    """Whether the training Python's torch sees a CUDA device: a fit asking for one is
+    refused before anything is made, not by the worker after seconds."""
+    return any(d.startswith("cuda") for d in torch_devices(python))
+
+
+def _probe_devices(python: TrainingPython) -> list[str]:
     try:
         result = subprocess.run(
             check_command(python), cwd=EXTENSION_ROOT, env=python.env, capture_output=True,

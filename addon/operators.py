@@ -180,10 +180,16 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
         stage_resolution, resolution = settings.stage_resolution, resolution or settings.resolution
     check_resolution("final resolution", resolution)
     check_resolution("preview resolution", stage_resolution)
-    return FitPlan(schedule, stage_resolution, resolution,
-                   settings.device if device == "SETTINGS" else device,
-                   settings.seed if seed < 0 else seed, source_mesh(context, source),
-                   folder, content, overwrite)
+    mesh = source_mesh(context, source)
+    device = settings.device if device == "SETTINGS" else device
+    # Last: the first answer takes seconds (the training Python imports torch). The worker
+    # would refuse it too, but after seconds, in its command line's words, with a job folder.
+    python = deps.training_python()
+    if device == "CUDA" and not deps.has_cuda(python):
+        raise UserError(f"Device is CUDA, but the torch of {python.executable} sees no CUDA "
+                        "device; set Device to CPU or Auto")
+    return FitPlan(schedule, stage_resolution, resolution, device,
+                   settings.seed if seed < 0 else seed, mesh, folder, content, overwrite)
 
 
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",

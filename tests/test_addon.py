@@ -383,6 +383,28 @@ def test_check_reports_torch_and_devices_of_the_training_python(addon):
         set_training_python(addon, "")
 
 
+def test_cuda_without_cuda_is_refused_up_front_in_the_panels_words(addon, suzanne,
+                                                                   tiny_preset):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this torch has CUDA")
+    jobs_folder = addon.addon.deps.user_folder("jobs")
+    before = set(jobs_folder.iterdir())
+    # A .blend saved on a GPU workstation, opened on a machine without one.
+    bpy.context.scene.curriculum_sdf.device = "CUDA"
+    with pytest.raises(RuntimeError, match=r"Device is CUDA, but the torch of .* sees no CUDA "
+                                           r"device; set Device to CPU or Auto") as refused:
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset))
+    assert "--device" not in str(refused.value)
+    assert set(jobs_folder.iterdir()) == before and not bpy.data.collections
+    assert not addon.addon.jobs.running() and progress_entries() == []
+
+
+def progress_entries() -> list[str]:
+    return [item.name for item in bpy.context.window_manager.curriculum_sdf.jobs]
+
+
 def test_install_refuses_offline_and_reports_pip_failure(addon, monkeypatch, tmp_path):
     deps = addon.addon.deps
     system = bpy.context.preferences.system
