@@ -462,12 +462,13 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
                 schedule, "extraction", resolution=settings.stage_resolution,
                 final_resolution=settings.resolution,
             )
-            path = presets.save(schedule, self.name.strip())
+            path, replaced = presets.save(schedule, self.name)
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         settings.preset = path.stem
-        self.report({"INFO"}, f"Saved preset {path.stem} ({path})")
+        self.report({"INFO"}, f"{'Replaced' if replaced else 'Saved'} preset {path.stem} "
+                              f"({path})")
         return {"FINISHED"}
 
 

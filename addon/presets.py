@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import json
 import re
+import unicodedata
 from pathlib import Path
 from typing import Any
 
 from ..core import schedule as core_schedule
 from ..core.errors import UserError
-from ..core.fileutil import atomic_path
+from ..core.fileutil import WINDOWS_DEVICES, atomic_path
 from .deps import user_folder
 
 DEFAULT = "preview"
@@ -55,31 +56,67 @@ def find(name: str) -> dict[str, Any] | None:
     return next((p for p in available() if p["name"] == name), None)
 
 
-def save(schedule: core_schedule.Schedule, name: str) -> Path:
-    """Write ``schedule`` as user preset ``name``, checked by loading it back.
+# Characters some file system refuses in a name (Windows' reserved ones, both separators);
+# "<" also marks the menu's entry for a missing preset (MISSING).
+_NOT_IN_NAMES = frozenset('/\\:*?"<>|')
+
+
+def check_name(typed: str) -> str:
+    """The preset name a user typed, made canonical (NFC, no spaces around it, no ".toml");
+    raises UserError, in one line, where a file could not have it on every system.
+
+    Letters of any script are fine, as in core.fileutil.folder_name; so is any printable
+    character but the few that file systems reserve.
+    """
+    typed = unicodedata.normalize("NFC", typed.strip())
+    name = re.sub(r"\.toml$", "", typed, flags=re.IGNORECASE).strip()
+    if not name:
+        raise UserError("preset name: give the preset a name")
+    bad = next((c for c in name if c in _NOT_IN_NAMES
+                or unicodedata.category(c)[0] in "CZ" and c != " "), None)
+    if bad is not None:
+        raise UserError(f"preset name {name!r}: {bad!r} cannot be in a file name on every "
+                        "system; use letters of any script, digits, spaces, '_', '-' or '.'")
+    if name.startswith("."):
+        raise UserError(f"preset name {name!r}: it must not start with '.' (a hidden file)")
+    if core_schedule.is_preset_path(name):
+        raise UserError(f"preset name {typed!r}: a name, not a file name; leave out "
+                        "the .toml")
+    if name.split(".")[0].rstrip(" ").casefold() in WINDOWS_DEVICES:
+        raise UserError(f"preset name {name!r}: Windows keeps this name for a device; "
+                        "choose another name")
+    if len(name) > MAX_NAME_CHARS or len(name.encode()) > MAX_NAME_BYTES:
+        raise UserError(f"preset name {name[:20]}…: at most {MAX_NAME_CHARS} characters "
+                        f"and {MAX_NAME_BYTES} bytes (got {len(name)} and "
+                        f"{len(name.encode())})")
+    return name
+
+
+def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
+    """Write ``schedule`` as user preset ``name``, checked by loading it back; returns its
+    path and whether it replaced a preset of that name (as Blender's presets do).
 
     A ".toml" the user typed is dropped: the name must load as a name, and a name ending
     in .toml would be read as a file path. Everything that could refuse the name is
     checked before the file is written, and the file is loaded before it replaces one.
     """
-    typed = name.strip()
-    name = re.sub(r"\.toml$", "", typed, flags=re.IGNORECASE)
-    if not re.fullmatch(r"[\w.-]+", name) or name.startswith("."):
-        raise UserError(f"preset name {name!r}: use letters, digits, '_', '-' or '.'")
-    if core_schedule.is_preset_path(name):
-        raise UserError(f"preset name {typed!r}: a name, not a file name; leave out "
-                        "the .toml")
-    if len(name) > MAX_NAME_CHARS or len(name.encode()) > MAX_NAME_BYTES:
-        raise UserError(f"preset name {name[:20]}…: at most {MAX_NAME_CHARS} characters "
-                        f"and {MAX_NAME_BYTES} bytes (got {len(name)} and "
-                        f"{len(name.encode())})")
+    name = check_name(name)
     # Ignoring case: on a case-insensitive disk (macOS, Windows) "Paper.toml" is found for
-    # "paper", and a built-in's name always means the built-in, so the file would never load.
-    if any(p["builtin"] and p["name"].casefold() == name.casefold() for p in available()):
-        raise UserError(f"{name!r} is a built-in preset; choose another name")
+    # "paper", and a built-in's name always means the built-in, so the file would never
+    # load; and "MINE.toml" would silently overwrite the user's "mine.toml".
+    for preset in available():
+        if preset["name"].casefold() != name.casefold():
+            continue
+        if preset["builtin"]:
+            raise UserError(f"{name!r} is a built-in preset; choose another name")
+        if preset["name"] != name:
+            raise UserError(f"preset name {name!r}: your preset {preset['name']!r} differs "
+                            "only in case, which some disks do not tell apart; save as "
+                            f"{preset['name']!r} to replace it, or choose another name")
     data = core_schedule.schedule_to_dict(schedule)
     data["name"] = name
     path = user_dir() / f"{name}.toml"
+    replaced = path.is_file()
     try:
         with atomic_path(path) as tmp:
             Path(tmp).write_text(to_toml(data), encoding="utf-8")
@@ -87,7 +124,7 @@ def save(schedule: core_schedule.Schedule, name: str) -> Path:
             core_schedule.load_preset(tmp)
     except OSError as exc:
         raise UserError(f"cannot write preset {path}: {exc.strerror or exc}") from None
-    return path
+    return path, replaced
 
 
 def delete(name: str) -> None:

@@ -93,3 +93,55 @@ def test_a_built_in_name_in_another_case_is_refused(addon, blank_scene):
     with pytest.raises(RuntimeError, match="'Paper' is a built-in preset"):
         bpy.ops.scene.curriculum_sdf_preset_save(name="Paper")
     assert not (addon.addon.presets.user_dir() / "Paper.toml").exists()
+
+
+def save_preset(name: str) -> str:
+    """The report of Save Preset: its INFO line, or its error's."""
+    from contextlib import redirect_stdout
+    from io import StringIO
+
+    said = StringIO()
+    try:
+        with redirect_stdout(said):  # bpy.ops echoes an operator's reports to stdout
+            assert bpy.ops.scene.curriculum_sdf_preset_save(name=name) == {"FINISHED"}
+    except RuntimeError as exc:
+        return str(exc).strip()
+    return said.getvalue().strip()
+
+
+def test_preset_names_of_any_script_are_saved_and_only_unsafe_ones_refused(addon,
+                                                                           blank_scene):
+    presets = addon.addon.presets
+    folder = presets.user_dir()
+    before = set(folder.iterdir())
+    bpy.context.scene.curriculum_sdf.preset = "preview"
+    for name, message in (("a/b", "'/' cannot be in a file name"),
+                          ("a\\b", "'\\\\' cannot be in a file name"),
+                          ("why?", "'?' cannot be in a file name"),
+                          ("tab\there", "'\\t' cannot be in a file name"),
+                          (".hidden", "must not start with '.'"),
+                          ("CON", "Windows keeps this name for a device"),
+                          ("nul", "Windows keeps this name for a device"),
+                          ("com1.fast", "Windows keeps this name for a device")):
+        assert message in save_preset(name), name
+    assert set(folder.iterdir()) == before
+    for name in ("grün", "été fin", "नमस्ते", "控制"):
+        bpy.context.scene.curriculum_sdf.preset = "preview"
+        assert save_preset(name).startswith(f"Info: Saved preset {name} ("), name
+        assert presets.load(name).name == name
+        presets.delete(name)
+
+
+def test_saving_over_a_preset_says_so_and_another_case_is_refused(addon, blank_scene):
+    presets = addon.addon.presets
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = "preview"
+    assert save_preset("mine").startswith("Info: Saved preset mine (")
+    settings.preset, settings.resolution = "mine", 48
+    assert save_preset("mine").startswith("Info: Replaced preset mine (")  # Blender's way
+    assert presets.load("mine").extraction.final_resolution == 48
+    # On a disk that ignores case MINE.toml would overwrite mine.toml.
+    message = save_preset("MINE")
+    assert "your preset 'mine' differs only in case" in message
+    assert sorted(p.name for p in presets.user_dir().iterdir()) == ["mine.toml"]
+    presets.delete("mine")
