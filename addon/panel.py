@@ -91,10 +91,10 @@ def _draw_progress(layout: bpy.types.UILayout,
         col = layout.column()
         col.alert = True
         col.label(text=item.error, icon="ERROR")
-    elif item.warning:
-        layout.label(text=item.warning, icon="ERROR")
     else:
         layout.label(text=item.status, icon="INFO")
+    if item.warning and not item.error:
+        layout.label(text=item.warning, icon="ERROR")
 
 
 def _draw_results(layout: bpy.types.UILayout, active: bpy.types.Object | None) -> None:

@@ -206,6 +206,7 @@ class FitRun:
         self.run_id = uuid.uuid4().hex  # unique also against runs saved in a .blend
         self.error = self.warning = ""
         self.kept: list[str] = []  # earlier results left alone: they were in Edit Mode
+        self.notes: list[str] = []  # the worker's warnings (parts too thin for the grid)
         self.finished = False
         self.cancelled = False
         _runs[self.key] = self
@@ -262,6 +263,9 @@ class FitRun:
                 final[MODEL_KEY] = event["model"]
                 final[REPORT_KEY] = event["report"]
                 push_undo(final.name)
+        elif kind == "warning":  # shown while it trains: the fit may be worth stopping
+            self.notes.append(event["message"])
+            item.warning = "; ".join(self.notes)
         elif kind == "cancelled":  # the worker was stopped by a signal of its own (Ctrl+C)
             self.cancelled = True
         elif kind == "error":
@@ -282,10 +286,12 @@ class FitRun:
             item.warning = self.warning
         else:
             item.status, item.error = "Finished" if self.finished else "Stopped", ""
-        if self.kept and not item.error:
-            note = (f"{', '.join(self.kept)} stayed as your own (in Edit Mode when this fit's "
-                    "results arrived), no longer a result")
-            item.warning = f"{item.warning}; {note}" if item.warning else note
+        notes = list(self.notes)
+        if self.kept:
+            notes.append(f"{', '.join(self.kept)} stayed as your own (in Edit Mode when this "
+                         "fit's results arrived), no longer a result")
+        if notes and not item.error:
+            item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
 
     def _follow_source(self) -> None:
         """Take the source's current name and library (the user may rename it mid-fit).

@@ -205,7 +205,11 @@ def test_a_fit_without_a_final_surface_is_a_warning_that_says_what_to_do(
     assert "no surface at 8³" in item.warning and "larger Final Resolution" in item.warning
     assert str(tmp_path / "job") in item.warning
     assert results.final_object("Thin") is None
-    assert "no surface at 8³" in " ".join(draw_panel(addon))
+    # The worker warned before training: the box is a fraction of a cell of that grid.
+    assert "a part of the mesh is only 0.004 thick" in item.warning
+    shown = draw_panel(addon)
+    assert "Finished without a final surface" in shown
+    assert "no surface at 8³" in " ".join(shown)
 
 
 def test_a_refit_into_the_same_folder_without_any_surface_leaves_no_stale_model(
