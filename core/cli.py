@@ -389,8 +389,10 @@ def main(argv: list[str] | None = None) -> int:
         return fail("memory", out_of_memory, EXIT_INTERNAL)
     except BrokenPipeError:
         # Whoever read stdout went away (`presets show paper | head -1`); Python's own
-        # flush at exit must not complain about it again.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), real_stdout.fileno())
+        # flush at exit must not complain about it again. (A stream without a descriptor
+        # has no flush of its own to fail.)
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), real_stdout.fileno())
         if events:  # a fit's reader gone is a failure, and report.json says so
             return fail("io", "the reader of the events went away (broken pipe)",
                         EXIT_INTERNAL)
