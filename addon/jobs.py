@@ -20,6 +20,7 @@ import bpy
 
 from ..core.cli import EXIT_CANCELLED
 from ..core.errors import UserError
+from ..core.fileutil import handed_lock_env
 from .deps import popen_flags
 
 # The protocol asks the worker to stop between steps; after this it is terminated, then
@@ -49,7 +50,7 @@ class Job:
 
     def __init__(self, key: str, argv: list[str], *, cwd: Path, env: dict[str, str],
                  log_path: Path, on_line: LineHandler, on_exit: ExitHandler,
-                 label: str = "the worker") -> None:
+                 label: str = "the worker", folder_lock: int | None = None) -> None:
         self.key = key
         self.label = label  # names the process in error messages
         self.log_path = log_path
@@ -62,9 +63,13 @@ class Job:
         try:
             with open(log_path, "wb") as log:
                 # The child keeps its own copy of the log handle; ours can close right away.
+                # ``folder_lock``: the held descriptor of the folder it writes (hold_folder's),
+                # inherited so that the folder is never free between its caller and it.
                 self.process = subprocess.Popen(
-                    argv, cwd=cwd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                    stderr=log, creationflags=popen_flags(),
+                    argv, cwd=cwd, env={**env, **handed_lock_env(folder_lock)},
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+                    creationflags=popen_flags(),
+                    pass_fds=() if folder_lock is None else (folder_lock,),
                 )
         except OSError as exc:
             raise UserError(f"cannot start {argv[0]}: {exc.strerror or exc}") from None

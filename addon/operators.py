@@ -201,43 +201,46 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
     made = plan.folder is not None and not plan.folder.exists()
     folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
-    try:
-        # Held while the input is written: another fit's worker holds the folder as long as
-        # it runs, and another add-on or run_fit holds it while it writes its own input.
-        with contextlib.ExitStack() as held:
+    with contextlib.ExitStack() as held:
+        try:
+            # Held from here on: while the input is written, then by the worker it is handed
+            # to (where the system can hand a lock over) for as long as it runs, so another
+            # add-on or run_fit never finds it free in between and replaces the input.
             try:
-                held.enter_context(hold_folder(folder))
+                lock = held.enter_context(hold_folder(folder))
             except UserError:
                 raise folder_busy(folder) from None
             if plan.folder is not None and not plan.overwrite:
                 # A fit that began after the check and already released the folder (its
-                # worker done, or not yet started): this one would replace its files.
+                # worker done): this one would replace its files.
                 if folder_content(folder) - plan.content:
                     raise folder_busy(folder)
             write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
-    except BaseException as exc:
-        # Nothing of a fit that never started stays: our own job folder goes, a given one
-        # made here if still empty (not one that existed: another fit may have just made it).
-        if plan.folder is None:
-            shutil.rmtree(folder, ignore_errors=True)
-        elif made and not any(folder.iterdir()):
-            folder.rmdir()
-        if isinstance(exc, OSError):
-            raise UserError(f"cannot write {mesh_path}: {exc.strerror or exc}") from None
-        raise
+        except BaseException as exc:
+            held.close()  # let go first: Windows removes no folder with its lock file open
+            # Nothing of a fit that never started stays: our own job folder goes, a given
+            # one made here if still empty (not one that existed: another fit may have just
+            # made it).
+            if plan.folder is None:
+                shutil.rmtree(folder, ignore_errors=True)
+            elif made and not any(folder.iterdir()):
+                folder.rmdir()
+            if isinstance(exc, OSError):
+                raise UserError(f"cannot write {mesh_path}: {exc.strerror or exc}") from None
+            raise
 
-    python = deps.training_python()
-    argv = [
-        # --overwrite: the folder already holds the input mesh and the log written here
-        # (and anything else check_output_folder let through).
-        python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
-        "--events", "--overwrite",
-        "--preset", plan.schedule.source, "--device", plan.device.lower(),
-        "--seed", str(plan.seed), "--resolution", str(plan.resolution),
-        "--stage-resolution", str(plan.stage_resolution),
-    ]
-    run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
-    return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS)
+        python = deps.training_python()
+        argv = [
+            # --overwrite: the folder already holds the input mesh and the log written here
+            # (and anything else check_output_folder let through).
+            python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
+            "--events", "--overwrite",
+            "--preset", plan.schedule.source, "--device", plan.device.lower(),
+            "--seed", str(plan.seed), "--resolution", str(plan.resolution),
+            "--stage-resolution", str(plan.stage_resolution),
+        ]
+        run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
+        return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock)
 
 
 def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
@@ -270,10 +273,12 @@ def reextract_in_edit_mode(final: bpy.types.Object) -> str:
 
 
 def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
-           run: results.FitRun | results.ExtractRun, writes: tuple[str, ...]) -> jobs.Job:
+           run: results.FitRun | results.ExtractRun, writes: tuple[str, ...],
+           folder_lock: int | None = None) -> jobs.Job:
     """Start the worker for ``run``; a worker that cannot start still closes its progress.
 
-    ``writes``: globs of the files the worker writes into its folder (the log's).
+    ``writes``: globs of the files the worker writes into its folder (the log's);
+    ``folder_lock``: that folder's lock, held here, for the worker to take over.
     """
 
     def on_exit(job: jobs.Job) -> None:
@@ -282,7 +287,8 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
 
     try:
         return jobs.Job(key, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
-                        log_path=log_path, on_line=run.handle_line, on_exit=on_exit)
+                        log_path=log_path, on_line=run.handle_line, on_exit=on_exit,
+                        folder_lock=folder_lock)
     except UserError as exc:
         run.close(str(exc), cancelled=False)
         raise

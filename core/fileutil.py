@@ -65,11 +65,14 @@ def remove_temporaries(folder: str | os.PathLike, names: tuple[str, ...] = ("*",
 
 
 @contextmanager
-def hold_folder(folder: Path) -> Iterator[None]:
+def hold_folder(folder: Path) -> Iterator[int | None]:
     """Keep ``folder`` to this process while the block runs: a second writer is refused.
 
     Two fits into one folder would interleave their meshes and delete each other's
-    temporaries. The lock is the operating system's, so a killed holder releases it.
+    temporaries. The lock is the operating system's, so a killed holder releases it. On
+    POSIX the block gets the locked descriptor, which a parent can hand to the child that
+    writes there next (``handed_lock_env``), so that no other fit takes the folder between
+    the two; elsewhere None.
     """
     if os.name == "nt":
         import msvcrt
@@ -85,7 +88,7 @@ def hold_folder(folder: Path) -> Iterator[None]:
             handle.close()
             raise _busy(folder) from None
         try:
-            yield
+            yield None
         finally:
             handle.seek(0)
             # Unlocked before closing: Windows may release a lock left to close() late.
@@ -94,15 +97,42 @@ def hold_folder(folder: Path) -> Iterator[None]:
         return
     import fcntl
 
-    fd = os.open(folder, os.O_RDONLY)
+    fd = _handed_lock(folder)
+    if fd is None:
+        fd = os.open(folder, os.O_RDONLY)
     try:
         try:
+            # On a handed descriptor this succeeds: the lock is already this descriptor's.
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise _busy(folder) from None
-        yield
+        yield fd
     finally:
         os.close(fd)  # which releases the lock
+
+
+# The environment variable that tells a child which inherited descriptor holds its folder.
+LOCK_FD_VARIABLE = "CURRICULUM_SDF_LOCK_FD"
+
+
+def handed_lock_env(fd: int | None) -> dict[str, str]:
+    """What a child's environment needs to take over the lock ``hold_folder`` gave as
+    ``fd`` (pass ``fd`` to it too: subprocess's ``pass_fds``); nothing where there is none."""
+    return {} if fd is None else {LOCK_FD_VARIABLE: str(fd)}
+
+
+def _handed_lock(folder: Path) -> int | None:
+    """The descriptor the parent handed over, locked on ``folder``; taken once."""
+    text = os.environ.pop(LOCK_FD_VARIABLE, None)
+    if text is None:
+        return None
+    try:
+        fd = int(text)
+        held, here = os.fstat(fd), os.stat(folder)
+    except (ValueError, OSError):
+        return None
+    # Another folder's (a parent's mistake): it stays held until this process ends.
+    return fd if (held.st_dev, held.st_ino) == (here.st_dev, here.st_ino) else None
 
 
 def _busy(folder: Path) -> UserError:

@@ -436,3 +436,22 @@ def test_a_folder_another_fit_holds_or_wrote_meanwhile_is_refused_untouched(
     assert "another fit is writing to this folder" in message
     assert (empty / "input.ply").read_bytes() == b"the other fit's mesh"
     assert not bpy.context.window_manager.curriculum_sdf.jobs  # nothing ever started
+
+
+@pytest.mark.skipif(os.name == "nt", reason="Windows cannot hand a lock to a child")
+def test_the_folder_is_never_free_between_the_addon_and_its_worker(
+        addon, blank_scene, tiny_preset, tmp_path):
+    from curriculum_sdf.core.fileutil import hold_folder
+
+    source = monkey("Handed")
+    job = tmp_path / "job"
+    started = addon.addon.jobs.start(addon.addon.operators.start_fit(
+        bpy.context, source, preset=str(tiny_preset), output_dir=str(job)))
+    # The worker is still starting (its Python, then torch) and holds the folder already:
+    # another fit's input would otherwise replace this one's before the worker reads it.
+    with pytest.raises(UserErrorType(addon), match="another fit is writing"), hold_folder(job):
+        pass
+    tick_until(addon, lambda: started.done)
+    assert progress("Handed").status == "Finished", progress("Handed").error
+    with hold_folder(job):  # let go with the worker
+        pass
