@@ -92,9 +92,8 @@ def _has_unusual_index(data: bytes) -> bool:
     """Whether OBJ text may hold a negative index or an index 0: a '-', or a '0' standing
     alone in a reference, on an f, l or p line.
 
-    Vectorised, as it reads every OBJ (about 4% of trimesh's own time on a 2M-face one). A
-    match in a comment there, or on an indented line, says yes too: that only costs the
-    rewrite.
+    Vectorised, as it reads every OBJ (a fifth of trimesh's own time, or less). A match in
+    a comment there, or on an indented line, says yes too: that only costs the rewrite.
     """
     text = np.frombuffer(data, dtype=np.uint8)
     zero = np.flatnonzero(text == ord("0"))
@@ -144,7 +143,9 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
     parts = ref.split(b"/")
     for slot, (kind, what) in enumerate(list(_OBJ_COUNTED.items())[: len(parts)]):
         text = parts[slot]
-        if text.isdigit() and int(text) == 0:
+        # Only a vertex: some exporters (openMVS) write a normal or texture index 0 for
+        # none, and a fit reads positions alone.
+        if slot == 0 and text.isdigit() and int(text) == 0:
             raise UserError(f"{where}: index 0, but OBJ counts from 1 (the first {what} is "
                             "1); was it written counting from 0?")
         # Anything else (absolute, empty, "-0", garbage) is left for trimesh to judge.

@@ -140,15 +140,25 @@ TETRA_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 
 @pytest.mark.parametrize("faces, message", [
     # Written counting from 0: trimesh would take 0 for the last vertex.
     ("f 0 2 1\nf 0 1 3\nf 0 3 2\nf 1 2 3\n", "line 5: index 0, but OBJ counts from 1"),
-    ("f 1/0 3 2\n", "line 5: index 0, but OBJ counts from 1 (the first texture coordinate"),
     ("f 1 3 2\nf 1 2 40\n", "line 6: vertex 40, but the file has 4 vertices"),
-], ids=["from zero", "texture coordinate zero", "past the end"])
+], ids=["from zero", "past the end"])
 def test_obj_indices_the_file_cannot_mean_are_named_with_their_line(tmp_path, faces, message):
     path = tmp_path / "bad.obj"
     path.write_text(TETRA_OBJ.split("f ")[0] + faces)
     with pytest.raises(UserError) as failure:
         load_mesh(path)
     assert str(failure.value).startswith(f"{path}: {message}")
+
+
+def test_a_normal_or_texture_index_0_is_read_as_none(tmp_path):
+    # openMVS writes v/vt/0 for a mesh without normals; only the positions matter.
+    plain, zeros = tmp_path / "plain.obj", tmp_path / "zeros.obj"
+    plain.write_text(TETRA_OBJ)
+    zeros.write_text(TETRA_OBJ.replace("f 1 3 2", "f 1/1/0 3/1/0 2/1/0")
+                     .replace("f 1 2 4", "f 1//0 2//0 4//0")
+                     .replace("v 0 0 1\n", "v 0 0 1\nvt 0 0\n"))
+    a, b = load_mesh(plain), load_mesh(zeros)
+    assert np.allclose(a.triangles, b.triangles)
 
 
 def test_an_obj_with_a_byte_order_mark_reads_as_without(tmp_path):
