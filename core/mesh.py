@@ -25,6 +25,8 @@ _NEGLIGIBLE_VOLUME = 1e-7
 # How far off its largest face, relative to that face's size, a shell is probed: far above
 # rounding, far below the gap to any other surface.
 _PROBE_OFFSET = 1e-4
+# Faces per batch where a pass over all of them would otherwise copy every triangle at once.
+_CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
 _OBJ_REFERENCES = (b"f", b"l", b"p")
 # What those references count, in the order of the parts of a "v/vt/vn" reference.
@@ -369,20 +371,26 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
 
 
 def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> list[float]:
-    """How thin, at their thinnest, the parts of ``mesh`` narrower than ``width`` are,
-    thinnest first; only parts holding at least ``share`` of its area count.
+    """How thin, at their thinnest, the separate parts of ``mesh`` narrower than ``width``
+    are, thinnest first; only parts holding at least ``share`` of its area count.
 
-    A fit cannot show a part thinner than a grid cell or two (it comes out holed, or not at
-    all), and learning that after the training is an hour too late. Specks, the loose
-    fragments of a scan, are too small to matter either way.
+    A fit cannot show a part thinner than a grid cell (it comes out holed, or not at all),
+    and learning that after the training is an hour too late. Specks, the loose fragments
+    of a scan, are too small to matter either way. A thin part joined to a thick one, or
+    curved (a bowl), is not found: this is the thinnest extent of each part as a whole.
     """
     shell, count = _shells(mesh.faces, _merge_equal_vertices(mesh.vertices))
-    tri = mesh.triangles
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    face_shell = shell[mesh.faces[:, 0]]
-    shares = np.bincount(face_shell, weights=area, minlength=count) / max(area.sum(), 1e-300)
-    extents = [_thinnest_extent(mesh.vertices[np.unique(mesh.faces[face_shell == k])])
-               for k in np.flatnonzero(shares >= share)]
+    area = np.zeros(count)
+    for start in range(0, len(mesh.faces), _CHUNK_FACES):  # bounded memory on huge scans
+        tri = mesh.vertices[mesh.faces[start:start + _CHUNK_FACES]]
+        sizes = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        area += np.bincount(shell[mesh.faces[start:start + _CHUNK_FACES, 0]], weights=sizes,
+                            minlength=count)
+    # The vertices of each part, grouped by one sort (a mask per part costs parts x vertices).
+    order = np.argsort(shell, kind="stable")
+    groups = np.split(order, np.cumsum(np.bincount(shell, minlength=count))[:-1])
+    extents = [_thinnest_extent(mesh.vertices[groups[k]])
+               for k in np.flatnonzero(area >= share * area.sum())]
     return sorted(e for e in extents if e < width)
 
 

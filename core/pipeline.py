@@ -37,8 +37,9 @@ from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 
 LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
-# Parts thinner than this many cells of the final grid are warned about before training.
-THIN_CELLS = 2.0
+# Parts thinner than this many cells of the final grid are warned about before training:
+# between one and two cells marching cubes still closes a surface, below it often cannot.
+THIN_CELLS = 1.0
 
 
 def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
@@ -70,15 +71,16 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     yield {"event": "started", "preset": schedule.name, "device": device,
            "stages": len(schedule.stages), "total_steps": schedule.total_steps,
            "out_dir": str(out_dir)}
-    warning = _thin_part_warning(mesh, final_res)
-    if warning:
-        yield {"event": "warning", "message": warning}
     with contextlib.ExitStack() as held:
         holding = out_dir.is_dir()
         if holding:
-            # Held from the start: a second fit into it is refused before it samples, and
-            # whatever its caller put there (the add-on's input mesh) stays the one read.
+            # Held from the start: a second fit into it is refused before it samples (its
+            # input was read already: a caller that writes it there, as the add-on does,
+            # holds the folder for it and hands the lock over).
             held.enter_context(hold_folder(out_dir))
+        warning = _thin_part_warning(mesh, final_res)
+        if warning:
+            yield {"event": "warning", "message": warning}
         # A new folder is made only after sampling, so a mesh that turns out to enclose
         # nothing leaves no folder behind, as the other input errors do.
         t0 = time.perf_counter()
@@ -199,15 +201,15 @@ def _abs(out_dir: Path, name: str | None) -> str | None:
 
 
 def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
-    """A warning when parts of ``mesh`` are thinner than two cells of the final grid."""
+    """A warning when separate parts of ``mesh`` are thinner than a cell of the final grid."""
     cell = 2.0 / (resolution - 1) / normalization_for(mesh.vertices).scale  # in mesh units
     thin = thin_parts(mesh, THIN_CELLS * cell)
     if not thin:
         return None
     what = "a part of the mesh is" if len(thin) == 1 else f"{len(thin)} parts of the mesh are"
-    return (f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} cells of "
-            f"the {resolution}³ grid ({cell:.3g} each): expect holes there, or no surface; a "
-            "larger resolution helps, and parts far apart fit better one by one")
+    return (f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} of a cell "
+            f"of the {resolution}³ grid ({cell:.3g}): it may come out holed, or not at all; "
+            "a larger resolution helps, and parts far apart fit better one by one")
 
 
 def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normalization,
