@@ -127,11 +127,10 @@ class Outputs:
     out: Path | None = None
     folder_option: str = "--out"  # the option export_dir comes from, for messages
 
-    def remove_empty_new_folders(self) -> None:
+    def remove_empty_new_folders(self, session: Session) -> None:
         """After a failed run: no empty folder of ours is left behind."""
         for folder in self.new_folders:  # innermost first
-            with contextlib.suppress(OSError):
-                folder.rmdir()  # only succeeds while it is empty
+            session.fileutil.remove_if_empty(folder)
 
     @property
     def folders(self) -> list[tuple[Path, str]]:
@@ -612,10 +611,10 @@ def run(argv: list[str]) -> int:
         outputs.check_existing(session, args.overwrite)
         return fit_and_write(session, args, outputs)
     except session.errors.UserError as exc:
-        outputs.remove_empty_new_folders()
+        outputs.remove_empty_new_folders(session)
         raise ScriptError(str(exc)) from None
     except BaseException:
-        outputs.remove_empty_new_folders()
+        outputs.remove_empty_new_folders(session)
         raise
 
 
@@ -647,13 +646,10 @@ def discard_unstarted(session: Session, folder: Path, made: bool) -> None:
     before its worker began; that goes, so the folder is a cancelled fit's or gone."""
     if (folder / "report.json").exists():
         return
-    # The lock file is Windows' (a worker stopped just after taking the folder made it).
-    for name in (session.operators.INPUT_MESH, session.operators.WORKER_LOG,
-                 session.fileutil.LOCK_NAME):
+    for name in (session.operators.INPUT_MESH, session.operators.WORKER_LOG):
         (folder / name).unlink(missing_ok=True)
     if made:
-        with contextlib.suppress(OSError):
-            folder.rmdir()  # only while empty
+        session.fileutil.remove_if_empty(folder)
 
 
 def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:

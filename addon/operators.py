@@ -26,6 +26,7 @@ from ..core.fileutil import (
     folder_name,
     hold_folder,
     is_fit_output,
+    remove_if_empty,
     remove_temporaries,
 )
 from ..core.mesh import Mesh
@@ -223,8 +224,8 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             # made it).
             if plan.folder is None:
                 shutil.rmtree(folder, ignore_errors=True)
-            elif made and not any(folder.iterdir()):
-                folder.rmdir()
+            elif made:
+                remove_if_empty(folder)
             if isinstance(exc, OSError):
                 raise UserError(f"cannot write {mesh_path}: {exc.strerror or exc}") from None
             raise

@@ -11,7 +11,7 @@ import re
 import tempfile
 import unicodedata
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from .errors import UserError
@@ -109,6 +109,15 @@ def hold_folder(folder: Path) -> Iterator[int | None]:
         yield fd
     finally:
         os.close(fd)  # which releases the lock
+
+
+def remove_if_empty(folder: Path) -> None:
+    """Remove ``folder`` if nothing but a lock file of ours is in it (a fit that never
+    wrote anything there); on Windows ``hold_folder`` leaves that file behind."""
+    with suppress(OSError):  # not empty, gone, or the lock file still open
+        if not folder_content(folder):
+            (folder / LOCK_NAME).unlink(missing_ok=True)
+            folder.rmdir()
 
 
 # The environment variable that tells a child which inherited descriptor holds its folder.

@@ -565,3 +565,22 @@ def test_a_mesh_far_from_the_origin_keeps_its_shape_in_ply(tmp_path):
         np.testing.assert_allclose(back - offset, vertices, atol=1e-6)
         other = trimesh.load(path, process=False)  # other tools read it too
         np.testing.assert_allclose(np.asarray(other.vertices) - offset, vertices, atol=1e-6)
+
+
+def test_a_folder_holding_only_a_lock_file_counts_as_empty_when_removed(tmp_path):
+    # Windows' hold_folder leaves its lock file: a fit refused before writing must still
+    # take away the folder it made, and only one with nothing else in it.
+    from core.fileutil import LOCK_NAME, remove_if_empty
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    (locked / LOCK_NAME).write_bytes(b"")
+    remove_if_empty(locked)
+    assert not locked.exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / LOCK_NAME).write_bytes(b"")
+    (kept / "notes.txt").write_text("mine")
+    remove_if_empty(kept)
+    assert sorted(p.name for p in kept.iterdir()) == sorted([LOCK_NAME, "notes.txt"])
+    remove_if_empty(tmp_path / "gone")  # nothing to do, and no error
