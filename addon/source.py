@@ -14,7 +14,7 @@ import numpy as np
 from mathutils import Matrix
 
 from ..core.errors import UserError
-from ..core.mesh import Mesh, check_mesh
+from ..core.mesh import Mesh, check_mesh, is_flat
 from .results import SOURCE_KEY, find_source, in_edit_mode, is_result, source_of
 
 
@@ -25,7 +25,8 @@ def type_phrase(obj: bpy.types.Object) -> str:
 
 
 # The object types whose evaluated geometry can have faces: a mesh, and those Blender turns
-# into one (a curve with depth, a surface, text, a metaball). The others never can.
+# into one (a curve with depth, a surface, text, a metaball). Volumes, point clouds and the
+# new curves can too, through geometry nodes, but their own data has none: not offered.
 FITTABLE_TYPES = ("MESH", "CURVE", "SURFACE", "FONT", "META")
 _FITTABLE = "a mesh, curve, surface, text or metaball"
 
@@ -99,12 +100,18 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
         vertices.append(co)
         faces.append(tris.reshape(-1, 3) + offset)
         offset += len(co)
-    faces = np.concatenate(faces)
-    if not len(faces) and source.type in ("CURVE", "FONT"):
-        # check_mesh would speak of points and loose edges, which the user never made.
-        raise UserError(f"{source.name} is {type_phrase(source)} without faces; give it an "
+    vertices, faces = np.concatenate(vertices), np.concatenate(faces)
+    # check_mesh would speak of points, loose edges or a Solidify modifier, which are not
+    # what the user of a curve or a metaball can change.
+    flat = not len(faces) or is_flat(vertices[np.unique(faces)])
+    if source.type in ("CURVE", "FONT") and flat:
+        raise UserError(f"{source.name} is {type_phrase(source)} without depth; give it an "
                         "Extrude or Bevel Depth (Object Data Properties > Geometry) to fit it")
-    return check_mesh(np.concatenate(vertices), faces, source.name)
+    if source.type == "META" and not len(faces):
+        # Blender meshes a whole family of metaballs as the one without a number.
+        raise UserError(f"{source.name} makes no surface of its own: Blender builds its "
+                        f"family's into '{source.name.split('.')[0]}'; fit that one")
+    return check_mesh(vertices, faces, source.name)
 
 
 def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
@@ -138,7 +145,8 @@ def _not_evaluated_reason(context: bpy.types.Context, source: bpy.types.Object) 
     A collection's icon is a different switch in a different place (the Outliner shows it
     only once its filter enables it), so the message names the one that is off.
     """
-    why = "so Blender does not evaluate its modifiers"
+    why = ("so Blender does not evaluate its modifiers" if source.type == "MESH"
+           else "so Blender does not evaluate its geometry")
     if source.hide_viewport:
         return (f"{source.name} is disabled in viewports, {why}; enable it (its monitor "
                 "icon in the Outliner, or Object Properties > Visibility) to fit it")

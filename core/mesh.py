@@ -359,7 +359,7 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     keep = area2 > (1e-12 * size) ** 2
     if not keep.any():
         raise UserError(f"{name}: every face has zero area")
-    if _thinnest_extent(points) <= _FLAT_RATIO * size:
+    if is_flat(points):
         raise UserError(
             f"{name}: the mesh is flat and encloses no volume, so it has no inside; "
             "give it thickness (e.g. a Solidify modifier)"
@@ -368,6 +368,13 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     # Compact so that loose vertices do not stretch the normalisation box.
     used, inverse = np.unique(faces, return_inverse=True)
     return Mesh(vertices=vertices[used].copy(), faces=inverse.reshape(-1, 3).astype(np.int64))
+
+
+def is_flat(points: np.ndarray) -> bool:
+    """Whether ``points`` lie within 1e-6 of their size of one plane, however it is turned:
+    a surface through them encloses no volume."""
+    size = float(np.linalg.norm(np.ptp(points, axis=0)))
+    return _thinnest_extent(points) <= _FLAT_RATIO * size
 
 
 def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> list[float]:

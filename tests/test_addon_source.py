@@ -124,9 +124,16 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
     source, results = addon.addon.source, addon.addon.results
     curve = bezier("Line")
     assert bpy.ops.object.curriculum_sdf_fit.poll()  # it may get faces, so Fit says why not
-    with pytest.raises(RuntimeError, match="Line is a curve without faces; give it an "
+    with pytest.raises(RuntimeError, match="Line is a curve without depth; give it an "
                                            "Extrude or Bevel Depth"):
         bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset))
+    # Text as added, and a filled 2D curve, have faces but no depth: the same advice, not
+    # the Solidify modifier a flat mesh is told of.
+    flat_text = bpy.data.objects.new("Flat", bpy.data.curves.new("Flat", "FONT"))
+    bpy.context.scene.collection.objects.link(flat_text)
+    bpy.context.view_layer.update()
+    with pytest.raises(UserErrorType(addon), match="Flat is a text without depth; give it"):
+        source.source_mesh(bpy.context, flat_text)
     curve.data.bevel_depth = 0.3
     bpy.context.view_layer.update()
     assert len(source.source_mesh(bpy.context, curve).faces) > 100
@@ -140,6 +147,14 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
         bpy.context.view_layer.update()
         assert len(source.source_mesh(bpy.context, obj).faces) > 50
         assert source.evaluated_face_count(bpy.context, obj) > 0
+    # A second metaball of the family: Blender meshes them all into the first.
+    second = bpy.data.objects.new("Ball.001", bpy.data.metaballs.new("Ball.001"))
+    second.data.elements.new().radius = 1.0
+    bpy.context.scene.collection.objects.link(second)
+    bpy.context.view_layer.update()
+    with pytest.raises(UserErrorType(addon), match="Ball.001 makes no surface of its own: "
+                                                   "Blender builds its family's into 'Ball'"):
+        source.source_mesh(bpy.context, second)
     # The whole way, worker included; the curve itself is not touched.
     points = [tuple(p.co) for p in curve.data.splines[0].bezier_points]
     activate(curve)
