@@ -10,6 +10,7 @@ unless ``--overwrite``, since its results.md would be replaced.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -231,34 +232,41 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     from .pipeline import check_encloses_volume, run_fit
     from .samples import sample_sdf
 
-    resolve_device(device)
-    plan = []  # (mesh label, seed, variant, folder, key, report of a reusable earlier fit)
-    for label, mesh in meshes.items():
-        digest = _mesh_digest(mesh)  # once per mesh: hashing a big one takes a while
-        for seed in range(seeds):
-            for variant in variants:
-                folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
-                key = _fit_key(digest, variant.schedule, seed)
-                plan.append((label, seed, variant, folder, key, _reusable_report(folder, key)))
-    samples: dict = {}  # same mesh, seed and sampling settings → same samples
+    with contextlib.ExitStack() as held:
+        # A second evaluation into OUT would remove the fits this one makes. An existing OUT
+        # is held before its fits are read or anything is sampled, so that one is refused
+        # at once; a new one once it is made.
+        holding = out_dir.is_dir()
+        if holding:
+            held.enter_context(hold_folder(out_dir))
+        resolve_device(device)
+        plan = []  # (mesh label, seed, variant, folder, key, report of a reusable earlier fit)
+        for label, mesh in meshes.items():
+            digest = _mesh_digest(mesh)  # once per mesh: hashing a big one takes a while
+            for seed in range(seeds):
+                for variant in variants:
+                    folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
+                    key = _fit_key(digest, variant.schedule, seed)
+                    plan.append((label, seed, variant, folder, key, _reusable_report(folder, key)))
+        samples: dict = {}  # same mesh, seed and sampling settings → same samples
 
-    def samples_for(label: str, seed: int, variant: Variant):
-        sampling = (label, seed, variant.schedule.sampling)
-        if sampling not in samples:
-            samples[sampling] = sample_sdf(meshes[label], variant.schedule.sampling, seed)
-        return samples[sampling]
+        def samples_for(label: str, seed: int, variant: Variant):
+            sampling = (label, seed, variant.schedule.sampling)
+            if sampling not in samples:
+                samples[sampling] = sample_sdf(meshes[label], variant.schedule.sampling, seed)
+            return samples[sampling]
 
-    # Each mesh still to fit is sampled before any fit, so one that encloses no volume is
-    # refused before hours of fitting the others, not when its turn comes.
-    first_to_fit = {}
-    for label, seed, variant, _, _, report in plan:
-        if report is None:
-            first_to_fit.setdefault(label, (seed, variant))
-    for label, (seed, variant) in first_to_fit.items():
-        check_encloses_volume(samples_for(label, seed, variant), specs[label])
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # A second evaluation into OUT would remove the fits this one is making.
-    with hold_folder(out_dir):
+        # Each mesh still to fit is sampled before any fit, so one that encloses no volume is
+        # refused before hours of fitting the others, not when its turn comes.
+        first_to_fit = {}
+        for label, seed, variant, _, _, report in plan:
+            if report is None:
+                first_to_fit.setdefault(label, (seed, variant))
+        for label, (seed, variant) in first_to_fit.items():
+            check_encloses_volume(samples_for(label, seed, variant), specs[label])
+        if not holding:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            held.enter_context(hold_folder(out_dir))
         write_json(out_dir / EVALUATION_MARK, _MARK)
         fits = []
         for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
@@ -292,7 +300,7 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
         with atomic_path(out_dir / "results.md") as tmp:
             Path(tmp).write_text(markdown_table(results), encoding="utf-8")
         plot_results(results, out_dir)
-    return results
+        return results
 
 
 def _mean(values: list[float]) -> float | None:

@@ -298,5 +298,8 @@ def test_a_second_evaluation_into_the_same_out_is_refused(tmp_path):
         result = run_cli("evaluate", "builtin:sphere", "--presets", TINY, "--scale-steps",
                          "0.05", "--out", out, "--device", "cpu")
     assert result.returncode == 2, result.stderr
-    assert "another fit is writing to this folder" in result.stderr.splitlines()[-1]
+    # At once: before sampling the mesh and fitting it (each would say so).
+    assert result.stderr.splitlines() == [
+        f"error: {out}: another fit is writing to this folder; wait for it or choose another "
+        "folder"], result.stderr
     assert not any(out.iterdir())
