@@ -12,6 +12,7 @@ import json
 import os
 import shlex
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -91,6 +92,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .device import check_device_name
     from .fileutil import check_output_dir, is_fit_output
     from .schedule import (
+        MAX_RESOLUTION,
         apply_overrides,
         check_resolution,
         check_seed,
@@ -141,20 +143,25 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         # The event stream says it in `finished`; a script reading only the exit status
         # must not take a folder without final.ply for a result.
         resolution = finished["final"]["resolution"]
-        print(f"error: {no_surface(resolution)}, so there is no final.ply; try a larger "
-              f"resolution: `{_extract_command(Path(finished['model']), resolution)}`",
+        advice = ("a finer grid is not possible" if resolution >= MAX_RESOLUTION else
+                  f"try a larger resolution: "
+                  f"`{_extract_command(Path(finished['model']), resolution)}`")
+        print(f"error: {no_surface(resolution)}, so there is no final.ply; {advice}",
               file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
 
 
 def _extract_command(model: Path, resolution: int) -> str:
-    """The command that meshes ``model`` at twice ``resolution``, ready to paste."""
+    """The command that meshes ``model`` at twice ``resolution``, ready to paste into this
+    system's shell."""
     from .schedule import MAX_RESOLUTION
 
     larger = min(2 * resolution, MAX_RESOLUTION)
     argv = [sys.executable, "-m", "core", "extract", str(model), "--resolution", str(larger),
             "--out", str(model.parent / f"final_{larger}.ply")]
+    if os.name == "nt":
+        return subprocess.list2cmdline(argv)
     return " ".join(shlex.quote(arg) for arg in argv)
 
 

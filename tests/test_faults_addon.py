@@ -168,7 +168,8 @@ def test_sigterm_reaching_a_starting_worker_is_a_cancel(addon, suzanne, slow_pre
     job = start(addon, suzanne, slow_preset, tmp_path / "job")
     job.process.send_signal(signal.SIGTERM)
     tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
-    assert job.process.returncode == -signal.SIGTERM
+    # Died of it (the usual case), or its handler, if installed first, made it a cancel.
+    assert job.process.returncode in (-signal.SIGTERM, 130)
     assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
     assert_nothing_left(tmp_path / "job")
 
