@@ -103,8 +103,8 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
     vertices, faces = np.concatenate(vertices), np.concatenate(faces)
     # check_mesh would speak of points, loose edges or a Solidify modifier, which are not
     # what the user of a curve or a metaball can change.
-    flat = not len(faces) or is_flat(vertices[np.unique(faces)])
-    if source.type in ("CURVE", "FONT") and flat:
+    if source.type in ("CURVE", "FONT") and (
+            not len(faces) or is_flat(vertices[np.unique(faces)])):
         raise UserError(f"{source.name} is {type_phrase(source)} without depth; give it an "
                         "Extrude or Bevel Depth (Object Data Properties > Geometry) to fit it")
     if source.type == "META" and not len(faces):

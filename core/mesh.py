@@ -372,7 +372,10 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
 
 def is_flat(points: np.ndarray) -> bool:
     """Whether ``points`` lie within 1e-6 of their size of one plane, however it is turned:
-    a surface through them encloses no volume."""
+    a surface through them encloses no volume. Not for points that are not all finite,
+    which have no plane (check_mesh refuses them for that)."""
+    if not np.isfinite(points).all():
+        return False
     size = float(np.linalg.norm(np.ptp(points, axis=0)))
     return _thinnest_extent(points) <= _FLAT_RATIO * size
 
