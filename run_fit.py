@@ -582,7 +582,10 @@ def render_sheet(session: Session, targets: Sequence[bpy.types.Object], path: Pa
 
 
 def open_scene(args: argparse.Namespace) -> None:
-    import bpy
+    # The first import of bpy (the module) runs Blender's start-up Python: an interrupt
+    # raised in there is printed as screens of tracebacks, or crashes it.
+    with INTERRUPT.deferred():
+        import bpy
 
     if args.blend:
         blend = Path(args.blend)

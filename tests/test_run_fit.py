@@ -579,3 +579,23 @@ def test_a_folder_another_fit_holds_is_refused_by_its_option(workdir: Path) -> N
     assert not list(export.iterdir())
     assert [p.name for p in (workdir / "held-out").iterdir()] == ["meshes"]
     assert not list((workdir / "held-out" / "meshes").iterdir())
+
+
+@pytest.mark.parametrize("delay", [0.3, 0.5])
+def test_sigterm_while_blender_starts_is_a_clean_cancel(workdir: Path, slow_preset: Path,
+                                                         delay: float) -> None:
+    # A farm's timeout may land while `import bpy` runs Blender's start-up Python, where an
+    # interrupt printed screens of tracebacks or crashed it (exit 139).
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out",
+         workdir / f"early-{delay}"], cwd=ROOT, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    try:
+        process.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGTERM)
+    stdout, stderr = process.communicate(timeout=TIMEOUT)
+    # -SIGTERM only where the signal came before run_fit's own handler (Python still starting).
+    assert process.returncode in (130, -signal.SIGTERM), stdout + stderr
+    assert "Traceback" not in stdout + stderr
+    assert process.returncode == -signal.SIGTERM or stderr.splitlines()[-1] == "cancelled"
