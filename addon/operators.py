@@ -21,6 +21,7 @@ from ..core.errors import UserError
 from ..core.fileutil import (
     FIT_OUTPUTS,
     LOCK_NAME,
+    check_not_held,
     check_output_dir,
     folder_content,
     folder_name,
@@ -71,6 +72,10 @@ def check_output_folder(folder: Path, overwrite: bool) -> frozenset[str]:
     The worker writes there with --overwrite, which would silently replace a final.ply or
     model.pt of the user's own.
     """
+    try:
+        check_not_held(folder)  # first: its overwrite would be the wrong advice
+    except UserError:
+        raise folder_busy(folder) from None
     try:
         check_output_dir(folder, overwrite=True, option=OUTPUT_FOLDER)
         names = frozenset(folder_content(folder))

@@ -90,7 +90,7 @@ def _is_pipe(stream: TextIO) -> bool:
 
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .device import check_device_name
-    from .fileutil import check_output_dir, is_fit_output
+    from .fileutil import check_not_held, check_output_dir, is_fit_output
     from .schedule import (
         MAX_RESOLUTION,
         apply_overrides,
@@ -109,6 +109,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         if value is not None:
             check_resolution(label, value)
     out_dir = Path(args.out) if args.out else _default_out(args.mesh)
+    check_not_held(out_dir)
     check_output_dir(out_dir, args.overwrite)
     source = Path(args.mesh)
     # Compared as files, not as path strings: a linked --out, or a disk that ignores case

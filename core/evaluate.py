@@ -30,6 +30,7 @@ from .errors import UserError
 from .fileutil import (
     WINDOWS_DEVICES,
     atomic_path,
+    check_not_held,
     check_output_dir,
     folder_content,
     hold_folder,
@@ -172,6 +173,7 @@ def is_evaluation_folder(folder: Path) -> bool:
 def check_evaluation_folder(out_dir: Path, overwrite: bool = False) -> None:
     """Refuse an OUT whose files are the user's (results.md would be replaced) unless
     ``overwrite``, and one that cannot be written, before hours of fitting end in either."""
+    check_not_held(out_dir)
     if not overwrite and folder_content(out_dir) and not is_evaluation_folder(out_dir):
         raise UserError(f"{out_dir}: already holds files that are not an earlier evaluation's; "
                         "choose another --out or pass --overwrite")

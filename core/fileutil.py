@@ -100,6 +100,8 @@ def hold_folder(folder: Path) -> Iterator[int | None]:
     fd = _handed_lock(folder)
     if fd is None:
         fd = os.open(folder, os.O_RDONLY)
+    else:
+        del os.environ[LOCK_FD_VARIABLE]  # taken once: it closes with this block
     try:
         try:
             # On a handed descriptor this succeeds: the lock is already this descriptor's.
@@ -131,8 +133,8 @@ def handed_lock_env(fd: int | None) -> dict[str, str]:
 
 
 def _handed_lock(folder: Path) -> int | None:
-    """The descriptor the parent handed over, locked on ``folder``; taken once."""
-    text = os.environ.pop(LOCK_FD_VARIABLE, None)
+    """The descriptor the parent handed over (``handed_lock_env``), locked on ``folder``."""
+    text = os.environ.get(LOCK_FD_VARIABLE)
     if text is None:
         return None
     try:
@@ -142,6 +144,37 @@ def _handed_lock(folder: Path) -> int | None:
         return None
     # Another folder's (a parent's mistake): it stays held until this process ends.
     return fd if (held.st_dev, held.st_ino) == (here.st_dev, here.st_ino) else None
+
+
+def check_not_held(folder: Path) -> None:
+    """Refuse ``folder`` while another fit holds it (``hold_folder``), asked without taking
+    it: before its other checks, whose advice (--overwrite) would be wrong for it. Not for a
+    process that holds it itself, which would find its own lock.
+    """
+    if _held_elsewhere(folder):
+        raise _busy(folder)
+
+
+def _held_elsewhere(folder: Path) -> bool:
+    """Only where the lock is the folder's own (POSIX); a lock its parent handed this process
+    is its own. On Windows the lock is taken, and refused, when the fit begins."""
+    if os.name == "nt" or not folder.is_dir():
+        return False
+    import fcntl
+
+    if _handed_lock(folder) is not None:
+        return False
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return False  # cannot be asked: the fit's own lock will answer
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # and the trial lock with it
+    return False
 
 
 def _busy(folder: Path) -> UserError:

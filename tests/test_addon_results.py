@@ -413,8 +413,8 @@ def test_a_folder_another_fit_holds_or_wrote_meanwhile_is_refused_untouched(
     other.mkdir()
     (other / "input.ply").write_bytes(b"the other fit's mesh")
     # Another process's fit (its worker, run_fit, another Blender) holds the folder.
-    with hold_folder(other):
-        message = fit_error(preset=str(tiny_preset), output_dir=str(other), overwrite=True)
+    with hold_folder(other):  # said first: the overwrite "already holds files" offers is no help
+        message = fit_error(preset=str(tiny_preset), output_dir=str(other))
     assert message.strip().endswith(f"{other}: another fit is writing to this folder; wait "
                                     "for it or choose another Output Folder")
     assert sorted(p.name for p in other.iterdir()) == ["input.ply"]  # no worker.log either

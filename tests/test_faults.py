@@ -492,6 +492,10 @@ def test_a_second_fit_into_a_folder_in_use_is_refused(tmp_path):
     with hold_folder(out):  # what the first fit holds while it writes
         result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out,
                          "--overwrite")
+        # Said before "already holds files … pass --overwrite", which would be no help.
+        without = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out)
+    assert without.returncode == 2, without.stderr
+    assert "another fit is writing to this folder" in without.stderr, without.stderr
     assert result.returncode == 2, result.stderr
     # An existing folder is taken before sampling: the refusal comes at once.
     assert "another fit is writing to this folder" in result.stderr.splitlines()[-1]
