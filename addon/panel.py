@@ -2,10 +2,32 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import bpy
 
 from ..core.errors import UserError
 from . import deps, jobs, operators, presets, properties, results
+
+# Average width of a character of Blender's interface font, in pixels at UI scale 1.
+_CHAR_PIXELS = 7.0
+
+
+def _paragraph(layout: bpy.types.UILayout, text: str, icon: str = "NONE") -> None:
+    """``text`` as labels that fit the sidebar's width: a label does not wrap, and a long
+    message (a warning with its advice) would lose its end past the edge."""
+    region = bpy.context.region  # None where drawn without a window (a script's, a test's)
+    width = region.width / bpy.context.preferences.system.ui_scale if region else None
+    column = layout.column(align=True)
+    for k, line in enumerate(wrapped(text, width)):
+        column.label(text=line, icon=icon if k == 0 else "BLANK1")
+
+
+def wrapped(text: str, width: float | None) -> list[str]:
+    """``text`` in lines that fit ``width`` pixels of the interface at scale 1 (None: one)."""
+    if width is None:
+        return [text]
+    return textwrap.wrap(text, max(20, int(width / _CHAR_PIXELS) - 4)) or [text]
 
 
 def _eta(seconds: float) -> str:
@@ -65,7 +87,7 @@ def _draw_schedule(layout: bpy.types.UILayout, preset: str) -> None:
     try:
         schedule = presets.load(preset)
     except UserError as exc:
-        layout.label(text=str(exc), icon="ERROR")
+        _paragraph(layout, str(exc), icon="ERROR")
         return
     net = schedule.network
     layout.label(text=f"{net.depth}×{net.width} network, {schedule.total_steps} steps")
@@ -90,11 +112,11 @@ def _draw_progress(layout: bpy.types.UILayout,
     elif item.error:
         col = layout.column()
         col.alert = True
-        col.label(text=item.error, icon="ERROR")
+        _paragraph(col, item.error, icon="ERROR")
     else:
         layout.label(text=item.status, icon="INFO")
     if item.warning and not item.error:
-        layout.label(text=item.warning, icon="ERROR")
+        _paragraph(layout, item.warning, icon="ERROR")
 
 
 def _draw_results(layout: bpy.types.UILayout, active: bpy.types.Object | None) -> None:

@@ -455,3 +455,14 @@ def test_the_folder_is_never_free_between_the_addon_and_its_worker(
     assert progress("Handed").status == "Finished", progress("Handed").error
     with hold_folder(job):  # let go with the worker
         pass
+
+
+def test_long_messages_are_wrapped_to_the_sidebar_and_lose_nothing(addon):
+    panel = addon.addon.panel
+    message = ("a part of the mesh is only 0.004 thick at the thinnest, 0.05 of a cell of the "
+               "256³ grid (0.0078): it may come out holed, or not at all; a larger resolution "
+               "helps, and parts far apart fit better one by one")
+    lines = panel.wrapped(message, 300.0)  # a sidebar 300 pixels wide
+    assert len(lines) > 3 and max(map(len, lines)) <= 300 / panel._CHAR_PIXELS
+    assert " ".join(lines) == message
+    assert panel.wrapped(message, None) == [message]  # no window: nothing to fit
