@@ -282,10 +282,11 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                                     "(a symbolic link?); not removing or writing it")
                 shutil.rmtree(folder, ignore_errors=True)
                 log(f"{step}: fitting")
-                for _ in run_fit(meshes[label], variant.schedule, folder, device=device,
-                                 seed=seed, samples=samples_for(label, seed, variant),
-                                 mesh_name=specs[label]):
-                    pass
+                for event in run_fit(meshes[label], variant.schedule, folder, device=device,
+                                     seed=seed, samples=samples_for(label, seed, variant),
+                                     mesh_name=specs[label]):
+                    if event["event"] == "warning":  # a part too thin for the grid
+                        log(f"{step}: warning: {event['message']}")
                 write_json(folder / FIT_KEY, key)
                 report = _reusable_report(folder, key)
             else:

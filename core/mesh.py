@@ -17,7 +17,7 @@ READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
 # Below this thickness relative to its size (the diagonal of its bounding box) a mesh encloses
 # no volume, so "inside" is undefined.
-_FLAT_RATIO = 1e-6
+FLAT_RATIO = 1e-6
 # A shell enclosing less than this times the cube of the mesh's diagonal (a cube about 1/200 of
 # the diagonal wide: a cell of the final 256^3 extraction) is too small for a fit to show, so
 # which way it faces is not worth a winding-number query: it follows the mesh as a whole.
@@ -377,12 +377,13 @@ def is_flat(points: np.ndarray) -> bool:
     if not np.isfinite(points).all():
         return False
     size = float(np.linalg.norm(np.ptp(points, axis=0)))
-    return _thinnest_extent(points) <= _FLAT_RATIO * size
+    return _thinnest_extent(points) <= FLAT_RATIO * size
 
 
-def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> list[float]:
+def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> tuple[list[float], int]:
     """How thin, at their thinnest, the separate parts of ``mesh`` narrower than ``width``
-    are, thinnest first; only parts holding at least ``share`` of its area count.
+    are, thinnest first, and how many parts there are; only parts holding at least
+    ``share`` of its area count.
 
     A fit cannot show a part thinner than a grid cell (it comes out holed, or not at all),
     and learning that after the training is an hour too late. Specks, the loose fragments
@@ -401,7 +402,7 @@ def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> list[float]:
     groups = np.split(order, np.cumsum(np.bincount(shell, minlength=count))[:-1])
     extents = [_thinnest_extent(mesh.vertices[groups[k]])
                for k in np.flatnonzero(area >= share * area.sum())]
-    return sorted(e for e in extents if e < width)
+    return sorted(e for e in extents if e < width), len(extents)
 
 
 def _thinnest_extent(points: np.ndarray) -> float:

@@ -28,7 +28,7 @@ from .fileutil import (
     write_json,
 )
 from .geometry import normalization_for
-from .mesh import Mesh, thin_parts
+from .mesh import FLAT_RATIO, Mesh, thin_parts
 from .metrics import surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
@@ -203,13 +203,20 @@ def _abs(out_dir: Path, name: str | None) -> str | None:
 def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
     """A warning when separate parts of ``mesh`` are thinner than a cell of the final grid."""
     cell = 2.0 / (resolution - 1) / normalization_for(mesh.vertices).scale  # in mesh units
-    thin = thin_parts(mesh, THIN_CELLS * cell)
+    thin, parts = thin_parts(mesh, THIN_CELLS * cell)
     if not thin:
         return None
     what = "a part of the mesh is" if len(thin) == 1 else f"{len(thin)} parts of the mesh are"
+    size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    if thin[0] <= FLAT_RATIO * size:  # as flat as check_mesh refuses a whole mesh for being
+        advice = "no resolution shows a part without thickness: give it some"
+    else:
+        advice = "a larger resolution helps"
+        if parts > 1:
+            advice += ", and parts far apart fit better one by one"
     return (f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} of a cell "
             f"of the {resolution}³ grid ({cell:.3g}): it may come out holed, or not at all; "
-            "a larger resolution helps, and parts far apart fit better one by one")
+            f"{advice}")
 
 
 def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normalization,

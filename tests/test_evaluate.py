@@ -303,3 +303,13 @@ def test_a_second_evaluation_into_the_same_out_is_refused(tmp_path):
         f"error: {out}: another fit is writing to this folder; wait for it or choose another "
         "folder"], result.stderr
     assert not any(out.iterdir())
+
+
+def test_evaluate_passes_on_a_fits_warning(tmp_path):
+    from .helpers import box, write_obj
+
+    plate = write_obj(tmp_path / "plate.obj", *box((-1, -1, -0.01), (1, 1, 0.01)))
+    result = run_cli("evaluate", plate, "--presets", TINY, "--scale-steps", "0.05",
+                     "--out", tmp_path / "ev", "--device", "cpu")
+    assert result.returncode == 0, result.stderr
+    assert "seed 0: warning: a part of the mesh is only 0.02 thick" in result.stderr

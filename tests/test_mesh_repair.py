@@ -256,10 +256,10 @@ def test_thin_parts_are_found_by_their_thinnest_extent_and_specks_are_not():
     cube = ((0, 0, 0), (1, 1, 1))
     plate = ((3, 0, 0), (4, 1, 0.01))  # 0.01 thick
     speck = ((9, 9, 9), (9.001, 9.001, 9.001))  # well under 1% of the area
-    assert thin_parts(parts(cube), 0.05) == []
-    found = thin_parts(parts(cube, plate, speck), 0.05)
-    assert len(found) == 1 and found[0] == pytest.approx(0.01)
-    assert thin_parts(parts(cube, plate), 0.005) == []  # wider than the plate is thin
+    assert thin_parts(parts(cube), 0.05) == ([], 1)
+    found, count = thin_parts(parts(cube, plate, speck), 0.05)
+    assert len(found) == 1 and found[0] == pytest.approx(0.01) and count == 2
+    assert thin_parts(parts(cube, plate), 0.005) == ([], 2)  # wider than the plate is thin
 
 
 def test_a_fit_warns_of_thin_parts_before_it_samples():
@@ -270,5 +270,16 @@ def test_a_fit_warns_of_thin_parts_before_it_samples():
     assert message.startswith("a part of the mesh is only 0.02 thick at the thinnest")
     assert "of the 64³ grid" in message
     assert _thin_part_warning(plate, 1024) is None  # 0.02 is 7 cells of that grid
+    assert "parts far apart" not in message  # it is one part
     far_apart = parts(((0, 0, 0), (1, 1, 1)), ((1000, 0, 0), (1001, 1, 1)))
-    assert _thin_part_warning(far_apart, 256).startswith("2 parts of the mesh are only 1 thick")
+    message = _thin_part_warning(far_apart, 256)
+    assert message.startswith("2 parts of the mesh are only 1 thick")
+    assert message.endswith("a larger resolution helps, and parts far apart fit better one by one")
+    # A part with no thickness at all (a single quad beside a solid): no grid shows it.
+    quad = Mesh(np.array([[3.0, 0, 0], [4, 0, 0], [4, 1, 0], [3, 1, 0]]),
+                np.array([[0, 1, 2], [0, 2, 3]]))
+    cube = parts(((0, 0, 0), (1, 1, 1)))
+    leaf = Mesh(np.concatenate([cube.vertices, quad.vertices]),
+                np.concatenate([cube.faces, quad.faces + len(cube.vertices)]))
+    assert _thin_part_warning(leaf, 256).endswith(
+        "no resolution shows a part without thickness: give it some")
