@@ -161,9 +161,11 @@ def _extract_command(model: Path, resolution: int) -> str:
     larger = min(2 * resolution, MAX_RESOLUTION)
     argv = [sys.executable, "-m", "core", "extract", str(model), "--resolution", str(larger),
             "--out", str(model.parent / f"final_{larger}.ply")]
+    # From the project's folder, where `-m core` finds the engine.
+    root = str(Path(__file__).resolve().parent.parent)
     if os.name == "nt":
-        return subprocess.list2cmdline(argv)
-    return " ".join(shlex.quote(arg) for arg in argv)
+        return f"cd /d {subprocess.list2cmdline([root])} && {subprocess.list2cmdline(argv)}"
+    return f"cd {shlex.quote(root)} && {' '.join(shlex.quote(arg) for arg in argv)}"
 
 
 def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:

@@ -147,9 +147,9 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
         text = parts[slot]
         # Only a vertex: some exporters (openMVS) write a normal or texture index 0 for
         # none, and a fit reads positions alone.
-        if slot == 0 and text.isdigit() and int(text) == 0:
-            raise UserError(f"{where}: index 0, but OBJ counts from 1 (the first {what} is "
-                            "1); was it written counting from 0?")
+        if slot == 0 and text.lstrip(b"-").isdigit() and int(text) == 0:  # 0 or -0
+            raise UserError(f"{where}: index {text.decode()}, but OBJ counts from 1 (the "
+                            f"first {what} is 1); was it written counting from 0?")
         # Anything else (absolute, empty, "-0", garbage) is left for trimesh to judge.
         if not (text[:1] == b"-" and text[1:].isdigit() and int(text) < 0):
             continue

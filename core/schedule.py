@@ -253,6 +253,9 @@ def _stages_named(stages: list[dict[str, Any]], key: str, text: str) -> list[dic
     the N-th (from 1, as ``presets show`` numbers them)."""
     number, dot, _ = key.rpartition(".")
     if not dot:
+        if key.isdigit():  # stages.2=3: a stage, but which of its settings?
+            raise UserError(f"override {text!r}: name the setting too, e.g. "
+                            f"stages.{key}.lambda=0.3")
         return stages
     if not (number.isdigit() and 1 <= int(number) <= len(stages)):
         raise UserError(f"override {text!r}: no stage {number!r} (the preset has stages 1 to "

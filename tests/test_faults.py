@@ -520,9 +520,9 @@ def test_a_fit_with_no_final_surface_says_so_in_its_exit_status(tmp_path):
     assert "Traceback" not in result.stderr
     assert json.loads((out / "report.json").read_text())["final"]["mesh"] is None
     assert (out / "model.pt").exists() and not (out / "final.ply").exists()
-    # The command it suggests runs as pasted in the project folder: quoted, with its --out.
+    # The command it suggests runs as pasted, from any folder: quoted, with its --out.
     command = last.split("`")[1]
-    again = subprocess.run(command, shell=True, cwd=ROOT, capture_output=True, text=True)
+    again = subprocess.run(command, shell=True, cwd=tmp_path, capture_output=True, text=True)
     assert "usage" not in again.stderr and "Traceback" not in again.stderr, again.stderr
     assert ((out / "final_16.ply").is_file()
             or again.stderr.startswith(f"error: {out / 'model.pt'}: the field has no surface"))

@@ -153,6 +153,8 @@ def test_an_override_sets_one_stage_by_its_number():
     assert [s.lam for s in changed.stages] == [
         0.3 if k == 1 else s.lam for k, s in enumerate(paper.stages)]
     assert {s.epsilon for s in changed.stages} == {0.01}
+    with pytest.raises(UserError, match="name the setting too, e.g. stages.2.lambda=0.3"):
+        apply_overrides(paper, ["stages.2=3"])
     for number in ("0", "8", "x"):
         with pytest.raises(UserError, match=f"no stage '{number}' \\(the preset has stages 1 to 7"):
             apply_overrides(paper, [f"stages.{number}.lambda=0.1"])
