@@ -240,7 +240,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             # --overwrite: the folder already holds the input mesh and the log written here
             # (and anything else check_output_folder let through).
             python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
-            "--events", "--overwrite",
+            "--events", "--overwrite", "--mesh-name", source.name,
             "--preset", plan.schedule.source, "--device", plan.device.lower(),
             "--seed", str(plan.seed), "--resolution", str(plan.resolution),
             "--stage-resolution", str(plan.stage_resolution),

@@ -131,7 +131,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                      precision=args.precision, resolution=args.resolution,
                      stage_resolution=args.stage_resolution, cancel=cancel,
-                     overwrite=args.overwrite, mesh_name=args.mesh)
+                     overwrite=args.overwrite, mesh_name=args.mesh_name or args.mesh)
     for event in events:
         try:
             emit(event)
@@ -287,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--stage-resolution", type=int, help="per-stage mesh resolution")
     fit.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
     fit.add_argument("--events", action="store_true", help="JSON lines on stdout, nothing else")
+    fit.add_argument("--mesh-name", help="what errors call the mesh (default: its path; the "
+                                         "add-on gives its object's name)")
     fit.set_defaults(run=cmd_fit)
 
     sample = sub.add_parser("sample", help="write SDF training samples of a mesh as .npz")

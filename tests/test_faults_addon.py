@@ -313,3 +313,18 @@ def test_user_presets_are_parsed_never_run(addon, suzanne, tmp_path):
     finally:
         for path in planted:
             path.unlink()
+
+
+def test_a_worker_refusing_the_mesh_names_the_object_not_its_input_file(addon, blank_scene,
+                                                                       tiny_preset, tmp_path):
+    # Every face of a tetrahedron twice, back to back: it encloses no volume, which only
+    # the worker's sampling can tell.
+    faces = [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)]
+    mesh_object("Doubled", [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)],
+                faces + [tuple(reversed(f)) for f in faces])
+    with pytest.raises(RuntimeError):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU",
+                                          output_dir=str(tmp_path / "job"))
+    error = progress("Doubled").error
+    assert error.startswith("Doubled: the mesh encloses no volume"), error
+    assert "input.ply" not in error
