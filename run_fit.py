@@ -692,7 +692,12 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     # fit one object for minutes and then refuse the next.
     check_device(session, args)
     for obj, folder in zip(targets, folders, strict=True):
-        session.operators.check_fit(bpy.context, obj, output_dir=str(folder or ""), **options)
+        try:
+            session.operators.check_fit(bpy.context, obj, output_dir=str(folder or ""),
+                                        **options)
+        except session.errors.UserError as exc:  # in this run's words, not the panel's
+            raise ScriptError(_one_line(exc).replace(session.operators.OUTPUT_FOLDER,
+                                                     outputs.folder_option)) from None
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
     for obj, folder in zip(targets, folders, strict=True):
