@@ -122,10 +122,14 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
                             "name in --out; choose another --out")
     mesh = load_input(args.mesh)
 
-    from .device import resolve_device, warn_if_emulated
+    from .device import emulated_bf16_warning, resolve_device
     from .pipeline import run_fit  # which checks the device before it makes the folder
 
-    warn_if_emulated(args.precision or schedule.training.precision, resolve_device(args.device))
+    # An event, so that the add-on shows it too (where a preset of the user's asks for bf16).
+    slow = emulated_bf16_warning(args.precision or schedule.training.precision,
+                                 resolve_device(args.device))
+    if slow:
+        emit({"event": "warning", "message": slow})
     cancel = _stdin_cancel_flag() if args.events else None
     finished: dict = {}
     events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
@@ -191,7 +195,12 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .device import check_device_name, resolve_device, resolve_precision, warn_if_emulated
+    from .device import (
+        check_device_name,
+        emulated_bf16_warning,
+        resolve_device,
+        resolve_precision,
+    )
     from .fileutil import check_output_file
     from .schedule import check_resolution
 
@@ -208,7 +217,9 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     model = load_model(args.model, device)
     # The fit's own number format by default, so the same resolution gives the same mesh.
     precision = resolve_precision(args.precision or model.precision, device)
-    warn_if_emulated(precision, device)
+    slow = emulated_bf16_warning(precision, device)
+    if slow:
+        emit({"event": "warning", "message": slow})
     surface = extract_surface(sdf_field(model.net, model.active_layers, device, precision),
                               args.resolution, device=device)
     if surface is None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import sys
 from typing import TYPE_CHECKING
 
 from .errors import UserError
@@ -59,13 +58,13 @@ def resolve_precision(name: str, device: torch.device) -> str:
     return name
 
 
-def warn_if_emulated(precision: str, device: torch.device) -> None:
-    """Say so when bf16 was asked for on a CPU that only emulates it: it runs several times
-    slower than fp32 there, which ``auto`` would have picked."""
+def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
+    """What to say when bf16 was asked for on a CPU that only emulates it: it runs several
+    times slower than fp32 there, which ``auto`` would have picked."""
     if precision == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
-        print("warning: this CPU has no AMX or AVX512-BF16, so bf16 is emulated and runs "
-              "several times slower than fp32; --precision fp32 (or auto) is faster here",
-              file=sys.stderr)
+        return ("this CPU has no AMX or AVX512-BF16, so bf16 is emulated and runs several "
+                "times slower than fp32; precision fp32 (or auto) is faster here")
+    return None
 
 
 def autocast(device: torch.device, precision: str) -> torch.autocast:

@@ -296,8 +296,14 @@ def test_bf16_where_it_is_only_emulated_says_so(tmp_path):
     result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
                      "--device", "cpu", "--out", tmp_path / "fit")
     assert result.returncode == 0, result.stderr
-    warned = "bf16 is emulated" in result.stderr
+    warned = "warning: this CPU has no AMX or AVX512-BF16" in result.stderr
     assert warned != cpu_has_fast_bf16(), result.stderr
+    # An event too, which the add-on shows (its worker's stderr only goes to a log).
+    events = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
+                     "--device", "cpu", "--out", tmp_path / "again", "--events")
+    said = [json.loads(line) for line in events.stdout.splitlines()]
+    warnings = [e["message"] for e in said if e["event"] == "warning"]
+    assert bool(warnings) != cpu_has_fast_bf16(), events.stdout
 
 
 def test_presets_show_applies_overrides_as_a_fit_would():
