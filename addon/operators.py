@@ -23,6 +23,7 @@ from ..core.fileutil import (
     LOCK_NAME,
     check_not_held,
     check_output_dir,
+    folder_busy,
     folder_content,
     folder_name,
     hold_folder,
@@ -72,10 +73,7 @@ def check_output_folder(folder: Path, overwrite: bool) -> frozenset[str]:
     The worker writes there with --overwrite, which would silently replace a final.ply or
     model.pt of the user's own.
     """
-    try:
-        check_not_held(folder)  # first: its overwrite would be the wrong advice
-    except UserError:
-        raise folder_busy(folder) from None
+    check_not_held(folder, OUTPUT_FOLDER)  # first: its overwrite would be the wrong advice
     try:
         check_output_dir(folder, overwrite=True, option=OUTPUT_FOLDER)
         names = frozenset(folder_content(folder))
@@ -88,12 +86,6 @@ def check_output_folder(folder: Path, overwrite: bool) -> frozenset[str]:
                         f"report.json or stage_N.ply there); choose another {OUTPUT_FOLDER}, "
                         "or set the operator's overwrite (run_fit: --overwrite)")
     return names
-
-
-def folder_busy(folder: Path) -> UserError:
-    """The refusal of a folder that another fit is writing to (in this Blender or not)."""
-    return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
-                     f"choose another {OUTPUT_FOLDER}")
 
 
 def job_folder(source_name: str, folder: Path | None = None) -> Path:
@@ -123,7 +115,7 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
     key, ref = results.source_key(source), results.source_of(source)
     for job in jobs.running():
         if job.key != key and job.log_path.parent.resolve() == folder:
-            raise folder_busy(folder)
+            raise folder_busy(folder, OUTPUT_FOLDER)
     for obj in bpy.data.objects:
         if not results.is_result(obj) or results.source_of(obj) == ref:
             continue
@@ -215,12 +207,12 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             try:
                 lock = held.enter_context(hold_folder(folder))
             except UserError:
-                raise folder_busy(folder) from None
+                raise folder_busy(folder, OUTPUT_FOLDER) from None
             if plan.folder is not None and not plan.overwrite:
                 # A fit that began after the check and already released the folder (its
                 # worker done): this one would replace its files.
                 if folder_content(folder) - plan.content:
-                    raise folder_busy(folder)
+                    raise folder_busy(folder, OUTPUT_FOLDER)
             write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
         except BaseException as exc:
             held.close()  # let go first: Windows removes no folder with its lock file open

@@ -148,9 +148,10 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         # The event stream says it in `finished`; a script reading only the exit status
         # must not take a folder without final.ply for a result.
         resolution = finished["final"]["resolution"]
-        advice = ("a finer grid is not possible" if resolution >= MAX_RESOLUTION else
+        larger = min(2 * resolution, MAX_RESOLUTION)
+        advice = ("a finer grid is not possible" if larger == resolution else
                   f"try a larger resolution: "
-                  f"`{_extract_command(Path(finished['model']), resolution)}`")
+                  f"`{_extract_command(Path(finished['model']), larger)}`")
         print(f"error: {no_surface(resolution)}, so there is no final.ply; {advice}",
               file=sys.stderr)
         return EXIT_INTERNAL
@@ -158,13 +159,10 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def _extract_command(model: Path, resolution: int) -> str:
-    """The command that meshes ``model`` at twice ``resolution``, ready to paste into this
+    """The command that meshes ``model`` at ``resolution``, ready to paste into this
     system's shell."""
-    from .schedule import MAX_RESOLUTION
-
-    larger = min(2 * resolution, MAX_RESOLUTION)
-    argv = [sys.executable, "-m", "core", "extract", str(model), "--resolution", str(larger),
-            "--out", str(model.parent / f"final_{larger}.ply")]
+    argv = [sys.executable, "-m", "core", "extract", str(model), "--resolution",
+            str(resolution), "--out", str(model.parent / f"final_{resolution}.ply")]
     # From the project's folder, where `-m core` finds the engine.
     root = str(Path(__file__).resolve().parent.parent)
     if os.name == "nt":

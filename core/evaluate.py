@@ -10,7 +10,6 @@ unless ``--overwrite``, since its results.md would be replaced.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import hashlib
 import json
 import math
@@ -33,7 +32,7 @@ from .fileutil import (
     check_not_held,
     check_output_dir,
     folder_content,
-    hold_folder,
+    hold_folder_when_made,
     write_json,
 )
 from .schedule import (
@@ -234,13 +233,10 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     from .pipeline import check_encloses_volume, run_fit
     from .samples import sample_sdf
 
-    with contextlib.ExitStack() as held:
-        # A second evaluation into OUT would remove the fits this one makes. An existing OUT
-        # is held before its fits are read or anything is sampled, so that one is refused
-        # at once; a new one once it is made.
-        holding = out_dir.is_dir()
-        if holding:
-            held.enter_context(hold_folder(out_dir))
+    # A second evaluation into OUT would remove the fits this one makes. An existing OUT
+    # is held before its fits are read or anything is sampled, so that one is refused at
+    # once; a new one once it is made.
+    with hold_folder_when_made(out_dir) as make_and_hold:
         resolve_device(device)
         plan = []  # (mesh label, seed, variant, folder, key, report of a reusable earlier fit)
         for label, mesh in meshes.items():
@@ -266,9 +262,7 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                 first_to_fit.setdefault(label, (seed, variant))
         for label, (seed, variant) in first_to_fit.items():
             check_encloses_volume(samples_for(label, seed, variant), specs[label])
-        if not holding:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            held.enter_context(hold_folder(out_dir))
+        make_and_hold()
         write_json(out_dir / EVALUATION_MARK, _MARK)
         fits = []
         for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):

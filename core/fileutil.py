@@ -10,8 +10,8 @@ import os
 import re
 import tempfile
 import unicodedata
-from collections.abc import Iterator
-from contextlib import contextmanager, suppress
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager, suppress
 from pathlib import Path
 
 from .errors import UserError
@@ -86,7 +86,7 @@ def hold_folder(folder: Path) -> Iterator[int | None]:
             msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
         except OSError:
             handle.close()
-            raise _busy(folder) from None
+            raise folder_busy(folder) from None
         try:
             yield None
         finally:
@@ -107,10 +107,30 @@ def hold_folder(folder: Path) -> Iterator[int | None]:
             # On a handed descriptor this succeeds: the lock is already this descriptor's.
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise _busy(folder) from None
+            raise folder_busy(folder) from None
         yield fd
     finally:
         os.close(fd)  # which releases the lock
+
+
+@contextmanager
+def hold_folder_when_made(folder: Path) -> Iterator[Callable[[], None]]:
+    """Hold ``folder`` for the block: at once where it exists, so a second writer is refused
+    before any work; else from when the block calls what it gets, which makes the folder
+    then, so that input refused by the work before leaves no folder behind."""
+    with ExitStack() as held:
+        holding = folder.is_dir()
+        if holding:
+            held.enter_context(hold_folder(folder))
+
+        def make_and_hold() -> None:
+            nonlocal holding
+            if not holding:
+                folder.mkdir(parents=True, exist_ok=True)
+                held.enter_context(hold_folder(folder))
+                holding = True
+
+        yield make_and_hold
 
 
 def remove_if_empty(folder: Path) -> None:
@@ -146,13 +166,13 @@ def _handed_lock(folder: Path) -> int | None:
     return fd if (held.st_dev, held.st_ino) == (here.st_dev, here.st_ino) else None
 
 
-def check_not_held(folder: Path) -> None:
+def check_not_held(folder: Path, option: str = "folder") -> None:
     """Refuse ``folder`` while another fit holds it (``hold_folder``), asked without taking
     it: before its other checks, whose advice (--overwrite) would be wrong for it. Not for a
     process that holds it itself, which would find its own lock.
     """
     if _held_elsewhere(folder):
-        raise _busy(folder)
+        raise folder_busy(folder, option)
 
 
 def _held_elsewhere(folder: Path) -> bool:
@@ -177,9 +197,11 @@ def _held_elsewhere(folder: Path) -> bool:
     return False
 
 
-def _busy(folder: Path) -> UserError:
+def folder_busy(folder: Path, option: str = "folder") -> UserError:
+    """The refusal of a folder that another fit is writing to; ``option`` names where the
+    user chooses another (the add-on's Output Folder)."""
     return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
-                     "choose another folder")
+                     f"choose another {option}")
 
 
 def _umask() -> int:

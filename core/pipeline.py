@@ -7,7 +7,6 @@ a ``status``, so an interrupted fit leaves a consistent folder that says how far
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from collections.abc import Callable, Iterator
@@ -22,7 +21,7 @@ from .fileutil import (
     FIT_MESHES,
     FIT_OUTPUTS,
     check_output_dir,
-    hold_folder,
+    hold_folder_when_made,
     is_fit_output,
     remove_temporaries,
     write_json,
@@ -71,13 +70,10 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     yield {"event": "started", "preset": schedule.name, "device": device,
            "stages": len(schedule.stages), "total_steps": schedule.total_steps,
            "out_dir": str(out_dir)}
-    with contextlib.ExitStack() as held:
-        holding = out_dir.is_dir()
-        if holding:
-            # Held from the start: a second fit into it is refused before it samples (its
-            # input was read already: a caller that writes it there, as the add-on does,
-            # holds the folder for it and hands the lock over).
-            held.enter_context(hold_folder(out_dir))
+    # An existing folder is held from the start, so a second fit into it is refused before
+    # it samples (its input was read already: a caller that writes it there, as the add-on
+    # does, holds the folder for it and hands the lock over); a new one once it is made.
+    with hold_folder_when_made(out_dir) as make_and_hold:
         warning = _thin_part_warning(mesh, final_res)
         if warning:
             yield {"event": "warning", "message": warning}
@@ -92,9 +88,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         yield {"event": "sampled", "samples": report["samples"],
                "seconds": report["sampling_seconds"]}
 
-        if not holding:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            held.enter_context(hold_folder(out_dir))
+        make_and_hold()
         # Again, now that no other fit can write here: one may have made this folder and
         # finished into it while this one was sampling.
         check_output_dir(out_dir, overwrite)

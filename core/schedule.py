@@ -234,8 +234,9 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     for text in overrides:
         section, key, value = parse_override(text)
         if section == "stages":
-            for stage in _stages_named(data["stages"], key, text):
-                stage[key.rpartition(".")[2]] = value
+            stages, setting = _stages_named(data["stages"], key, text)
+            for stage in stages:
+                stage[setting] = value
         elif section in data and isinstance(data[section], dict):
             data[section][key] = value
         else:
@@ -248,19 +249,20 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
 
 
-def _stages_named(stages: list[dict[str, Any]], key: str, text: str) -> list[dict[str, Any]]:
-    """The stages a ``stages.`` override sets: ``stages.KEY`` every one, ``stages.N.KEY``
-    the N-th (from 1, as ``presets show`` numbers them)."""
-    number, dot, _ = key.rpartition(".")
+def _stages_named(stages: list[dict[str, Any]], key: str, text: str
+                  ) -> tuple[list[dict[str, Any]], str]:
+    """The stages a ``stages.`` override sets, and the setting: ``stages.KEY`` every one,
+    ``stages.N.KEY`` the N-th (from 1, as ``presets show`` numbers them)."""
+    number, dot, setting = key.rpartition(".")
     if not dot:
         if key.isdigit():  # stages.2=3: a stage, but which of its settings?
             raise UserError(f"override {text!r}: name the setting too, e.g. "
                             f"stages.{key}.lambda=0.3")
-        return stages
+        return stages, setting
     if not (number.isdigit() and 1 <= int(number) <= len(stages)):
         raise UserError(f"override {text!r}: no stage {number!r} (the preset has stages 1 to "
                         f"{len(stages)})")
-    return [stages[int(number) - 1]]
+    return [stages[int(number) - 1]], setting
 
 
 def _reject_unknown(data: dict[str, Any], allowed: set[str], where: str) -> None:
