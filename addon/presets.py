@@ -14,7 +14,7 @@ from typing import Any
 
 from ..core import schedule as core_schedule
 from ..core.errors import UserError
-from ..core.fileutil import WINDOWS_DEVICES, atomic_path
+from ..core.fileutil import atomic_path, is_windows_device
 from .deps import user_folder
 
 DEFAULT = "preview"
@@ -82,7 +82,7 @@ def check_name(typed: str) -> str:
     if core_schedule.is_preset_path(name):
         raise UserError(f"preset name {typed!r}: a name, not a file name; leave out "
                         "the .toml")
-    if name.split(".")[0].rstrip(" ").casefold() in WINDOWS_DEVICES:
+    if is_windows_device(name):
         raise UserError(f"preset name {name!r}: Windows keeps this name for a device; "
                         "choose another name")
     if len(name) > MAX_NAME_CHARS or len(name.encode()) > MAX_NAME_BYTES:

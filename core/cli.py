@@ -273,8 +273,18 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports a mistake in one line, as every other error is, not with the
     usage block; the subcommands' parsers are of this class too."""
 
-    def error(self, message: str) -> NoReturn:
-        raise _UsageError(f"{message} (see {self.prog} --help)")
+    def error(self, message: str, prog: str | None = None) -> NoReturn:
+        raise _UsageError(f"{message} (see {prog or self.prog} --help)")
+
+    def parse_args(self, args=None, namespace=None) -> argparse.Namespace:
+        # argparse finds unknown options only after the subcommand has parsed, and reports
+        # them from the top level; the help that lists the right options is the subcommand's.
+        parsed, extra = self.parse_known_args(args, namespace)
+        if extra:
+            command = getattr(parsed, "command", None)
+            self.error(f"unrecognized arguments: {' '.join(extra)}",
+                       f"{self.prog} {command}" if command else None)
+        return parsed
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,12 +27,12 @@ import numpy as np
 
 from .errors import UserError
 from .fileutil import (
-    WINDOWS_DEVICES,
     atomic_path,
     check_not_held,
     check_output_dir,
     folder_content,
     hold_folder_when_made,
+    is_windows_device,
     write_json,
 )
 from .schedule import (
@@ -75,7 +75,7 @@ def label_problem(label: str) -> str | None:
         return "starts with a dot (., .. or a hidden folder)"
     if label != label.strip() or label.endswith("."):
         return "starts or ends with a space, or ends with a dot"
-    if label.split(".")[0].casefold() in WINDOWS_DEVICES:
+    if is_windows_device(label):
         return "is a device name on Windows"
     return None
 

@@ -218,8 +218,16 @@ def write_json(path: str | os.PathLike, data: object) -> None:
 # What a file manager leaves in any folder it shows: no content of the user's.
 _SYSTEM_FILES = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
 # Names Windows gives to devices, whatever the suffix: no file or folder may have them.
-WINDOWS_DEVICES = frozenset({"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
-                             *(f"lpt{i}" for i in range(10))})
+# Windows reserves these names with any extension (CON.txt), and also with superscript
+# digits (COM¹) and trailing spaces; CONIN$ and CONOUT$ open the console.
+_WINDOWS_DEVICES = frozenset({"con", "prn", "aux", "nul", "conin$", "conout$",
+                              *(f"{port}{digit}" for port in ("com", "lpt")
+                                for digit in "0123456789¹²³")})
+
+
+def is_windows_device(name: str) -> bool:
+    """Whether Windows reads the file or folder name ``name`` as a device."""
+    return name.split(".")[0].rstrip(" ").casefold() in _WINDOWS_DEVICES
 
 
 def folder_content(folder: Path) -> set[str]:
@@ -237,7 +245,7 @@ def folder_name(name: str, max_bytes: int = 100) -> str:
     Windows device name (CON, aux.1) gets a "_"."""
     safe = re.sub(r"[^\w.-]+", "_", unicodedata.normalize("NFC", name)).strip("._")
     safe = safe.encode()[:max_bytes].decode("utf-8", "ignore").rstrip("._") or "object"
-    return f"{safe}_" if safe.split(".")[0].casefold() in WINDOWS_DEVICES else safe
+    return f"{safe}_" if is_windows_device(safe) else safe
 
 
 def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--out") -> None:

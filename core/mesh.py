@@ -91,17 +91,18 @@ def _trimesh_source(path: Path) -> tuple[Path | io.BytesIO, dict[str, object]]:
 
 
 def _has_unusual_index(data: bytes) -> bool:
-    """Whether OBJ text may hold a negative index or an index 0: a '-', or a '0' standing
-    alone in a reference, on an f, l or p line.
+    """Whether OBJ text may hold a negative index or an index 0: a '-', or a reference
+    starting with '0', on an f, l or p line.
 
     Vectorised, as it reads every OBJ (a fifth of trimesh's own time, or less). A match in
     a comment there, or on an indented line, says yes too: that only costs the rewrite.
     """
     text = np.frombuffer(data, dtype=np.uint8)
     zero = np.flatnonzero(text == ord("0"))
-    # A "0" that is a whole index: no digit (or '.') on either side of it.
+    # A "0" that starts an index and is followed by its end or by another "0": "00" is
+    # index 0 too, and the rare "005" only costs the rewrite.
     before = np.frombuffer(b" \t/", dtype=np.uint8)
-    after = np.frombuffer(b" \t/\r\n#", dtype=np.uint8)
+    after = np.frombuffer(b" \t/\r\n#0", dtype=np.uint8)
     whole = (np.isin(text[np.maximum(zero - 1, 0)], before) & (zero > 0)
              & (np.isin(text[np.minimum(zero + 1, len(text) - 1)], after)
                 | (zero == len(text) - 1)))

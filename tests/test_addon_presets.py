@@ -122,7 +122,9 @@ def test_preset_names_of_any_script_are_saved_and_only_unsafe_ones_refused(addon
                           (".hidden", "must not start with '.'"),
                           ("CON", "Windows keeps this name for a device"),
                           ("nul", "Windows keeps this name for a device"),
-                          ("com1.fast", "Windows keeps this name for a device")):
+                          ("com1.fast", "Windows keeps this name for a device"),
+                          ("COM¹", "Windows keeps this name for a device"),
+                          ("CONIN$", "Windows keeps this name for a device")):
         assert message in save_preset(name), name
     assert set(folder.iterdir()) == before
     for name in ("grün", "été fin", "नमस्ते", "控制"):

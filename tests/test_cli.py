@@ -270,7 +270,10 @@ def test_overwrite_replaces_the_earlier_fit_and_nothing_else(tmp_path):
      "argument --resolution: invalid int value: 'abc' (see python -m core fit --help)"),
     (["fit"], "the following arguments are required: mesh (see python -m core fit --help)"),
     (["bogus"], "argument command: invalid choice: 'bogus'"),
-], ids=["bad value", "missing argument", "unknown command"])
+    # argparse itself would point at the top-level help, which does not list fit's options.
+    (["fit", "builtin:sphere", "--bogus"],
+     "unrecognized arguments: --bogus (see python -m core fit --help)"),
+], ids=["bad value", "missing argument", "unknown command", "unknown option"])
 def test_argument_mistakes_are_one_line_and_an_event_too(args, message):
     assert message in one_line_error(run_cli(*args))
     with_events = run_cli(*args, "--events")

@@ -206,6 +206,7 @@ def test_overrides_and_sweeps():
                              (".", "starts with a dot"), ("..", "starts with a dot"),
                              (".hidden", "starts with a dot"), ("a\tb", "control character"),
                              ("x" * 65, "longer than 64"), ("nul", "device name"),
+                             ("lpt²", "device name"), ("conout$.a", "device name"),
                              ("trailing.", "ends with a dot"))],
     (["builtin:sphere", "--presets", "{hidden}"], "starts with a dot"),
     (["builtin:sphere", "--presets", "", "--variant", "A=preview", "--variant", "a=preview"],

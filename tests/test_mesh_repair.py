@@ -141,8 +141,9 @@ TETRA_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 
     # Written counting from 0: trimesh would take 0 for the last vertex.
     ("f 0 2 1\nf 0 1 3\nf 0 3 2\nf 1 2 3\n", "line 5: index 0, but OBJ counts from 1"),
     ("f 1 3 2\nf -0 2 4\n", "line 6: index -0, but OBJ counts from 1"),
+    ("f 1 3 2\nf 1 2 00\n", "line 6: index 00, but OBJ counts from 1"),
     ("f 1 3 2\nf 1 2 40\n", "line 6: vertex 40, but the file has 4 vertices"),
-], ids=["from zero", "minus zero", "past the end"])
+], ids=["from zero", "minus zero", "zero written twice", "past the end"])
 def test_obj_indices_the_file_cannot_mean_are_named_with_their_line(tmp_path, faces, message):
     path = tmp_path / "bad.obj"
     path.write_text(TETRA_OBJ.split("f ")[0] + faces)
