@@ -178,8 +178,11 @@ def check_not_held(folder: Path, option: str = "folder") -> None:
 def _held_elsewhere(folder: Path) -> bool:
     """Only where the lock is the folder's own (POSIX); a lock its parent handed this process
     is its own. On Windows the lock is taken, and refused, when the fit begins."""
-    if os.name == "nt" or not folder.is_dir():
-        return False
+    try:
+        if os.name == "nt" or not folder.is_dir():
+            return False
+    except OSError:
+        return False  # a path the system refuses (a name too long): the checks after say so
     import fcntl
 
     if _handed_lock(folder) is not None:

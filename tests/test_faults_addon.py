@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from .addon_helpers import (
+    UserErrorType,
     mesh_object,
     progress,
     result,
@@ -328,3 +329,9 @@ def test_a_worker_refusing_the_mesh_names_the_object_not_its_input_file(addon, b
     error = progress("Doubled").error
     assert error.startswith("Doubled: the mesh encloses no volume"), error
     assert "input.ply" not in error
+
+
+def test_an_output_folder_the_system_refuses_is_one_line(addon, tmp_path):
+    # An over-long name made is_dir() raise inside the busy check: a traceback in Blender.
+    with pytest.raises(UserErrorType(addon), match="cannot read it .File name too long"):
+        addon.addon.operators.check_output_folder(tmp_path / ("x" * 300), overwrite=False)
