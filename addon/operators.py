@@ -117,12 +117,15 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
         if job.key != key and job.log_path.parent.resolve() == folder:
             raise folder_busy(folder, OUTPUT_FOLDER)
     for obj in bpy.data.objects:
-        if not results.is_result(obj) or results.source_of(obj) == ref:
+        if not results.is_result(obj):
+            continue
+        owner = results.source_of(obj)
+        if owner == ref:
             continue
         for path_key in results.PATH_KEYS:
             path = results.stored_path(obj, path_key)
             if path is not None and path.parent.resolve() == folder:
-                raise UserError(f"{folder}: holds the fit of {obj[results.SOURCE_KEY]}; "
+                raise UserError(f"{folder}: holds the fit of {owner[0]}; "
                                 "choose another folder")
 
 
@@ -246,7 +249,7 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     # Here, not by the worker: a refused try must not leave an extract_N.log behind.
     check_resolution("resolution", resolution)
     key = results.job_key(final)
-    _ensure_idle(key, final[results.SOURCE_KEY])
+    _ensure_idle(key, results.source_of(final)[0])
     if final.mode == "EDIT":
         raise UserError(reextract_in_edit_mode(final))
     model = results.stored_path(final, results.MODEL_KEY)

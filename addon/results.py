@@ -5,13 +5,22 @@ and a stale reference crashes Blender where a lookup just misses. The source is 
 its ``session_uid`` (stable across renames and undo, unlike its name, which a linked
 object may even share with a local one); result objects and their collection by the
 markers they carry, never by re-deriving a name Blender may have truncated.
+
+A marker is a pointer to the source object, which follows it through renames, undo, saving
+and reopening, plus the source's name and library as last seen: what a result of a deleted
+source (Blender sets the pointer to None) or of a file from an add-on version before the
+pointer is found by. Lookups take a source as (name, library), which names one object; a
+result belongs to the one its pointer leads to, else to the one its recorded name names.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import uuid
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterator
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +38,9 @@ SOURCE_KEY = "curriculum_sdf_source"  # also on the result collection
 # Only where the source is linked: the library's file path, so a local object with the
 # same name keeps results of its own.
 SOURCE_LIBRARY_KEY = "curriculum_sdf_source_library"
+# The source object itself (an ID property), also on the collection. Each one is a user of
+# the source: see _held_only_by_pointers.
+SOURCE_OBJECT_KEY = "curriculum_sdf_source_object"
 STAGE_KEY = "curriculum_sdf_stage"
 FINAL_KEY = "curriculum_sdf_final"
 MODEL_KEY = "curriculum_sdf_model"
@@ -74,8 +86,15 @@ def stage_object_name(source_name: str, stage: int | None) -> str:
 
 
 def library_of(obj: bpy.types.ID) -> str:
-    """The file a linked ID comes from; "" for local data."""
-    return obj.library.filepath if obj.library is not None else ""
+    """The file a linked ID comes from, as an absolute path; "" for local data.
+
+    Absolute: saving makes Blender's own path relative to the .blend ("//lib.blend"), and a
+    recorded library must still match after that.
+    """
+    library = obj.library
+    if library is None:
+        return ""
+    return os.path.normpath(bpy.path.abspath(library.filepath, library=library.parent))
 
 
 def source_key(source: bpy.types.Object) -> str:
@@ -91,14 +110,59 @@ def is_result(obj: bpy.types.ID | None) -> bool:
     return obj is not None and isinstance(obj.get(SOURCE_KEY), str)
 
 
+def _marked() -> Iterator[bpy.types.ID]:
+    """Every object and collection that carries a source marker or pointer."""
+    return (d for d in chain(bpy.data.objects, bpy.data.collections)
+            if SOURCE_KEY in d or SOURCE_OBJECT_KEY in d)
+
+
+def _pointer(data: bpy.types.ID) -> bpy.types.Object | None:
+    """The source ``data`` points at; None where it has no pointer or its source was
+    deleted (Blender then sets the pointer to None)."""
+    source = data.get(SOURCE_OBJECT_KEY)
+    return source if isinstance(source, bpy.types.Object) else None
+
+
+def _owner(data: bpy.types.ID) -> tuple[str, str]:
+    """(name, library) of the source a result belongs to: its pointer's current ones, else
+    the recorded ones."""
+    source = _pointer(data)
+    if source is not None:
+        return source.name, library_of(source)
+    library = data.get(SOURCE_LIBRARY_KEY, "")
+    # Made absolute as library_of does: an earlier version recorded Blender's own path.
+    if library:
+        library = os.path.normpath(bpy.path.abspath(library, library=data.library))
+    return data[SOURCE_KEY], library
+
+
 def _belongs_to(data: bpy.types.ID, source_name: str, library: str) -> bool:
-    return data.get(SOURCE_KEY) == source_name and data.get(SOURCE_LIBRARY_KEY, "") == library
+    return is_result(data) and _owner(data) == (source_name, library)
 
 
-def _mark(data: bpy.types.ID, source_name: str, library: str) -> None:
+def _mark(data: bpy.types.ID, source_name: str, library: str,
+          source: bpy.types.Object | None) -> None:
+    """Mark ``data`` as a result of ``source`` (None where it is deleted: the name alone)."""
     data[SOURCE_KEY] = source_name
     if library:
         data[SOURCE_LIBRARY_KEY] = library
+    else:
+        data.pop(SOURCE_LIBRARY_KEY, None)
+    if source is not None:
+        data[SOURCE_OBJECT_KEY] = source
+
+
+def _held_only_by_pointers(obj: bpy.types.Object, pointers: int | None = None) -> bool:
+    """Whether nothing but results' pointers (``pointers`` of them; None: count them) keeps
+    ``obj``: the user deleted it.
+
+    Each pointer is a user of the source, and Blender's Delete removes an object only where
+    it has one user: from a fitted source it just unlinks it from the scene, and the
+    pointers would keep it, invisible, in the file.
+    """
+    if pointers is None:
+        pointers = sum(1 for d in _marked() if d.get(SOURCE_OBJECT_KEY) == obj)
+    return obj.users <= pointers
 
 
 def source_of(obj: bpy.types.Object | None) -> tuple[str, str]:
@@ -106,14 +170,16 @@ def source_of(obj: bpy.types.Object | None) -> tuple[str, str]:
     if obj is None:
         return "", ""
     if is_result(obj):
-        return obj[SOURCE_KEY], obj.get(SOURCE_LIBRARY_KEY, "")
+        return _owner(obj)
     return obj.name, library_of(obj)
 
 
 def find_source(source_name: str, library: str = "") -> bpy.types.Object | None:
-    """The source object itself: by name *and* library, as names alone may be shared."""
-    return next((o for o in bpy.data.objects if o.name == source_name
-                 and library_of(o) == library and not is_result(o)), None)
+    """The source object itself: by name *and* library, as names alone may be shared; None
+    where it is deleted, also where only its results' pointers still keep it."""
+    found = next((o for o in bpy.data.objects if o.name == source_name
+                  and library_of(o) == library and not is_result(o)), None)
+    return None if found is None or _held_only_by_pointers(found) else found
 
 
 def in_edit_mode(source_name: str, library: str = "") -> bpy.types.Object | None:
@@ -293,29 +359,31 @@ class FitRun:
         if notes and not item.error:
             item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
 
-    def _follow_source(self) -> None:
-        """Take the source's current name and library (the user may rename it mid-fit).
+    def _follow_source(self) -> bpy.types.Object | None:
+        """Take the source's current name and library (the user may rename it mid-fit) and
+        return the source; None where it is deleted (it keeps its last name).
 
-        Everything marked with the old name is this source's (this fit's objects, an
-        earlier fit's results, the collection) and is marked with the new one, so it stays
+        What points at the source, and what its old name marks without a pointer (an
+        earlier version's results), is this source's and is marked anew, so it stays
         together: found by the panel, Re-extract and the next refit, replaced by this one.
-        A deleted source keeps its last name.
         """
         source = find_by_uid(self.uid)
         if source is None:
-            return
+            return None
         ref = (source.name, library_of(source))
         if ref == self.ref:
-            return
-        for data in [*bpy.data.objects, *bpy.data.collections]:
-            if _belongs_to(data, *self.ref):
-                if SOURCE_LIBRARY_KEY in data and not ref[1]:
-                    del data[SOURCE_LIBRARY_KEY]
-                _mark(data, *ref)
+            return source
+        for data in list(_marked()):
+            pointer = _pointer(data)
+            # Not by the old name where a pointer says otherwise: another object may have
+            # just taken that name.
+            if pointer == source or (pointer is None and _belongs_to(data, *self.ref)):
+                _mark(data, *ref, source)
         self.ref = ref
         properties.progress(self.key, create=True).label = source.name
+        return source
 
-    def _collection(self) -> bpy.types.Collection:
+    def _collection(self, source: bpy.types.Object | None) -> bpy.types.Collection:
         """The source's result collection, found by its marker: still the same one after
         the user renamed it, and left where the user moved it."""
         collection = result_collection(*self.ref)
@@ -325,7 +393,8 @@ class FitRun:
             found = bpy.data.collections.get(name)
             collection = (found if found is not None and found.library is None
                           and SOURCE_KEY not in found else bpy.data.collections.new(name))
-            _mark(collection, *self.ref)
+        # Also one found by name alone (an earlier version's): it gets the pointer.
+        _mark(collection, *self.ref, source)
         scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
         if (collection != scene.collection
                 and collection not in scene.collection.children_recursive):
@@ -356,7 +425,7 @@ class FitRun:
     def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
         """Create the result object for ``stage`` (None = final), replacing every result
         of the source that this run did not make."""
-        self._follow_source()
+        source = self._follow_source()
         for old in [o for o in bpy.data.objects
                     if _belongs_to(o, *self.ref) and o.get(RUN_KEY) != self.run_id]:
             if old.mode == "EDIT":
@@ -368,11 +437,11 @@ class FitRun:
             else:
                 remove_object(old)
         name = stage_object_name(self.ref[0], stage)
-        collection = self._collection()
+        collection = self._collection(source)
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
         collection.objects.link(obj)
         obj.matrix_world = self._placement(stage)
-        _mark(obj, *self.ref)
+        _mark(obj, *self.ref, source)
         obj[RUN_KEY] = self.run_id
         obj[STAGE_KEY] = int(info.get("stage", stage or 0))
         for key in STAGE_KEYS:
@@ -409,7 +478,8 @@ def push_undo(what: str) -> None:
 
 def unmark(obj: bpy.types.Object) -> None:
     """Make a result object an ordinary one: no fit finds, replaces or re-extracts it."""
-    for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, RUN_KEY, STAGE_KEY, FINAL_KEY, *PATH_KEYS):
+    for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, SOURCE_OBJECT_KEY, RUN_KEY, STAGE_KEY,
+                FINAL_KEY, *PATH_KEYS):
         obj.pop(key, None)
 
 
@@ -501,9 +571,41 @@ def _paths_after_save(*_args: object) -> None:
     _saved_paths.clear()
 
 
+@bpy.app.handlers.persistent
+def _marks_for_file(*_args: object) -> None:
+    """save_pre and load_post: every marker brought up to date with its source.
+
+    A rename writes nothing on the results, so here the recorded name and library become
+    the source's current ones: what a result is found by once its source is deleted. A
+    result of an earlier version, marked by name alone, gets the pointer to the source its
+    name finds, so that renaming the source no longer loses it. A pointer to a source that
+    only pointers keep (deleted: see _held_only_by_pointers) is set to None, as deleting
+    the source outright would, so that the file does not keep the deleted object.
+    """
+    marked = list(_marked())
+    held = Counter(p.session_uid for p in map(_pointer, marked) if p is not None)
+    for data in marked:
+        if data.library is not None:  # linked from another file: not written into this one
+            continue
+        source = _pointer(data)
+        if source is None:
+            found = (find_source(*_owner(data))
+                     if is_result(data) and SOURCE_OBJECT_KEY not in data else None)
+            if found is not None:
+                _mark(data, found.name, library_of(found), found)
+        elif _held_only_by_pointers(source, held[source.session_uid]):
+            if is_result(data):
+                _mark(data, source.name, library_of(source), None)
+            data[SOURCE_OBJECT_KEY] = None
+        elif is_result(data):
+            _mark(data, source.name, library_of(source), source)
+
+
 _HANDLERS = ((bpy.app.handlers.save_pre, _paths_for_save),
+             (bpy.app.handlers.save_pre, _marks_for_file),
              (bpy.app.handlers.save_post, _paths_after_save),
-             (bpy.app.handlers.save_post_fail, _paths_after_save))
+             (bpy.app.handlers.save_post_fail, _paths_after_save),
+             (bpy.app.handlers.load_post, _marks_for_file))
 
 
 def register() -> None:

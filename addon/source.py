@@ -15,7 +15,7 @@ from mathutils import Matrix
 
 from ..core.errors import UserError
 from ..core.mesh import Mesh, check_mesh, is_flat
-from .results import SOURCE_KEY, find_source, in_edit_mode, is_result, source_of
+from .results import find_source, in_edit_mode, is_result, source_of
 
 
 def type_phrase(obj: bpy.types.Object) -> str:
@@ -40,8 +40,8 @@ def refusal(obj: bpy.types.Object | None) -> str:
     if obj.type not in FITTABLE_TYPES:
         return f"{obj.name} is {type_phrase(obj)}, which has no surface; select {_FITTABLE}"
     if is_result(obj):
-        name = obj[SOURCE_KEY]
-        if find_source(*source_of(obj)) is None:
+        name, library = source_of(obj)
+        if find_source(name, library) is None:
             return (f"{obj.name} is a result of fitting {name}, which is no longer in this "
                     "file (deleted or renamed)")
         return f"{obj.name} is a result of fitting {name}; select {name} to fit it again"

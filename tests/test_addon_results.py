@@ -1,5 +1,7 @@
 """A fit's results in Blender: refits replacing them, renames, undo, names at Blender's
-limits, output folders, fits that end without a final surface or by a stop.
+limits, output folders, fits that end without a final surface or by a stop; results found by
+their pointer to the source after a rename, a save and reopen, a duplicate or its deletion,
+and by name where an earlier version marked them so.
 
 Real bpy and the real worker, with the tiny presets of conftest; most checks need no fit.
 """
@@ -8,6 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import bmesh
@@ -243,7 +246,8 @@ def tetra(path: Path) -> str:
 def feed(run, ply: str, *stages: int, final: bool = False) -> None:
     """The worker's events for finished stages (and the final mesh)."""
     for k in stages:
-        run.apply({"event": "stage_finished", "stage": k, "stages": 2, "mesh": ply})
+        run.apply({"event": "stage_finished", "stage": k, "stages": 2, "mesh": ply,
+                   "chamfer_x1e3": float(k)})
     if final:
         run.apply({"event": "finished", "final_mesh": ply, "model": ply, "report": ply,
                    "final": {"resolution": 32}})
@@ -466,3 +470,195 @@ def test_long_messages_are_wrapped_to_the_sidebar_and_lose_nothing(addon):
     assert len(lines) > 3 and max(map(len, lines)) <= 300 / panel._CHAR_PIXELS
     assert " ".join(lines) == message
     assert panel.wrapped(message, None) == [message]  # no window: nothing to fit
+
+
+# The pointer to the source on every result and the result collection (the contract's name).
+POINTER = "curriculum_sdf_source_object"
+
+
+def fitted(addon, source, ply: str) -> None:
+    """A finished two-stage fit of ``source``, its worker's events fed by hand."""
+    run = addon.addon.results.FitRun(source, bpy.context.scene, "OVERLAY")
+    feed(run, ply, 1, 2, final=True)
+    run.close("", cancelled=False)
+
+
+def marked_names(addon) -> list[str]:
+    is_result = addon.addon.results.is_result
+    return sorted(d.name for d in (*bpy.data.objects, *bpy.data.collections) if is_result(d))
+
+
+def delete(obj) -> None:
+    """Blender's Delete (X) of ``obj`` alone."""
+    for other in bpy.context.scene.objects:
+        other.select_set(other == obj)
+    activate(obj)
+    assert bpy.ops.object.delete() == {"FINISHED"}
+
+
+@pytest.fixture
+def blend_file(blank_scene, tmp_path) -> Iterator[Path]:
+    """Where a test saves the session to reopen it; a new, unsaved file again after it."""
+    yield tmp_path / "scene.blend"
+    bpy.ops.wm.read_homefile(use_empty=True)
+
+
+def save_and_reopen(path: Path) -> None:
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(path)) == {"FINISHED"}
+    assert bpy.ops.wm.open_mainfile(filepath=str(path)) == {"FINISHED"}
+
+
+def test_a_source_renamed_after_its_fit_keeps_its_results(addon, blank_scene, tmp_path):
+    results, refusal = addon.addon.results, addon.addon.source.refusal
+    ply = tetra(tmp_path / "tetra.ply")
+    source = monkey("Rock")
+    fitted(addon, source, ply)
+    source.name = "Stone"  # nothing of the add-on runs now
+    ref = results.source_of(source)
+    assert [o.name for o in results.result_objects(*ref)] == ["Rock · stage 1", "Rock · stage 2"]
+    final = results.final_for(source)
+    assert final is results.final_object(*ref) and final.name == "Rock · final"
+    assert results.result_collection(*ref).name == "Curriculum SDF: Rock"
+    assert results.job_key(final) == results.source_key(source)
+    assert refusal(final) == ("Rock · final is a result of fitting Stone; select Stone to "
+                              "fit it again")
+    activate(source)
+    shown = draw_panel(addon)
+    assert "Chamfer ×10³ per stage (lower is better)" in shown and "Stage 2" in shown
+    assert bpy.ops.object.curriculum_sdf_reextract.poll()
+    edit(final)
+    assert refusal(source).startswith("Rock · final is in Edit Mode")
+    leave_edit_mode()
+
+    fitted(addon, source, ply)  # replaces the first fit's set, in the same collection
+    assert marked_names(addon) == ["Curriculum SDF: Rock", "Stone · final", "Stone · stage 1",
+                                   "Stone · stage 2"]
+    assert {d[results.SOURCE_KEY] for d in bpy.data.objects if results.is_result(d)} == {"Stone"}
+
+
+def test_a_duplicate_of_the_source_leaves_the_originals_results(addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    source = monkey("Rock")
+    fitted(addon, source, ply)
+    original = [o.session_uid for o in bpy.data.objects if results.is_result(o)]
+    copy = source.copy()  # Shift+D
+    bpy.context.scene.collection.objects.link(copy)
+    assert not results.result_objects(*results.source_of(copy))
+    fitted(addon, copy, ply)
+    # The copy takes the original's name: the original's results stay the original's.
+    source.name = "Rock old"
+    copy.name = "Rock"
+    fitted(addon, copy, ply)
+    ref = results.source_of(source)
+    mine = [*results.result_objects(*ref), results.final_object(*ref)]
+    assert sorted(o.session_uid for o in mine) == sorted(original)
+    assert len(results.result_objects(*results.source_of(copy))) == 2
+    assert len([o for o in bpy.data.objects if results.is_result(o)]) == 6
+    assert len({results.result_collection(*ref), results.result_collection("Rock")}) == 2
+
+
+def test_a_deleted_sources_results_stay_together_and_undo_brings_it_back(addon, blank_scene,
+                                                                        tmp_path):
+    results, refusal = addon.addon.results, addon.addon.source.refusal
+    ply = tetra(tmp_path / "tetra.ply")
+    source = monkey("Rock")
+    fitted(addon, source, ply)
+    # Each pointer (3 objects, the collection) is a user, besides the scene's collection.
+    assert source.users == 5
+    source.name = "Stone"
+    bpy.ops.ed.undo_push(message="renamed")
+    delete(source)
+    bpy.ops.ed.undo_push(message="deleted")
+    # With more than one user, Delete only unlinks it: the pointers keep it, but it is gone.
+    assert bpy.data.objects["Stone"].users_scene == ()
+    final = bpy.data.objects["Rock · final"]
+    assert refusal(final) == ("Rock · final is a result of fitting Stone, which is no longer "
+                              "in this file (deleted or renamed)")
+    assert results.find_source("Stone") is None
+    assert len(results.result_objects(*results.source_of(final))) == 2
+    assert results.job_key(final).startswith("gone:")
+
+    bpy.ops.ed.undo()
+    source = bpy.data.objects["Stone"]
+    assert results.find_source("Stone") == source
+    assert results.final_for(source) == bpy.data.objects["Rock · final"]
+    bpy.data.objects.remove(source)  # deleted outright: Blender sets the pointers to None
+    final = bpy.data.objects["Rock · final"]
+    assert POINTER in final and final[POINTER] is None
+    assert results.source_of(final) == ("Rock", "")  # the name it had when marked
+    assert len(results.result_objects("Rock")) == 2
+
+
+def test_results_keep_their_sources_through_saving_and_reopening(addon, blank_scene,
+                                                                 blend_file, tmp_path):
+    results, refusal = addon.addon.results, addon.addon.source.refusal
+    ply = tetra(tmp_path / "tetra.ply")
+    # A linked source: once saved, Blender keeps its library's path relative to the .blend.
+    library = tmp_path / "library.blend"
+    twin = monkey("Twin")
+    bpy.data.libraries.write(str(library), {twin})
+    bpy.data.objects.remove(twin)
+    with bpy.data.libraries.load(str(library), link=True) as (_, linked):
+        linked.objects = ["Twin"]
+    (twin,) = linked.objects
+    bpy.context.scene.collection.objects.link(twin)
+    rock, gone = monkey("Rock"), monkey("Gone")
+    for source in (rock, twin, gone):
+        fitted(addon, source, ply)
+    rock.name = "Stone"
+    gone.name = "Went"
+    delete(gone)  # only unlinked (see above): the file must not keep it
+
+    save_and_reopen(blend_file)
+    (twin,) = [o for o in bpy.data.objects if o.library is not None]
+    assert len(results.result_objects(*results.source_of(twin))) == 2
+    assert results.final_for(twin).name == "Twin · final"
+    assert "Went" not in bpy.data.objects
+    went = bpy.data.objects["Gone · final"]
+    assert went[POINTER] is None and results.source_of(went) == ("Went", "")
+    assert len(results.result_objects("Went")) == 2
+    assert refusal(went).endswith("fitting Went, which is no longer in this file (deleted or "
+                                  "renamed)")
+    source = bpy.data.objects["Stone"]
+    source.name = "Pebble"  # renamed again, in the reopened file
+    assert [o.name for o in results.result_objects(*results.source_of(source))] == [
+        "Rock · stage 1", "Rock · stage 2"]
+    assert results.final_for(source).name == "Rock · final"
+    fitted(addon, source, ply)
+    mine = [n for n in marked_names(addon) if "Rock" in n or "Pebble" in n]
+    assert mine == ["Curriculum SDF: Rock", "Pebble · final", "Pebble · stage 1",
+                    "Pebble · stage 2"]
+    assert len(marked_names(addon)) == 12  # and three objects and a collection of each other
+
+
+def test_results_marked_by_name_alone_by_an_earlier_version_still_work(addon, blank_scene,
+                                                                      blend_file, tmp_path):
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    rock, cliff = monkey("Rock"), monkey("Cliff")
+    fitted(addon, rock, ply)
+    fitted(addon, cliff, ply)
+    for data in (*bpy.data.objects, *bpy.data.collections):
+        data.pop(POINTER, None)  # as a version before the pointer marked them
+    assert len(results.result_objects("Rock")) == 2 and results.final_for(rock) is not None
+    fitted(addon, rock, ply)  # replaces them, found by their name
+    assert len([o for o in bpy.data.objects
+                if results.is_result(o) and results.source_of(o) == ("Rock", "")]) == 3
+    assert len(bpy.data.collections) == 2
+    rock.name = "Stone"
+    assert len(results.result_objects("Stone")) == 2  # the refit's results have the pointer
+
+    # A file saved by that version (no save handler adds the pointer): opening it gives
+    # its results the pointer.
+    results.unregister()
+    try:
+        assert bpy.ops.wm.save_as_mainfile(filepath=str(blend_file)) == {"FINISHED"}
+    finally:
+        results.register()
+    assert bpy.ops.wm.open_mainfile(filepath=str(blend_file)) == {"FINISHED"}
+    cliff = bpy.data.objects["Cliff"]
+    cliff.name = "Crag"
+    ref = results.source_of(cliff)
+    assert len(results.result_objects(*ref)) == 2 and results.final_for(cliff) is not None
+    assert results.result_collection(*ref).name == "Curriculum SDF: Cliff"
