@@ -18,7 +18,7 @@ from typing import IO
 
 import bpy
 
-from ..core.cli import EXIT_CANCELLED
+from ..core.cli import EXIT_CANCELLED, EXIT_USER
 from ..core.errors import UserError
 from ..core.fileutil import handed_lock_env
 from .deps import popen_flags
@@ -27,6 +27,9 @@ from .deps import popen_flags
 # killed, so Cancel always returns within about a second even mid-step.
 CANCEL_GRACE_SECONDS = 0.4
 TICK_SECONDS = 0.1
+
+# How the command line starts the one line it prints for a user's mistake (exit EXIT_USER).
+_USER_ERROR = "error: "
 
 LineHandler = Callable[[str], None]
 ExitHandler = Callable[["Job"], None]
@@ -61,7 +64,12 @@ class Job:
         self.done = False
         self._lines: queue.Queue[str | None] = queue.Queue()
         try:
-            with open(log_path, "wb") as log:
+            log = open(log_path, "wb")
+        except OSError as exc:  # a read-only share, say: not the Python's fault
+            raise UserError(f"{log_path.parent}: cannot write here "
+                            f"({exc.strerror or exc})") from None
+        with log:
+            try:
                 # The child keeps its own copy of the log handle; ours can close right away.
                 # ``folder_lock``: the held descriptor of the folder it writes (hold_folder's),
                 # inherited so that the folder is never free between its caller and it.
@@ -71,8 +79,8 @@ class Job:
                     creationflags=popen_flags(),
                     pass_fds=() if folder_lock is None else (folder_lock,),
                 )
-        except OSError as exc:
-            raise UserError(f"cannot start {argv[0]}: {exc.strerror or exc}") from None
+            except OSError as exc:
+                raise UserError(f"cannot start {argv[0]}: {exc.strerror or exc}") from None
         self._reader = threading.Thread(
             target=_read_lines, args=(self.process.stdout, self._lines),
             name=f"curriculum-sdf {key}", daemon=True,
@@ -150,6 +158,18 @@ class Job:
         lines = [line.strip() for line in text.splitlines() if line.strip()]
         return lines[-1] if lines else ""
 
+    def _failure(self, returncode: int) -> str:
+        """Why the worker failed, in one line."""
+        tail = self.stderr_tail()
+        if returncode == EXIT_USER and tail.startswith(_USER_ERROR):
+            # The command line's own reason for a user's mistake (a damaged model.pt) is
+            # the whole story; the process details would only hide it.
+            return tail.removeprefix(_USER_ERROR)
+        # Negative: killed by a signal (POSIX), e.g. the out-of-memory killer.
+        how = (f"was killed (signal {-returncode})" if returncode < 0
+               else f"stopped with exit status {returncode}")
+        return f"{self.label} {how}" + (f": {tail}" if tail else "")
+
     def _finish(self) -> None:
         self.done = True
         returncode = self.process.wait()
@@ -164,11 +184,7 @@ class Job:
         self.cancelled = self.cancelled or (not self.error and (
             returncode in stopped_by or (returncode != 0 and _stop_requested)))
         if returncode != 0 and not self.cancelled and not self.error:
-            tail = self.stderr_tail()
-            # Negative: killed by a signal (POSIX), e.g. the out-of-memory killer.
-            how = (f"was killed (signal {-returncode})" if returncode < 0
-                   else f"stopped with exit status {returncode}")
-            self.error = f"{self.label} {how}" + (f": {tail}" if tail else "")
+            self.error = self._failure(returncode)
         _running.pop(self.key, None)
         self.on_exit(self)
 

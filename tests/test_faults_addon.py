@@ -9,6 +9,7 @@ add-on's "Python for training" preference points to, so only the worker has them
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
 import sys
@@ -335,3 +336,18 @@ def test_an_output_folder_the_system_refuses_is_one_line(addon, tmp_path):
     # An over-long name made is_dir() raise inside the busy check: a traceback in Blender.
     with pytest.raises(UserErrorType(addon), match="cannot read it .File name too long"):
         addon.addon.operators.check_output_folder(tmp_path / ("x" * 300), overwrite=False)
+
+
+def test_a_worker_failure_is_told_as_the_user_needs_it(addon, tmp_path):
+    jobs = addon.addon.jobs
+
+    def job(name: str, code: str, log: Path):
+        return jobs.Job(name, [sys.executable, "-c", code], cwd=tmp_path, env=dict(os.environ),
+                        log_path=log, on_line=lambda line: None, on_exit=lambda job: None)
+
+    # The command line's one-line refusal (exit 2) is the message, without process details.
+    code = "import sys; print('error: x/model.pt: not a model', file=sys.stderr); sys.exit(2)"
+    assert job("user", code, tmp_path / "user.log").run().error == "x/model.pt: not a model"
+    # A log that cannot be written (a read-only share) is the folder's fault, not the Python's.
+    with pytest.raises(UserErrorType(addon), match="gone: cannot write here"):
+        job("no log", "pass", tmp_path / "gone" / "extract_64.log")

@@ -84,7 +84,7 @@ print("JSON" + json.dumps({
         "type": o.type, "collections": [c.name for c in o.users_collection],
         "matrix": [list(row) for row in o.matrix_world], "hide_render": o.hide_render,
         "faces": len(o.data.polygons) if o.type == "MESH" else 0,
-        "props": {k: o[k] for k in o.keys()},
+        "props": {k: getattr(o[k], "name", o[k]) for k in o.keys()},  # an ID by its name
     } for o in bpy.data.objects},
 }))
 """
@@ -176,6 +176,7 @@ def test_demo_scene_has_the_addon_objects(demo: tuple) -> None:
         props = obj["props"]
         assert props["curriculum_sdf_stage"] == k
         assert props["curriculum_sdf_source"] == "Suzanne"
+        assert props["curriculum_sdf_source_object"] == "Suzanne"  # saved, found by pointer
         assert {"layers", "epsilon", "lambda", "steps", "loss", "chamfer_x1e3"} <= set(props)
     final = objects["Suzanne · final"]["props"]
     assert final["curriculum_sdf_final"] is True
@@ -272,6 +273,7 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
         for k in range(1, STAGES + 1):
             props = objects[f"{source} · stage {k}"]["props"]
             assert props["curriculum_sdf_source"] == source
+            assert props["curriculum_sdf_source_object"] == source
             assert props["curriculum_sdf_stage"] == k
         # Several objects: one job folder per object under --export-dir.
         report = out / "meshes" / source / "report.json"
