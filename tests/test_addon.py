@@ -40,7 +40,7 @@ pytestmark = pytest.mark.blender
 # --- registration and packaging -------------------------------------------------------
 
 
-def test_register_unregister_twice_leaves_nothing_behind(addon):
+def test_register_unregister_twice_leaves_nothing_behind(addon, suzanne):
     import addon_utils
 
     jobs = addon.addon.jobs
