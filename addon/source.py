@@ -49,7 +49,28 @@ def refusal(obj: bpy.types.Object | None) -> str:
     if editing is not None:
         # A refit replaces it, and Blender cannot free an object's edit data from here.
         return f"{editing.name} is in Edit Mode; leave Edit Mode first, a refit replaces it"
+    hidden = hidden_in_edit_mode(obj)
+    if hidden:
+        names = ", ".join(f"'{m.name}'" for m in hidden)
+        these = "them" if len(hidden) > 1 else "it"
+        return (f"{obj.name} is in Edit Mode, where its {names} "
+                f"{'modifiers are' if len(hidden) > 1 else 'modifier is'} hidden, so the fit "
+                f"would leave {these} out; leave Edit Mode, or show {these} in Edit Mode "
+                "(the modifier's Edit Mode button)")
     return ""
+
+
+def hidden_in_edit_mode(obj: bpy.types.Object) -> list[bpy.types.Modifier]:
+    """The modifiers that the viewport shows in Object Mode but leaves out while ``obj`` is
+    in Edit Mode: its evaluated mesh lacks them there.
+
+    Refused, not fitted without them: the object's shape is its Object Mode one (a Mirror's
+    other half; a Boolean, hidden in Edit Mode by default), and evaluating that from here
+    would mean changing the user's mode or modifiers.
+    """
+    if obj.mode != "EDIT":
+        return []
+    return [m for m in obj.modifiers if m.show_viewport and not m.show_in_editmode]
 
 
 # The smallest singular value of a transform, relative to its largest, that is still

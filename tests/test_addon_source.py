@@ -163,3 +163,35 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
     assert len(results.final_object("Line").data.polygons) > 0
     assert [tuple(p.co) for p in curve.data.splines[0].bezier_points] == points
     assert curve.type == "CURVE" and not results.is_result(curve)
+
+
+def test_modifiers_hidden_in_edit_mode_refuse_the_fit_and_are_named(addon, blank_scene):
+    source, operators = addon.addon.source, addon.addon.operators
+    obj = monkey("Half")
+    for vertex in obj.data.vertices:
+        vertex.co.x += 1.5  # the Mirror's other half is a separate part
+    mirror = obj.modifiers.new("Mirror", "MIRROR")
+    subdivision = obj.modifiers.new("Subdivision", "SUBSURF")
+    obj.modifiers.new("Off", "SOLIDIFY").show_viewport = False  # left out in both modes
+    mirror.show_in_editmode = subdivision.show_in_editmode = False
+    activate(obj)
+    bpy.context.view_layer.update()
+    faces = len(source.source_mesh(bpy.context, obj).faces)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        expected = ("Half is in Edit Mode, where its 'Mirror', 'Subdivision' modifiers are "
+                    "hidden, so the fit would leave them out; leave Edit Mode, or show them "
+                    "in Edit Mode")
+        assert expected in fit_poll_message()
+        with pytest.raises(UserErrorType(addon), match=expected):
+            operators.check_fit(bpy.context, obj)
+        subdivision.show_in_editmode = True
+        assert "its 'Mirror' modifier is hidden, so the fit would leave it out" in (
+            fit_poll_message())
+        mirror.show_in_editmode = True
+        assert bpy.ops.object.curriculum_sdf_fit.poll()
+        assert len(source.source_mesh(bpy.context, obj).faces) == faces
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    mirror.show_in_editmode = False
+    assert bpy.ops.object.curriculum_sdf_fit.poll()  # Object Mode: nothing is hidden
