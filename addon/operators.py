@@ -130,8 +130,11 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
 
 
 def _ensure_idle(key: str, name: str) -> None:
+    """A source runs one job at a time, a fit or a Re-extract of its final: say which."""
     if jobs.get(key) is not None:
-        raise UserError(f"{name}: already fitting (cancel it first)")
+        item = properties.progress(key)
+        doing = "re-extracting" if item is not None and item.kind == "extract" else "fitting"
+        raise UserError(f"{name}: already {doing} (cancel it first)")
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,11 @@ import pytest
 
 from .addon_helpers import (
     StubLayout,
+    activate,
     cube,
     draw_panel,
+    fake_final,
+    monkey,
     progress,
     result,
     set_training_python,
@@ -236,6 +239,22 @@ def test_cancel_keeps_imported_stages_and_source_deleted_mid_fit(addon, suzanne,
     assert result("Suzanne · stage 1") is not None
     assert result("Suzanne · stage 2") is None and result("Suzanne · final") is None
     assert progress("Suzanne").status == "Cancelled"
+
+
+def test_fit_while_its_final_re_extracts_says_re_extracting(addon, blank_scene, tmp_path):
+    jobs, operators = addon.addon.jobs, addon.addon.operators
+    source = monkey("Src")
+    model = tmp_path / "model.pt"
+    model.write_bytes(b"not a model")  # the worker's answer does not matter: it is not read
+    final = fake_final("Src", model)
+    job = jobs.start(operators.start_reextract(final, 16))
+    try:
+        activate(source)
+        with pytest.raises(RuntimeError, match=r"Src: already re-extracting \(cancel it "
+                                               r"first\)"):
+            bpy.ops.object.curriculum_sdf_fit()
+    finally:
+        job.cancel()
 
 
 def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_preset,
