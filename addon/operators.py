@@ -369,8 +369,10 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     output_dir: StringProperty(name=OUTPUT_FOLDER, subtype="DIR_PATH",
                                description="Where the worker writes ('' = a new job folder)",
                                options=_BLEND_RELATIVE)
-    resolution: IntProperty(name="Final Resolution", default=0, min=0, max=MAX_RESOLUTION,
-                            description="Final mesh grid (0 = settings)")
+    # Soft limits only, here and in Re-extract: a script's 5000 is refused with the range
+    # like its 4, not clamped into a 1024³ run.
+    resolution: IntProperty(name="Final Resolution", default=0, soft_min=0,
+                            soft_max=MAX_RESOLUTION, description="Final mesh grid (0 = settings)")
     device: EnumProperty(name="Device", items=_OVERRIDE_DEVICE, default="SETTINGS")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="-1 = settings")
     overwrite: BoolProperty(
@@ -412,7 +414,7 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
     bl_label = "Re-extract"
     bl_options = {"REGISTER"}
 
-    resolution: IntProperty(name="Resolution", default=0, min=0, max=MAX_RESOLUTION,
+    resolution: IntProperty(name="Resolution", default=0, soft_min=0, soft_max=MAX_RESOLUTION,
                             description="Marching-cubes grid (0 = the panel's final resolution)")
 
     @classmethod

@@ -257,6 +257,23 @@ def test_fit_while_its_final_re_extracts_says_re_extracting(addon, blank_scene, 
         job.cancel()
 
 
+def test_a_resolution_out_of_range_is_refused_at_both_ends(addon, blank_scene, tmp_path):
+    source = monkey("Src")
+    model = tmp_path / "model.pt"
+    model.write_bytes(b"")
+    activate(fake_final("Src", model))
+    for value in (4, 5000, -8):  # a script's 5000 was clamped into a 1024³ run
+        with pytest.raises(RuntimeError, match=rf"resolution must be 8..1024 \(got {value}\)"):
+            bpy.ops.object.curriculum_sdf_reextract(resolution=value)
+    assert not list(tmp_path.glob("extract_*.log"))  # no worker started
+    activate(source)
+    for value in (4, 5000, -8):
+        with pytest.raises(RuntimeError, match=rf"final resolution must be 8..1024 "
+                                               rf"\(got {value}\)"):
+            bpy.ops.object.curriculum_sdf_fit(resolution=value)
+    assert not addon.addon.jobs.running() and not bpy.data.collections
+
+
 def test_killed_worker_is_reported_and_blender_carries_on(addon, suzanne, slow_preset,
                                                           tmp_path):
     jobs, operators = addon.addon.jobs, addon.addon.operators
