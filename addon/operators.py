@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..core.errors import UserError
 from ..core.fileutil import (
@@ -33,7 +33,13 @@ from ..core.fileutil import (
 )
 from ..core.mesh import Mesh
 from ..core.ply import write_ply
-from ..core.schedule import MAX_RESOLUTION, Schedule, check_resolution, replace_settings
+from ..core.schedule import (
+    MAX_RESOLUTION,
+    Schedule,
+    apply_overrides,
+    check_resolution,
+    replace_settings,
+)
 from . import deps, jobs, presets, properties, results
 from .source import refusal, source_mesh
 
@@ -140,9 +146,12 @@ def _ensure_idle(key: str, name: str) -> None:
 @dataclass(frozen=True)
 class FitPlan:
     """A fit's settings resolved against the scene's, the checked mesh to fit and the
-    output folder (None: a new job folder)."""
+    output folder (None: a new job folder). ``schedule`` is what the worker trains: the
+    preset file ``preset`` with its steps times ``steps_scale``."""
 
     schedule: Schedule
+    preset: str
+    steps_scale: float
     stage_resolution: int
     resolution: int
     device: str
@@ -157,7 +166,8 @@ class FitPlan:
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
               preset: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1, output_dir: str = "", overwrite: bool = False) -> FitPlan:
+              seed: int = -1, steps_scale: float = 0.0, output_dir: str = "",
+              overwrite: bool = False) -> FitPlan:
     """Everything that can refuse a fit of ``source``, checked before anything is made.
 
     Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings"; a ``preset`` given here
@@ -176,7 +186,11 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     status = deps.status()
     if not status.ok:
         raise UserError(status.problem)
-    schedule = presets.load(preset or settings.preset)
+    loaded = presets.load(preset or settings.preset)
+    steps_scale = steps_scale or settings.steps_scale
+    # Scaled as the worker will (its --scale-steps): a stage scaled past the step limit is
+    # refused here, before anything is made.
+    schedule = apply_overrides(loaded, [], steps_scale)
     if preset:
         stage_resolution = schedule.extraction.resolution
         resolution = resolution or schedule.extraction.final_resolution
@@ -192,16 +206,17 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     if device == "CUDA" and not deps.has_cuda(python):
         raise UserError(f"Device is CUDA, but the torch of {python.executable} sees no CUDA "
                         "device; set Device to CPU or Auto")
-    return FitPlan(schedule, stage_resolution, resolution, device,
+    return FitPlan(schedule, loaded.source, steps_scale, stage_resolution, resolution, device,
                    settings.seed if seed < 0 else seed, mesh, folder, content, overwrite)
 
 
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
               output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1, overwrite: bool = False) -> jobs.Job:
+              seed: int = -1, steps_scale: float = 0.0, overwrite: bool = False) -> jobs.Job:
     """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
     plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
-                     seed=seed, output_dir=output_dir, overwrite=overwrite)
+                     seed=seed, steps_scale=steps_scale, output_dir=output_dir,
+                     overwrite=overwrite)
     made = plan.folder is not None and not plan.folder.exists()
     folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
@@ -239,7 +254,8 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             # (and anything else check_output_folder let through).
             python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
             "--events", "--overwrite", "--mesh-name", source.name,
-            "--preset", plan.schedule.source, "--device", plan.device.lower(),
+            "--preset", plan.preset, "--scale-steps", str(plan.steps_scale),
+            "--device", plan.device.lower(),
             "--seed", str(plan.seed), "--resolution", str(plan.resolution),
             "--stage-resolution", str(plan.stage_resolution),
         ]
@@ -375,6 +391,8 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
                             soft_max=MAX_RESOLUTION, description="Final mesh grid (0 = settings)")
     device: EnumProperty(name="Device", items=_OVERRIDE_DEVICE, default="SETTINGS")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="-1 = settings")
+    steps_scale: FloatProperty(name="Steps ×", default=0.0, soft_min=0.0, soft_max=10.0,
+                               description="Multiplies every stage's steps (0 = settings)")
     overwrite: BoolProperty(
         name="Overwrite", default=False,
         description="Let the fit write into an Output Folder that holds other files, "
@@ -399,7 +417,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             job = start_fit(
                 context, context.active_object, preset=self.preset, output_dir=self.output_dir,
                 resolution=self.resolution, device=self.device, seed=self.seed,
-                overwrite=self.overwrite,
+                steps_scale=self.steps_scale, overwrite=self.overwrite,
             )
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
@@ -455,7 +473,8 @@ class OBJECT_OT_curriculum_sdf_cancel(bpy.types.Operator):
 
 
 class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
-    """Save the current schedule and resolutions as a preset of your own"""
+    """Save the current schedule (its steps times Steps ×) and resolutions as a preset of your
+    own"""
 
     bl_idname = "scene.curriculum_sdf_preset_save"
     bl_label = "Save Preset"
@@ -468,8 +487,10 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         settings = context.scene.curriculum_sdf
+        scale = settings.steps_scale
         try:
-            schedule = presets.load(settings.preset)
+            # The steps as a fit would train them: choosing the preset gives what ran.
+            schedule = apply_overrides(presets.load(settings.preset), [], scale)
             schedule = replace_settings(
                 schedule, "extraction", resolution=settings.stage_resolution,
                 final_resolution=settings.resolution,
@@ -479,8 +500,13 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         settings.preset = path.stem
-        self.report({"INFO"}, f"{'Replaced' if replaced else 'Saved'} preset {path.stem} "
-                              f"({path})")
+        message = f"{'Replaced' if replaced else 'Saved'} preset {path.stem} ({path})"
+        if scale != 1.0:
+            # The preset now holds the scaled steps: left as it was, the factor would scale
+            # them twice.
+            settings.steps_scale = 1.0
+            message += f" with its steps × {scale:g}; Steps × is back to 1"
+        self.report({"INFO"}, message)
         return {"FINISHED"}
 
 

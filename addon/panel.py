@@ -7,6 +7,7 @@ import textwrap
 import bpy
 
 from ..core.errors import UserError
+from ..core.schedule import apply_overrides
 from . import deps, jobs, operators, presets, properties, results
 
 # Average width of a character of Blender's interface font, in pixels at UI scale 1.
@@ -52,7 +53,8 @@ class VIEW3D_PT_curriculum_sdf(bpy.types.Panel):
                      icon="ADD")
         row.operator(operators.SCENE_OT_curriculum_sdf_preset_delete.bl_idname, text="",
                      icon="REMOVE")
-        _draw_schedule(layout, settings.preset)
+        layout.prop(settings, "steps_scale")
+        _draw_schedule(layout, settings)
 
         col = layout.column(align=True)
         for name in ("stage_resolution", "resolution", "device", "seed", "layout"):
@@ -83,14 +85,17 @@ def _draw_dependencies(layout: bpy.types.UILayout) -> None:
     op.module = deps.EXTENSION_PACKAGE
 
 
-def _draw_schedule(layout: bpy.types.UILayout, preset: str) -> None:
+def _draw_schedule(layout: bpy.types.UILayout,
+                   settings: properties.CurriculumSDFSettings) -> None:
+    """The stages a Fit trains: the preset's, with their steps times Steps ×."""
     try:
-        schedule = presets.load(preset)
+        schedule = apply_overrides(presets.load(settings.preset), [], settings.steps_scale)
     except UserError as exc:
         _paragraph(layout, str(exc), icon="ERROR")
         return
     net = schedule.network
-    layout.label(text=f"{net.depth}×{net.width} network, {schedule.total_steps} steps")
+    scaled = f" (preset × {settings.steps_scale:g})" if settings.steps_scale != 1.0 else ""
+    layout.label(text=f"{net.depth}×{net.width} network, {schedule.total_steps} steps{scaled}")
     grid = layout.grid_flow(row_major=True, columns=5, even_columns=True, align=True)
     for heading in ("Stage", "Layers", "ε", "λ", "Steps"):
         grid.label(text=heading)

@@ -69,6 +69,13 @@ class CurriculumSDFSettings(bpy.types.PropertyGroup):
         name="Preset", description="Curriculum schedule (built-in or your own)",
         items=_menu_items, get=_menu_get, set=_menu_set,
     )
+    # The worker's --scale-steps, whose range is (0, 100]; a preset's own steps at 1.
+    steps_scale: FloatProperty(
+        name="Steps ×", default=1.0, min=0.01, max=100.0, soft_max=10.0, step=10,
+        precision=2,
+        description="Multiplies every stage's steps of the preset: below 1 a shorter, rougher "
+                    "fit, above 1 a longer one",
+    )
     stage_resolution: IntProperty(
         name="Preview Resolution", description="Marching-cubes grid of each stage's mesh",
         default=_DEFAULT_EXTRACTION.resolution, min=MIN_RESOLUTION, max=MAX_RESOLUTION,

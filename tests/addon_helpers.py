@@ -119,3 +119,17 @@ def cube(name: str, size: float = 2.0) -> bpy.types.Object:
     obj = bpy.data.objects.new(name, mesh)
     bpy.context.scene.collection.objects.link(obj)
     return obj
+
+
+def save_preset(name: str) -> str:
+    """The report of Save Preset: its INFO line, or its error's."""
+    from contextlib import redirect_stdout
+    from io import StringIO
+
+    said = StringIO()
+    try:
+        with redirect_stdout(said):  # bpy.ops echoes an operator's reports to stdout
+            assert bpy.ops.scene.curriculum_sdf_preset_save(name=name) == {"FINISHED"}
+    except RuntimeError as exc:
+        return str(exc).strip()
+    return said.getvalue().strip()

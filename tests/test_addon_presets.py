@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from .addon_helpers import draw_panel
+from .addon_helpers import draw_panel, save_preset
 
 bpy = pytest.importorskip("bpy")
 
@@ -93,20 +93,6 @@ def test_a_built_in_name_in_another_case_is_refused(addon, blank_scene):
     with pytest.raises(RuntimeError, match="'Paper' is a built-in preset"):
         bpy.ops.scene.curriculum_sdf_preset_save(name="Paper")
     assert not (addon.addon.presets.user_dir() / "Paper.toml").exists()
-
-
-def save_preset(name: str) -> str:
-    """The report of Save Preset: its INFO line, or its error's."""
-    from contextlib import redirect_stdout
-    from io import StringIO
-
-    said = StringIO()
-    try:
-        with redirect_stdout(said):  # bpy.ops echoes an operator's reports to stdout
-            assert bpy.ops.scene.curriculum_sdf_preset_save(name=name) == {"FINISHED"}
-    except RuntimeError as exc:
-        return str(exc).strip()
-    return said.getvalue().strip()
 
 
 def test_preset_names_of_any_script_are_saved_and_only_unsafe_ones_refused(addon,
