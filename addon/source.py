@@ -38,6 +38,11 @@ def refusal(obj: bpy.types.Object | None) -> str:
     if obj is None:
         return f"Select {_FITTABLE} to fit"
     if obj.type not in FITTABLE_TYPES:
+        instanced = obj.instance_collection if obj.instance_type == "COLLECTION" else None
+        if instanced is not None:
+            # It shows a surface, but only its collection's objects have one.
+            return (f"{obj.name} instances collection '{instanced.name}'; fit one of its "
+                    "objects, or use Object > Apply > Make Instances Real first")
         return f"{obj.name} is {type_phrase(obj)}, which has no surface; select {_FITTABLE}"
     if is_result(obj):
         name, library = source_of(obj)

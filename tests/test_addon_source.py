@@ -119,6 +119,21 @@ def test_fit_is_disabled_with_a_reason_where_no_surface_can_come(addon, blank_sc
     assert not bpy.data.collections  # the refusals made nothing
 
 
+def test_a_collection_instance_is_refused_naming_its_collection(addon, blank_scene):
+    collection = bpy.data.collections.new("Props")
+    monkey("Prop", collection)
+    instance = bpy.data.objects.new("CollInst", None)
+    instance.instance_type, instance.instance_collection = "COLLECTION", collection
+    bpy.context.scene.collection.objects.link(instance)
+    activate(instance)
+    message = fit_poll_message()
+    assert ("CollInst instances collection 'Props'; fit one of its objects, or use Object > "
+            "Apply > Make Instances Real first") in message
+    assert "no surface" not in message
+    instance.instance_type = "NONE"  # a plain empty again
+    assert "CollInst is an empty, which has no surface" in fit_poll_message()
+
+
 def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, tiny_preset,
                                                              tmp_path):
     source, results = addon.addon.source, addon.addon.results
