@@ -422,7 +422,24 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        self.report_others(context)
         return self.launch(context, job)
+
+    def report_others(self, context: bpy.types.Context) -> None:
+        """Say that other selected objects that could be fitted are not.
+
+        One fit per press, of the active object, as Cancel, Re-extract and the panel's
+        progress follow the active object: several workers at once would share the CPU or
+        the GPU's memory, and an Output Folder holds one fit.
+        """
+        active = context.active_object
+        others = sum(1 for obj in context.selected_objects
+                     if obj != active and not refusal(obj))
+        if others:
+            some = (f"{others} other selected objects are" if others > 1
+                    else "1 other selected object is")
+            self.report({"WARNING"}, f"Fitting {active.name} (the active object; {some} not "
+                                     "fitted: make each active and Fit it)")
 
 
 class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):

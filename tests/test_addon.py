@@ -241,6 +241,27 @@ def test_cancel_keeps_imported_stages_and_source_deleted_mid_fit(addon, suzanne,
     assert progress("Suzanne").status == "Cancelled"
 
 
+def test_fit_with_several_selected_fits_the_active_one_and_says_so(addon, suzanne,
+                                                                  tiny_preset, tmp_path):
+    from contextlib import redirect_stdout
+    from io import StringIO
+
+    for name in ("Cube", "Other"):
+        cube(name).select_set(True)
+    bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))  # not fittable: not counted
+    bpy.context.scene.collection.objects.link(bpy.data.objects["Cam"])
+    bpy.data.objects["Cam"].select_set(True)
+    said = StringIO()
+    addon.addon.jobs.request_stop()  # the worker is stopped as soon as it runs: no training
+    with redirect_stdout(said):  # bpy.ops echoes an operator's reports to stdout
+        assert bpy.ops.object.curriculum_sdf_fit(
+            preset=str(tiny_preset), device="CPU", output_dir=str(tmp_path / "job"),
+        ) == {"CANCELLED"}
+    assert ("Fitting Suzanne (the active object; 2 other selected objects are not fitted: "
+            "make each active and Fit it)") in said.getvalue()
+    assert progress("Suzanne").status == "Cancelled" and len(progress_entries()) == 1
+
+
 def test_fit_while_its_final_re_extracts_says_re_extracting(addon, blank_scene, tmp_path):
     jobs, operators = addon.addon.jobs, addon.addon.operators
     source = monkey("Src")
