@@ -63,6 +63,19 @@ PROBE_SECONDS = 30.0
 TORCH_PROBE_SECONDS = 300.0
 
 
+# A path property that may start with "//" (the .blend's folder): Blender 5 warns about the
+# prefix unless told so, and older versions do not know the option.
+BLEND_RELATIVE = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (5, 0) else set()
+
+
+def check_blend_relative(label: str, path: str, kind: str) -> None:
+    """Refuse ``path`` (``label``'s, a ``kind`` such as "folder") when it starts with "//"
+    while the .blend is unsaved: Blender would silently take it from the working folder."""
+    if path.startswith("//") and not bpy.data.filepath:
+        raise UserError(f"{label} {path}: relative to the .blend ('//'), but this file is not "
+                        f"saved yet; save it first or give an absolute {kind}")
+
+
 def user_folder(*parts: str) -> Path:
     """The extension's writable folder (deps, presets, jobs), created on demand."""
     try:
@@ -107,15 +120,26 @@ def resolve_python(text: str) -> str:
 
 
 def training_python() -> TrainingPython:
-    """The interpreter and environment every worker subprocess is started with."""
+    """The interpreter and environment every worker subprocess is started with.
+
+    Raises UserError for a "Python for training" relative to an unsaved .blend.
+    """
     prefs = preferences()
-    chosen = resolve_python(prefs.python_path) if prefs else ""
+    text = prefs.python_path.strip() if prefs else ""
+    check_blend_relative("Python for training", text, "path")
+    chosen = resolve_python(text)
+    if not chosen:
+        return blender_python()
     env = dict(os.environ)
-    if chosen:
-        # Blender's own variables must not leak into another installation's Python.
-        env.pop("PYTHONPATH", None)
-        env.pop("PYTHONHOME", None)
-        return TrainingPython(chosen, env, custom=True)
+    # Blender's own variables must not leak into another installation's Python.
+    env.pop("PYTHONPATH", None)
+    env.pop("PYTHONHOME", None)
+    return TrainingPython(chosen, env, custom=True)
+
+
+def blender_python() -> TrainingPython:
+    """Blender's own Python, with the packages Install Dependencies puts in the user folder."""
+    env = dict(os.environ)
     paths = [str(site_packages()), env.get("PYTHONPATH", "")]
     env["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
     return TrainingPython(sys.executable, env, custom=False)
@@ -149,7 +173,10 @@ def forget_status() -> None:
 
 def status() -> Status:
     """Whether the training Python can run the worker; cached because poll() asks on redraws."""
-    python = training_python()
+    try:
+        python = training_python()
+    except UserError as exc:
+        return Status("", (), str(exc))
     key = _cache_key(python)
     if key not in _status_cache:
         _status_cache[key] = _probe_missing(python)

@@ -45,9 +45,6 @@ from .source import refusal, source_mesh
 
 # The Fit operator's name for output_dir, in messages; run_fit.py puts its own option there.
 OUTPUT_FOLDER = "Output Folder"
-# "//" is the .blend's folder (output_folder); Blender 5 warns about it unless told so, and
-# older versions do not know the option.
-_BLEND_RELATIVE = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (5, 0) else set()
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
 # What a fit's job folder holds before its worker writes anything.
 INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
@@ -65,9 +62,7 @@ def output_folder(output_dir: str) -> Path | None:
     """
     if not output_dir:
         return None
-    if output_dir.startswith("//") and not bpy.data.filepath:
-        raise UserError(f"{OUTPUT_FOLDER} {output_dir}: relative to the .blend ('//'), but this "
-                        "file is not saved yet; save it first or give an absolute folder")
+    deps.check_blend_relative(OUTPUT_FOLDER, output_dir, "folder")
     return Path(os.path.abspath(os.path.expanduser(bpy.path.abspath(output_dir))))
 
 
@@ -384,7 +379,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     preset: StringProperty(name="Preset", description="Preset name or TOML path ('' = panel)")
     output_dir: StringProperty(name=OUTPUT_FOLDER, subtype="DIR_PATH",
                                description="Where the worker writes ('' = a new job folder)",
-                               options=_BLEND_RELATIVE)
+                               options=deps.BLEND_RELATIVE)
     # Soft limits only, here and in Re-extract: a script's 5000 is refused with the range
     # like its 4, not clamped into a 1024³ run.
     resolution: IntProperty(name="Final Resolution", default=0, soft_min=0,

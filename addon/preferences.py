@@ -28,6 +28,7 @@ class CurriculumSDFPreferences(bpy.types.AddonPreferences):
 
     python_path: StringProperty(
         name="Python for Training", subtype="FILE_PATH", update=_python_changed,
+        options=deps.BLEND_RELATIVE,
         description="A Python interpreter with torch installed; empty = Blender's own Python "
                     "with the dependencies installed below",
     )
@@ -103,7 +104,7 @@ class PREFERENCES_OT_curriculum_sdf_install(bpy.types.Operator):
             else:
                 status.deps_message = f"Installed into {target}"
 
-        job = jobs.Job(INSTALL_KEY, argv, cwd=target, env=deps.training_python().env,
+        job = jobs.Job(INSTALL_KEY, argv, cwd=target, env=deps.blender_python().env,
                        log_path=_log_path("install.log"), on_line=on_line, on_exit=on_exit,
                        label="pip")
         properties.status().deps_message = "Installing…"

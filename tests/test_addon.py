@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -493,6 +494,36 @@ def test_python_for_training_paths_are_made_absolute(addon, tmp_path, monkeypatc
     assert resolve("venv/bin/python") == str(tmp_path / "venv" / "bin" / "python")
     assert resolve("~/py/python") == os.path.expanduser("~/py/python")
     assert resolve("no-such-python3.99") == "no-such-python3.99"  # a name not on PATH
+
+
+def test_python_for_training_relative_to_an_unsaved_blend_is_refused(addon, suzanne,
+                                                                     tmp_path):
+    import warnings
+
+    prefs = bpy.context.preferences.addons[ADDON_MODULE].preferences
+    assert prefs.bl_rna.properties["python_path"].is_path_supports_blend_relative
+    assert not bpy.data.filepath
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # Blender's "does not support blend relative"
+            set_training_python(addon, "//venv/bin/python")
+        expected = ("Python for training //venv/bin/python: relative to the .blend ('//'), "
+                    "but this file is not saved yet; save it first or give an absolute path")
+        assert addon.addon.deps.status().problem == expected
+        with pytest.raises(RuntimeError, match=re.escape(expected)):
+            bpy.ops.object.curriculum_sdf_fit()
+        with pytest.raises(RuntimeError, match=re.escape(expected)):
+            bpy.ops.preferences.curriculum_sdf_check()
+        assert expected.split(": ", 1)[1] in draw_panel(addon)  # the panel's second line
+        # Saved, it is the .blend's folder.
+        blend = tmp_path / "scene.blend"
+        assert bpy.ops.wm.save_as_mainfile(filepath=str(blend)) == {"FINISHED"}
+        python = addon.addon.deps.training_python().executable
+        assert python == str(tmp_path / "venv" / "bin" / "python")
+    finally:
+        set_training_python(addon, "")
+        if bpy.data.filepath:
+            bpy.ops.wm.read_homefile(use_empty=True)  # unsaved again, for the other tests
 
 
 def test_panel_and_preferences_draw(addon, suzanne):
