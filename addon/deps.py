@@ -13,6 +13,8 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -155,46 +157,101 @@ class Status:
     python: str
     missing: tuple[str, ...]  # distribution names
     problem: str  # one line, "" when the worker can run
+    checking: bool = False  # no answer yet: ``problem`` says so
 
     @property
     def ok(self) -> bool:
         return not self.problem
 
 
+CHECKING = "Checking the Python for training…"
 _status_cache: dict[tuple[str, str], Status] = {}
+_probes: dict[tuple[str, str], Future[Status]] = {}  # status answers still to come
 _devices_cache: dict[tuple[str, str], list[str]] = {}  # torch_devices' answers
 
 
 def forget_status() -> None:
     """Drop cached answers after the interpreter or the installed packages changed."""
     _status_cache.clear()
+    _probes.clear()  # a probe still running answers for what was
     _devices_cache.clear()
 
 
-def status() -> Status:
-    """Whether the training Python can run the worker; cached because poll() asks on redraws."""
+def status(wait: bool | None = None) -> Status:
+    """Whether the training Python can run the worker; cached because poll() asks on redraws.
+
+    The first answer for an interpreter comes from a subprocess, which a broken one keeps
+    up to PROBE_SECONDS: it is found in a thread, so that poll() and the panels' draw()
+    never freeze the interface, and until then a Status with ``checking`` is returned (and
+    the windows are redrawn once the answer is in). ``wait`` (default: :func:`waits`) waits
+    for it instead.
+    """
     try:
         python = training_python()
     except UserError as exc:
         return Status("", (), str(exc))
     key = _cache_key(python)
-    if key not in _status_cache:
-        _status_cache[key] = _probe_missing(python)
+    if key in _status_cache:
+        return _status_cache[key]
+    if key not in _probes:
+        _probes[key] = _probe_in_thread(python, _hint(python))
+    if not (_probes[key].done() or (waits() if wait is None else wait)):
+        if not bpy.app.timers.is_registered(_redraw_when_answered):
+            bpy.app.timers.register(_redraw_when_answered, first_interval=0.2,
+                                    persistent=True)
+        return Status(python.executable, (), CHECKING, checking=True)
+    _status_cache[key] = _probes.pop(key).result()
     return _status_cache[key]
+
+
+def waits() -> bool:
+    """Whether :func:`status` waits for its answer by default: in background Blender
+    (run_fit.py), which draws nothing that could show a later one."""
+    return bpy.app.background
+
+
+def _probe_in_thread(python: TrainingPython, hint: str) -> Future[Status]:
+    """:func:`_probe_missing` in a thread of its own (it touches no bpy). A daemon: one
+    waiting for a Python that hangs must not hold up Blender's exit."""
+    answer: Future[Status] = Future()
+
+    def probe() -> None:
+        try:
+            answer.set_result(_probe_missing(python, hint))
+        except BaseException as exc:  # a bug: raised where the answer is read, not lost here
+            answer.set_exception(exc)
+
+    threading.Thread(target=probe, name="curriculum-sdf python check", daemon=True).start()
+    return answer
+
+
+def _redraw_when_answered() -> float | None:
+    """bpy.app.timers callback: once every probe has answered, redraw every area, so that
+    the Fit button and the panels show the answer instead of CHECKING."""
+    if any(not probe.done() for probe in _probes.values()):
+        return 0.2
+    wm = bpy.context.window_manager
+    for window in wm.windows if wm else ():
+        for area in window.screen.areas:
+            area.tag_redraw()
+    return None
 
 
 def _cache_key(python: TrainingPython) -> tuple[str, str]:
     return python.executable, python.env.get("PYTHONPATH", "")
 
 
-def _probe_missing(python: TrainingPython) -> Status:
-    where = f"the Python for training ({python.executable})" if python.custom else "Blender"
+def _hint(python: TrainingPython) -> str:
+    """What to do about a Python without the packages, where the user is."""
     if bpy.app.background:  # run_fit.py: there are no preferences to click, but --python
-        hint = "pass --python PATH, a Python with torch"
-    elif python.custom:
-        hint = "set a Python with torch in the add-on preferences"
-    else:
-        hint = "use Install Dependencies or set a Python for training in the add-on preferences"
+        return "pass --python PATH, a Python with torch"
+    if python.custom:
+        return "set a Python with torch in the add-on preferences"
+    return "use Install Dependencies or set a Python for training in the add-on preferences"
+
+
+def _probe_missing(python: TrainingPython, hint: str) -> Status:
+    where = f"the Python for training ({python.executable})" if python.custom else "Blender"
     if python.custom and Path(python.executable).is_dir():
         return Status(python.executable, (),
                       f"Python for training is a folder, not a program: {python.executable}")
@@ -207,6 +264,9 @@ def _probe_missing(python: TrainingPython) -> Status:
             creationflags=popen_flags(),
         )
         missing_modules = json.loads(result.stdout.strip().splitlines()[-1])
+    except subprocess.TimeoutExpired:
+        return Status(python.executable, (), f"cannot run {python.executable} as Python: "
+                                             f"it did not answer within {PROBE_SECONDS:g} s")
     except (OSError, subprocess.SubprocessError, ValueError, IndexError):
         return Status(python.executable, (), f"cannot run {python.executable} as Python")
     missing = tuple(MODULES[m] for m in missing_modules)
@@ -256,6 +316,9 @@ def _probe_devices(python: TrainingPython) -> list[str]:
             check_command(python), cwd=EXTENSION_ROOT, env=python.env, capture_output=True,
             text=True, timeout=TORCH_PROBE_SECONDS, creationflags=popen_flags(),
         )
+    except subprocess.TimeoutExpired:
+        raise UserError(f"cannot run {python.executable}: "
+                        f"it did not answer within {TORCH_PROBE_SECONDS:g} s") from None
     except (OSError, subprocess.SubprocessError) as exc:
         raise UserError(f"cannot run {python.executable}: {exc}") from None
     try:

@@ -178,7 +178,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     folder = output_folder(output_dir)
     check_folder_free(source, folder)
     content = check_output_folder(folder, overwrite) if folder is not None else frozenset()
-    status = deps.status()
+    status = deps.status(wait=True)  # a script's call does not wait for a redraw
     if not status.ok:
         raise UserError(status.problem)
     loaded = presets.load(preset or settings.preset)

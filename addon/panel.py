@@ -76,6 +76,9 @@ def _draw_dependencies(layout: bpy.types.UILayout) -> None:
     status = deps.status()
     if status.ok:
         return
+    if status.checking:
+        layout.label(text=status.problem, icon="SORTTIME")
+        return
     box = layout.box()
     box.alert = True
     box.label(text="Training is not available", icon="ERROR")

@@ -40,7 +40,7 @@ class CurriculumSDFPreferences(bpy.types.AddonPreferences):
         if status.ok:
             col.label(text=f"Training runs with {status.python}", icon="CHECKMARK")
         else:
-            col.label(text=status.problem, icon="ERROR")
+            col.label(text=status.problem, icon="SORTTIME" if status.checking else "ERROR")
         layout.prop(self, "python_path")
         row = layout.row()
         row.operator(PREFERENCES_OT_curriculum_sdf_check.bl_idname, icon="VIEWZOOM")
@@ -119,7 +119,9 @@ class PREFERENCES_OT_curriculum_sdf_check(bpy.types.Operator):
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         deps.forget_status()
-        status = deps.status()
+        # The button asked for this answer: waited for (a Python that hangs is given up on
+        # after deps.PROBE_SECONDS), not left to a later redraw.
+        status = deps.status(wait=True)
         if not status.ok:
             properties.status().deps_message = status.problem
             self.report({"ERROR"}, status.problem)

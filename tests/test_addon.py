@@ -429,6 +429,35 @@ def test_missing_dependencies_disable_fit_with_the_reason(addon, suzanne,
     assert bpy.ops.object.curriculum_sdf_fit.poll()
 
 
+def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
+        addon, suzanne, tmp_path, monkeypatch):
+    deps = addon.addon.deps
+    hang = tmp_path / "hang.sh"
+    hang.write_text("#!/bin/sh\nexec sleep 30\n", encoding="utf-8")
+    hang.chmod(0o755)
+    monkeypatch.setattr(deps, "PROBE_SECONDS", 1.0)
+    monkeypatch.setattr(deps, "waits", lambda: False)  # Blender with a window
+    try:
+        set_training_python(addon, str(hang))
+        started = time.monotonic()  # poll() and draw() get "checking" at once
+        assert deps.status().checking
+        assert not bpy.ops.object.curriculum_sdf_fit.poll()
+        assert time.monotonic() - started < 0.5
+        assert bpy.app.timers.is_registered(deps._redraw_when_answered)
+        layout = StubLayout()
+        addon.addon.panel._draw_dependencies(layout)
+        assert layout.texts == ["Checking the Python for training…"]
+        expected = f"cannot run {hang} as Python: it did not answer within 1 s"
+        assert deps.status(wait=True).problem == expected  # run_fit's, and Check's
+        assert deps.status().problem == expected  # kept: asked once
+        with pytest.raises(RuntimeError, match=re.escape(expected)):
+            bpy.ops.object.curriculum_sdf_fit()
+    finally:
+        set_training_python(addon, "")
+        if bpy.app.timers.is_registered(deps._redraw_when_answered):
+            bpy.app.timers.unregister(deps._redraw_when_answered)
+
+
 def test_check_reports_torch_and_devices_of_the_training_python(addon):
     try:
         set_training_python(addon, sys.executable)
