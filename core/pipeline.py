@@ -7,6 +7,7 @@ a ``status``, so an interrupted fit leaves a consistent folder that says how far
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Iterator
@@ -61,6 +62,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     final_res = resolution or schedule.extraction.final_resolution
     check_resolution("resolution", final_res)
     check_resolution("stage resolution", stage_res)
+    # What runs, not what the preset says: the report's and the model's schedule reproduce
+    # the fit, and a re-extract of the model defaults to the resolution the fit used.
+    schedule = dataclasses.replace(
+        schedule,
+        training=dataclasses.replace(schedule.training,
+                                     precision=precision or schedule.training.precision),
+        extraction=dataclasses.replace(schedule.extraction, resolution=stage_res,
+                                       final_resolution=final_res))
     device = str(resolve_device(device))  # "auto" made concrete for the events and report
 
     report: dict = {"status": "running", "preset": schedule.name, "device": device,
@@ -98,8 +107,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         try:
             norm = samples.normalization
             reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
-            trainer = Trainer(samples, schedule, device=device, seed=seed,
-                              precision=precision)
+            trainer = Trainer(samples, schedule, device=device, seed=seed)
             report["precision"] = trainer.precision
             write_json(out_dir / "report.json", report)
 

@@ -225,7 +225,8 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float = 1.0,
                     label: str | None = None) -> Schedule:
     """``schedule`` with ``--set`` overrides and every stage's steps scaled, validated like
-    a file; ``label`` renames it. ``scale_steps`` must be in (0, 100]."""
+    a file; ``label`` renames it. ``scale_steps`` (in (0, 100]) scales every stage's steps
+    and the learning rate's decay period."""
     if not 0 < scale_steps <= 100:
         raise UserError(f"--scale-steps must be in (0, 100] (got {scale_steps})")
     if not overrides and scale_steps == 1.0 and not label:
@@ -244,6 +245,10 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     if scale_steps != 1.0:
         for stage in data["stages"]:
             stage["steps"] = max(1, round(stage["steps"] * scale_steps))
+        # The learning rate's decay is counted in steps too: unscaled, a shortened fit
+        # would never decay it, and a lengthened one would decay it too often.
+        training = data["training"]
+        training["lr_decay_every"] = max(1, round(training["lr_decay_every"] * scale_steps))
     if label:
         data["name"] = label
     return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
@@ -292,6 +297,9 @@ def _coerce(value: Any, default: Any, where: str) -> Any:
     if isinstance(default, bool):
         ok = isinstance(value, bool)
     elif isinstance(default, int):
+        # 1e2 and 96.0 are whole numbers too, as TOML writes them; the range checks follow.
+        if _finite(value) and float(value).is_integer():
+            value = int(value)
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif isinstance(default, float):
         ok = _finite(value)

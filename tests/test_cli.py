@@ -75,9 +75,12 @@ def test_fit_changes_a_preset_for_one_run_with_set_and_scale_steps(tmp_path):
     out = tmp_path / "fit"
     result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu",
                      "--set", "sampling.points=20000", "--set", "stages.lambda=0.1",
-                     "--scale-steps", "0.5")
+                     "--scale-steps", "0.5", "--resolution", "40", "--stage-resolution", "24")
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "report.json").read_text())
+    # The resolutions asked for are in the schedule that ran (and a re-extract's default).
+    assert report["schedule"]["extraction"] == {"resolution": 24, "final_resolution": 40}
+    assert report["final"]["resolution"] == 40
     assert report["preset"] == "tiny" and report["samples"] == 20_000
     assert [s["lambda"] for s in report["schedule"]["stages"]] == [0.1] * len(tiny["stages"])
     assert [s["steps"] for s in report["stages"]] == [
@@ -301,6 +304,9 @@ def test_bf16_where_it_is_only_emulated_says_so(tmp_path):
     assert result.returncode == 0, result.stderr
     warned = "warning: this CPU has no AMX or AVX512-BF16" in result.stderr
     assert warned != cpu_has_fast_bf16(), result.stderr
+    # The report's schedule is what ran, so it reproduces the fit: --precision is in it.
+    report = json.loads((tmp_path / "fit" / "report.json").read_text())
+    assert report["precision"] == report["schedule"]["training"]["precision"] == "bf16"
     # An event too, which the add-on shows (its worker's stderr only goes to a log).
     events = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
                      "--device", "cpu", "--out", tmp_path / "again", "--events")

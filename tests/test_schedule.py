@@ -158,3 +158,25 @@ def test_an_override_sets_one_stage_by_its_number():
     for number in ("0", "8", "x"):
         with pytest.raises(UserError, match=f"no stage '{number}' \\(the preset has stages 1 to 7"):
             apply_overrides(paper, [f"stages.{number}.lambda=0.1"])
+
+
+def test_scaling_the_steps_scales_the_learning_rate_decay_with_them():
+    from core.schedule import apply_overrides
+
+    paper = load_preset("paper")
+    quarter = apply_overrides(paper, [], scale_steps=0.25)
+    assert [s.steps for s in quarter.stages] == [round(s.steps / 4) for s in paper.stages]
+    # Unscaled, a quarter-length paper fit would never decay its learning rate.
+    assert quarter.training.lr_decay_every == paper.training.lr_decay_every // 4
+
+
+def test_a_whole_number_may_be_written_as_toml_writes_floats():
+    from core.schedule import apply_overrides
+
+    preview = load_preset("preview")
+    assert apply_overrides(preview, ["network.width=1e2"]).network.width == 100
+    assert apply_overrides(preview, ["extraction.resolution=96.0"]).extraction.resolution == 96
+    with pytest.raises(UserError, match=r"width: must be a whole number \(got 1.5\)"):
+        apply_overrides(preview, ["network.width=1.5"])
+    with pytest.raises(UserError, match=r"steps: must be 1..10000000 \(got 1000000000000\)"):
+        apply_overrides(preview, ["stages.steps=1e12"])
