@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, TextIO
 
 from .errors import Cancelled, UserError, is_stop, no_surface, one_line
+from .version import version
 
 if TYPE_CHECKING:
     from .mesh import Mesh
@@ -289,6 +290,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="python -m core", description="Curriculum DeepSDF on one mesh.")
+    parser.add_argument("--version", action="version", version=f"Curriculum SDF {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     fit = sub.add_parser("fit", help="fit a mesh stage by stage")

@@ -22,8 +22,10 @@ from .fileutil import atomic_path, check_input_file
 from .network import SDFNetwork
 from .samples import Normalization
 from .schedule import Schedule, schedule_from_dict, schedule_to_dict
+from .version import version
 
 FORMAT = "curriculum-sdf-model/1"
+_FAMILY = FORMAT.rpartition("/")[0] + "/"
 _ZIP_MAGIC = b"PK\x03\x04"  # torch.save has written zip archives since torch 1.6
 
 
@@ -41,6 +43,7 @@ def save_model(path: str | os.PathLike, net: SDFNetwork, schedule: Schedule,
                precision: str = "fp32") -> None:
     payload = {
         "format": FORMAT,
+        "version": version(),  # read only to explain a format this version cannot read
         "precision": precision,
         "schedule": json.dumps(schedule_to_dict(schedule)),
         "center": torch.as_tensor(np.asarray(normalization.center, dtype=np.float64)),
@@ -81,8 +84,13 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
             # torch goes on to suggest weights_only=False: exactly what must never happen.
             first_line = "it holds Python objects, not only tensors and numbers; refused"
         raise UserError(f"{path}: not a Curriculum SDF model ({_shortened(first_line)})") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+    if not isinstance(payload, dict) or not str(payload.get("format", "")).startswith(_FAMILY):
         raise UserError(f"{path}: not a Curriculum SDF model (format {FORMAT!r} expected)")
+    if payload["format"] != FORMAT:
+        made_by = payload.get("version", "another version")
+        raise UserError(f"{path}: a Curriculum SDF model in format {payload['format']!r}, "
+                        f"made by Curriculum SDF {made_by}; this one ({version()}) reads "
+                        f"{FORMAT!r}")
     try:
         try:
             schedule = schedule_from_dict(json.loads(payload["schedule"]), source=str(path))

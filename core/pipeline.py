@@ -35,6 +35,7 @@ from .ply import write_ply
 from .samples import Normalization, SampleSet, sample_sdf
 from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
+from .version import version
 
 LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small for a file
 # Parts thinner than this many cells of the final grid are warned about before training:
@@ -72,7 +73,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                                        final_resolution=final_res))
     device = str(resolve_device(device))  # "auto" made concrete for the events and report
 
-    report: dict = {"status": "running", "preset": schedule.name, "device": device,
+    report: dict = {"status": "running", "version": version(), "preset": schedule.name,
+                    "device": device,
                     "precision": None, "seed": seed, "samples": None, "sampling_seconds": None,
                     "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
                     "final": None, "earlier_meshes": []}

@@ -307,6 +307,7 @@ def test_bf16_where_it_is_only_emulated_says_so(tmp_path):
     # The report's schedule is what ran, so it reproduces the fit: --precision is in it.
     report = json.loads((tmp_path / "fit" / "report.json").read_text())
     assert report["precision"] == report["schedule"]["training"]["precision"] == "bf16"
+    assert report["version"] == run_cli("--version").stdout.split()[-1]
     # An event too, which the add-on shows (its worker's stderr only goes to a log).
     events = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
                      "--device", "cpu", "--out", tmp_path / "again", "--events")

@@ -75,3 +75,22 @@ def test_a_whole_zip_that_torch_did_not_write_gets_torch_reason_without_its_sour
     message = str(caught.value)
     assert message.startswith(f"{other}: not a Curriculum SDF model (RuntimeError: ")
     assert "\n" not in message and "enforce fail" not in message
+
+
+def test_a_model_in_another_format_says_which_version_made_it(saved, tmp_path):
+    from core.version import version
+
+    payload = torch.load(saved[0], weights_only=True)
+    assert payload["version"] == version() != "unknown"
+    payload.update({"format": "curriculum-sdf-model/2", "version": "9.0.0"})
+    newer = tmp_path / "newer.pt"
+    torch.save(payload, newer)
+    with pytest.raises(UserError) as caught:
+        load_model(newer)
+    assert str(caught.value) == (
+        f"{newer}: a Curriculum SDF model in format 'curriculum-sdf-model/2', made by "
+        f"Curriculum SDF 9.0.0; this one ({version()}) reads 'curriculum-sdf-model/1'")
+    payload["format"] = "something-else/1"
+    torch.save(payload, newer)
+    with pytest.raises(UserError, match="not a Curriculum SDF model .format "):
+        load_model(newer)
