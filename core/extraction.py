@@ -46,6 +46,12 @@ class Surface:
     vertices: np.ndarray  # (V, 3) float64, normalised frame
     faces: np.ndarray  # (F, 3) int64, counter-clockwise seen from outside
 
+    def reaches_grid_bounds(self) -> bool:
+        """Whether the surface runs into the grid's outer faces, where marching cubes leaves
+        it open: the field is negative (inside) at the edge of [-1, 1]³, far from any shape
+        the normalisation put in the middle."""
+        return bool(len(self.vertices)) and float(np.abs(self.vertices).max()) > 1.0 - 1e-9
+
 
 def extract_dense(sdf: SDF, resolution: int, *, device: torch.device | str,
                   batch_points: int = BATCH_POINTS, precision: str | None = None

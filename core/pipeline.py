@@ -41,6 +41,9 @@ LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small fo
 # Parts thinner than this many cells of the final grid are warned about before training:
 # between one and two cells marching cubes still closes a surface, below it often cannot.
 THIN_CELLS = 1.0
+OPEN_AT_BOUNDS = ("the final mesh is open where it reaches the edge of the grid: the field is "
+                  "inside there, far from the shape (a fit too short to settle?); train longer "
+                  "(a larger --scale-steps, Steps × in Blender, or another preset)")
 
 
 def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
@@ -141,6 +144,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        **public, "mesh": _abs(out_dir, row["mesh"])}
 
             final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
+            if final["open_at_grid_bounds"]:
+                yield {"event": "warning", "message": OPEN_AT_BOUNDS}
             save_model(out_dir / "model.pt", trainer.net, schedule, norm,
                        trainer.active_layers, trainer.precision)
             written = {row["mesh"] for row in [*report["stages"], final]}
@@ -230,9 +235,11 @@ def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normaliza
     surface = extract_surface(trainer.field(), resolution, device=trainer.device)
     seconds = time.perf_counter() - t0
     row = {"resolution": resolution, "extract_seconds": seconds, "vertices": 0, "faces": 0,
-           "chamfer_x1e3": None, "mesh_accuracy": None, "emd": None, "mesh": None}
+           "chamfer_x1e3": None, "mesh_accuracy": None, "emd": None, "mesh": None,
+           "open_at_grid_bounds": False}
     if surface is None:
         return row
+    row["open_at_grid_bounds"] = surface.reaches_grid_bounds()
     write_ply(path, norm.from_unit(surface.vertices), surface.faces)
     metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
     row |= {"vertices": len(surface.vertices), "faces": len(surface.faces), "mesh": path.name,

@@ -192,3 +192,11 @@ def _self_chamfer(surface):
     a = sample_surface(mesh, 20_000, np.random.default_rng(1))
     b = sample_surface(mesh, 20_000, np.random.default_rng(2))
     return chamfer(a, b) * 1e3
+
+
+def test_a_surface_that_runs_into_the_grid_bounds_is_told_apart():
+    closed = extract_surface(sphere(0.5), 32, device="cpu")
+    # Radius 1.2: past the cube's faces (1) but inside its corners (√3), so open there.
+    cut = extract_surface(sphere(1.2, torch.zeros(3)), 32, device="cpu")
+    assert not closed.reaches_grid_bounds()
+    assert cut.reaches_grid_bounds()

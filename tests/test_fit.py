@@ -191,3 +191,24 @@ def test_bf16_training_with_dropout_keeps_the_fp32_quality(tmp_path):
     for fitted, extracted in zip(read_ply(out / "final.ply"), read_ply(tmp_path / "again.ply"),
                                  strict=True):
         np.testing.assert_array_equal(fitted, extracted)
+
+
+def test_a_final_mesh_open_at_the_grid_bounds_is_warned_about(torus_fit, tmp_path,
+                                                               monkeypatch):
+    import core.pipeline
+
+    _, out, events = torus_fit
+    report = json.loads((out / "report.json").read_text())
+    assert report["final"]["open_at_grid_bounds"] is False
+    assert not [e for e in events if e["event"] == "warning"]
+    # A field that is inside at the grid's edge, as a fit too short to settle leaves it.
+    def inside_at_the_edge(field, resolution: int, device):
+        return extract_surface(lambda p: p.norm(dim=1) - 1.2, resolution, device=device)
+
+    monkeypatch.setattr(core.pipeline, "extract_surface", inside_at_the_edge)
+    events = list(run_fit(builtin_mesh("builtin:sphere"), load_preset(TINY), tmp_path / "o",
+                          device="cpu"))
+    warnings = [e["message"] for e in events if e["event"] == "warning"]
+    assert warnings == [core.pipeline.OPEN_AT_BOUNDS]
+    assert [e["event"] for e in events][-2:] == ["warning", "finished"]
+    assert events[-1]["final"]["open_at_grid_bounds"] is True
