@@ -7,10 +7,16 @@ object may even share with a local one); result objects and their collection by 
 markers they carry, never by re-deriving a name Blender may have truncated.
 
 A marker is a pointer to the source object, which follows it through renames, undo, saving
-and reopening, plus the source's name and library as last seen: what a result of a deleted
-source (Blender sets the pointer to None) or of a file from an add-on version before the
-pointer is found by. Lookups take a source as (name, library), which names one object; a
-result belongs to the one its pointer leads to, else to the one its recorded name names.
+and reopening, plus the source's name and library as last seen. Lookups take a source as
+(name, library), which names one object; a result belongs to the one its pointer leads to.
+A result whose pointer is None (its source deleted: Blender sets it so) belongs to no object:
+its siblings find it by the deleted source's (name, library) of ``deleted_ref``, which no
+object has, so one that later takes the name does not take over its results. Only a result
+without the pointer at all (from an add-on version before it) belongs to the object its
+recorded name names.
+
+A result object's own transform is location, rotation and scale; what else the source's
+world matrix holds (shear) is baked into its mesh: see place.
 """
 
 from __future__ import annotations
@@ -53,6 +59,17 @@ RUN_KEY = "curriculum_sdf_run"
 PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 # What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
 METRIC_KEYS = ("chamfer_x1e3",)
+# Only where the source's world matrix has a part an object's transform cannot hold (shear):
+# that part, 16 numbers by rows, baked into the object's mesh and into a Re-extract's mesh.
+MESH_MATRIX_KEY = "curriculum_sdf_mesh_matrix"
+# How far an object's transform may miss the source's matrix, relative to the length of each
+# of its axes, and leave the mesh as extracted: above what Blender's own float32 decomposition
+# misses by (1e-6; more near a 90° Euler pitch, where baking is as right), below any visible
+# shear.
+PLACEMENT_TOLERANCE = 1e-5
+# Starts the library part of a deleted source's (name, library): library_of never returns
+# such a string (an absolute path, or ""), so no object's lookup finds a deleted one's results.
+DELETED_PREFIX = "deleted:"
 
 
 def max_name_bytes(version: tuple[int, ...]) -> int:
@@ -123,9 +140,14 @@ def _pointer(data: bpy.types.ID) -> bpy.types.Object | None:
     return source if isinstance(source, bpy.types.Object) else None
 
 
+def deleted_ref(source_name: str, library: str) -> tuple[str, str]:
+    """What the results of a deleted source of that name and library are found by."""
+    return source_name, DELETED_PREFIX + library
+
+
 def _owner(data: bpy.types.ID) -> tuple[str, str]:
     """(name, library) of the source a result belongs to: its pointer's current ones, else
-    the recorded ones."""
+    the recorded ones, as a deleted source's where the pointer is None."""
     source = _pointer(data)
     if source is not None:
         return source.name, library_of(source)
@@ -133,6 +155,8 @@ def _owner(data: bpy.types.ID) -> tuple[str, str]:
     # Made absolute as library_of does: an earlier version recorded Blender's own path.
     if library:
         library = os.path.normpath(bpy.path.abspath(library, library=data.library))
+    if SOURCE_OBJECT_KEY in data:
+        return deleted_ref(data[SOURCE_KEY], library)
     return data[SOURCE_KEY], library
 
 
@@ -142,14 +166,14 @@ def _belongs_to(data: bpy.types.ID, source_name: str, library: str) -> bool:
 
 def _mark(data: bpy.types.ID, source_name: str, library: str,
           source: bpy.types.Object | None) -> None:
-    """Mark ``data`` as a result of ``source`` (None where it is deleted: the name alone)."""
+    """Mark ``data`` as a result of ``source``, or of the deleted source of that name and
+    library where it is None."""
     data[SOURCE_KEY] = source_name
     if library:
         data[SOURCE_LIBRARY_KEY] = library
     else:
         data.pop(SOURCE_LIBRARY_KEY, None)
-    if source is not None:
-        data[SOURCE_OBJECT_KEY] = source
+    data[SOURCE_OBJECT_KEY] = source
 
 
 def _held_only_by_pointers(obj: bpy.types.Object, pointers: int | None = None) -> bool:
@@ -212,7 +236,7 @@ def job_key(obj: bpy.types.Object | None) -> str:
     source = find_source(*ref)
     if source is not None:
         return source_key(source)
-    return next((key for key, run in _runs.items() if run.ref == ref), f"gone:{ref}")
+    return next((key for key, run in _runs.items() if run.owner() == ref), f"gone:{ref}")
 
 
 def mesh_from_ply(path: str | Path, name: str) -> bpy.types.Mesh:
@@ -226,6 +250,37 @@ def mesh_from_ply(path: str | Path, name: str) -> bpy.types.Mesh:
     mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
     mesh.update()
     return mesh
+
+
+def place(obj: bpy.types.Object, matrix: Matrix) -> None:
+    """Put ``obj`` (no parent, a mesh of its own) where ``matrix`` maps its mesh in the world,
+    whatever the matrix holds.
+
+    An object's transform is location, rotation and scale: Blender drops the shear of a
+    matrix set on it, which the source's has under a rotated parent scaled unevenly (rigs,
+    FBX imports). The rest of ``matrix`` goes into the mesh, and into MESH_MATRIX_KEY for
+    Re-extract's. Blender's scale takes the sign of the matrix's determinant, so the rest
+    never mirrors: the faces keep their winding, and a mirrored source's results show as it
+    does.
+    """
+    obj.matrix_basis = matrix
+    basis = np.array(obj.matrix_basis, dtype=np.float64)
+    wanted = np.array(matrix, dtype=np.float64)
+    miss = np.linalg.norm(wanted[:3, :3] - basis[:3, :3], axis=0)
+    if (miss <= PLACEMENT_TOLERANCE * np.linalg.norm(wanted[:3, :3], axis=0)).all():
+        return  # an ordinary transform: the mesh stays as extracted
+    rest = np.linalg.solve(basis, wanted)
+    _bake(obj.data, rest)
+    obj[MESH_MATRIX_KEY] = rest.ravel().tolist()
+
+
+def _bake(mesh: bpy.types.Mesh, matrix: np.ndarray) -> None:
+    """Map ``mesh``'s vertices by the 4 x 4 ``matrix`` (in double precision)."""
+    vertices = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", vertices)
+    vertices = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
+    mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
+    mesh.update()
 
 
 def world_width(source: bpy.types.Object) -> float:
@@ -281,6 +336,13 @@ class FitRun:
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
         item.warning = ""
         item.done_steps = item.total_steps = item.stage = item.stages = 0
+
+    def owner(self) -> tuple[str, str]:
+        """What this run's results are found by, as ``source_of`` one of them says."""
+        source = find_by_uid(self.uid)
+        if source is None:  # removed: Blender has set the results' pointers to None
+            return deleted_ref(*self.ref)
+        return source.name, library_of(source)
 
     def handle_line(self, line: str) -> None:
         event = parse_event(line)
@@ -376,7 +438,7 @@ class FitRun:
         for data in list(_marked()):
             pointer = _pointer(data)
             # Not by the old name where a pointer says otherwise: another object may have
-            # just taken that name.
+            # just taken that name. (A deleted source's results are not found by it.)
             if pointer == source or (pointer is None and _belongs_to(data, *self.ref)):
                 _mark(data, *ref, source)
         self.ref = ref
@@ -386,7 +448,7 @@ class FitRun:
     def _collection(self, source: bpy.types.Object | None) -> bpy.types.Collection:
         """The source's result collection, found by its marker: still the same one after
         the user renamed it, and left where the user moved it."""
-        collection = result_collection(*self.ref)
+        collection = result_collection(*self.owner())
         if collection is None:
             # An unmarked one of that name: made by an add-on version before the marker.
             name = collection_name(self.ref[0])
@@ -416,7 +478,7 @@ class FitRun:
         Folder): Re-extract would mesh the new, surface-less field as theirs."""
         replaced = Path(model).resolve()
         for old in [o for o in bpy.data.objects
-                    if _belongs_to(o, *self.ref) and o.get(RUN_KEY) != self.run_id]:
+                    if _belongs_to(o, *self.owner()) and o.get(RUN_KEY) != self.run_id]:
             path = stored_path(old, MODEL_KEY)
             if path is not None and path.resolve() == replaced:
                 for key in PATH_KEYS:
@@ -426,8 +488,9 @@ class FitRun:
         """Create the result object for ``stage`` (None = final), replacing every result
         of the source that this run did not make."""
         source = self._follow_source()
+        owner = self.owner()
         for old in [o for o in bpy.data.objects
-                    if _belongs_to(o, *self.ref) and o.get(RUN_KEY) != self.run_id]:
+                    if _belongs_to(o, *owner) and o.get(RUN_KEY) != self.run_id]:
             if old.mode == "EDIT":
                 # The user is editing it (Fit refuses to start then; this one entered Edit
                 # Mode mid-fit): removing it would leak its edit data. It becomes the
@@ -440,7 +503,7 @@ class FitRun:
         collection = self._collection(source)
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
         collection.objects.link(obj)
-        obj.matrix_world = self._placement(stage)
+        place(obj, self._placement(stage))
         _mark(obj, *self.ref, source)
         obj[RUN_KEY] = self.run_id
         obj[STAGE_KEY] = int(info.get("stage", stage or 0))
@@ -479,7 +542,7 @@ def push_undo(what: str) -> None:
 def unmark(obj: bpy.types.Object) -> None:
     """Make a result object an ordinary one: no fit finds, replaces or re-extracts it."""
     for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, SOURCE_OBJECT_KEY, RUN_KEY, STAGE_KEY,
-                FINAL_KEY, *PATH_KEYS):
+                FINAL_KEY, MESH_MATRIX_KEY, *PATH_KEYS):
         obj.pop(key, None)
 
 
@@ -491,15 +554,21 @@ def remove_object(obj: bpy.types.Object) -> None:
 
 
 def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> None:
-    """Swap ``obj``'s mesh for the one in ``ply`` (Re-extract), keeping object and transform."""
-    old = obj.data
-    obj.data = mesh_from_ply(ply, obj.name)
+    """Swap ``obj``'s mesh for the one in ``ply`` (Re-extract), keeping object, transform and
+    alignment (what place baked into the old mesh goes into the new one) and the mesh's
+    name."""
+    old, name = obj.data, obj.data.name
+    mesh = mesh_from_ply(ply, name)
+    if MESH_MATRIX_KEY in obj:
+        _bake(mesh, np.array(obj[MESH_MATRIX_KEY], dtype=np.float64).reshape(4, 4))
+    obj.data = mesh
     obj["resolution"] = resolution
     for key in METRIC_KEYS:  # they measured the mesh just replaced
         if key in obj:
             del obj[key]
     if old.users == 0:
         bpy.data.meshes.remove(old)
+        mesh.name = name  # free now; it got a ".001" while the old one had it
 
 
 def result_objects(source_name: str, library: str = "") -> list[bpy.types.Object]:
@@ -596,7 +665,8 @@ def _marks_for_file(*_args: object) -> None:
         elif _held_only_by_pointers(source, held[source.session_uid]):
             if is_result(data):
                 _mark(data, source.name, library_of(source), None)
-            data[SOURCE_OBJECT_KEY] = None
+            else:  # a kept copy whose marker the user deleted: only its pointer is left
+                data[SOURCE_OBJECT_KEY] = None
         elif is_result(data):
             _mark(data, source.name, library_of(source), source)
 
@@ -636,6 +706,11 @@ class ExtractRun:
         item.label = self.ref[0]
         item.kind, item.running, item.error, item.warning = "extract", True, "", ""
         item.status = f"Re-extracting at {resolution}³…"
+
+    def owner(self) -> tuple[str, str]:
+        """What the results of the final object's source are found by (see FitRun.owner)."""
+        final = find_by_uid(self.uid)
+        return self.ref if final is None else source_of(final)
 
     def handle_line(self, line: str) -> None:
         event = parse_event(line)

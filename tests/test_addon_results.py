@@ -586,8 +586,9 @@ def test_a_deleted_sources_results_stay_together_and_undo_brings_it_back(addon, 
     bpy.data.objects.remove(source)  # deleted outright: Blender sets the pointers to None
     final = bpy.data.objects["Rock · final"]
     assert POINTER in final and final[POINTER] is None
-    assert results.source_of(final) == ("Rock", "")  # the name it had when marked
-    assert len(results.result_objects("Rock")) == 2
+    ref = results.source_of(final)
+    assert ref[0] == "Rock"  # the name it had when marked
+    assert len(results.result_objects(*ref)) == 2
 
 
 def test_results_keep_their_sources_through_saving_and_reopening(addon, blank_scene,
@@ -616,8 +617,8 @@ def test_results_keep_their_sources_through_saving_and_reopening(addon, blank_sc
     assert results.final_for(twin).name == "Twin · final"
     assert "Went" not in bpy.data.objects
     went = bpy.data.objects["Gone · final"]
-    assert went[POINTER] is None and results.source_of(went) == ("Went", "")
-    assert len(results.result_objects("Went")) == 2
+    assert went[POINTER] is None and results.source_of(went)[0] == "Went"
+    assert len(results.result_objects(*results.source_of(went))) == 2
     assert refusal(went).endswith("fitting Went, which is no longer in this file (deleted or "
                                   "renamed)")
     source = bpy.data.objects["Stone"]
@@ -662,3 +663,145 @@ def test_results_marked_by_name_alone_by_an_earlier_version_still_work(addon, bl
     ref = results.source_of(cliff)
     assert len(results.result_objects(*ref)) == 2 and results.final_for(cliff) is not None
     assert results.result_collection(*ref).name == "Curriculum SDF: Cliff"
+
+
+def test_an_object_given_a_deleted_sources_name_does_not_take_its_results(
+        addon, blank_scene, blend_file, tmp_path):
+    results, refusal = addon.addon.results, addon.addon.source.refusal
+    ply = tetra(tmp_path / "tetra.ply")
+
+    def owns_nothing(obj) -> None:
+        ref = results.source_of(obj)
+        assert not results.result_objects(*ref) and results.final_for(obj) is None
+        assert results.result_collection(*ref) is None and refusal(obj) == ""
+        activate(obj)
+        assert not bpy.ops.object.curriculum_sdf_reextract.poll()
+        assert "Chamfer ×10³ per stage (lower is better)" not in draw_panel(addon)
+
+    fitted(addon, monkey("Cube"), ply)
+    bpy.data.objects.remove(bpy.data.objects["Cube"])
+    cube = monkey("Cube")  # a new, unrelated object that Blender gives the free name
+    assert cube.name == "Cube"
+    owns_nothing(cube)
+    final = bpy.data.objects["Cube · final"]
+    assert refusal(final) == ("Cube · final is a result of fitting Cube, which is no longer "
+                              "in this file (deleted or renamed)")
+    assert len(results.result_objects(*results.source_of(final))) == 2
+    fitted(addon, cube, ply)  # its own results, beside the deleted one's
+    assert len([o for o in bpy.data.objects if results.is_result(o)]) == 6
+    assert len(results.result_objects(*results.source_of(final))) == 2
+    assert results.final_for(cube) not in (None, final)
+
+    # Deleted mid-fit: the remaining stages join the earlier one, and Cancel finds the job.
+    source = monkey("Ball")
+    run = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    feed(run, ply, 1)
+    bpy.data.objects.remove(source)
+    ball = monkey("Ball")
+    feed(run, ply, 2)
+    stage = bpy.data.objects["Ball · stage 2"]
+    assert len(results.result_objects(*results.source_of(stage))) == 2
+    assert results.job_key(stage) == run.key  # what Cancel stops
+    owns_nothing(ball)
+    run.close("", cancelled=True)
+
+    # Blender's Delete only unlinks a fitted source; the saved file then leaves it out.
+    fitted(addon, monkey("Rock"), ply)
+    delete(bpy.data.objects["Rock"])
+    save_and_reopen(blend_file)
+    owns_nothing(monkey("Rock"))
+    assert len(results.result_objects(*results.source_of(bpy.data.objects["Rock · final"]))) == 2
+
+
+def world_vertices(obj) -> np.ndarray:
+    """``obj``'s mesh in world space, as Blender places it after evaluating the scene."""
+    bpy.context.view_layer.update()
+    return homogeneous(mesh_vertices(obj.data)) @ np.array(obj.matrix_world, dtype=float).T
+
+
+def mesh_vertices(mesh) -> np.ndarray:
+    co = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def homogeneous(vertices: np.ndarray) -> np.ndarray:
+    return np.hstack([vertices, np.ones((len(vertices), 1))])
+
+
+@pytest.mark.parametrize("layout", ["OVERLAY", "SIDE_BY_SIDE"])
+@pytest.mark.parametrize("mirrored", [False, True], ids=["", "mirrored"])
+def test_results_line_up_under_a_sheared_parent_also_after_reextract(addon, blank_scene,
+                                                                    tmp_path, layout, mirrored):
+    from curriculum_sdf.core.ply import read_ply
+
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    wider = tmp_path / "wider.ply"  # what Re-extract brings: another mesh of the same model
+    write_ply(wider, np.array([[-1, 0, 0], [2, 0.5, 0], [0, 1.5, 0], [0.3, 0, 1.2]]),
+              np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    # A rig's joint: an empty scaled unevenly (a mirror on X too), the source rotated under it.
+    rig = bpy.data.objects.new("Rig", None)
+    bpy.context.scene.collection.objects.link(rig)
+    rig.scale = (-3.0 if mirrored else 3.0, 1.0, 1.0)
+    rig.rotation_euler.y = 0.3
+    source = monkey("Src")
+    source.parent = rig
+    source.rotation_euler.z = 0.785
+    source.location = (0.5, -1.0, 2.0)
+    bpy.context.view_layer.update()
+    matrix = np.array(source.matrix_world, dtype=float)
+    run = results.FitRun(source, bpy.context.scene, layout)
+    feed(run, ply, 1, 2, final=True)
+    run.close("", cancelled=False)
+    width = results.world_width(source) if layout == "SIDE_BY_SIDE" else 0.0
+    placed = [*results.result_objects("Src"), results.final_object("Src")]
+
+    def expected(k: int, path) -> np.ndarray:
+        shift = np.eye(4)
+        shift[0, 3] = width * k
+        return homogeneous(read_ply(path)[0]) @ (shift @ matrix).T
+
+    for k, obj in enumerate(placed, 1):
+        assert np.allclose(world_vertices(obj), expected(k, ply), atol=1e-5)
+        # Outward in the world, as the source's faces show: Blender turns a local normal by
+        # the inverse transpose, which also undoes a mirror.
+        turn = np.linalg.inv(np.array(obj.matrix_world, dtype=float)[:3, :3]).T
+        normals = np.array([p.normal for p in obj.data.polygons]) @ turn.T
+        world = world_vertices(obj)[:, :3]
+        centers = np.array([world[list(p.vertices)].mean(axis=0) for p in obj.data.polygons])
+        assert (np.einsum("ij,ij->i", normals, centers - world.mean(axis=0)) > 0).all()
+    results.replace_mesh(placed[-1], wider, 16)
+    assert np.allclose(world_vertices(placed[-1]), expected(3, wider), atol=1e-5)
+
+    # Without the rig: the objects hold the whole transform, the meshes stay as extracted.
+    source.parent = None
+    bpy.context.view_layer.update()
+    fitted(addon, source, ply)
+    for obj in (*results.result_objects("Src"), results.final_object("Src")):
+        assert results.MESH_MATRIX_KEY not in obj
+        assert np.array_equal(mesh_vertices(obj.data), read_ply(ply)[0].astype(np.float32))
+
+
+def test_reextract_gives_the_new_mesh_the_old_ones_name_and_undo_brings_that_back(
+        addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    fitted(addon, monkey("Src"), tetra(tmp_path / "tetra.ply"))
+    final = results.final_object("Src")
+    name = final.data.name
+    pyramid = tmp_path / "pyramid.ply"
+    write_ply(pyramid, np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1.0]]),
+              np.array([[0, 2, 1], [0, 3, 2], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]))
+    bpy.ops.ed.undo_push(message="fitted")
+    results.replace_mesh(final, pyramid, 16)
+    results.push_undo("re-extracted")
+    assert final.data.name == name and len(final.data.vertices) == 5
+    assert not [m.name for m in bpy.data.meshes if m.users == 0]
+
+    bpy.ops.ed.undo()
+    final = bpy.data.objects["Src · final"]
+    assert final.data.name == name and len(final.data.vertices) == 4
+    assert final["resolution"] == 32
+    bpy.ops.ed.redo()
+    final = bpy.data.objects["Src · final"]
+    assert final.data.name == name and len(final.data.vertices) == 5
