@@ -110,9 +110,9 @@ def panels_of(source: bpy.types.Object | str) -> list[Panel]:
     return panels
 
 
-def _extent(obj: bpy.types.Object, basis: Matrix, right: Vector, up: Vector
-            ) -> tuple[Vector, float, float]:
+def _extent(obj: bpy.types.Object, right: Vector, up: Vector) -> tuple[Vector, float, float]:
     """Bounding-box centre (object space) and its width and height as the camera sees them."""
+    basis = obj.matrix_world.to_3x3()
     corners = [basis @ Vector(c) for c in obj.bound_box]
     xs = [c.dot(right) for c in corners]
     ys = [c.dot(up) for c in corners]
@@ -159,17 +159,15 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
     """Copies laid out on a grid in the camera's image plane, labels below, the camera."""
     view = VIEW.to_matrix()
     right, up, back = view.col[0], view.col[1], view.col[2]
-    # Every row keeps its source's rotation and scale, so the stages look as in the scene.
-    bases = [row[0].obj.matrix_world.to_3x3() for row in rows]
-    extents = [[_extent(p.obj, basis, right, up) if p.obj else None for p in row]
-               for row, basis in zip(rows, bases, strict=True)]
+    # Every copy keeps its object's rotation, scale and shear, so it looks as in the scene.
+    extents = [[_extent(p.obj, right, up) if p.obj else None for p in row] for row in rows]
     sizes = [e for row in extents for e in row if e]
     panel_w = MARGIN * max(max(w, h / PANEL_ASPECT) for _, w, h in sizes)
     mesh_h = max(h for _, _, h in sizes)
     text_size = LABEL_SIZE * panel_w
     gap = 0.15 * text_size * LABEL_LINES
     row_h = mesh_h + gap + 1.25 * text_size * LABEL_LINES + gap
-    for r, (row, basis, row_extents) in enumerate(zip(rows, bases, extents, strict=True)):
+    for r, (row, row_extents) in enumerate(zip(rows, extents, strict=True)):
         for c, (panel, extent) in enumerate(zip(row, row_extents, strict=True)):
             # Mesh centres on a line per row; labels hang below the tallest mesh's bottom.
             centre = right * (c * panel_w) - up * (r * row_h)
@@ -193,8 +191,14 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
                 copy.animation_data_clear()
                 copy.hide_render = copy.hide_viewport = False
                 copy.color = panel.color
-                copy.matrix_world = (Matrix.Translation(centre - basis @ extent[0])
-                                     @ basis.to_4x4())
+                basis = panel.obj.matrix_world.to_3x3()
+                placed = Matrix.Translation(centre - basis @ extent[0]) @ basis.to_4x4()
+                if copy.type == "MESH" and copy.data != panel.obj.data:
+                    # Its own mesh copy: a sheared source's shear, which an unparented
+                    # object cannot hold, goes into it as into the results' (results.place).
+                    results.place(copy, placed)
+                else:
+                    copy.matrix_world = placed
                 scene.collection.objects.link(copy)
             _label(scene, panel.label, centre - up * (mesh_h / 2 + gap), view, text_size,
                    made)

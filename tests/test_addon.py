@@ -564,6 +564,41 @@ def test_panel_and_preferences_draw(addon, suzanne):
     assert any(t.startswith("Training runs with") for t in layout.texts)
 
 
+def test_contact_sheet_shows_a_sheared_source_and_its_stages_alike(addon, blank_scene):
+    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
+
+    results = addon.addon.results
+    parent = bpy.data.objects.new("Rig", None)
+    bpy.context.scene.collection.objects.link(parent)
+    parent.scale = (3.0, 1.0, 1.0)
+    source = cube("Sheared")
+    source.parent, source.rotation_euler = parent, (0.0, 0.0, 0.785)
+    bpy.context.view_layer.update()
+    stage = bpy.data.objects.new("Sheared · stage 1", source.data.copy())
+    bpy.context.scene.collection.objects.link(stage)
+    results.place(stage, source.matrix_world)  # as a fit places its results
+    stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "Sheared", 1
+    bpy.context.view_layer.update()
+
+    def shape(obj) -> np.ndarray:
+        """World vertices about their centre: what the sheet's camera sees of ``obj``."""
+        world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
+        return np.round(world - world.mean(0), 5)
+
+    expected = shape(source)
+    scene, made = bpy.data.scenes.new("sheet"), []
+    try:
+        contact_sheet._build(scene, [contact_sheet.panels_of(source)], 2, 1.5, made)
+        scene.view_layers[0].update()  # as rendering it does
+        copies = [o for o in scene.objects if o.type == "MESH"]
+        assert len(copies) == 2
+        for copy in copies:  # before, the source's copy lost its shear: an upright box
+            assert np.allclose(shape(copy), expected, atol=1e-4), copy.name
+    finally:
+        contact_sheet._remove(scene, made)
+    assert np.allclose(shape(source), expected)  # the user's objects are as they were
+
+
 def test_contact_sheet_shows_the_fitted_mesh_not_a_moved_copy_of_its_modifiers(addon,
                                                                                blank_scene):
     from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
