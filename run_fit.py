@@ -21,8 +21,10 @@ import importlib.abc
 import importlib.machinery
 import importlib.util
 import io
+import json
 import os
 import signal
+import subprocess
 import sys
 import tempfile
 import traceback
@@ -50,6 +52,39 @@ IMPORTERS = {
     ".glb": ("import_scene", "gltf"),
     ".gltf": ("import_scene", "gltf"),
 }
+# glTF keeps vertices in single precision itself (Blender loses nothing of them), and the
+# engine's reading applies its node transforms, which Blender keeps apart in object matrices.
+SINGLE_PRECISION_FILES = (".glb", ".gltf")
+
+# How far Blender's single-precision vertices (rounding grows with the distance from the
+# origin) lie from a mesh file's own, relative to the mesh's bounding-box diagonal. A cell of
+# the finest grid a fit extracts (1024³) is 0.6 to 1e-3 of it, so from 1e-3 on the fit is of
+# a visibly different shape: refused. From a tenth of that on it is said. A mesh near the
+# origin is ~1e-7 off: only one about a thousand times its size away is warned about.
+FLOAT32_WARN, FLOAT32_REFUSE = 1e-4, 1e-3
+
+# In the Python that trains (Blender's own may lack trimesh): reads each mesh file named
+# after the engine's folder as `python -m core fit` does, and prints a JSON list, per file
+# up to the first refused one, of its one-line refusal or how far single precision moves
+# its vertices ("moved"), its size ("size": the diagonal) and its farthest coordinate.
+ENGINE_READ = """\
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from core.errors import UserError, one_line
+from core.mesh import load_mesh
+answers = []
+for path in sys.argv[2:]:
+    try:
+        v = load_mesh(path).vertices
+    except UserError as exc:
+        answers.append({"error": one_line(exc)})
+        break
+    answers.append({"moved": float(np.linalg.norm(v - v.astype(np.float32), axis=1).max()),
+                    "size": float(np.linalg.norm(np.ptp(v, axis=0))),
+                    "far": float(np.abs(v).max())})
+print(json.dumps(answers))
+"""
 
 
 class ScriptError(Exception):
@@ -82,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "(repeatable; default: the selected meshes, else the active "
                              "object)")
     parser.add_argument("--mesh", action="append", default=[], metavar="PATH",
-                        help="import OBJ, PLY, STL or GLB/glTF and fit its meshes (repeatable)")
+                        help="import OBJ, PLY, STL or GLB/glTF and fit its meshes (repeatable; "
+                             "an empty scene when no .blend is open)")
     parser.add_argument("--demo", action="store_true",
                         help="add Blender's Suzanne and fit it (an empty scene when no "
                              ".blend is open, so the default cube stays out of it)")
@@ -227,17 +263,63 @@ def extension_package() -> str:
     return PACKAGE
 
 
+def check_mesh_files(session: Session, paths: Sequence[str]) -> None:
+    """Refuse what ``python -m core fit`` refuses of each --mesh file, in its words, before
+    Blender imports any: Blender's importers take a NaN for 0 and keep single precision.
+
+    One subprocess for all of them: its start and the engine's imports are most of the cost.
+    """
+    for path in paths:
+        if Path(path).suffix.lower() not in IMPORTERS:
+            raise ScriptError(f"--mesh {path}: unsupported file type "
+                              f"(use {', '.join(sorted(IMPORTERS))})")
+        session.fileutil.check_input_file(path, "--mesh")
+    if not paths:
+        return
+    python = session.deps.training_python()
+    # From our working folder, so that a relative path is named as the user gave it.
+    result = subprocess.run(
+        [python.executable, "-c", ENGINE_READ, str(session.deps.EXTENSION_ROOT), *paths],
+        env=python.env, capture_output=True, text=True, creationflags=session.deps.popen_flags())
+    try:
+        answers = json.loads(result.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        last = (result.stderr.strip().splitlines() or [f"exit status {result.returncode}"])[-1]
+        raise FitFailed(f"--mesh: the engine could not read the files ({last})") from None
+    for path, answer in zip(paths, answers, strict=False):
+        if "error" in answer:
+            raise ScriptError(answer["error"])
+        if Path(path).suffix.lower() not in SINGLE_PRECISION_FILES:
+            check_precision(path, answer["moved"], answer["size"], answer["far"])
+
+
+def check_precision(path: str, moved: float, size: float, far: float) -> None:
+    """Refuse a mesh that Blender's single precision would distort, warn of a slight change.
+
+    ``moved``: the largest distance between a vertex and its single-precision copy; ``size``:
+    the mesh's bounding-box diagonal; ``far``: its largest coordinate.
+    """
+    share = moved / size
+    if share <= FLOAT32_WARN:
+        return
+    cause = (f"--mesh {path}: it lies far from the origin for its size (coordinates up to "
+             f"{far:.3g}, {size:.3g} across), and Blender keeps vertices in single precision:")
+    way_out = (f"fit the file with `python -m core fit {path}` (double precision) or move "
+               "the mesh near the origin")
+    if share > FLOAT32_REFUSE:
+        raise ScriptError(f"{cause} it would move them by up to {moved:.2g} "
+                          f"({100 * share:.2g}% of its size); {way_out}")
+    print(f"warning: {cause} it moves them by up to {moved:.2g} ({100 * share:.2g}% of "
+          f"its size), and the fit and its figures follow the moved mesh; for the exact one, "
+          f"{way_out}", file=sys.stderr, flush=True)
+
+
 def import_meshes(path: str) -> list[str]:
     """Import ``path`` with Blender's own importer; the names of the new mesh objects."""
     import bpy
 
     file = Path(path)
-    importer = IMPORTERS.get(file.suffix.lower())
-    if importer is None:
-        raise ScriptError(f"--mesh {path}: unsupported file type "
-                          f"(use {', '.join(sorted(IMPORTERS))})")
-    if not file.is_file():
-        raise ScriptError(f"--mesh {path}: no such file")
+    importer = IMPORTERS[file.suffix.lower()]
     before = set(bpy.data.objects)
     try:
         with INTERRUPT.deferred(), native_output() as said:
@@ -363,6 +445,7 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
     in_view_layer = {o.session_uid for o in view_layer.objects}
     targets = [named_object(session, name, in_view_layer)
                for name in dict.fromkeys(args.object)]  # each once, in the order given
+    check_mesh_files(session, args.mesh)
     for path in args.mesh:
         targets += [bpy.data.objects[name] for name in import_meshes(path)]
     if args.demo:
@@ -599,8 +682,10 @@ def open_scene(args: argparse.Namespace) -> None:
                 bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
         except RuntimeError as exc:
             raise ScriptError(f"{args.blend}: cannot open it ({_one_line(exc)})") from None
-    elif args.demo and not bpy.data.filepath:
-        # Before the add-on is enabled: reading the home file must not reset it.
+    elif (args.demo or args.mesh) and not args.object and not bpy.data.filepath:
+        # The startup scene's Cube, Camera and Light are nobody's to fit or save: the scene
+        # holds what was fitted (unless --object names one of them). Before the add-on is
+        # enabled: reading the home file must not reset it.
         with INTERRUPT.deferred():
             bpy.ops.wm.read_homefile(use_empty=True)
 
@@ -718,6 +803,11 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         print(f"scene: {outputs.save}", flush=True)
     if outputs.export_dir is not None:
         print(f"meshes and report.json: {outputs.export_dir}", flush=True)
+    if not (outputs.files or outputs.folders):
+        # The add-on's user folder is no place anyone looks for a run's results.
+        folders = "job folder" if len(targets) == 1 else "job folders"
+        print(f"no --out: the scene is not saved, and the meshes are only in the {folders} "
+              "above; pass --out DIR for scene.blend, meshes/ and contact_sheet.png", flush=True)
     return EXIT_OK
 
 

@@ -288,6 +288,77 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
     assert_not_blank(pixels)
 
 
+@pytest.fixture(scope="module")
+def mesh_runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
+    """At once: a mesh file fitted without a .blend, one into the .blend Blender opened, and
+    --demo without an output option."""
+    # 3e4 from the origin, single precision moves the sphere by ~3e-4 of its size: a warning.
+    # Blender's importer logs a warning for each line it does not know.
+    write_obj(workdir / "offset.obj", *sphere(0.8, (3e4, 0.0, 0.0)),
+              extra="not a statement\n" * 30)
+    write_obj(workdir / "ball.obj", *sphere(1.0, (0.0, 0.0, 0.0)))
+    micro = ["--preset", workdir / "micro.toml", "--resolution", "16"]
+    argvs = {
+        "no blend": [SCRIPT, "--mesh", workdir / "offset.obj", *micro,
+                     "--save", workdir / "mesh-only" / "scene.blend"],
+        "opened": blender_style("--mesh", workdir / "ball.obj", *micro,
+                                "--save", workdir / "mesh-opened" / "scene.blend",
+                                opened=workdir / "scene.blend"),
+        "no output": [SCRIPT, "--demo", *micro],
+    }
+    started = {name: subprocess.Popen([sys.executable, *map(str, argv)], cwd=ROOT,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      env=os.environ.copy())
+               for name, argv in argvs.items()}
+    done = {}
+    for name, process in started.items():
+        stdout, stderr = process.communicate(timeout=TIMEOUT)
+        done[name] = subprocess.CompletedProcess(process.args, process.returncode, stdout,
+                                                 stderr)
+    return done
+
+
+def test_mesh_without_a_blend_saves_only_what_was_fitted(mesh_runs: dict, workdir: Path
+                                                         ) -> None:
+    assert_ok(mesh_runs["no blend"])
+    scene = describe(workdir / "mesh-only" / "scene.blend")
+    # Not the startup scene's Cube, Camera and Light.
+    assert set(scene["objects"]) == {"offset", "offset · final",
+                                     *(f"offset · stage {k}" for k in range(1, STAGES + 1))}
+    assert scene["cameras"] == 0
+
+
+def test_mesh_far_from_the_origin_is_fitted_with_a_warning(mesh_runs: dict, workdir: Path
+                                                           ) -> None:
+    result = mesh_runs["no blend"]
+    assert_ok(result)
+    # That one line, and none of the importer's.
+    [warning] = [line for line in result.stderr.splitlines() if line.strip()]
+    assert warning.startswith(f"warning: --mesh {workdir}/offset.obj: it lies far from the "
+                              "origin for its size"), warning
+    assert f"`python -m core fit {workdir}/offset.obj`" in warning
+
+
+def test_mesh_into_the_blend_blender_opened_keeps_its_objects(mesh_runs: dict, workdir: Path
+                                                              ) -> None:
+    assert_ok(mesh_runs["opened"])
+    scene = describe(workdir / "mesh-opened" / "scene.blend")
+    assert {"Blob", "Camera", "Empty", "Points", "ball", "ball · final"} <= set(scene["objects"])
+    assert scene["cameras"] == 1
+
+
+def test_demo_without_an_output_says_where_its_meshes_are(mesh_runs: dict) -> None:
+    result = mesh_runs["no output"]
+    assert_ok(result)
+    *_, told, hint = result.stdout.splitlines()
+    job = Path(told.rpartition("; job folder ")[2])
+    assert job.is_relative_to(os.environ["BLENDER_USER_RESOURCES"])
+    assert (job / "final.ply").is_file()
+    assert hint == ("no --out: the scene is not saved, and the meshes are only in the job "
+                    "folder above; pass --out DIR for scene.blend, meshes/ and "
+                    "contact_sheet.png")
+
+
 # name: (arguments, Blender-style? ("opened": Blender opened the .blend itself, which is
 # not among the arguments), the expected message's start, exit status)
 ERRORS = {
@@ -296,10 +367,35 @@ ERRORS = {
                    "error: --object Camera: it is a camera, which has no surface to fit", 2),
     "an empty": (["{blend}", "--object", "Empty"], True,
                  "error: --object Empty: it is an empty, which has no surface to fit", 2),
-    "file missing": (["--mesh", "{dir}/missing.obj"], False, "error: --mesh", 2),
-    "unreadable": (["--mesh", "{dir}/garbage.ply"], False, "error: --mesh", 2),
+    "file missing": (["--mesh", "{dir}/missing.obj"], False,
+                     "error: --mesh {dir}/missing.obj: no such file", 2),
+    "mesh is a folder": (["--mesh", "{dir}/folder.obj"], False,
+                         "error: --mesh {dir}/folder.obj: is a folder, not a file", 2),
+    # A mesh file is refused as `python -m core fit` refuses it, in its words (compared
+    # with its own in test_mesh_files_are_refused_as_the_cli_refuses).
+    "unreadable": (["--mesh", "{dir}/garbage.ply"], False,
+                   "error: {dir}/garbage.ply: cannot read mesh", 2),
     "no mesh in file": (["--mesh", "{dir}/garbage.obj"], True,
-                        "error: --mesh {dir}/garbage.obj: no mesh could be read from it", 2),
+                        "error: {dir}/garbage.obj: the mesh has no faces", 2),
+    # Blender's importer reads NaN and infinity as 0.
+    "nan vertex": (["--mesh", "{dir}/nan.obj", "--out", "{dir}/refused/nan"], False,
+                   "error: {dir}/nan.obj: 1 vertices have NaN or infinite coordinates", 2),
+    # Named as given: relative to the working folder.
+    "inf vertex, relative path": (["--mesh", "{rel}/inf.obj"], True,
+                                  "error: {rel}/inf.obj: 1 vertices have NaN or infinite "
+                                  "coordinates", 2),
+    # Blender's single precision would move the vertices by 0.25 (0.7% of the size); the
+    # box, 0.01 across, would have no area left.
+    "far from the origin": (["--mesh", "{dir}/far.obj", "--out", "{dir}/refused/far"], False,
+                            "error: --mesh {dir}/far.obj: it lies far from the origin for its "
+                            "size (coordinates up to 5.6e+06, 34.6 across), and Blender keeps "
+                            "vertices in single precision: it would move them by up to 0.25 "
+                            "(0.72% of its size); fit the file with `python -m core fit "
+                            "{dir}/far.obj` (double precision) or move the mesh near the "
+                            "origin", 2),
+    "tiny and far from the origin": (["--mesh", "{dir}/far-box.obj"], True,
+                                     "error: --mesh {dir}/far-box.obj: it lies far from the "
+                                     "origin for its size", 2),
     "mesh as .blend": (["{dir}/garbage.obj"], False,
                        "error: {dir}/garbage.obj: a mesh file, not a .blend; fit it with "
                        "--mesh {dir}/garbage.obj", 2),
@@ -364,9 +460,36 @@ os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])
 
 
 def fill(text: str, workdir: Path) -> str:
-    # {python}: this Python relative to ROOT, where the runs start.
+    # {python}, {rel}: this Python and the work folder relative to ROOT, where the runs start.
     return text.format(blend=workdir / "scene.blend", dir=workdir,
-                       python=os.path.relpath(sys.executable, ROOT))
+                       python=os.path.relpath(sys.executable, ROOT),
+                       rel=os.path.relpath(workdir, ROOT))
+
+
+def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, extra: str = "") -> None:
+    """An OBJ with every coordinate to the last digit of its double (repr)."""
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in vertices.tolist()]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces.tolist()]
+    path.write_text("\n".join(lines) + "\n" + extra, encoding="utf-8")
+
+
+def sphere(radius: float, center: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    from core.shapes import builtin_mesh
+
+    mesh = builtin_mesh("builtin:sphere")  # radius 0.8
+    return mesh.vertices * (radius / 0.8) + center, mesh.faces
+
+
+def box(size: tuple[float, float, float], center: tuple[float, float, float]
+        ) -> tuple[np.ndarray, np.ndarray]:
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return corners * np.asarray(size) / 2 + center, faces
+
+
+# Map coordinates (UTM metres): in single precision, 0.5 apart at this northing.
+FAR = (4.5e5, 5.6e6, 120.0)
 
 
 @pytest.fixture(scope="module")
@@ -382,6 +505,13 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
     # Each line of it makes Blender's OBJ importer log a warning.
     (workdir / "garbage.obj").write_text("not a mesh\n" * 30, encoding="utf-8")
     (workdir / "taken.png").write_bytes(b"")
+    (workdir / "folder.obj").mkdir()
+    tetrahedron = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+    for name, value in (("nan", "nan"), ("inf", "inf")):
+        (workdir / f"{name}.obj").write_text(tetrahedron.replace("v 0 0 0", f"v {value} 0 0"),
+                                             encoding="utf-8")
+    write_obj(workdir / "far.obj", *sphere(10.0, FAR))
+    write_obj(workdir / "far-box.obj", *box((0.01, 0.01, 0.01), FAR))
     (workdir / "lock-only").mkdir()
     (workdir / "lock-only" / LOCK_NAME).write_bytes(b"")
     broken = workdir / "broken-python"
@@ -432,6 +562,16 @@ def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path,
         assert not [p for p in (workdir / "failed").glob("*") if p.suffix == ".blend"]
     assert not (workdir / "refused").exists()  # no output folder for a refused run
     assert (workdir / "scene.blend").stat().st_mtime_ns == scene_written
+
+
+@pytest.mark.parametrize("case", ["unreadable", "no mesh in file", "nan vertex",
+                                  "inf vertex, relative path"])
+def test_mesh_files_are_refused_as_the_cli_refuses(case: str, error_runs: dict, workdir: Path,
+                                                   tmp_path: Path) -> None:
+    args = [fill(a, workdir) for a in ERRORS[case][0]]
+    cli = python("-m", "core", "fit", args[args.index("--mesh") + 1], "--out", tmp_path / "out")
+    assert cli.returncode == error_runs[case].returncode == 2
+    assert error_runs[case].stderr.splitlines()[-1] == cli.stderr.splitlines()[-1]
 
 
 def test_job_folders_are_unique_per_object(addon, tmp_path: Path) -> None:
