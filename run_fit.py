@@ -126,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="preset name or TOML file (default: the scene's setting)")
     parser.add_argument("--resolution", type=int, metavar="N",
                         help="final mesh grid (default: the preset's)")
+    parser.add_argument("--scale-steps", type=float, metavar="X",
+                        help="multiply every stage's steps (default: the scene's Steps ×)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--seed", type=int, metavar="N")
     parser.add_argument("--python", metavar="PATH",
@@ -564,8 +566,8 @@ class Session:
             output_dir: Path | None, option: str = "--out") -> None:
         """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
-        ``options`` are the operator's own overrides (preset, resolution, seed, device,
-        overwrite); ``option`` is the one ``output_dir`` came from, named in messages
+        ``options`` are the operator's own overrides (preset, resolution, steps scale, seed,
+        device, overwrite); ``option`` is the one ``output_dir`` came from, named in messages
         where the add-on says Output Folder.
         """
         import bpy
@@ -712,6 +714,8 @@ def check_options(session: Session, args: argparse.Namespace) -> None:
         session.schedule.check_seed("--seed", args.seed)
     if args.resolution is not None:
         session.schedule.check_resolution("--resolution", args.resolution)
+    if args.scale_steps is not None:
+        session.schedule.check_scale_steps("--scale-steps", args.scale_steps)
 
 
 def check_device(session: Session, args: argparse.Namespace) -> None:
@@ -763,6 +767,8 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
         "preset": str(Path(session.presets.load(args.preset).source).absolute())
         if args.preset else "",
         "resolution": args.resolution or 0,
+        # 0 is the operator's "the scene's"; a 0 the user typed was refused above.
+        "steps_scale": args.scale_steps if args.scale_steps is not None else 0.0,
         "seed": -1 if args.seed is None else args.seed,
         "device": args.device.upper() if args.device else "SETTINGS",
         # The output checks above refused a non-empty folder unless --overwrite: the

@@ -227,8 +227,7 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     """``schedule`` with ``--set`` overrides and every stage's steps scaled, validated like
     a file; ``label`` renames it. ``scale_steps`` (in (0, 100]) scales every stage's steps
     and the learning rate's decay period."""
-    if not 0 < scale_steps <= 100:
-        raise UserError(f"--scale-steps must be in (0, 100] (got {scale_steps})")
+    check_scale_steps("--scale-steps", scale_steps)
     if not overrides and scale_steps == 1.0 and not label:
         return schedule
     data = schedule_to_dict(schedule)
@@ -344,6 +343,11 @@ def check_resolution(label: str, value: int) -> None:
     """A grid size the extraction accepts; ``label`` names it in the message."""
     if not MIN_RESOLUTION <= value <= MAX_RESOLUTION:
         raise UserError(f"{label} must be {MIN_RESOLUTION}..{MAX_RESOLUTION} (got {value})")
+
+
+def check_scale_steps(label: str, value: float) -> None:
+    if not 0 < value <= 100:
+        raise UserError(f"{label} must be in (0, 100] (got {value})")
 
 
 def check_seed(label: str, value: int) -> None:

@@ -21,6 +21,7 @@ import pytest
 
 from core.fileutil import LOCK_NAME
 from core.ply import read_ply
+from core.schedule import load_preset
 
 from .conftest import tiny_schedule_toml
 from .helpers import ROOT, temporaries, with_limits
@@ -148,8 +149,8 @@ def blender_run(workdir: Path, demo: tuple) -> tuple[subprocess.CompletedProcess
     result = python(*blender_style(
         # Blob twice: fitted once, one row on the contact sheet.
         workdir / "scene.blend", "--object", "Blob", "--object", "Blob", "--mesh", source_ply,
-        "--preset", workdir / "micro.toml", "--device", "cpu", "--seed", "3",
-        "--layout", "side-by-side", "--export-dir", out / "meshes",
+        "--preset", workdir / "micro.toml", "--scale-steps", "0.5", "--device", "cpu",
+        "--seed", "3", "--layout", "side-by-side", "--export-dir", out / "meshes",
         "--save", out / "fitted.blend", "--render", out / "sheet.png"))
     return result, out
 
@@ -276,8 +277,10 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
             assert props["curriculum_sdf_source_object"] == source
             assert props["curriculum_sdf_stage"] == k
         # Several objects: one job folder per object under --export-dir.
-        report = out / "meshes" / source / "report.json"
-        assert json.loads(report.read_text(encoding="utf-8"))["device"] == "cpu"
+        report = json.loads((out / "meshes" / source / "report.json").read_text("utf-8"))
+        assert report["device"] == "cpu"
+        assert [s["steps"] for s in report["stages"]] == [
+            max(1, round(s.steps * 0.5)) for s in load_preset(workdir / "micro.toml").stages]
     # Side by side: stage k moved along +X; the source and its visibility are as they were.
     blob = objects["Blob"]
     assert (blob["matrix"], blob["hide_render"]) == (before["matrix"], before["hide_render"])
@@ -439,6 +442,8 @@ ERRORS = {
                    "error: --resolution must be 8..1024 (got 7)", 2),
     "negative seed": (["--demo", "--seed", "-1", "--out", "{dir}/refused/seed"], False,
                       "error: --seed must be 0..2147483647 (got -1)", 2),
+    "no steps": (["--demo", "--scale-steps", "0", "--out", "{dir}/refused/steps"], False,
+                 "error: --scale-steps must be in (0, 100] (got 0.0)", 2),
     "no cuda": (["--demo", "--device", "cuda", "--out", "{dir}/refused/cuda"], False,
                 "error: --device cuda: ", 2),
     "second object has no faces": (["{blend}", "--object", "Blob", "--object", "Points",
