@@ -8,6 +8,7 @@ import fnmatch
 import json
 import os
 import re
+import stat
 import tempfile
 import unicodedata
 from collections.abc import Callable, Iterator
@@ -314,5 +315,21 @@ def check_input_file(path: str | os.PathLike, what: str = "") -> Path:
     if path.is_dir():
         raise UserError(f"{label}: is a folder, not a file")
     if not path.is_file():
-        raise UserError(f"{label}: no such file")
+        # Reading a named pipe would wait for a writer, a device never end.
+        kind = _special_kind(path)
+        raise UserError(f"{label}: is {kind}, not a regular file" if kind else
+                        f"{label}: no such file")
     return path
+
+
+def _special_kind(path: Path) -> str | None:
+    """What ``path`` is when it exists but is neither a file nor a folder."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    for test, kind in ((stat.S_ISFIFO, "a named pipe (FIFO)"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a device"), (stat.S_ISBLK, "a device")):
+        if test(mode):
+            return kind
+    return None

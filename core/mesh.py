@@ -4,27 +4,52 @@ from __future__ import annotations
 
 import codecs
 import io
+import itertools
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 
 from .errors import UserError, one_line
 from .fileutil import check_input_file
 
+if TYPE_CHECKING:
+    from trimesh.resolvers import FilePathResolver
+
 READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+# Each format by its suffix, as a message names it.
+_FORMATS = {".obj": "an OBJ", ".ply": "a PLY", ".stl": "an STL", ".off": "an OFF",
+            ".glb": "a GLB (binary glTF)", ".gltf": "a glTF"}
+# What is read of a file to tell its format, and whether an ASCII STL is text.
+_HEAD_BYTES = 256
 
 # Below this thickness relative to its size (the diagonal of its bounding box) a mesh encloses
 # no volume, so "inside" is undefined.
 FLAT_RATIO = 1e-6
+# The coordinates a fit's float64 arithmetic holds: face areas come from squared cross
+# products, the fourth power of the mesh's size, which overflows past about 1e77 and
+# underflows below 1e-77; the faces of a fine mesh are far smaller than the mesh, hence the
+# margin. Float32 (Blender, the result meshes) ends at 3.4e38, inside it: results beyond that
+# are written as double.
+COORDINATE_LIMIT = 1e60
+MIN_EXTENT = 1e-60
 # A shell enclosing less than this times the cube of the mesh's diagonal (a cube about 1/200 of
 # the diagonal wide: a cell of the final 256^3 extraction) is too small for a fit to show, so
 # which way it faces is not worth a winding-number query: it follows the mesh as a whole.
 _NEGLIGIBLE_VOLUME = 1e-7
-# How far off its largest face, relative to that face's size, a shell is probed: far above
-# rounding, far below the gap to any other surface.
-_PROBE_OFFSET = 1e-4
+# A shell with more vertices is tested for lying inside another with this many of them, so
+# that a scan's second wall costs milliseconds, not a query per vertex.
+_CONTAINMENT_PROBES = 4096
+# The directions along which a shell's farthest vertices are among those probes.
+_DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
+                        [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],
+                        [-1, 1, 1]], dtype=np.float64)
+# The cells a box touches in a grid whose cells are larger than it: its first along each
+# axis, and maybe the next.
+_CORNER_STEPS = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)])
 # Faces per batch where a pass over all of them would otherwise copy every triangle at once.
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
@@ -46,48 +71,154 @@ class Mesh:
 def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read OBJ, PLY, STL, OFF or glTF/GLB (scenes are merged with their transforms)."""
     path = check_input_file(path)
-    if path.suffix.lower() not in READABLE_SUFFIXES:
+    suffix = path.suffix.lower()
+    if suffix not in READABLE_SUFFIXES:
         raise UserError(
             f"{path}: unsupported mesh format {path.suffix!r} (use {', '.join(READABLE_SUFFIXES)})"
         )
-    import trimesh
-
     try:
-        source, options = _trimesh_source(path)
-        loaded = trimesh.load(source, force="mesh", process=False, **options)
-    except UserError:
-        raise
-    except Exception as exc:  # trimesh raises many types for corrupt files
-        where = _vertex_past_the_end(path) if isinstance(exc, IndexError) else None
-        raise UserError(where or f"{path}: cannot read mesh ({_read_error(exc)[:200]})"
-                        ) from None
-    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
-    faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
+        # Opened here, not by trimesh, which cannot take a name that is not valid UTF-8.
+        file = open(path, "rb")
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read mesh ({exc.strerror or exc})") from None
+    with file:
+        vertices, faces = _read_mesh(path, suffix, file)
     mesh = check_mesh(vertices, faces, str(path))
     merged = _merge_equal_vertices(mesh.vertices)  # both repairs need it, and it is a sort
     return facing_out(consistent_winding(mesh, merged), merged)
 
 
-def _trimesh_source(path: Path) -> tuple[Path | io.BytesIO, dict[str, object]]:
-    """What trimesh is given to read ``path``: the file, or an OBJ with its indices checked
-    and made absolute.
+def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices and faces in ``file``, which is ``path``; a UserError that says why not
+    where the file is not what its name says, cut short, or otherwise unreadable."""
+    head = file.read(_HEAD_BYTES)
+    size = os.fstat(file.fileno()).st_size
+    file.seek(0)
+    actual = _format_of(head, size)
+    if actual not in (None, suffix):
+        # Read as what it is, the file would still fail in every tool that goes by its name.
+        raise UserError(f"{path}: cannot read mesh: it looks like {_FORMATS[actual]} file, not "
+                        f"{_FORMATS[suffix]} one; rename it to {actual}")
+    import trimesh
+
+    try:
+        loaded = trimesh.load(_trimesh_source(path, suffix, file), file_type=suffix[1:],
+                              resolver=_assets(path), force="mesh", process=False)
+    except UserError:
+        raise
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        if suffix == ".ply":
+            return _read_any_ply(path, file)
+        where = _vertex_past_the_end(path) if isinstance(exc, IndexError) else None
+        damage = _damage(suffix, file, head, size)
+        raise UserError(where or f"{path}: cannot read mesh"
+                        + (f": {damage}" if damage else f" ({_read_error(exc)[:200]})")
+                        ) from None
+    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
+    if not faces.size:  # readers find no faces in a file cut short, and stop there
+        if suffix == ".ply":
+            return _read_any_ply(path, file)
+        damage = _damage(suffix, file, head, size)
+        if damage:
+            raise UserError(f"{path}: cannot read mesh: {damage}")
+    return vertices, faces
+
+
+def _format_of(head: bytes, size: int) -> str | None:
+    """The suffix of the format that a file's first bytes and its size show, None where
+    they show none (OBJ has no signature; a binary STL is known by its size)."""
+    text = head.lstrip()
+    if head.startswith(b"ply"):
+        return ".ply"
+    if head.startswith(b"glTF"):
+        return ".glb"
+    if len(head) >= 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
+        return ".stl"  # its triangle count matches (its header may well say "solid")
+    first = text.split(None, 1)[:1]
+    if first and first[0].endswith(b"OFF"):  # COFF, NOFF, ...
+        return ".off"
+    if text.startswith(b"solid"):
+        return ".stl"
+    if text.startswith(b"{"):
+        return ".gltf"
+    return None
+
+
+def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
+    """How ``file`` is cut short, where its format shows it; None where it does not (and
+    for an empty file, which is just that)."""
+    if not size:
+        return None
+    if suffix == ".stl" and _is_ascii_stl(head):
+        file.seek(max(0, size - 1024))
+        if b"endsolid" not in file.read():
+            return "the file seems cut short (an ASCII STL that does not end in 'endsolid')"
+    elif suffix == ".stl":
+        if size < 84:
+            return f"the file seems cut short ({size} bytes, less than an STL header's 84)"
+        count = int.from_bytes(head[80:84], "little")
+        if size < 84 + 50 * count:
+            return (f"the file seems cut short (its header says {count:,} triangles, "
+                    f"{84 + 50 * count:,} bytes; it has {size:,})")
+    elif suffix == ".glb" and head.startswith(b"glTF") and len(head) >= 12:
+        length = int.from_bytes(head[8:12], "little")
+        if size < length:
+            return f"the file seems cut short (its header says {length:,} bytes; it has {size:,})"
+    elif suffix == ".obj":
+        file.seek(0)
+        data = file.read()
+        if not data.endswith(b"\n"):
+            line = data.count(b"\n") + 1
+            last = data.rpartition(b"\n")[2].decode("utf-8", "replace")
+            return (f"the file seems cut short (it ends in the middle of line {line:,}: "
+                    f"{last[:40]!r})")
+    return None
+
+
+def _is_ascii_stl(head: bytes) -> bool:
+    """Whether an STL file is text: it starts with "solid", as binary headers may too, and
+    its first bytes are all printable (a binary one's count and coordinates are not)."""
+    return (head.lstrip().startswith(b"solid")
+            and not re.search(rb"[^\t\n\r\x20-\x7e]", head))
+
+
+def _read_any_ply(path: Path, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:
+    """A PLY file that trimesh did not read, read by ``read_any_ply`` or explained by it."""
+    from .ply import read_any_ply
+
+    file.seek(0)
+    return read_any_ply(file.read(), str(path))
+
+
+def _assets(path: Path) -> FilePathResolver:
+    """What finds the files ``path`` refers to (materials, glTF buffers), beside it."""
+    import trimesh
+
+    resolver = trimesh.resolvers.FilePathResolver(path)
+    # trimesh names the geometry after it, and hashes that name as UTF-8, which a file name
+    # need not be.
+    resolver.file_name = os.fsencode(path.name).decode("utf-8", "replace")
+    return resolver
+
+
+def _trimesh_source(path: Path, suffix: str, file: BinaryIO) -> BinaryIO:
+    """What trimesh is given to read ``file`` (``path``): the file, or an OBJ with its indices
+    checked and made absolute.
 
     trimesh counts an OBJ's negative indices back from the end of the file instead of from
     where they stand, so every part written with them would land on the last part's vertices;
     it reads index 0, which OBJ does not have, as the last vertex; and an editor's byte-order
     mark hides the first line's keyword from it.
     """
-    if path.suffix.lower() != ".obj":
-        return path, {}
-    data = path.read_bytes()
+    if suffix != ".obj":
+        return file
+    data = file.read()
+    file.seek(0)
     text = data.removeprefix(codecs.BOM_UTF8)
     if text is data and not _has_unusual_index(data):
-        return path, {}  # the common file is read exactly as before
-    import trimesh
-
-    # The resolver still finds the material files beside the mesh.
-    return io.BytesIO(_absolute_obj_indices(text, str(path))), {
-        "file_type": "obj", "resolver": trimesh.resolvers.FilePathResolver(path)}
+        return file  # the common file is read exactly as before
+    return io.BytesIO(_absolute_obj_indices(text, str(path)))
 
 
 def _has_unusual_index(data: bytes) -> bool:
@@ -235,8 +366,8 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
 
     Exporters and flipped normals produce inside-out shells: their winding number is -1
     inside, so their volume would count as outside and the fit would lose them. A shell
-    facing in (negative enclosed volume) is a cavity only where the rest of the mesh is
-    solid around it. ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
+    facing in (negative enclosed volume) is a cavity only inside a shell that contains it.
+    ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
     """
     if merged is None:
         merged = _merge_equal_vertices(mesh.vertices)
@@ -255,10 +386,10 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     judged = np.flatnonzero(np.abs(volume) > _NEGLIGIBLE_VOLUME * size**3)
     # Shells too small to judge follow the mesh as a whole, as all shells did once; with no
-    # judged shell facing in there is no cavity to tell from a solid, and nothing to query.
+    # judged shell facing in there is no cavity to tell from a solid, and nothing to test.
     flip = np.full(count, volume.sum() < 0)
     flip[judged] = (volume[judged] < 0).any() and _inside_out(
-        mesh, face_shell, judged, volume[judged])
+        mesh, shell, face_shell, judged, volume[judged])
     if not flip.any():
         return mesh
     faces = mesh.faces.copy()
@@ -267,33 +398,115 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     return Mesh(vertices=mesh.vertices, faces=faces)
 
 
-def _inside_out(
-    mesh: Mesh, face_shell: np.ndarray, shells: np.ndarray, volume: np.ndarray
-) -> np.ndarray:
+def _inside_out(mesh: Mesh, shell: np.ndarray, face_shell: np.ndarray, shells: np.ndarray,
+                volume: np.ndarray) -> np.ndarray:
     """Whether each of ``shells`` (enclosing ``volume``, signed) is to be turned around.
 
-    Just outside a shell its own winding number is 0, so the winding number there is that
-    of the rest of the mesh: about 1 in solid, 0 in empty space, -1 inside a shell that is
-    itself inside out. A shell facing in is a cavity in solid, an inside-out solid in empty
-    space; a shell facing out inside an inside-out one is that solid's cavity, flipped with
-    it. Turning the whole mesh around turns every answer around, so the order of the shells
-    does not matter, and one batched query decides them all.
+    What surrounds a shell is the shells that contain it whole (each of its vertices inside
+    them by their own winding number), each counting +1 facing out, -1 facing in: about 1
+    in solid, 0 in empty space, -1 inside a shell that is itself inside out. A shell facing
+    in is a cavity in solid, an inside-out solid elsewhere; a shell facing out inside an
+    inside-out one is that solid's cavity, flipped with it. Shells that only cross leave
+    each other alone, so an inside-out part crossing another is a solid too, their union
+    (a single point beside a shell would land in whichever one it happened to cross).
+    Turning the whole mesh around turns every answer around, so the order of the shells
+    does not matter.
     """
-    from .geometry import winding_number
+    from .geometry import TriangleTree
 
     if len(shells) == 1:
         return volume < 0  # alone (a whole mesh inside out, the usual case): nothing around it
-    tri = mesh.triangles
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = np.linalg.norm(normal, axis=1)
-    # The largest face of each shell: sorted by shell, then by area, its last one.
-    order = np.lexsort((area, face_shell))
-    largest = order[np.searchsorted(face_shell[order], shells, side="right") - 1]
-    # Off the face on the shell's outer side: along the normal if it faces out, else against it.
-    offset = np.sign(volume) * _PROBE_OFFSET / np.sqrt(area[largest])
-    probe = tri[largest].mean(axis=1) + offset[:, None] * normal[largest]
-    outside = winding_number(mesh.vertices, mesh.faces, probe)
-    return outside < np.where(volume < 0, 0.5, -0.5)
+    rank = np.full(int(shell.max()) + 1, len(shells))
+    rank[shells] = np.arange(len(shells))
+    vertex_rank = rank[shell]
+    by_shell = np.argsort(vertex_rank, kind="stable")
+    starts = np.searchsorted(vertex_rank[by_shell], np.arange(len(shells) + 1))
+    members = [by_shell[a:b] for a, b in itertools.pairwise(starts)]
+    ordered = mesh.vertices[by_shell[: starts[-1]]]
+    lo = np.minimum.reduceat(ordered, starts[:-1])
+    hi = np.maximum.reduceat(ordered, starts[:-1])
+    container, inner = _boxes_within(lo, hi)
+    # Only what can turn needs its containers: a shell facing in, or one boxed in by one.
+    facing_in = volume < 0
+    matters = facing_in.copy()
+    matters[inner[facing_in[container]]] = True
+    container, inner = container[matters[inner]], inner[matters[inner]]
+    if not len(container):
+        return facing_in  # none in another's box: each judged by its own volume alone
+    face_rank = rank[face_shell]
+    by_face = np.argsort(face_rank, kind="stable")
+    face_starts = np.searchsorted(face_rank[by_face], np.arange(len(shells) + 1))
+    around = np.zeros(len(shells))
+    by_outer = np.argsort(container, kind="stable")
+    container, inner = container[by_outer], inner[by_outer]
+    outers, begins = np.unique(container, return_index=True)
+    for outer, tested in zip(outers, np.split(inner, begins[1:]), strict=True):
+        tree = TriangleTree(mesh.vertices,
+                            mesh.faces[by_face[face_starts[outer]:face_starts[outer + 1]]])
+        probes = [_containment_probes(mesh.vertices[members[k]]) for k in tested]
+        inside = np.abs(tree.winding_number(np.concatenate(probes))) > 0.5
+        whole = np.logical_and.reduceat(inside, np.cumsum([0] + [len(p) for p in probes[:-1]]))
+        around[tested[whole]] += np.sign(volume[outer])
+    return around < np.where(facing_in, 0.5, -0.5)
+
+
+def _boxes_within(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs (outer, inner) of boxes ``lo``..``hi`` where the inner one lies in the outer.
+
+    A shell inside another lies in its box; on real meshes few boxes hold others, so this
+    spares a winding-number query for all the rest. In about linear time, for thousands of
+    shells: each box is filed under the cells it touches of a grid as coarse as itself (at
+    most 2 x 2 x 2; one grid per power of two of size), and a box can only lie in those filed
+    where its centre is, at its own size or larger.
+    """
+    origin = lo.min(axis=0)
+    scale = float((hi.max(axis=0) - origin).max())
+    lo, hi = (lo - origin) / scale, (hi - origin) / scale  # small cell numbers below
+    level = np.floor(np.log2((hi - lo).max(axis=1))).astype(np.int64)
+    cell = np.exp2(level + 1.0)[:, None]
+    # Filed: every cell of its own grid that each box touches.
+    first, last = np.floor(lo / cell).astype(np.int64), np.floor(hi / cell).astype(np.int64)
+    spans = first[:, None] + _CORNER_STEPS[None]
+    touched = (spans <= last[:, None]).all(axis=2)
+    filed = np.flatnonzero(touched.ravel()) // len(_CORNER_STEPS)
+    filed_keys = np.column_stack([level[filed], spans[touched]])
+    # Asked: each box's centre in the grid of every size at least its own.
+    sizes = np.unique(level)
+    asker, size = np.nonzero(sizes[None] >= level[:, None])
+    centre = (lo[asker] + hi[asker]) / 2
+    asked_keys = np.column_stack(
+        [sizes[size], np.floor(centre / np.exp2(sizes[size] + 1.0)[:, None]).astype(np.int64)])
+    # One number per distinct cell (a lexicographic sort: np.unique(axis=0) is far slower).
+    keys = np.concatenate([filed_keys, asked_keys])
+    by_key = np.lexsort(keys.T)
+    ordered = keys[by_key]
+    new = np.concatenate([[True], (ordered[1:] != ordered[:-1]).any(axis=1)])
+    group = np.empty(len(keys), dtype=np.int64)
+    group[by_key] = np.cumsum(new) - 1
+    filed_group, asked_group = group[: len(filed)], group[len(filed):]
+    # Every asker paired with every box filed under its cell.
+    order = np.argsort(filed_group, kind="stable")
+    count = np.bincount(filed_group, minlength=int(new.sum()))
+    begin = np.cumsum(count) - count
+    pairs = count[asked_group]
+    inner = np.repeat(asker, pairs)
+    rank = np.arange(pairs.sum()) - np.repeat(np.cumsum(pairs) - pairs, pairs)
+    outer = filed[order[np.repeat(begin[asked_group], pairs) + rank]]
+    within = ((lo[outer] <= lo[inner]) & (hi[inner] <= hi[outer])).all(axis=1) & (outer != inner)
+    return outer[within], inner[within]
+
+
+def _containment_probes(points: np.ndarray) -> np.ndarray:
+    """Up to about ``_CONTAINMENT_PROBES`` of a shell's vertices that show whether it lies
+    in another: all of them when it has few; else an even spread, with the farthest vertex
+    in each of 13 directions (axes, face and space diagonals), where a part sticking out
+    of the other shell would show first."""
+    if len(points) <= _CONTAINMENT_PROBES:
+        return points
+    reach = points @ _DIRECTIONS.T
+    extremes = np.concatenate([reach.argmin(axis=0), reach.argmax(axis=0)])
+    spread = np.linspace(0, len(points) - 1, _CONTAINMENT_PROBES - len(extremes)).astype(int)
+    return points[np.concatenate([extremes, spread])]
 
 
 def _shells(faces: np.ndarray, merged: np.ndarray) -> tuple[np.ndarray, int]:
@@ -352,9 +565,18 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
         bad = int((~np.isfinite(points).all(axis=1)).sum())
         raise UserError(f"{name}: {bad} vertices have NaN or infinite coordinates")
 
-    size = float(np.linalg.norm(np.ptp(points, axis=0)))
-    if size == 0.0:
+    # Before any arithmetic on them, which would overflow with numpy's warnings.
+    reach = float(np.abs(points).max())
+    if reach > COORDINATE_LIMIT:
+        raise UserError(f"{name}: coordinates reach {reach:.3g}, beyond the "
+                        f"±{COORDINATE_LIMIT:.0e} a fit can compute with; scale the mesh down")
+    extent = float(np.ptp(points, axis=0).max())
+    if extent == 0.0:
         raise UserError(f"{name}: all vertices are at one point")
+    if extent < MIN_EXTENT:
+        raise UserError(f"{name}: the mesh is only {extent:.3g} across, below the "
+                        f"{MIN_EXTENT:.0e} a fit can compute with; scale it up")
+    size = float(np.linalg.norm(np.ptp(points, axis=0)))
     tri = vertices[faces]
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     keep = area2 > (1e-12 * size) ** 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,14 @@ import trimesh.creation as tc
 from core import geometry
 from core.errors import UserError
 from core.geometry import signed_distance
-from core.mesh import Mesh, _absolute_obj_indices, _has_unusual_index, load_mesh, thin_parts
+from core.mesh import (
+    Mesh,
+    _absolute_obj_indices,
+    _boxes_within,
+    _has_unusual_index,
+    load_mesh,
+    thin_parts,
+)
 
 from .helpers import box, write_obj
 
@@ -85,18 +93,87 @@ def test_thousands_of_tiny_pieces_cost_one_small_query(tmp_path, monkeypatch):
     # A scan's dust: specks of every orientation, too small for a fit to show.
     specks = [cube(tuple(rng.uniform(-4, 4, 3)), 1e-3) for _ in range(3000)]
     specks = [flipped(s) if k % 2 else s for k, s in enumerate(specks)]
-    path = write_obj(tmp_path / "dusty.obj", *combine([BALL, flipped(BLOCK), *specks]))
+    path = write_obj(tmp_path / "dusty.obj",
+                     *combine([SHELL, flipped(CAVITY), BALL, flipped(BLOCK), *specks]))
     queries: list[int] = []
 
-    def counted(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    def counted(self: geometry.TriangleTree, points: np.ndarray) -> np.ndarray:
         queries.append(len(points))
-        return real(vertices, faces, points)
+        return real(self, points)
 
-    real = geometry.winding_number
-    monkeypatch.setattr(geometry, "winding_number", counted)
+    real = geometry.TriangleTree.winding_number
+    monkeypatch.setattr(geometry.TriangleTree, "winding_number", counted)
     mesh = load_mesh(path)
-    assert signed_distance(mesh.vertices, mesh.faces, np.array([[0, 3, 0]]))[0] < 0
-    assert queries == [2]  # one batch, one point for each of the ball and the block
+    # Only the cavity lies in another shell's box: its 8 corners, tested against that shell.
+    assert queries == [8]
+    sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[0, 3, 0], [0.45, 0, 0]]))
+    assert sdf[0] < 0 < sdf[1]  # the block turned outwards, the cavity kept
+
+
+def trimesh_box(extents: list[float], shift: tuple[float, float, float]) -> Part:
+    b = tc.box(extents=extents)
+    return np.asarray(b.vertices) + shift, np.asarray(b.faces)
+
+
+# Two boxes crossing each other (as a new user's file had them): a point just outside the
+# largest face of either lies inside the other.
+LONG, WIDE = trimesh_box([2, 1, 1], (0, 0, 0)), trimesh_box([1, 2, 1], (0.3, 0.3, 0))
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, soup], ids=["shared vertices", "soup"])
+@pytest.mark.parametrize("parts", [[LONG, flipped(WIDE)], [flipped(WIDE), LONG],
+                                   [flipped(LONG), WIDE]],
+                         ids=["second inside out", "first inside out", "the other inside out"])
+def test_an_inside_out_part_crossing_another_is_united_with_it(tmp_path, parts, layout):
+    path = write_obj(tmp_path / "crossing.obj", *layout(combine(parts)))
+    mesh = load_mesh(path)
+    tri = mesh.triangles
+    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
+    assert np.allclose(np.sort(signed.reshape(2, -1).sum(axis=1) / 6), [2.0, 2.0])
+    # In the first only, in both, in the second only; outside both.
+    points = np.array([[-0.8, 0, 0], [0.3, 0, 0], [0.3, 1.0, 0], [-0.8, 1.0, 0]])
+    assert list(signed_distance(mesh.vertices, mesh.faces, points) < 0) == [
+        True, True, True, False]
+
+
+@pytest.mark.parametrize("offset, cavity", [(0.0, True), (0.52, False)],
+                         ids=["inside", "sticking out"])
+def test_a_big_inverted_part_is_a_cavity_only_while_it_lies_wholly_inside(
+        tmp_path, offset, cavity):
+    # 10 242 vertices, more than are tested: the farthest ones in each direction are.
+    s = tc.icosphere(subdivisions=5, radius=0.5)
+    ball = (np.asarray(s.vertices) + (offset, 0, 0), np.asarray(s.faces)[:, ::-1])
+    path = write_obj(tmp_path / "hollow.obj", *combine([SHELL, ball]))
+    mesh = load_mesh(path)
+    sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[offset, 0, 0]]))
+    assert (sdf[0] > 0) == cavity
+
+
+def test_boxes_within_others_are_found_as_by_comparing_every_pair():
+    rng = np.random.default_rng(0)
+    for trial in range(100):
+        count = int(rng.integers(3, 60))
+        centre = rng.uniform(0, 10, (count, 3))
+        half = np.exp(rng.uniform(-3, 2, (count, 3)))
+        half[: count // 2] = half[: count // 2, :1]  # cubes, and boxes of every shape
+        lo, hi = centre - half, centre + half
+        lo[1], hi[1] = lo[0], hi[0]  # the same box twice
+        lo[2], hi[2] = lo[0], hi[0] - 1e-3  # touching its container's sides
+        every = ((lo[:, None] <= lo[None]) & (hi[None] <= hi[:, None])).all(axis=2)
+        np.fill_diagonal(every, False)
+        outer, inner = _boxes_within(lo, hi)
+        assert sorted(zip(outer.tolist(), inner.tolist(), strict=True)) == sorted(
+            zip(*np.nonzero(every), strict=True)), trial
+
+
+def test_thousands_of_separate_parts_half_inside_out_need_no_query(tmp_path, monkeypatch):
+    cubes = [cube((3 * i, 3 * j, 0), 0.5) for i in range(40) for j in range(25)]
+    cubes = [flipped(c) if k % 2 else c for k, c in enumerate(cubes)]
+    monkeypatch.setattr(geometry.TriangleTree, "winding_number", None)  # never called
+    mesh = load_mesh(write_obj(tmp_path / "cubes.obj", *combine(cubes)))
+    tri = mesh.triangles
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).reshape(-1, 12)
+    assert (volume.sum(axis=1) > 0).all()
 
 
 def two_cubes_obj(path: Path, first_face: str = "f -8 -7 -5 -6") -> Path:
@@ -193,7 +270,8 @@ def test_only_objs_with_negative_or_zero_indices_are_rewritten(tmp_path, monkeyp
     plain = write_obj(tmp_path / "plain.obj", *BLOCK)
     load_mesh(plain)
     load_mesh(two_cubes_obj(tmp_path / "two.obj"))
-    assert given[0] == plain and not isinstance(given[1], Path)  # plain read as before
+    # The plain file is given to trimesh as it is, the other rewritten.
+    assert not isinstance(given[0], io.BytesIO) and isinstance(given[1], io.BytesIO)
 
 
 # --- flat meshes ------------------------------------------------------------------------

@@ -1,0 +1,246 @@
+"""Mesh files that are not what their name says, cut short, valid but unusual, or out of the
+range of float arithmetic: each read, or refused with one line that gives the real reason."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import trimesh.creation as tc
+
+from core.errors import UserError
+from core.mesh import COORDINATE_LIMIT, load_mesh
+from core.ply import read_any_ply, read_ply, write_ply
+
+from .helpers import run_cli
+
+BALL = tc.icosphere(subdivisions=2)
+
+
+def exported(kind: str, mesh: trimesh.Trimesh = BALL) -> bytes:
+    data = mesh.export(file_type=kind)
+    return data.encode() if isinstance(data, str) else data
+
+
+def refusal(path: Path) -> str:
+    with pytest.raises(UserError) as failure:
+        load_mesh(path)
+    return str(failure.value)
+
+
+def same_ball(path: Path) -> bool:
+    mesh = load_mesh(path)
+    return len(mesh.faces) == len(BALL.faces) and np.allclose(
+        np.sort(mesh.triangles.reshape(-1, 3), axis=0),
+        np.sort(BALL.triangles.reshape(-1, 3), axis=0), atol=1e-6)
+
+
+# --- the format by the file's first bytes -----------------------------------------------
+
+
+@pytest.mark.parametrize("name, kind, looks", [
+    ("ball.obj", "stl", "an STL file, not an OBJ one; rename it to .stl"),
+    ("ball.stl", "ply", "a PLY file, not an STL one; rename it to .ply"),
+    ("ball.obj", "glb", "a GLB (binary glTF) file, not an OBJ one; rename it to .glb"),
+    ("ball.stl", "off", "an OFF file, not an STL one; rename it to .off"),
+    ("ball.ply", "stl_ascii", "an STL file, not a PLY one; rename it to .stl"),
+], ids=["binary stl as obj", "ply as stl", "glb as obj", "off as stl", "ascii stl as ply"])
+def test_a_file_of_another_format_is_named_for_what_it_is(tmp_path, name, kind, looks):
+    path = tmp_path / name
+    path.write_bytes(exported(kind))
+    assert refusal(path) == f"{path}: cannot read mesh: it looks like {looks}"
+
+
+def test_a_binary_stl_whose_header_says_solid_is_read_as_binary(tmp_path):
+    # Some CAD exporters begin a binary header with "solid", as ASCII STL begins.
+    data = exported("stl")
+    path = tmp_path / "cad.stl"
+    path.write_bytes(b"solid cad".ljust(80, b" ") + data[80:])
+    assert same_ball(path)
+
+
+# --- files cut short ----------------------------------------------------------------------
+
+
+def big_endian_ply() -> bytes:
+    vertices, faces = np.asarray(BALL.vertices, ">f4"), np.asarray(BALL.faces)
+    header = ("ply\nformat binary_big_endian 1.0\n"
+              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\n"
+              f"property float z\nelement face {len(faces)}\n"
+              "property list uchar int vertex_indices\nend_header\n").encode()
+    records = np.empty(len(faces), dtype=[("n", "u1"), ("v", ">i4", (3,))])
+    records["n"], records["v"] = 3, faces
+    return header + vertices.tobytes() + records.tobytes()
+
+
+@pytest.mark.parametrize("name, data, reason", [
+    ("ball.stl", exported("stl"), "(its header says 320 triangles, 16,084 bytes; it has 8,042)"),
+    ("ball.stl", exported("stl_ascii"), "(an ASCII STL that does not end in 'endsolid')"),
+    ("ball.ply", big_endian_ply(), "(it ends in face "),
+    ("ball.ply", exported("ply"), "(it ends in face "),
+    ("ball.glb", exported("glb"), "(its header says"),
+], ids=["binary stl", "ascii stl", "big-endian ply", "little-endian ply", "glb"])
+def test_a_file_cut_short_says_so(tmp_path, name, data, reason):
+    path = tmp_path / name
+    path.write_bytes(data[: len(data) // 2])
+    assert refusal(path).startswith(f"{path}: cannot read mesh: the file seems cut short {reason}")
+
+
+@pytest.mark.parametrize("form", ["binary", "ascii"])
+def test_a_ply_cut_anywhere_is_refused_as_unreadable_never_with_a_crash(form):
+    data = ply_with("property list uchar int vertex_indices\nproperty list uchar float texcoord\n",
+                    binary_face if form == "binary" else lambda f: f"3 {f[0]} {f[1]} {f[2]} 0\n",
+                    BALL.faces.tolist(), ascii_form=form == "ascii")
+    for cut in range(0, len(data.rstrip()), 7):
+        with pytest.raises(UserError, match="cannot read mesh: "):
+            read_any_ply(data[:cut], "cut.ply")
+
+
+@pytest.mark.parametrize("cut", ["v 0.5 0.", "v 0.5 0.2 0.1"], ids=["mid-vertex", "mid-number"])
+def test_an_obj_cut_mid_line_says_so_with_the_line(tmp_path, cut):
+    path = tmp_path / "ball.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n" + cut)
+    assert refusal(path) == (f"{path}: cannot read mesh: the file seems cut short (it ends in "
+                             f"the middle of line 4: {cut!r})")
+
+
+def test_an_obj_of_points_that_ends_its_last_line_has_no_faces(tmp_path):
+    path = tmp_path / "points.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    assert "the mesh has no faces" in refusal(path)
+
+
+def test_a_ply_with_more_data_than_its_header_describes_is_damaged(tmp_path):
+    path = tmp_path / "ball.ply"
+    path.write_bytes(exported("ply") + b"\0" * 7)
+    assert refusal(path) == (f"{path}: cannot read mesh: the file seems damaged (7 bytes more "
+                             "than its header describes)")
+
+
+# --- valid PLY files trimesh refuses ----------------------------------------------------
+
+
+def ply_with(face_properties: str, face_record: object, faces: list[list[int]],
+             ascii_form: bool = False) -> bytes:
+    """The ball's vertices, with ``faces`` written as ``face_record(face)`` (bytes or text)."""
+    vertices = np.asarray(BALL.vertices)
+    header = (f"ply\nformat {'ascii' if ascii_form else 'binary_little_endian'} 1.0\n"
+              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\n"
+              f"property float z\nelement face {len(faces)}\n{face_properties}end_header\n")
+    if ascii_form:
+        body = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in vertices.astype(np.float32).tolist())
+        return (header + body + "".join(face_record(f) for f in faces)).encode()
+    return (header.encode() + vertices.astype("<f4").tobytes()
+            + b"".join(face_record(f) for f in faces))
+
+
+def binary_face(face: list[int], texcoord: int = 0) -> bytes:
+    return (np.uint8(len(face)).tobytes() + np.asarray(face, "<i4").tobytes()
+            + np.uint8(texcoord).tobytes())
+
+
+def test_a_ply_with_empty_texture_coordinate_lists_is_read(tmp_path):
+    # Valid (Blender reads it); trimesh's texture handling fails on the empty lists.
+    properties = "property list uchar int vertex_indices\nproperty list uchar float texcoord\n"
+    faces = BALL.faces.tolist()
+    for ascii_form, record in ((False, binary_face),
+                               (True, lambda f: f"3 {f[0]} {f[1]} {f[2]} 0\n")):
+        path = tmp_path / f"texcoord-{ascii_form}.ply"
+        path.write_bytes(ply_with(properties, record, faces, ascii_form))
+        assert same_ball(path), ascii_form
+
+
+def test_a_binary_ply_of_quads_and_triangles_is_read(tmp_path):
+    # Blender writes polygons as they are; trimesh reads binary lists of one length only.
+    corners = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)], "<f4")
+    faces = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7],
+             [1, 7, 3]]
+    header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 8\nproperty float x\n"
+              b"property float y\nproperty float z\nelement face 7\n"
+              b"property list uchar int vertex_indices\nend_header\n")
+    path = tmp_path / "cube.ply"
+    path.write_bytes(header + corners.tobytes() + b"".join(
+        np.uint8(len(f)).tobytes() + np.asarray(f, "<i4").tobytes() for f in faces))
+    mesh = load_mesh(path)
+    tri = mesh.triangles
+    assert len(mesh.faces) == 12
+    assert np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6 == 1.0
+
+
+def test_read_any_ply_reads_what_write_ply_writes_and_skips_other_properties(tmp_path):
+    path = tmp_path / "ours.ply"
+    write_ply(path, BALL.vertices, BALL.faces)
+    vertices, faces = read_any_ply(path.read_bytes(), str(path))
+    expected = read_ply(path)
+    assert np.array_equal(vertices, expected[0]) and np.array_equal(faces, expected[1])
+    coloured = trimesh.Trimesh(BALL.vertices, BALL.faces, process=False,
+                               vertex_colors=np.tile([255, 0, 0, 255], (len(BALL.vertices), 1)))
+    vertices, faces = read_any_ply(exported("ply", coloured), "coloured.ply")
+    assert np.allclose(vertices, BALL.vertices, atol=1e-6) and np.array_equal(faces, BALL.faces)
+
+
+# --- what is not a regular file, names that are not UTF-8 ---------------------------------
+
+
+def test_a_named_pipe_is_refused_as_not_a_regular_file(tmp_path):
+    pipe = tmp_path / "mesh.obj"
+    os.mkfifo(pipe)
+    assert refusal(pipe) == f"{pipe}: is a named pipe (FIFO), not a regular file"
+
+
+@pytest.mark.parametrize("kind", ["stl", "obj", "ply"])
+def test_a_file_name_that_is_not_utf8_is_read(tmp_path, kind):
+    path = Path(os.fsdecode(bytes(tmp_path) + f"/bad\xff name.{kind}".encode("latin-1")))
+    try:
+        path.write_bytes(exported(kind))
+    except OSError:
+        pytest.skip("this file system takes only UTF-8 names")
+    assert same_ball(path)
+
+
+# --- coordinates beyond float arithmetic ---------------------------------------------------
+
+
+def scaled_ball(path: Path, scale: float) -> Path:
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in (BALL.vertices * scale).tolist()]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in BALL.faces.tolist()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("scale, message", [
+    (1e110, "coordinates reach 1e+110, beyond the ±1e+60 a fit can compute with; scale the "
+            "mesh down"),
+    (1e160, "coordinates reach 1e+160, beyond"),
+    (1e-110, "the mesh is only 2e-110 across, below the 1e-60 a fit can compute with; scale "
+             "it up"),
+], ids=["1e110", "1e160", "1e-110"])
+def test_coordinates_beyond_what_floats_handle_are_refused_without_warnings(
+        tmp_path, scale, message):
+    path = scaled_ball(tmp_path / "far.obj", scale)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert refusal(path).startswith(f"{path}: {message}")
+
+
+def test_coordinates_beyond_float32_load_and_are_written_as_double(tmp_path):
+    path = scaled_ball(tmp_path / "far.obj", 1e40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mesh = load_mesh(path)
+        write_ply(tmp_path / "far.ply", mesh.vertices, mesh.faces)
+    assert np.array_equal(read_ply(tmp_path / "far.ply")[0], mesh.vertices)
+    assert 1e40 < COORDINATE_LIMIT
+
+
+def test_an_overflowing_mesh_is_a_user_error_on_the_command_line(tmp_path):
+    path = scaled_ball(tmp_path / "far.obj", 1e110)
+    result = run_cli("sample", path, "--points", "200", "--out", tmp_path / "s.npz")
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        f"error: {path}: coordinates reach 1e+110, beyond the ±1e+60 a fit can compute with; "
+        "scale the mesh down"]
