@@ -439,7 +439,9 @@ class FitRun:
             pointer = _pointer(data)
             # Not by the old name where a pointer says otherwise: another object may have
             # just taken that name. (A deleted source's results are not found by it.)
-            if pointer == source or (pointer is None and _belongs_to(data, *self.ref)):
+            # Not what only the pointer marks: a copy the user kept by deleting its marker.
+            if is_result(data) and (pointer == source
+                                    or (pointer is None and _belongs_to(data, *self.ref))):
                 _mark(data, *ref, source)
         self.ref = ref
         properties.progress(self.key, create=True).label = source.name
@@ -640,16 +642,16 @@ def _paths_after_save(*_args: object) -> None:
     _saved_paths.clear()
 
 
-@bpy.app.handlers.persistent
-def _marks_for_file(*_args: object) -> None:
-    """save_pre and load_post: every marker brought up to date with its source.
+def _update_marks(for_saving: bool) -> None:
+    """Every marker brought up to date with its source.
 
     A rename writes nothing on the results, so here the recorded name and library become
     the source's current ones: what a result is found by once its source is deleted. A
     result of an earlier version, marked by name alone, gets the pointer to the source its
-    name finds, so that renaming the source no longer loses it. A pointer to a source that
-    only pointers keep (deleted: see _held_only_by_pointers) is set to None, as deleting
-    the source outright would, so that the file does not keep the deleted object.
+    name finds, so that renaming the source no longer loses it. ``for_saving``: a pointer to
+    a source that only pointers keep (deleted: see _held_only_by_pointers) is None in the
+    file, as deleting the source outright would leave it, so the file does not keep the
+    deleted object; the session keeps it (see _pointers_after_save).
     """
     marked = list(_marked())
     held = Counter(p.session_uid for p in map(_pointer, marked) if p is not None)
@@ -663,19 +665,56 @@ def _marks_for_file(*_args: object) -> None:
             if found is not None:
                 _mark(data, found.name, library_of(found), found)
         elif _held_only_by_pointers(source, held[source.session_uid]):
-            if is_result(data):
-                _mark(data, source.name, library_of(source), None)
-            else:  # a kept copy whose marker the user deleted: only its pointer is left
-                data[SOURCE_OBJECT_KEY] = None
+            if for_saving:
+                _cleared_pointers.append((type(data) is bpy.types.Object, data.name,
+                                          source.session_uid))
+                if is_result(data):
+                    _mark(data, source.name, library_of(source), None)
+                else:  # a kept copy whose marker the user deleted: only its pointer is left
+                    data[SOURCE_OBJECT_KEY] = None
         elif is_result(data):
             _mark(data, source.name, library_of(source), source)
 
 
+# (is an object, not a collection; its name; the source's session_uid) of the pointers
+# _marks_for_save cleared in the file, to put back in the session.
+_cleared_pointers: list[tuple[bool, str, int]] = []
+
+
+@bpy.app.handlers.persistent
+def _marks_for_save(*_args: object) -> None:
+    """save_pre: the markers in the file, up to date (_update_marks)."""
+    _update_marks(for_saving=True)
+
+
+@bpy.app.handlers.persistent
+def _pointers_after_save(*_args: object) -> None:
+    """save_post and save_post_fail: the session keeps the pointers to a deleted source.
+
+    Changed outside any undo step, a cleared pointer would stay cleared when an undo brings
+    the source back (memory undo keeps the blocks it sees unchanged), and the results would
+    no longer be its own.
+    """
+    for is_object, name, uid in _cleared_pointers:
+        data = (bpy.data.objects if is_object else bpy.data.collections).get(name)
+        if data is not None and SOURCE_OBJECT_KEY in data:
+            data[SOURCE_OBJECT_KEY] = find_by_uid(uid)
+    _cleared_pointers.clear()
+
+
+@bpy.app.handlers.persistent
+def _marks_after_load(*_args: object) -> None:
+    """load_post: the opened file's markers, up to date (_update_marks)."""
+    _update_marks(for_saving=False)
+
+
 _HANDLERS = ((bpy.app.handlers.save_pre, _paths_for_save),
-             (bpy.app.handlers.save_pre, _marks_for_file),
+             (bpy.app.handlers.save_pre, _marks_for_save),
              (bpy.app.handlers.save_post, _paths_after_save),
+             (bpy.app.handlers.save_post, _pointers_after_save),
              (bpy.app.handlers.save_post_fail, _paths_after_save),
-             (bpy.app.handlers.load_post, _marks_for_file))
+             (bpy.app.handlers.save_post_fail, _pointers_after_save),
+             (bpy.app.handlers.load_post, _marks_after_load))
 
 
 def register() -> None:

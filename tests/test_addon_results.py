@@ -572,6 +572,11 @@ def test_a_deleted_sources_results_stay_together_and_undo_brings_it_back(addon, 
     bpy.ops.ed.undo_push(message="deleted")
     # With more than one user, Delete only unlinks it: the pointers keep it, but it is gone.
     assert bpy.data.objects["Stone"].users_scene == ()
+    # Saved now, the file does not keep it; the session keeps the pointers for an undo.
+    saved = tmp_path / "saved.blend"
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(saved), copy=True) == {"FINISHED"}
+    with bpy.data.libraries.load(str(saved)) as (in_file, _):
+        assert "Stone" not in in_file.objects and "Rock · final" in in_file.objects
     final = bpy.data.objects["Rock · final"]
     assert refusal(final) == ("Rock · final is a result of fitting Stone, which is no longer "
                               "in this file (deleted or renamed)")
@@ -587,7 +592,7 @@ def test_a_deleted_sources_results_stay_together_and_undo_brings_it_back(addon, 
     final = bpy.data.objects["Rock · final"]
     assert POINTER in final and final[POINTER] is None
     ref = results.source_of(final)
-    assert ref[0] == "Rock"  # the name it had when marked
+    assert ref[0] == "Stone"  # its last name, recorded when the file was saved
     assert len(results.result_objects(*ref)) == 2
 
 
@@ -805,3 +810,19 @@ def test_reextract_gives_the_new_mesh_the_old_ones_name_and_undo_brings_that_bac
     bpy.ops.ed.redo()
     final = bpy.data.objects["Src · final"]
     assert final.data.name == name and len(final.data.vertices) == 5
+
+
+def test_a_kept_copy_stays_when_its_source_is_renamed_during_a_refit(addon, blank_scene,
+                                                                      tmp_path):
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    source = monkey("Rock")
+    fitted(addon, source, ply)
+    keeper = bpy.data.objects["Rock · stage 1"].copy()
+    bpy.context.scene.collection.objects.link(keeper)
+    del keeper[results.SOURCE_KEY]  # the README's way to keep a copy; its pointer stays
+    refit = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    source.name = "Stone"
+    feed(refit, ply, 1)
+    assert keeper.name in bpy.data.objects and not results.is_result(keeper)
+    assert [o.name for o in results.result_objects("Stone")] == ["Stone · stage 1"]
