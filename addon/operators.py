@@ -35,9 +35,9 @@ from ..core.mesh import Mesh
 from ..core.ply import write_ply
 from ..core.schedule import (
     MAX_RESOLUTION,
-    Schedule,
     apply_overrides,
     check_resolution,
+    check_scale_steps,
     replace_settings,
 )
 from . import deps, jobs, presets, properties, results
@@ -141,10 +141,9 @@ def _ensure_idle(key: str, name: str) -> None:
 @dataclass(frozen=True)
 class FitPlan:
     """A fit's settings resolved against the scene's, the checked mesh to fit and the
-    output folder (None: a new job folder). ``schedule`` is what the worker trains: the
-    preset file ``preset`` with its steps times ``steps_scale``."""
+    output folder (None: a new job folder). The worker trains the preset file ``preset``
+    with its steps times ``steps_scale``."""
 
-    schedule: Schedule
     preset: str
     steps_scale: float
     stage_resolution: int
@@ -182,7 +181,10 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     if not status.ok:
         raise UserError(status.problem)
     loaded = presets.load(preset or settings.preset)
-    steps_scale = steps_scale or settings.steps_scale
+    # Single precision in the property: 0.3 would reach the worker as 0.30000001192092896
+    # and round a stage's steps otherwise than the command line's 0.3.
+    steps_scale = float(f"{steps_scale or settings.steps_scale:.6g}")
+    check_scale_steps("Steps ×", steps_scale)
     # Scaled as the worker will (its --scale-steps): a stage scaled past the step limit is
     # refused here, before anything is made.
     schedule = apply_overrides(loaded, [], steps_scale)
@@ -201,7 +203,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     if device == "CUDA" and not deps.has_cuda(python):
         raise UserError(f"Device is CUDA, but the torch of {python.executable} sees no CUDA "
                         "device; set Device to CPU or Auto")
-    return FitPlan(schedule, loaded.source, steps_scale, stage_resolution, resolution, device,
+    return FitPlan(loaded.source, steps_scale, stage_resolution, resolution, device,
                    settings.seed if seed < 0 else seed, mesh, folder, content, overwrite)
 
 
@@ -396,7 +398,9 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
         status = deps.status()
-        if not status.ok:
+        # Still checking: a script's call must not fail for that, and execute() waits for
+        # the answer (the panel says it is checking meanwhile).
+        if not status.ok and not status.checking:
             cls.poll_message_set(status.problem)
             return False
         # What execute() would refuse without reading the mesh: no object, a camera, a

@@ -61,7 +61,7 @@ def refusal(obj: bpy.types.Object | None) -> str:
         return (f"{obj.name} is in Edit Mode, where its {names} "
                 f"{'modifiers are' if len(hidden) > 1 else 'modifier is'} hidden, so the fit "
                 f"would leave {these} out; leave Edit Mode, or show {these} in Edit Mode "
-                "(the modifier's Edit Mode button)")
+                "(the modifier's Edit Mode button, where it has one)")
     return ""
 
 
@@ -75,7 +75,13 @@ def hidden_in_edit_mode(obj: bpy.types.Object) -> list[bpy.types.Modifier]:
     """
     if obj.mode != "EDIT":
         return []
-    return [m for m in obj.modifiers if m.show_viewport and not m.show_in_editmode]
+    return [m for m in obj.modifiers if m.show_viewport and not m.show_in_editmode
+            and m.type not in _SHAPELESS_MODIFIERS]
+
+
+# Hidden in Edit Mode by default, and without an Edit Mode button, but they only read the
+# mesh (for physics and particles): the shape is the same without them.
+_SHAPELESS_MODIFIERS = frozenset({"COLLISION", "SURFACE", "PARTICLE_SYSTEM"})
 
 
 # The smallest singular value of a transform, relative to its largest, that is still

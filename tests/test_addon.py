@@ -441,7 +441,9 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         set_training_python(addon, str(hang))
         started = time.monotonic()  # poll() and draw() get "checking" at once
         assert deps.status().checking
-        assert not bpy.ops.object.curriculum_sdf_fit.poll()
+        # Enabled meanwhile: a script's first call must not fail for the check, and
+        # execute() waits for the answer.
+        assert bpy.ops.object.curriculum_sdf_fit.poll()
         assert time.monotonic() - started < 0.5
         assert bpy.app.timers.is_registered(deps._redraw_when_answered)
         layout = StubLayout()
@@ -450,6 +452,7 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         expected = f"cannot run {hang} as Python: it did not answer within 1 s"
         assert deps.status(wait=True).problem == expected  # run_fit's, and Check's
         assert deps.status().problem == expected  # kept: asked once
+        assert not bpy.ops.object.curriculum_sdf_fit.poll()
         with pytest.raises(RuntimeError, match=re.escape(expected)):
             bpy.ops.object.curriculum_sdf_fit()
     finally:

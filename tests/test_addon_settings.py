@@ -32,9 +32,16 @@ def test_steps_scale_trains_longer_and_the_panel_shows_the_scaled_schedule(
 
 def test_a_steps_scale_out_of_range_is_refused(addon, suzanne, tiny_preset):
     for value in (-1.0, 101.0):
-        with pytest.raises(RuntimeError, match=r"must be in \(0, 100\]"):
+        # In the panel's words, not the command line's --scale-steps.
+        with pytest.raises(RuntimeError, match=r"Steps × must be in \(0, 100\]"):
             bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), steps_scale=value)
     assert not addon.addon.jobs.running() and not bpy.data.collections
+    # The setting's single precision does not reach the worker: 0.3 stays 0.3.
+    bpy.context.scene.curriculum_sdf.steps_scale = 0.3
+    assert bpy.context.scene.curriculum_sdf.steps_scale != 0.3
+    plan = addon.addon.operators.check_fit(bpy.context, bpy.context.active_object,
+                                           preset=str(tiny_preset))
+    assert plan.steps_scale == 0.3
 
 
 def test_save_preset_holds_the_scaled_steps_and_steps_scale_goes_back_to_1(addon,

@@ -188,6 +188,8 @@ def test_modifiers_hidden_in_edit_mode_refuse_the_fit_and_are_named(addon, blank
     mirror = obj.modifiers.new("Mirror", "MIRROR")
     subdivision = obj.modifiers.new("Subdivision", "SUBSURF")
     obj.modifiers.new("Off", "SOLIDIFY").show_viewport = False  # left out in both modes
+    # Hidden in Edit Mode by default, with no button to show it, and no change of shape.
+    assert not obj.modifiers.new("Collision", "COLLISION").show_in_editmode
     mirror.show_in_editmode = subdivision.show_in_editmode = False
     activate(obj)
     bpy.context.view_layer.update()
