@@ -309,6 +309,11 @@ def mesh_runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
                                 opened=workdir / "scene.blend"),
         "no output": [SCRIPT, "--demo", *micro],
     }
+    return run_at_once(argvs)
+
+
+def run_at_once(argvs: dict[str, list]) -> dict[str, subprocess.CompletedProcess]:
+    """Each named argument list run by this Python, all at the same time."""
     started = {name: subprocess.Popen([sys.executable, *map(str, argv)], cwd=ROOT,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                       env=os.environ.copy())
@@ -522,22 +527,14 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
     broken = workdir / "broken-python"
     broken.write_text(BROKEN_PYTHON, encoding="utf-8")
     broken.chmod(0o755)
-    started = {}
+    argvs = {}
     for name, (args, blender, _, _) in ERRORS.items():
         args = [fill(a, workdir) for a in args]
         if blender == "opened":
-            argv = blender_style(*args, opened=workdir / "scene.blend")
+            argvs[name] = blender_style(*args, opened=workdir / "scene.blend")
         else:
-            argv = blender_style(*args) if blender else [str(SCRIPT), *args]
-        started[name] = subprocess.Popen(
-            [sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True, env=os.environ.copy())
-    done = {}
-    for name, process in started.items():
-        stdout, stderr = process.communicate(timeout=TIMEOUT)
-        done[name] = subprocess.CompletedProcess(process.args, process.returncode, stdout,
-                                                 stderr)
-    return done
+            argvs[name] = blender_style(*args) if blender else [str(SCRIPT), *args]
+    return run_at_once(argvs)
 
 
 @pytest.mark.parametrize("case", list(ERRORS))
