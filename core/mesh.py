@@ -7,6 +7,7 @@ import io
 import itertools
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
@@ -102,8 +103,12 @@ def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.
     import trimesh
 
     try:
-        loaded = trimesh.load(_trimesh_source(path, suffix, file), file_type=suffix[1:],
-                              resolver=_assets(path), force="mesh", process=False)
+        # A damaged file (NaN face indices) makes numpy warn inside trimesh; the checks of
+        # what it read say what is wrong, in one line.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            loaded = trimesh.load(_trimesh_source(path, suffix, file), file_type=suffix[1:],
+                                  resolver=_assets(path), force="mesh", process=False)
     except UserError:
         raise
     except Exception as exc:  # trimesh raises many types for corrupt files

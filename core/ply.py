@@ -118,19 +118,29 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
     more data than its header describes.
     """
     form, elements, start = _ply_header(data, name)
+    for element in elements:
+        # Every record takes at least a byte, or is a property-less one nothing reads: a
+        # count beyond the file's size would only allocate memory for nothing.
+        if not 0 <= element.count <= len(data):
+            raise _unreadable(name, f"the file seems damaged (its header counts "
+                                    f"{element.count:,} {element.name} records)")
     body = _Ascii(data[start:], name) if form == "ascii" else _Binary(data, start, form)
     columns: dict[str, np.ndarray] = {}
     faces = np.empty((0, 3), dtype=np.int64)
-    for element in elements:
-        wanted = {"vertex": _POSITION, "face": _CORNERS}.get(element.name, ())
-        where, lengths = _records(body, element, wanted, name)
-        for prop in element.properties:
-            if prop.name not in wanted:
-                continue
-            if element.name == "vertex" and prop.length is None:
-                columns[prop.name] = body.take(where[prop.name], prop.kind).astype(np.float64)
-            elif element.name == "face" and prop.length is not None:
-                faces = _fans(body, where[prop.name], lengths[prop.name], prop.kind)
+    try:
+        for element in elements:
+            wanted = {"vertex": _POSITION, "face": _CORNERS}.get(element.name, ())
+            where, lengths = _records(body, element, wanted, name)
+            for prop in element.properties:
+                if prop.name not in wanted:
+                    continue
+                if element.name == "vertex" and prop.length is None:
+                    columns[prop.name] = body.take(where[prop.name],
+                                                   prop.kind).astype(np.float64)
+                elif element.name == "face" and prop.length is not None:
+                    faces = _fans(body, where[prop.name], lengths[prop.name], prop.kind)
+    except (ValueError, OverflowError) as exc:  # a list length of nan, inf or -3, say
+        raise _unreadable(name, f"the file seems damaged ({one_line(exc)})") from None
     if body.position != body.end:
         raise _unreadable(name, f"the file seems damaged ({body.end - body.position:,} "
                                 f"{body.unit} more than its header describes)")

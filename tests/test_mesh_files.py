@@ -244,3 +244,27 @@ def test_an_overflowing_mesh_is_a_user_error_on_the_command_line(tmp_path):
     assert result.stderr.strip().splitlines() == [
         f"error: {path}: coordinates reach 1e+110, beyond the ±1e+60 a fit can compute with; "
         "scale the mesh down"]
+
+
+TETRA_PLY_HEADER = ("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\n"
+                    "property float y\nproperty float z\n{extra}element face {faces}\n"
+                    "property list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n0 1 0\n0 0 1\n")
+
+
+@pytest.mark.parametrize("extra, faces, first, message", [
+    ("", 4, "nan 0 1 2", "the file seems damaged (cannot convert float NaN to integer)"),
+    ("", 4, "inf 0 1 2", "the file seems damaged (cannot convert float infinity"),
+    ("", -3, "3 0 1 2", "the file seems damaged (its header counts -3 face records)"),
+    # Records without properties take no bytes: only the count says how many there are.
+    ("element junk 1000000000000\n", 4, "3 0 1 2",
+     "the file seems damaged (its header counts 1,000,000,000,000 junk records)"),
+    ("", 4, "3 0 1 nan", "face indices out of range"),
+], ids=["nan length", "inf length", "negative count", "huge empty element", "nan index"])
+def test_a_damaged_ply_is_one_line_without_warnings(tmp_path, extra, faces, first, message):
+    path = tmp_path / "damaged.ply"
+    path.write_text(TETRA_PLY_HEADER.format(extra=extra, faces=faces)
+                    + f"{first}\n3 0 3 1\n3 0 2 3\n3 1 3 2\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's cast warnings used to print above the line
+        assert message in refusal(path)
