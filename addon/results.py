@@ -666,7 +666,7 @@ def _update_marks(for_saving: bool) -> None:
                 _mark(data, found.name, library_of(found), found)
         elif _held_only_by_pointers(source, held[source.session_uid]):
             if for_saving:
-                _cleared_pointers.append((type(data) is bpy.types.Object, data.name,
+                _cleared_pointers.append((type(data) is bpy.types.Object, data.session_uid,
                                           source.session_uid))
                 if is_result(data):
                     _mark(data, source.name, library_of(source), None)
@@ -676,8 +676,8 @@ def _update_marks(for_saving: bool) -> None:
             _mark(data, source.name, library_of(source), source)
 
 
-# (is an object, not a collection; its name; the source's session_uid) of the pointers
-# _marks_for_save cleared in the file, to put back in the session.
+# (is an object, not a collection; its session_uid, which another save handler's rename
+# keeps; the source's) of the pointers _marks_for_save cleared in the file, to put back.
 _cleared_pointers: list[tuple[bool, str, int]] = []
 
 
@@ -695,8 +695,9 @@ def _pointers_after_save(*_args: object) -> None:
     the source back (memory undo keeps the blocks it sees unchanged), and the results would
     no longer be its own.
     """
-    for is_object, name, uid in _cleared_pointers:
-        data = (bpy.data.objects if is_object else bpy.data.collections).get(name)
+    for is_object, data_uid, uid in _cleared_pointers:
+        data = next((d for d in (bpy.data.objects if is_object else bpy.data.collections)
+                     if d.session_uid == data_uid), None)
         if data is not None and SOURCE_OBJECT_KEY in data:
             data[SOURCE_OBJECT_KEY] = find_by_uid(uid)
     _cleared_pointers.clear()
