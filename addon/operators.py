@@ -181,9 +181,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     if not status.ok:
         raise UserError(status.problem)
     loaded = presets.load(preset or settings.preset)
-    # Single precision in the property: 0.3 would reach the worker as 0.30000001192092896
-    # and round a stage's steps otherwise than the command line's 0.3.
-    steps_scale = float(f"{steps_scale or settings.steps_scale:.6g}")
+    steps_scale = properties.as_typed(steps_scale or settings.steps_scale)
     check_scale_steps("Steps ×", steps_scale)
     # Scaled as the worker will (its --scale-steps): a stage scaled past the step limit is
     # refused here, before anything is made.
@@ -503,7 +501,7 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         settings = context.scene.curriculum_sdf
-        scale = settings.steps_scale
+        scale = properties.as_typed(settings.steps_scale)
         try:
             # The steps as a fit would train them: choosing the preset gives what ran.
             schedule = apply_overrides(presets.load(settings.preset), [], scale)

@@ -92,7 +92,8 @@ def _draw_schedule(layout: bpy.types.UILayout,
                    settings: properties.CurriculumSDFSettings) -> None:
     """The stages a Fit trains: the preset's, with their steps times Steps ×."""
     try:
-        schedule = apply_overrides(presets.load(settings.preset), [], settings.steps_scale)
+        schedule = apply_overrides(presets.load(settings.preset), [],
+                                   properties.as_typed(settings.steps_scale))
     except UserError as exc:
         _paragraph(layout, str(exc), icon="ERROR")
         return

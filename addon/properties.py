@@ -121,6 +121,13 @@ class CurriculumSDFStatus(bpy.types.PropertyGroup):
     deps_running: BoolProperty()
 
 
+def as_typed(value: float) -> float:
+    """A float property's value as the user typed it: properties hold single precision, so
+    Steps × 0.3 reads 0.30000001192092896 and would round a stage's steps otherwise than the
+    command line's --scale-steps 0.3."""
+    return float(f"{value:.6g}")
+
+
 def progress(key: str, *, create: bool = False) -> CurriculumSDFJobProgress | None:
     """The progress entry of ``key`` (results.job_key of the source)."""
     jobs = bpy.context.window_manager.curriculum_sdf.jobs

@@ -42,6 +42,8 @@ def test_a_steps_scale_out_of_range_is_refused(addon, suzanne, tiny_preset):
     plan = addon.addon.operators.check_fit(bpy.context, bpy.context.active_object,
                                            preset=str(tiny_preset))
     assert plan.steps_scale == 0.3
+    # The panel's stage table and Save Preset scale by the same 0.3.
+    assert addon.addon.properties.as_typed(bpy.context.scene.curriculum_sdf.steps_scale) == 0.3
 
 
 def test_save_preset_holds_the_scaled_steps_and_steps_scale_goes_back_to_1(addon,
