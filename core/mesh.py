@@ -20,10 +20,10 @@ from .fileutil import check_input_file
 if TYPE_CHECKING:
     from trimesh.resolvers import FilePathResolver
 
-READABLE_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 # Each format by its suffix, as a message names it.
 _FORMATS = {".obj": "an OBJ", ".ply": "a PLY", ".stl": "an STL", ".off": "an OFF",
             ".glb": "a GLB (binary glTF)", ".gltf": "a glTF"}
+READABLE_SUFFIXES = tuple(_FORMATS)
 # What is read of a file to tell its format, and whether an ASCII STL is text.
 _HEAD_BYTES = 256
 
@@ -481,17 +481,12 @@ def _boxes_within(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarra
     centre = (lo[asker] + hi[asker]) / 2
     asked_keys = np.column_stack(
         [sizes[size], np.floor(centre / np.exp2(sizes[size] + 1.0)[:, None]).astype(np.int64)])
-    # One number per distinct cell (a lexicographic sort: np.unique(axis=0) is far slower).
-    keys = np.concatenate([filed_keys, asked_keys])
-    by_key = np.lexsort(keys.T)
-    ordered = keys[by_key]
-    new = np.concatenate([[True], (ordered[1:] != ordered[:-1]).any(axis=1)])
-    group = np.empty(len(keys), dtype=np.int64)
-    group[by_key] = np.cumsum(new) - 1
+    # One number per distinct cell.
+    group = _merge_equal_vertices(np.concatenate([filed_keys, asked_keys]))
     filed_group, asked_group = group[: len(filed)], group[len(filed):]
     # Every asker paired with every box filed under its cell.
     order = np.argsort(filed_group, kind="stable")
-    count = np.bincount(filed_group, minlength=int(new.sum()))
+    count = np.bincount(filed_group, minlength=int(group.max()) + 1)
     begin = np.cumsum(count) - count
     pairs = count[asked_group]
     inner = np.repeat(asker, pairs)
@@ -532,7 +527,8 @@ def _shells(faces: np.ndarray, merged: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _merge_equal_vertices(vertices: np.ndarray) -> np.ndarray:
-    """One index per distinct position, so that triangle soups (STL) have shared edges.
+    """One index per distinct position (any rows, integer ones too), so that triangle soups
+    (STL) have shared edges.
 
     A lexicographic sort: several times faster than ``np.unique(axis=0)`` on big meshes.
     """

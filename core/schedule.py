@@ -297,7 +297,7 @@ def _coerce(value: Any, default: Any, where: str) -> Any:
         ok = isinstance(value, bool)
     elif isinstance(default, int):
         # 1e2 and 96.0 are whole numbers too, as TOML writes them; the range checks follow.
-        if _finite(value) and float(value).is_integer():
+        if isinstance(value, float) and value.is_integer():
             value = int(value)
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif isinstance(default, float):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from pathlib import Path
 
@@ -9,6 +10,7 @@ from pathlib import Path
 _MANIFEST = Path(__file__).resolve().parent.parent / "blender_manifest.toml"
 
 
+@functools.cache
 def version() -> str:
     """``version`` of blender_manifest.toml; "unknown" where core was copied without it."""
     try:
