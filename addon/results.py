@@ -184,6 +184,8 @@ def _held_only_by_pointers(obj: bpy.types.Object, pointers: int | None = None) -
     it has one user: from a fitted source it just unlinks it from the scene, and the
     pointers would keep it, invisible, in the file.
     """
+    if obj.users_collection:  # a user besides the pointers: not deleted, nothing to count
+        return False
     if pointers is None:
         pointers = sum(1 for d in _marked() if d.get(SOURCE_OBJECT_KEY) == obj)
     return obj.users <= pointers
@@ -666,8 +668,7 @@ def _update_marks(for_saving: bool) -> None:
                 _mark(data, found.name, library_of(found), found)
         elif _held_only_by_pointers(source, held[source.session_uid]):
             if for_saving:
-                _cleared_pointers.append((type(data) is bpy.types.Object, data.session_uid,
-                                          source.session_uid))
+                _cleared_pointers.append((data.session_uid, source.session_uid))
                 if is_result(data):
                     _mark(data, source.name, library_of(source), None)
                 else:  # a kept copy whose marker the user deleted: only its pointer is left
@@ -676,9 +677,10 @@ def _update_marks(for_saving: bool) -> None:
             _mark(data, source.name, library_of(source), source)
 
 
-# (is an object, not a collection; its session_uid, which another save handler's rename
-# keeps; the source's) of the pointers _marks_for_save cleared in the file, to put back.
-_cleared_pointers: list[tuple[bool, str, int]] = []
+# (session_uid of the result or collection, which another save handler's rename keeps; of
+# its source) of the pointers _marks_for_save cleared in the file, to put back. Blender
+# numbers the IDs of every type from one counter, so one uid names one object or collection.
+_cleared_pointers: list[tuple[int, int]] = []
 
 
 @bpy.app.handlers.persistent
@@ -695,11 +697,12 @@ def _pointers_after_save(*_args: object) -> None:
     the source back (memory undo keeps the blocks it sees unchanged), and the results would
     no longer be its own.
     """
-    for is_object, data_uid, uid in _cleared_pointers:
-        data = next((d for d in (bpy.data.objects if is_object else bpy.data.collections)
-                     if d.session_uid == data_uid), None)
+    if _cleared_pointers:
+        by_uid = {d.session_uid: d for d in chain(bpy.data.objects, bpy.data.collections)}
+    for data_uid, uid in _cleared_pointers:
+        data = by_uid.get(data_uid)
         if data is not None and SOURCE_OBJECT_KEY in data:
-            data[SOURCE_OBJECT_KEY] = find_by_uid(uid)
+            data[SOURCE_OBJECT_KEY] = by_uid.get(uid)
     _cleared_pointers.clear()
 
 
