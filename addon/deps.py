@@ -226,15 +226,26 @@ def _probe_in_thread(python: TrainingPython, hint: str) -> Future[Status]:
 
 
 def _redraw_when_answered() -> float | None:
-    """bpy.app.timers callback: once every probe has answered, redraw every area, so that
-    the Fit button and the panels show the answer instead of CHECKING."""
+    """bpy.app.timers callback: once every probe has answered, redraw, so that the Fit
+    button and the panels show the answer instead of CHECKING."""
     if any(not probe.done() for probe in _probes.values()):
         return 0.2
+    redraw()
+    return None
+
+
+# The areas that show the add-on: the sidebar's panel (with Fit) and the preferences.
+_SHOWN_IN = frozenset({"VIEW_3D", "PREFERENCES"})
+
+
+def redraw() -> None:
+    """Repaint the areas that show the add-on, so that a change made outside a draw (a
+    check's answer, a job's progress) shows; there are no windows in background mode."""
     wm = bpy.context.window_manager
     for window in wm.windows if wm else ():
         for area in window.screen.areas:
-            area.tag_redraw()
-    return None
+            if area.type in _SHOWN_IN:
+                area.tag_redraw()
 
 
 def _cache_key(python: TrainingPython) -> tuple[str, str]:

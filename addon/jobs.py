@@ -21,7 +21,7 @@ import bpy
 from ..core.cli import EXIT_CANCELLED, EXIT_USER
 from ..core.errors import UserError
 from ..core.fileutil import handed_lock_env
-from .deps import popen_flags
+from .deps import popen_flags, redraw
 
 # The protocol asks the worker to stop between steps; after this it is terminated, then
 # killed, so Cancel always returns within about a second even mid-step.
@@ -225,15 +225,6 @@ def tick() -> float | None:
         job.pump()
     redraw()
     return TICK_SECONDS if _running else None
-
-
-def redraw() -> None:
-    """Repaint the sidebars so progress shows; there are no windows in background mode."""
-    wm = bpy.context.window_manager
-    for window in wm.windows if wm else ():
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
 
 
 def stop_all() -> None:

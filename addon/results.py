@@ -341,7 +341,10 @@ class FitRun:
 
     def owner(self) -> tuple[str, str]:
         """What this run's results are found by, as ``source_of`` one of them says."""
-        source = find_by_uid(self.uid)
+        return self._owner(find_by_uid(self.uid))
+
+    def _owner(self, source: bpy.types.Object | None) -> tuple[str, str]:
+        """:meth:`owner`, given the source as just found by its uid."""
         if source is None:  # removed: Blender has set the results' pointers to None
             return deleted_ref(*self.ref)
         return source.name, library_of(source)
@@ -449,10 +452,11 @@ class FitRun:
         properties.progress(self.key, create=True).label = source.name
         return source
 
-    def _collection(self, source: bpy.types.Object | None) -> bpy.types.Collection:
-        """The source's result collection, found by its marker: still the same one after
-        the user renamed it, and left where the user moved it."""
-        collection = result_collection(*self.owner())
+    def _collection(self, source: bpy.types.Object | None, owner: tuple[str, str]
+                    ) -> bpy.types.Collection:
+        """The source's result collection, found by its marker (``owner``): still the same
+        one after the user renamed it, and left where the user moved it."""
+        collection = result_collection(*owner)
         if collection is None:
             # An unmarked one of that name: made by an add-on version before the marker.
             name = collection_name(self.ref[0])
@@ -467,8 +471,7 @@ class FitRun:
             scene.collection.children.link(collection)
         return collection
 
-    def _placement(self, stage: int | None) -> Matrix:
-        source = find_by_uid(self.uid)
+    def _placement(self, source: bpy.types.Object | None, stage: int | None) -> Matrix:
         if source is not None:
             self.matrix = source.matrix_world.copy()
         if self.layout != "SIDE_BY_SIDE":
@@ -491,8 +494,8 @@ class FitRun:
     def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
         """Create the result object for ``stage`` (None = final), replacing every result
         of the source that this run did not make."""
-        source = self._follow_source()
-        owner = self.owner()
+        source = self._follow_source()  # found once: each lookup walks every object
+        owner = self._owner(source)
         for old in [o for o in bpy.data.objects
                     if _belongs_to(o, *owner) and o.get(RUN_KEY) != self.run_id]:
             if old.mode == "EDIT":
@@ -504,10 +507,10 @@ class FitRun:
             else:
                 remove_object(old)
         name = stage_object_name(self.ref[0], stage)
-        collection = self._collection(source)
+        collection = self._collection(source, owner)
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
         collection.objects.link(obj)
-        place(obj, self._placement(stage))
+        place(obj, self._placement(source, stage))
         _mark(obj, *self.ref, source)
         obj[RUN_KEY] = self.run_id
         obj[STAGE_KEY] = int(info.get("stage", stage or 0))

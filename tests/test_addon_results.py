@@ -127,7 +127,7 @@ def test_job_follows_a_renamed_source_and_results_land_on_the_linked_one(
     bpy.context.view_layer.update()
     run = results.FitRun(linked_twin, bpy.context.scene, "OVERLAY")
     assert run.key != results.source_key(twin)
-    assert run._placement(1) == linked_twin.matrix_world
+    assert run._placement(run._follow_source(), 1) == linked_twin.matrix_world
     run.close("", cancelled=True)
 
 
