@@ -172,33 +172,14 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
             # Mesh centres on a line per row; labels hang below the tallest mesh's bottom.
             centre = right * (c * panel_w) - up * (r * row_h)
             if panel.obj is not None:
-                copy = panel.obj.copy()
-                made.append(copy)
-                if panel.color is SOURCE_COLOR and copy.type == "MESH":
-                    # What was fitted, without the modifiers: on a moved copy they would be
-                    # evaluated again against operands that stay put (a Boolean's cutter).
-                    copy.modifiers.clear()
-                    copy.data = evaluated_mesh(bpy.context, panel.obj, copy.name)
-                    made.append(copy.data)
-                elif panel.color is STAGE_COLOR:
-                    # Marching-cubes facets shaded flat read as noise; the smooth normals go
-                    # on a temporary copy of the mesh, never on the result itself.
-                    copy.data = panel.obj.data.copy()
-                    made.append(copy.data)
-                    copy.data.shade_smooth()
-                copy.parent = None
-                copy.constraints.clear()
-                copy.animation_data_clear()
-                copy.hide_render = copy.hide_viewport = False
+                copy = _copy(panel)
+                made += [copy, copy.data]
                 copy.color = panel.color
                 basis = panel.obj.matrix_world.to_3x3()
-                placed = Matrix.Translation(centre - basis @ extent[0]) @ basis.to_4x4()
-                if copy.type == "MESH" and copy.data != panel.obj.data:
-                    # Its own mesh copy: a sheared source's shear, which an unparented
-                    # object cannot hold, goes into it as into the results' (results.place).
-                    results.place(copy, placed)
-                else:
-                    copy.matrix_world = placed
+                # A mesh of its own: a sheared source's shear, which an unparented object
+                # cannot hold, goes into it as into the results' (results.place).
+                results.place(copy,
+                              Matrix.Translation(centre - basis @ extent[0]) @ basis.to_4x4())
                 scene.collection.objects.link(copy)
             _label(scene, panel.label, centre - up * (mesh_h / 2 + gap), view, text_size,
                    made)
@@ -217,6 +198,26 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
     camera.matrix_world = Matrix.Translation(middle + back * distance) @ view.to_4x4()
     scene.collection.objects.link(camera)
     scene.camera = camera
+
+
+def _copy(panel: Panel) -> bpy.types.Object:
+    """A new, unparented object with a new mesh that shows ``panel``'s object."""
+    if panel.color is SOURCE_COLOR:
+        # What was fitted, as a mesh whatever the source's type (a curve, text or metaball
+        # cannot take a shear), and without the modifiers: on a moved copy they would be
+        # evaluated again against operands that stay put (a Boolean's cutter).
+        name = panel.obj.name
+        return bpy.data.objects.new(name, evaluated_mesh(bpy.context, panel.obj, name))
+    copy = panel.obj.copy()
+    # Marching-cubes facets shaded flat read as noise; the smooth normals go on a temporary
+    # copy of the mesh, never on the result itself.
+    copy.data = panel.obj.data.copy()
+    copy.data.shade_smooth()
+    copy.parent = None
+    copy.constraints.clear()
+    copy.animation_data_clear()
+    copy.hide_render = copy.hide_viewport = False
+    return copy
 
 
 def _label(scene: bpy.types.Scene, text: str, top: Vector, view: Matrix, size: float,

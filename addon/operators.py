@@ -327,8 +327,8 @@ def clear_temporaries(folder: Path, writes: tuple[str, ...]) -> None:
 class _JobOperator:
     """Shared by Fit and Re-extract: background runs wait, interactive ones go modal."""
 
-    _key: str
-    _timer: bpy.types.Timer | None = None
+    _key = ""  # the job's, once started
+    _timer: bpy.types.Timer | None = None  # set while modal
 
     def launch(self, context: bpy.types.Context, job: jobs.Job) -> set[str]:
         self._key = job.key
@@ -336,13 +336,14 @@ class _JobOperator:
             job.run()
             return self.outcome(job.key)
         jobs.start(job)
-        wm = context.window_manager
-        if context.window is not None:
+        if context.window is None:
+            return {"FINISHED"}
+        if self._timer is None:  # not modal yet (a Fit that waited for the check is)
+            wm = context.window_manager
             # Only to notice the end and report it; the work is done by jobs.tick.
             self._timer = wm.event_timer_add(0.5, window=context.window)
             wm.modal_handler_add(self)
-            return {"RUNNING_MODAL"}
-        return {"FINISHED"}
+        return {"RUNNING_MODAL"}
 
     def outcome(self, key: str) -> set[str]:
         """FINISHED, or CANCELLED: with an error report when it failed, without one when the
@@ -365,8 +366,32 @@ class _JobOperator:
             job.cancel()
         elif job is not None:
             return {"PASS_THROUGH"}
-        context.window_manager.event_timer_remove(self._timer)
+        self.end_modal(context)
         return self.outcome(self._key)
+
+    def cancel(self, context: bpy.types.Context) -> None:
+        """Blender ends the modal itself (a file loaded, the window closed)."""
+        self.end_modal(context)
+
+    def end_modal(self, context: bpy.types.Context) -> None:
+        context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
+
+
+# How often a Fit pressed while the training Python is being checked looks for the answer.
+CHECK_WAIT_SECONDS = 0.1
+WAITING_FOR_CHECK = f"{deps.CHECKING} Fit starts once it answers (Esc cancels)"
+
+
+def waits_for_check(context: bpy.types.Context) -> bool:
+    """Whether Fit, pressed now, waits for the training Python's check as a modal.
+
+    In execute it would freeze Blender until the answer, up to deps.PROBE_SECONDS for a
+    Python that hangs. Only the interface (invoke, with a window) waits so: a script's call
+    (execute) and background Blender wait in execute, since their next line expects the fit
+    to be running, and they have nothing to draw meanwhile.
+    """
+    return context.window is not None and deps.status().checking
 
 
 class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
@@ -393,6 +418,8 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
         description="Let the fit write into an Output Folder that holds other files, "
                     "replacing any final.ply, model.pt, report.json and stage meshes there")
 
+    _source_uid = 0  # what a Fit that waits for the check fits: the object active at the press
+
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
         status = deps.status()
@@ -409,33 +436,67 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             return False
         return True
 
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        if not waits_for_check(context):
+            return self.execute(context)
+        self._source_uid = context.active_object.session_uid
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(CHECK_WAIT_SECONDS, window=context.window)
+        wm.modal_handler_add(self)
+        context.workspace.status_text_set(WAITING_FOR_CHECK)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        if self._key:  # fitting
+            return super().modal(context, event)
+        if event.type == "ESC":
+            self.end_modal(context)
+            self.report({"INFO"}, "Fit cancelled: the Python for training was still being "
+                                  "checked")
+            return {"CANCELLED"}
+        if event.type != "TIMER" or deps.status().checking:
+            return {"PASS_THROUGH"}  # the fit starts on a tick, never on the user's input
+        context.workspace.status_text_set(None)
+        # The object active when Fit was pressed (gone: Fit says to select one).
+        outcome = self.fit(context, results.find_by_uid(self._source_uid))
+        if "RUNNING_MODAL" not in outcome:
+            self.end_modal(context)
+        return outcome
+
+    def end_modal(self, context: bpy.types.Context) -> None:
+        if not self._key:  # still waiting for the check: its line goes too
+            context.workspace.status_text_set(None)
+        super().end_modal(context)
+
     def execute(self, context: bpy.types.Context) -> set[str]:
+        return self.fit(context, context.active_object)
+
+    def fit(self, context: bpy.types.Context, source: bpy.types.Object | None) -> set[str]:
         try:
             job = start_fit(
-                context, context.active_object, preset=self.preset, output_dir=self.output_dir,
+                context, source, preset=self.preset, output_dir=self.output_dir,
                 resolution=self.resolution, device=self.device, seed=self.seed,
                 steps_scale=self.steps_scale, overwrite=self.overwrite,
             )
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report_others(context)
+        self.report_others(context, source)
         return self.launch(context, job)
 
-    def report_others(self, context: bpy.types.Context) -> None:
+    def report_others(self, context: bpy.types.Context, source: bpy.types.Object) -> None:
         """Say that other selected objects that could be fitted are not.
 
         One fit per press, of the active object, as Cancel, Re-extract and the panel's
         progress follow the active object: several workers at once would share the CPU or
         the GPU's memory, and an Output Folder holds one fit.
         """
-        active = context.active_object
         others = sum(1 for obj in context.selected_objects
-                     if obj != active and not refusal(obj))
+                     if obj != source and not refusal(obj))
         if others:
             some = (f"{others} other selected objects are" if others > 1
                     else "1 other selected object is")
-            self.report({"WARNING"}, f"Fitting {active.name} (the active object; {some} not "
+            self.report({"WARNING"}, f"Fitting {source.name} (the active object; {some} not "
                                      "fitted: make each active and Fit it)")
 
 

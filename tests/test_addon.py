@@ -431,7 +431,7 @@ def test_missing_dependencies_disable_fit_with_the_reason(addon, suzanne,
 
 def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         addon, suzanne, tmp_path, monkeypatch):
-    deps = addon.addon.deps
+    deps, operators = addon.addon.deps, addon.addon.operators
     hang = tmp_path / "hang.sh"
     hang.write_text("#!/bin/sh\nexec sleep 30\n", encoding="utf-8")
     hang.chmod(0o755)
@@ -444,6 +444,9 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         # Enabled meanwhile: a script's first call must not fail for the check, and
         # execute() waits for the answer.
         assert bpy.ops.object.curriculum_sdf_fit.poll()
+        # Pressed in the interface (invoke), Fit waits for the answer as a modal; a script's
+        # call (execute) waits in execute.
+        assert operators.waits_for_check(bpy.context)
         assert time.monotonic() - started < 0.5
         assert bpy.app.timers.is_registered(deps._redraw_when_answered)
         layout = StubLayout()
@@ -452,6 +455,7 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         expected = f"cannot run {hang} as Python: it did not answer within 1 s"
         assert deps.status(wait=True).problem == expected  # run_fit's, and Check's
         assert deps.status().problem == expected  # kept: asked once
+        assert not operators.waits_for_check(bpy.context)  # pressed now, Fit says it at once
         assert not bpy.ops.object.curriculum_sdf_fit.poll()
         with pytest.raises(RuntimeError, match=re.escape(expected)):
             bpy.ops.object.curriculum_sdf_fit()
@@ -600,6 +604,92 @@ def test_contact_sheet_shows_a_sheared_source_and_its_stages_alike(addon, blank_
     finally:
         contact_sheet._remove(scene, made)
     assert np.allclose(shape(source), expected)  # the user's objects are as they were
+
+
+def _curve_with_depth(name: str) -> bpy.types.ID:
+    data = bpy.data.curves.new(name, "CURVE")
+    data.dimensions, data.bevel_depth = "3D", 0.3
+    spline = data.splines.new("BEZIER")
+    spline.bezier_points.add(1)
+    spline.bezier_points[1].co = (2.0, 0.5, 0.5)
+    for point in spline.bezier_points:
+        point.handle_left_type = point.handle_right_type = "AUTO"
+    return data
+
+
+def _text_with_depth(name: str) -> bpy.types.ID:
+    data = bpy.data.curves.new(name, "FONT")
+    data.body, data.extrude = "Hi", 0.2
+    return data
+
+
+def _capsule_metaball(name: str) -> bpy.types.ID:
+    data = bpy.data.metaballs.new(name)
+    element = data.elements.new(type="CAPSULE")
+    element.radius, element.size_x = 0.6, 1.0
+    return data
+
+
+@pytest.mark.parametrize("make_data", [_curve_with_depth, _text_with_depth, _capsule_metaball],
+                         ids=["curve", "text", "metaball"])
+def test_contact_sheet_shows_a_sheared_curve_text_or_metaball_as_in_the_viewport(
+        addon, blank_scene, make_data):
+    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
+    from mathutils import Matrix
+
+    results, source_module = addon.addon.results, addon.addon.source
+    parent = bpy.data.objects.new("Rig", None)
+    bpy.context.scene.collection.objects.link(parent)
+    parent.scale = (3.0, 1.0, 1.0)
+    data = make_data("Shape")
+    source = bpy.data.objects.new("Shape", data)
+    bpy.context.scene.collection.objects.link(source)
+    source.parent, source.rotation_euler = parent, (0.3, 0.0, 0.785)
+    bpy.context.view_layer.update()
+    stage = bpy.data.objects.new("Shape · stage 1",
+                                 source_module.evaluated_mesh(bpy.context, source, "stage"))
+    bpy.context.scene.collection.objects.link(stage)
+    stage[results.SOURCE_KEY], stage[results.STAGE_KEY] = "Shape", 1
+
+    def shape(obj, depsgraph, matrix=None) -> np.ndarray:
+        """World vertices of ``obj``'s evaluated mesh about their centre: what the viewport,
+        and the sheet's camera, show of it."""
+        evaluated = obj.evaluated_get(depsgraph)
+        mesh = evaluated.to_mesh()
+        try:
+            co = np.array([v.co for v in mesh.vertices], dtype=np.float64)
+        finally:
+            evaluated.to_mesh_clear()
+        m = np.array(obj.matrix_world if matrix is None else matrix, dtype=np.float64)
+        world = co @ m[:3, :3].T
+        return world - (world.min(0) + world.max(0)) / 2
+
+    def alike(a: np.ndarray, b: np.ndarray) -> bool:
+        """Every vertex of each has one of the other within 1e-4: as sets, since a mesh
+        made from a curve, text or metaball may hold a vertex twice (Blender lists its
+        evaluated mesh as an instance of it too)."""
+        gaps = np.linalg.norm(a[:, None] - b[None], axis=2)
+        return max(gaps.min(0).max(), gaps.min(1).max()) < 1e-4
+
+    viewport = bpy.context.evaluated_depsgraph_get()
+    expected = shape(source, viewport)
+    assert len(expected) > 20
+    # It is sheared: what the object's own location, rotation and scale show differs.
+    unsheared = Matrix.LocRotScale(*source.matrix_world.decompose())
+    assert not alike(shape(source, viewport, unsheared), expected)
+    scene, made = bpy.data.scenes.new("sheet"), []
+    try:
+        contact_sheet._build(scene, [contact_sheet.panels_of(source)], 2, 1.5, made)
+        scene.view_layers[0].update()  # as rendering it does
+        copy = next(o for o in scene.objects
+                    if tuple(o.color) == pytest.approx(contact_sheet.SOURCE_COLOR))
+        # Before, the copy was a curve, text or metaball object: the shear was lost.
+        assert alike(shape(copy, scene.view_layers[0].depsgraph), expected)
+    finally:
+        contact_sheet._remove(scene, made)
+        bpy.data.objects.remove(source)
+        (bpy.data.metaballs if isinstance(data, bpy.types.MetaBall)
+         else bpy.data.curves).remove(data)
 
 
 def test_contact_sheet_shows_the_fitted_mesh_not_a_moved_copy_of_its_modifiers(addon,
