@@ -114,17 +114,14 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
     if problem:
         raise UserError(problem)
     check_transform(source)
-    vertices, faces, offset = [], [], 0
-    for evaluated, matrix in _evaluated_parts(context, source):
-        mesh = evaluated.to_mesh()
-        try:
-            mesh.calc_loop_triangles()
-            co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
-            mesh.vertices.foreach_get("co", co)
-            tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
-            mesh.loop_triangles.foreach_get("vertices", tris)
-        finally:
-            evaluated.to_mesh_clear()
+    # Empty to begin with: an unbevelled curve has no part at all.
+    vertices, faces, offset = [np.empty((0, 3))], [np.empty((0, 3), dtype=np.int64)], 0
+    for mesh, matrix in _evaluated_parts(context, source):
+        mesh.calc_loop_triangles()
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+        mesh.vertices.foreach_get("co", co)
+        tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+        mesh.loop_triangles.foreach_get("vertices", tris)
         co = co.reshape(-1, 3)
         if matrix is not None:
             m = np.array(matrix)
@@ -147,13 +144,14 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
 
 
 def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
-                     ) -> Iterator[tuple[bpy.types.Object, Matrix | None]]:
-    """The evaluated object, plus the instances its geometry nodes make, each with its
-    matrix relative to the source (None: the source's own frame).
+                     ) -> Iterator[tuple[bpy.types.Mesh, Matrix | None]]:
+    """The meshes a fit of ``source`` is made of, each once, with its matrix relative to the
+    source (None: the source's own frame): its evaluated mesh, and the instances that its
+    geometry nodes, particles or instancing make.
 
     Instances are not part of the object's own mesh: without them a field of instanced
-    geometry would look empty. A generator because an instance's object is only valid
-    while the depsgraph iteration stands on it.
+    geometry would look empty. A generator, each mesh valid only until the next is asked
+    for: an instance's object is only valid while the depsgraph iteration stands on it.
     """
     depsgraph = context.evaluated_depsgraph_get()
     evaluated = source.evaluated_get(depsgraph)
@@ -163,12 +161,38 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
         # Disabled in viewports (or in an excluded collection): Blender evaluates nothing,
         # so its base mesh would be fitted without modifiers or shape keys.
         raise UserError(_not_evaluated_reason(context, source))
-    yield evaluated, None
+    # Blender lists the evaluated mesh of a curve, surface, text or metaball as an instance
+    # of the object, as it lists the instances: taken from there, not from the object too.
+    # An object hidden in the viewport (H) is not listed at all, nor is anything of it:
+    # its mesh is then the object's own, and its instances are missed.
+    holds_its_mesh, listed = source.type == "MESH", False
+    if holds_its_mesh:
+        yield from _mesh_of(evaluated, None)
     inverse = source.matrix_world.inverted()
     for instance in depsgraph.object_instances:
-        if (instance.is_instance and instance.parent is not None
-                and instance.parent.original == source and instance.object.type == "MESH"):
-            yield instance.object, inverse @ instance.matrix_world
+        if not instance.is_instance:
+            listed = listed or instance.object.original == source
+        elif (instance.parent is not None and instance.parent.original == source
+              and instance.object.type == "MESH"):
+            # At the source's own matrix (its evaluated mesh, say) it is in its frame as it
+            # is: through the inverse its vertices would move by float32 rounding.
+            same = instance.matrix_world == evaluated.matrix_world
+            yield from _mesh_of(instance.object,
+                                None if same else inverse @ instance.matrix_world)
+    if not (holds_its_mesh or listed):
+        yield from _mesh_of(evaluated, None)
+
+
+def _mesh_of(obj: bpy.types.Object, matrix: Matrix | None
+             ) -> Iterator[tuple[bpy.types.Mesh, Matrix | None]]:
+    """``obj``'s evaluated mesh with ``matrix``, freed once the caller asks for more; nothing
+    for an object without one (a curve whose geometry nodes leave only instances)."""
+    mesh = obj.to_mesh()
+    try:
+        if mesh is not None:
+            yield mesh, matrix
+    finally:
+        obj.to_mesh_clear()
 
 
 def _not_evaluated_reason(context: bpy.types.Context, source: bpy.types.Object) -> str:
@@ -221,12 +245,9 @@ def evaluated_mesh(context: bpy.types.Context, source: bpy.types.Object, name: s
     whose operands (a Boolean's cutter) stay where the original is."""
     bm = bmesh.new()
     try:
-        for evaluated, matrix in _evaluated_parts(context, source):
+        for part, matrix in _evaluated_parts(context, source):
             start = len(bm.verts)
-            try:
-                bm.from_mesh(evaluated.to_mesh())  # appends to what bm holds
-            finally:
-                evaluated.to_mesh_clear()
+            bm.from_mesh(part)  # appends to what bm holds
             if matrix is not None:
                 bm.verts.ensure_lookup_table()
                 bmesh.ops.transform(bm, matrix=matrix, verts=bm.verts[start:])
@@ -239,10 +260,5 @@ def evaluated_mesh(context: bpy.types.Context, source: bpy.types.Object, name: s
 
 def evaluated_face_count(context: bpy.types.Context, source: bpy.types.Object) -> int:
     """Faces of the mesh a fit uses (modifiers applied, instances too), not of the base mesh."""
-    count = 0
-    for evaluated, _ in _evaluated_parts(context, source):
-        try:
-            count += len(evaluated.to_mesh().polygons)  # a curve's faces exist only so
-        finally:
-            evaluated.to_mesh_clear()
-    return count
+    # A curve's faces exist only in its evaluated mesh.
+    return sum(len(mesh.polygons) for mesh, _ in _evaluated_parts(context, source))

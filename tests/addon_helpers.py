@@ -95,6 +95,33 @@ def fake_final(source_name: str, model: Path) -> bpy.types.Object:
     return obj
 
 
+def curve_with_depth(name: str) -> bpy.types.ID:
+    """A 3D Bézier curve with a bevel depth (a tube), not linked to any object."""
+    data = bpy.data.curves.new(name, "CURVE")
+    data.dimensions, data.bevel_depth = "3D", 0.3
+    spline = data.splines.new("BEZIER")
+    spline.bezier_points.add(1)
+    spline.bezier_points[1].co = (2.0, 0.5, 0.5)
+    for point in spline.bezier_points:
+        point.handle_left_type = point.handle_right_type = "AUTO"
+    return data
+
+
+def text_with_depth(name: str) -> bpy.types.ID:
+    """Text "Hi", extruded."""
+    data = bpy.data.curves.new(name, "FONT")
+    data.body, data.extrude = "Hi", 0.2
+    return data
+
+
+def capsule_metaball(name: str) -> bpy.types.ID:
+    """A metaball of one capsule element."""
+    data = bpy.data.metaballs.new(name)
+    element = data.elements.new(type="CAPSULE")
+    element.radius, element.size_x = 0.6, 1.0
+    return data
+
+
 def UserErrorType(addon):
     return addon.core.errors.UserError
 

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from .addon_helpers import UserErrorType, activate, monkey
+from .addon_helpers import (
+    UserErrorType,
+    activate,
+    capsule_metaball,
+    cube,
+    curve_with_depth,
+    monkey,
+    text_with_depth,
+)
 
 bpy = pytest.importorskip("bpy")
 
@@ -160,7 +168,7 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
         obj = bpy.data.objects.new(data.name, data)
         bpy.context.scene.collection.objects.link(obj)
         bpy.context.view_layer.update()
-        assert len(source.source_mesh(bpy.context, obj).faces) > 50
+        assert len(source.source_mesh(bpy.context, obj).faces) > 40
         assert source.evaluated_face_count(bpy.context, obj) > 0
     # A second metaball of the family: Blender meshes them all into the first.
     second = bpy.data.objects.new("Ball.001", bpy.data.metaballs.new("Ball.001"))
@@ -178,6 +186,111 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
     assert len(results.final_object("Line").data.polygons) > 0
     assert [tuple(p.co) for p in curve.data.splines[0].bezier_points] == points
     assert curve.type == "CURVE" and not results.is_result(curve)
+
+
+def triangle_area(vertices: np.ndarray, faces: np.ndarray) -> float:
+    corners = vertices[faces]
+    return float(np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
+                                         corners[:, 2] - corners[:, 0]), axis=1).sum() / 2)
+
+
+def mesh_triangles(mesh: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
+    mesh.calc_loop_triangles()
+    co = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", co)
+    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int64)
+    mesh.loop_triangles.foreach_get("vertices", tris)
+    return co.reshape(-1, 3), tris.reshape(-1, 3)
+
+
+@pytest.mark.parametrize("make_data", [curve_with_depth, text_with_depth, capsule_metaball],
+                         ids=["curve", "text", "metaball"])
+def test_a_curve_text_or_metaball_is_fitted_once_as_convert_to_mesh_makes_it(
+        addon, blank_scene, make_data):
+    fit_input = addon.addon.source
+    obj = bpy.data.objects.new("Shape", make_data("Shape"))
+    bpy.context.scene.collection.objects.link(obj)
+    obj.location, obj.rotation_euler = (1.0, -2.0, 0.5), (0.3, 0.0, 0.7)
+    bpy.context.view_layer.update()
+    # What Object > Convert > Mesh keeps of it.
+    converted = bpy.data.meshes.new_from_object(
+        obj.evaluated_get(bpy.context.evaluated_depsgraph_get()))
+    vertices, triangles = mesh_triangles(converted)
+    area = triangle_area(vertices, triangles)
+    assert len(triangles) > 20
+    # Hidden (H), Blender lists nothing of it as instances: its mesh comes from the object.
+    for hidden in (False, True):
+        obj.hide_set(hidden)
+        bpy.context.view_layer.update()
+        # Before, each face came twice: Blender also lists the evaluated mesh of a curve,
+        # text or metaball as an instance of it.
+        assert fit_input.evaluated_face_count(bpy.context, obj) == len(converted.polygons)
+        mesh = fit_input.source_mesh(bpy.context, obj)
+        assert len(mesh.faces) == len(triangles)
+        assert triangle_area(mesh.vertices, mesh.faces) == pytest.approx(area, rel=1e-9)
+        # No face twice: each triangle's corners, as positions, are those of no other.
+        corners = np.sort(np.round(mesh.vertices[mesh.faces], 6).view("f8,f8,f8"), axis=1)
+        assert len(np.unique(corners, axis=0)) == len(mesh.faces)
+        copy = fit_input.evaluated_mesh(bpy.context, obj, "copy")  # the contact sheet's
+        assert len(copy.polygons) == len(converted.polygons)
+        assert len(copy.vertices) == len(converted.vertices)
+        assert np.allclose(mesh_triangles(copy)[0], vertices, atol=0)  # in its own frame
+        bpy.data.meshes.remove(copy)
+
+
+def _instancer(name: str, build) -> bpy.types.GeometryNodeTree:
+    """A geometry-nodes group whose output ``build(tree, group_input)`` makes."""
+    tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    group_in, group_out = tree.nodes.new("NodeGroupInput"), tree.nodes.new("NodeGroupOutput")
+    tree.links.new(build(tree, group_in.outputs[0]), group_out.inputs[0])
+    return tree
+
+
+def test_instances_of_particles_collections_and_curves_are_fitted_once(addon, blank_scene):
+    fit_input = addon.addon.source
+    faces = fit_input.evaluated_face_count
+    # Particles shown as an object: the emitter's faces and each particle's copy.
+    emitter, instanced = cube("Emitter"), cube("Instanced")
+    instanced.location = (20.0, 0.0, 0.0)  # listed itself too, but as its own object
+    settings = emitter.modifiers.new("particles", "PARTICLE_SYSTEM").particle_system.settings
+    settings.count, settings.frame_start, settings.frame_end = 3, 1, 1
+    settings.render_type, settings.instance_object = "OBJECT", instanced
+    # A collection instanced by geometry nodes (Collection Info), joined to the object.
+    props = bpy.data.collections.new("Props")
+    monkey("Prop", props)
+
+    def join_collection(tree, geometry):
+        info = tree.nodes.new("GeometryNodeCollectionInfo")
+        info.inputs["Collection"].default_value = props
+        join = tree.nodes.new("GeometryNodeJoinGeometry")
+        tree.links.new(geometry, join.inputs[0])
+        tree.links.new(info.outputs[0], join.inputs[0])
+        return join.outputs[0]
+
+    collected = cube("Collected")
+    collected.modifiers.new("props", "NODES").node_group = _instancer("props", join_collection)
+
+    # A curve whose geometry nodes put it on a 3x3 grid: only instances, no mesh of its own.
+    def on_grid(tree, geometry):
+        grid = tree.nodes.new("GeometryNodeMeshGrid")
+        on_points = tree.nodes.new("GeometryNodeInstanceOnPoints")
+        tree.links.new(grid.outputs["Mesh"], on_points.inputs["Points"])
+        tree.links.new(geometry, on_points.inputs["Instance"])
+        return on_points.outputs["Instances"]
+
+    tube = bpy.data.objects.new("Tube", curve_with_depth("Tube"))
+    bpy.context.scene.collection.objects.link(tube)
+    bpy.context.view_layer.update()
+    tube_faces = faces(bpy.context, tube)
+    tube.modifiers.new("grid", "NODES").node_group = _instancer("grid", on_grid)
+    bpy.context.scene.frame_set(1)
+    assert faces(bpy.context, emitter) == 6 + 3 * 6
+    assert faces(bpy.context, collected) == 6 + len(props.objects["Prop"].data.polygons)
+    # Before, reading the curve's own mesh, which it has none of, raised AttributeError.
+    assert faces(bpy.context, tube) == 9 * tube_faces
+    assert len(fit_input.source_mesh(bpy.context, tube).faces) >= 9 * tube_faces
 
 
 def test_modifiers_hidden_in_edit_mode_refuse_the_fit_and_are_named(addon, blank_scene):
