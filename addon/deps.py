@@ -14,13 +14,17 @@ import shutil
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import bpy
 
 from ..core.errors import UserError
+
+T = TypeVar("T")
 
 # The extension's own package ("bl_ext.<repo>.curriculum_sdf" once installed); this module
 # lives one level below it.
@@ -165,16 +169,17 @@ class Status:
 
 
 CHECKING = "Checking the Python for training…"
-_status_cache: dict[tuple[str, str], Status] = {}
-_probes: dict[tuple[str, str], Future[Status]] = {}  # status answers still to come
-_devices_cache: dict[tuple[str, str], list[str]] = {}  # torch_devices' answers
+CHECKING_CUDA = "Checking whether the torch of the Python for training sees CUDA…"
+# The answers per interpreter (_cache_key), each found in a thread: a future that is done is
+# the cached answer, one that is not is still to come.
+_statuses: dict[tuple[str, str], Future[Status]] = {}
+_devices: dict[tuple[str, str], Future[list[str]]] = {}
 
 
 def forget_status() -> None:
     """Drop cached answers after the interpreter or the installed packages changed."""
-    _status_cache.clear()
-    _probes.clear()  # a probe still running answers for what was
-    _devices_cache.clear()
+    _statuses.clear()  # a probe still running answers for what was
+    _devices.clear()
 
 
 def status(wait: bool | None = None) -> Status:
@@ -190,18 +195,10 @@ def status(wait: bool | None = None) -> Status:
         python = training_python()
     except UserError as exc:
         return Status("", (), str(exc))
-    key = _cache_key(python)
-    if key in _status_cache:
-        return _status_cache[key]
-    if key not in _probes:
-        _probes[key] = _probe_in_thread(python, _hint(python))
-    if not (_probes[key].done() or (waits() if wait is None else wait)):
-        if not bpy.app.timers.is_registered(_redraw_when_answered):
-            bpy.app.timers.register(_redraw_when_answered, first_interval=0.2,
-                                    persistent=True)
+    answer = _asked(_statuses, python, _probe_missing, python, _hint(python))
+    if not _answered(answer, wait):
         return Status(python.executable, (), CHECKING, checking=True)
-    _status_cache[key] = _probes.pop(key).result()
-    return _status_cache[key]
+    return answer.result()
 
 
 def waits() -> bool:
@@ -210,25 +207,41 @@ def waits() -> bool:
     return bpy.app.background
 
 
-def _probe_in_thread(python: TrainingPython, hint: str) -> Future[Status]:
-    """:func:`_probe_missing` in a thread of its own (it touches no bpy). A daemon: one
-    waiting for a Python that hangs must not hold up Blender's exit."""
-    answer: Future[Status] = Future()
+def _asked(answers: dict[tuple[str, str], Future[T]], python: TrainingPython,
+           probe: Callable[..., T], *args: object) -> Future[T]:
+    """``answers``' future for ``python``, asked of ``probe(*args)`` in a thread if it is
+    not yet (the probe touches no bpy). A daemon thread: one waiting for a Python that
+    hangs must not hold up Blender's exit."""
+    key = _cache_key(python)
+    if key in answers:
+        return answers[key]
+    answer: Future[T] = Future()
 
-    def probe() -> None:
+    def run() -> None:
         try:
-            answer.set_result(_probe_missing(python, hint))
-        except BaseException as exc:  # a bug: raised where the answer is read, not lost here
+            answer.set_result(probe(*args))
+        except BaseException as exc:  # a UserError, or a bug: raised where it is read
             answer.set_exception(exc)
 
-    threading.Thread(target=probe, name="curriculum-sdf python check", daemon=True).start()
+    threading.Thread(target=run, name="curriculum-sdf python check", daemon=True).start()
+    answers[key] = answer
     return answer
+
+
+def _answered(answer: Future, wait: bool | None) -> bool:
+    """Whether ``answer`` may be read now: it is in, or ``wait`` (default: :func:`waits`)
+    says to wait for it. If not, the windows are redrawn once it is in."""
+    if answer.done() or (waits() if wait is None else wait):
+        return True
+    if not bpy.app.timers.is_registered(_redraw_when_answered):
+        bpy.app.timers.register(_redraw_when_answered, first_interval=0.2, persistent=True)
+    return False
 
 
 def _redraw_when_answered() -> float | None:
     """bpy.app.timers callback: once every probe has answered, redraw, so that the Fit
     button and the panels show the answer instead of CHECKING."""
-    if any(not probe.done() for probe in _probes.values()):
+    if any(not answer.done() for answer in (*_statuses.values(), *_devices.values())):
         return 0.2
     redraw()
     return None
@@ -303,22 +316,30 @@ def describe_check(stdout: str) -> str:
     return f"torch {info['torch']}; devices: {', '.join(info['devices'])}"
 
 
-def torch_devices(python: TrainingPython) -> list[str]:
-    """The devices the training Python's torch can use ("cpu", "cuda:0 <name>", …).
-
-    The first answer for an interpreter blocks while it imports torch (seconds); it is
-    cached until the interpreter or its packages change (:func:`forget_status`).
-    """
-    key = _cache_key(python)
-    if key not in _devices_cache:
-        _devices_cache[key] = _probe_devices(python)
-    return list(_devices_cache[key])
-
-
-def has_cuda(python: TrainingPython) -> bool:
+def has_cuda(python: TrainingPython, wait: bool | None = None) -> bool | None:
     """Whether the training Python's torch sees a CUDA device: a fit asking for one is
-    refused before anything is made, not by the worker after seconds."""
-    return any(d.startswith("cuda") for d in torch_devices(python))
+    refused before anything is made, not by the worker after seconds.
+
+    The first answer for an interpreter comes from a subprocess that imports torch
+    (seconds; up to TORCH_PROBE_SECONDS): found in a thread as :func:`status`'s is, None
+    until it is in unless ``wait`` (default: :func:`waits`) waits for it. The answer, or
+    the UserError of a Python whose torch cannot say, is kept until the interpreter or its
+    packages change (:func:`forget_status`; Check asks again).
+    """
+    answer = _devices_answer(python)
+    if not _answered(answer, wait):
+        return None
+    return any(d.startswith("cuda") for d in answer.result())
+
+
+def checking_cuda(python: TrainingPython) -> bool:
+    """Whether :func:`has_cuda`'s answer for ``python`` is still to come; asking starts it."""
+    return not _answered(_devices_answer(python), wait=False)
+
+
+def _devices_answer(python: TrainingPython) -> Future[list[str]]:
+    """The devices ``python``'s torch can use ("cpu", "cuda:0 <name>", …), to come."""
+    return _asked(_devices, python, _probe_devices, python)
 
 
 def _probe_devices(python: TrainingPython) -> list[str]:

@@ -194,15 +194,22 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     check_resolution("final resolution", resolution)
     check_resolution("preview resolution", stage_resolution)
     mesh = source_mesh(context, source)
-    device = settings.device if device == "SETTINGS" else device
-    # Last: the first answer takes seconds (the training Python imports torch). The worker
-    # would refuse it too, but after seconds, in its command line's words, with a job folder.
+    device = fit_device(context, device)
+    # Last: the first answer takes seconds (the training Python imports torch), which a
+    # Fit pressed in the interface waited for as a modal, and a script's call waits for
+    # here. The worker would refuse it too, but after seconds, in its command line's
+    # words, with a job folder.
     python = deps.training_python()
-    if device == "CUDA" and not deps.has_cuda(python):
+    if device == "CUDA" and not deps.has_cuda(python, wait=True):
         raise UserError(f"Device is CUDA, but the torch of {python.executable} sees no CUDA "
                         "device; set Device to CPU or Auto")
     return FitPlan(loaded.source, steps_scale, stage_resolution, resolution, device,
                    settings.seed if seed < 0 else seed, mesh, folder, content, overwrite)
+
+
+def fit_device(context: bpy.types.Context, device: str) -> str:
+    """The device a fit uses: ``device``, or the scene's for "SETTINGS"."""
+    return context.scene.curriculum_sdf.device if device == "SETTINGS" else device
 
 
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
@@ -380,18 +387,37 @@ class _JobOperator:
 
 # How often a Fit pressed while the training Python is being checked looks for the answer.
 CHECK_WAIT_SECONDS = 0.1
-WAITING_FOR_CHECK = f"{deps.CHECKING} Fit starts once it answers (Esc cancels)"
+# The sources (session_uid) that a Fit pressed waits to fit until a check answers: a second
+# press is refused (poll) rather than waiting too and then failing as "already fitting".
+waiting_fits: set[int] = set()
 
 
-def waits_for_check(context: bpy.types.Context) -> bool:
-    """Whether Fit, pressed now, waits for the training Python's check as a modal.
+def awaited_check(context: bpy.types.Context, device: str) -> str:
+    """What Fit, pressed now to fit on ``device`` ("SETTINGS": the scene's), waits for as a
+    modal: deps.CHECKING (the training Python) or deps.CHECKING_CUDA (whether its torch sees
+    CUDA, which imports torch: seconds), or "" when it can fit or refuse at once.
 
     In execute it would freeze Blender until the answer, up to deps.PROBE_SECONDS for a
-    Python that hangs. Only the interface (invoke, with a window) waits so: a script's call
-    (execute) and background Blender wait in execute, since their next line expects the fit
-    to be running, and they have nothing to draw meanwhile.
+    Python that hangs and deps.TORCH_PROBE_SECONDS for its torch. Only the interface
+    (invoke, with a window) waits so: a script's call (execute) and background Blender wait
+    in execute, since their next line expects the fit to be running, and they have nothing
+    to draw meanwhile.
     """
-    return context.window is not None and deps.status().checking
+    if context.window is None:
+        return ""
+    status = deps.status()
+    if status.checking:
+        return deps.CHECKING
+    # Only a Python that runs is asked about CUDA: of one that does not, Fit says so at once.
+    if (status.ok and fit_device(context, device) == "CUDA"
+            and deps.checking_cuda(deps.training_python())):
+        return deps.CHECKING_CUDA
+    return ""
+
+
+def waiting_line(awaited: str) -> str:
+    """The status bar's line while Fit waits for ``awaited`` (see :func:`awaited_check`)."""
+    return f"{awaited} Fit starts once it answers (Esc cancels)"
 
 
 class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
@@ -430,20 +456,27 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             return False
         # What execute() would refuse without reading the mesh: no object, a camera, a
         # result (fitting a fit is almost surely a slip), a result in Edit Mode.
-        problem = refusal(context.active_object)
+        active = context.active_object
+        problem = refusal(active)
         if problem:
             cls.poll_message_set(problem)
+            return False
+        if active.session_uid in waiting_fits:
+            cls.poll_message_set(f"Fit of {active.name} is waiting for the check of the Python "
+                                 "for training and starts once it answers (Esc cancels it)")
             return False
         return True
 
     def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
-        if not waits_for_check(context):
+        awaited = awaited_check(context, self.device)
+        if not awaited:
             return self.execute(context)
         self._source_uid = context.active_object.session_uid
+        waiting_fits.add(self._source_uid)
         wm = context.window_manager
         self._timer = wm.event_timer_add(CHECK_WAIT_SECONDS, window=context.window)
         wm.modal_handler_add(self)
-        context.workspace.status_text_set(WAITING_FOR_CHECK)
+        context.workspace.status_text_set(waiting_line(awaited))
         return {"RUNNING_MODAL"}
 
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
@@ -454,18 +487,27 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             self.report({"INFO"}, "Fit cancelled: the Python for training was still being "
                                   "checked")
             return {"CANCELLED"}
-        if event.type != "TIMER" or deps.status().checking:
+        if event.type != "TIMER":
             return {"PASS_THROUGH"}  # the fit starts on a tick, never on the user's input
-        context.workspace.status_text_set(None)
+        awaited = awaited_check(context, self.device)
+        if awaited:  # the Python's check may have answered, and CUDA's begun
+            context.workspace.status_text_set(waiting_line(awaited))
+            return {"PASS_THROUGH"}
+        self.end_wait(context)
         # The object active when Fit was pressed (gone: Fit says to select one).
         outcome = self.fit(context, results.find_by_uid(self._source_uid))
         if "RUNNING_MODAL" not in outcome:
             self.end_modal(context)
         return outcome
 
+    def end_wait(self, context: bpy.types.Context) -> None:
+        """The check answered, or the wait ends: its line goes, Fit may be pressed again."""
+        context.workspace.status_text_set(None)
+        waiting_fits.discard(self._source_uid)
+
     def end_modal(self, context: bpy.types.Context) -> None:
-        if not self._key:  # still waiting for the check: its line goes too
-            context.workspace.status_text_set(None)
+        if not self._key:  # still waiting for the check
+            self.end_wait(context)
         super().end_modal(context)
 
     def execute(self, context: bpy.types.Context) -> set[str]:

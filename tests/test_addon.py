@@ -24,7 +24,9 @@ import pytest
 from .addon_helpers import (
     StubLayout,
     activate,
+    capsule_metaball,
     cube,
+    curve_with_depth,
     draw_panel,
     fake_final,
     monkey,
@@ -32,6 +34,7 @@ from .addon_helpers import (
     result,
     set_training_python,
     source_vertices,
+    text_with_depth,
     tick_until,
 )
 from .conftest import ADDON_MODULE, TINY_STEPS
@@ -446,7 +449,7 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         assert bpy.ops.object.curriculum_sdf_fit.poll()
         # Pressed in the interface (invoke), Fit waits for the answer as a modal; a script's
         # call (execute) waits in execute.
-        assert operators.waits_for_check(bpy.context)
+        assert operators.awaited_check(bpy.context, "SETTINGS") == deps.CHECKING
         assert time.monotonic() - started < 0.5
         assert bpy.app.timers.is_registered(deps._redraw_when_answered)
         layout = StubLayout()
@@ -455,7 +458,8 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         expected = f"cannot run {hang} as Python: it did not answer within 1 s"
         assert deps.status(wait=True).problem == expected  # run_fit's, and Check's
         assert deps.status().problem == expected  # kept: asked once
-        assert not operators.waits_for_check(bpy.context)  # pressed now, Fit says it at once
+        # Pressed now, Fit says it at once; its torch is not asked about CUDA.
+        assert operators.awaited_check(bpy.context, "CUDA") == ""
         assert not bpy.ops.object.curriculum_sdf_fit.poll()
         with pytest.raises(RuntimeError, match=re.escape(expected)):
             bpy.ops.object.curriculum_sdf_fit()
@@ -463,6 +467,78 @@ def test_a_python_that_hangs_is_checked_without_freezing_and_said_to_time_out(
         set_training_python(addon, "")
         if bpy.app.timers.is_registered(deps._redraw_when_answered):
             bpy.app.timers.unregister(deps._redraw_when_answered)
+
+
+def test_fit_on_cuda_waits_for_torch_without_freezing_then_says_there_is_none(
+        addon, suzanne, tiny_preset, tmp_path, monkeypatch):
+    deps, operators = addon.addon.deps, addon.addon.operators
+    # A Python with every package (it says so at once) whose torch takes a second to import
+    # and sees no CUDA.
+    slow = tmp_path / "slow-torch.sh"
+    slow.write_text(textwrap.dedent("""\
+        #!/bin/sh
+        case "$2" in
+            *torch.cuda*) sleep 1; echo '{"torch": "2.0", "devices": ["cpu"]}' ;;
+            *) echo '[]' ;;
+        esac
+        """), encoding="utf-8")
+    slow.chmod(0o755)
+    monkeypatch.setattr(deps, "waits", lambda: False)  # Blender with a window
+    try:
+        set_training_python(addon, str(slow))
+        assert deps.status(wait=True).ok
+        started = time.monotonic()
+        # Pressed in the interface with Device CUDA, Fit waits as a modal for the answer,
+        # which comes in a thread: before, has_cuda imported torch right there, in Blender's
+        # main thread, freezing it for as long as that took (up to 300 s).
+        assert operators.awaited_check(bpy.context, "CUDA") == deps.CHECKING_CUDA
+        assert deps.has_cuda(deps.training_python(), wait=False) is None
+        assert operators.awaited_check(bpy.context, "SETTINGS") == ""  # the scene's Auto
+        bpy.context.scene.curriculum_sdf.device = "CUDA"
+        assert operators.awaited_check(bpy.context, "SETTINGS") == deps.CHECKING_CUDA
+        assert operators.awaited_check(bpy.context, "CPU") == ""
+        assert time.monotonic() - started < 0.5
+        assert bpy.app.timers.is_registered(deps._redraw_when_answered)
+        assert operators.waiting_line(deps.CHECKING_CUDA) == (
+            "Checking whether the torch of the Python for training sees CUDA… Fit starts once "
+            "it answers (Esc cancels)")
+        # A script's call waits in execute, and is refused in the panel's words.
+        with pytest.raises(RuntimeError, match=re.escape(
+                f"Device is CUDA, but the torch of {slow} sees no CUDA device; set Device to "
+                "CPU or Auto")):
+            bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset))
+        assert time.monotonic() - started >= 0.9
+        # Known now: a Fit pressed now is refused at once, without asking again.
+        assert operators.awaited_check(bpy.context, "CUDA") == ""
+        assert deps.has_cuda(deps.training_python(), wait=False) is False
+        assert not bpy.data.collections and not addon.addon.jobs.running()
+    finally:
+        set_training_python(addon, "")
+        if bpy.app.timers.is_registered(deps._redraw_when_answered):
+            bpy.app.timers.unregister(deps._redraw_when_answered)
+
+
+def test_fit_pressed_again_while_it_waits_for_the_check_is_refused_at_once(addon, suzanne):
+    operators = addon.addon.operators
+    assert bpy.ops.object.curriculum_sdf_fit.poll()
+    # What the first press's invoke records while it waits for the check (bpy as a module
+    # runs no modal operators: its INVOKE_DEFAULT calls execute).
+    operators.waiting_fits.add(suzanne.session_uid)
+    try:
+        # Before, the second press waited too, and then failed as "already fitting".
+        assert not bpy.ops.object.curriculum_sdf_fit.poll()
+        with pytest.raises(RuntimeError, match=re.escape(
+                "Fit of Suzanne is waiting for the check of the Python for training and "
+                "starts once it answers (Esc cancels it)")):
+            bpy.ops.object.curriculum_sdf_fit()
+        other = monkey("Other")
+        activate(other)  # another object's Fit is not held up by it
+        assert bpy.ops.object.curriculum_sdf_fit.poll()
+    finally:
+        operators.waiting_fits.discard(suzanne.session_uid)
+    activate(suzanne)
+    assert bpy.ops.object.curriculum_sdf_fit.poll()
+    assert not bpy.data.collections
 
 
 def test_check_reports_torch_and_devices_of_the_training_python(addon):
@@ -606,31 +682,7 @@ def test_contact_sheet_shows_a_sheared_source_and_its_stages_alike(addon, blank_
     assert np.allclose(shape(source), expected)  # the user's objects are as they were
 
 
-def _curve_with_depth(name: str) -> bpy.types.ID:
-    data = bpy.data.curves.new(name, "CURVE")
-    data.dimensions, data.bevel_depth = "3D", 0.3
-    spline = data.splines.new("BEZIER")
-    spline.bezier_points.add(1)
-    spline.bezier_points[1].co = (2.0, 0.5, 0.5)
-    for point in spline.bezier_points:
-        point.handle_left_type = point.handle_right_type = "AUTO"
-    return data
-
-
-def _text_with_depth(name: str) -> bpy.types.ID:
-    data = bpy.data.curves.new(name, "FONT")
-    data.body, data.extrude = "Hi", 0.2
-    return data
-
-
-def _capsule_metaball(name: str) -> bpy.types.ID:
-    data = bpy.data.metaballs.new(name)
-    element = data.elements.new(type="CAPSULE")
-    element.radius, element.size_x = 0.6, 1.0
-    return data
-
-
-@pytest.mark.parametrize("make_data", [_curve_with_depth, _text_with_depth, _capsule_metaball],
+@pytest.mark.parametrize("make_data", [curve_with_depth, text_with_depth, capsule_metaball],
                          ids=["curve", "text", "metaball"])
 def test_contact_sheet_shows_a_sheared_curve_text_or_metaball_as_in_the_viewport(
         addon, blank_scene, make_data):
@@ -665,9 +717,7 @@ def test_contact_sheet_shows_a_sheared_curve_text_or_metaball_as_in_the_viewport
         return world - (world.min(0) + world.max(0)) / 2
 
     def alike(a: np.ndarray, b: np.ndarray) -> bool:
-        """Every vertex of each has one of the other within 1e-4: as sets, since a mesh
-        made from a curve, text or metaball may hold a vertex twice (Blender lists its
-        evaluated mesh as an instance of it too)."""
+        """Every vertex of each has one of the other within 1e-4 (in any order)."""
         gaps = np.linalg.norm(a[:, None] - b[None], axis=2)
         return max(gaps.min(0).max(), gaps.min(1).max()) < 1e-4
 
@@ -684,7 +734,9 @@ def test_contact_sheet_shows_a_sheared_curve_text_or_metaball_as_in_the_viewport
         copy = next(o for o in scene.objects
                     if tuple(o.color) == pytest.approx(contact_sheet.SOURCE_COLOR))
         # Before, the copy was a curve, text or metaball object: the shear was lost.
-        assert alike(shape(copy, scene.view_layers[0].depsgraph), expected)
+        copied = shape(copy, scene.view_layers[0].depsgraph)
+        assert alike(copied, expected)
+        assert len(copied) == len(expected)  # each vertex once, not also as an instance
     finally:
         contact_sheet._remove(scene, made)
         bpy.data.objects.remove(source)
