@@ -194,37 +194,46 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
+    import time
+
     from .device import (
         check_device_name,
         emulated_bf16_warning,
         resolve_device,
         resolve_precision,
     )
-    from .fileutil import check_output_file
+    from .fileutil import check_extract_target, check_output_file
     from .schedule import check_resolution
 
-    check_resolution("--resolution", args.resolution)
+    if args.resolution is not None:
+        check_resolution("--resolution", args.resolution)
     check_device_name(args.device)
-    check_output_file(Path(args.out), ".ply", Path(args.model), overwrite=args.overwrite)
+    out, model_path = Path(args.out), Path(args.model)
+    check_output_file(out, ".ply", model_path, overwrite=args.overwrite)
+    check_extract_target(out, model_path)
 
     from .extraction import extract_surface
     from .modelfile import load_model
     from .network import sdf_field
-    from .ply import write_ply
+    from .pipeline import write_extraction
 
     device = resolve_device(args.device)
-    model = load_model(args.model, device)
+    model = load_model(model_path, device)
+    resolution = args.resolution or model.schedule.extraction.final_resolution
     # The fit's own number format by default, so the same resolution gives the same mesh.
     precision = resolve_precision(args.precision or model.precision, device)
     slow = emulated_bf16_warning(precision, device)
     if slow:
         emit({"event": "warning", "message": slow})
+    t0 = time.perf_counter()
     surface = extract_surface(sdf_field(model.net, model.active_layers, device, precision),
-                              args.resolution, device=device)
+                              resolution, device=device)
     if surface is None:
         raise UserError(f"{args.model}: the field has no surface (no zero crossing)")
-    write_ply(args.out, model.normalization.from_unit(surface.vertices), surface.faces)
-    print(f"{len(surface.faces):,} faces at {args.resolution}^3 → {args.out}", file=sys.stderr)
+    described = write_extraction(out, model_path, surface, model.normalization, resolution,
+                                 time.perf_counter() - t0, precision)
+    also = f" (and {out.parent / 'report.json'}'s final entry)" if described else ""
+    print(f"{len(surface.faces):,} faces at {resolution}^3 → {out}{also}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -323,8 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     extract = sub.add_parser("extract", help="mesh a saved model again")
     extract.add_argument("model", help="a fit's model.pt")
-    extract.add_argument("--resolution", type=int, default=256,
-                         help="grid points per axis (default: 256)")
+    extract.add_argument("--resolution", type=int,
+                         help="grid points per axis (default: the fit's final resolution)")
     extract.add_argument("--device", default="auto", help="auto, cpu or cuda")
     extract.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                          help="number format (default: the one the fit used)")

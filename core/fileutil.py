@@ -20,7 +20,8 @@ from .errors import UserError
 # Only on Windows, whose locks need a file (see hold_folder).
 LOCK_NAME = ".curriculum-sdf.lock"
 # What a fit writes into its folder; nothing else there is its to replace or delete.
-FIT_MESHES = ("final.ply", "stage_*.ply")
+FINAL_MESH = "final.ply"
+FIT_MESHES = (FINAL_MESH, "stage_*.ply")
 FIT_OUTPUTS = ("report.json", "model.pt", *FIT_MESHES)
 
 
@@ -66,8 +67,9 @@ def remove_temporaries(folder: str | os.PathLike, names: tuple[str, ...] = ("*",
 
 
 @contextmanager
-def hold_folder(folder: Path) -> Iterator[int | None]:
-    """Keep ``folder`` to this process while the block runs: a second writer is refused.
+def hold_folder(folder: Path, option: str = "folder") -> Iterator[int | None]:
+    """Keep ``folder`` to this process while the block runs: a second writer is refused
+    (``option`` names where the user chooses another, as for :func:`folder_busy`).
 
     Two fits into one folder would interleave their meshes and delete each other's
     temporaries. The lock is the operating system's, so a killed holder releases it. On
@@ -75,40 +77,58 @@ def hold_folder(folder: Path) -> Iterator[int | None]:
     writes there next (``handed_lock_env``), so that no other fit takes the folder between
     the two; elsewhere None.
     """
+    handed = _handed_lock(folder)
+    if handed is not None:
+        del os.environ[LOCK_FD_VARIABLE]  # taken once: it closes with this block
+    with ExitStack() as held:
+        try:
+            fd = held.enter_context(_locked(folder, handed))
+        except BlockingIOError:
+            raise folder_busy(folder, option) from None
+        identity = _identity(folder)
+        _held_here.add(identity)
+        held.callback(_held_here.discard, identity)
+        yield fd
+
+
+@contextmanager
+def _locked(folder: Path, handed: int | None = None, make: bool = True) -> Iterator[int | None]:
+    """Lock ``folder`` for the block without waiting; BlockingIOError while another process
+    holds it. Yields the locked descriptor on POSIX (``handed``, where given), else None.
+    ``make``: whether Windows may create its lock file; without one no fit holds the folder.
+    """
     if os.name == "nt":
         import msvcrt
 
         # Windows locks byte ranges of files, not folders. The file stays (deleting it would
         # let a third writer lock a new one while the second holds the old), and
         # check_output_dir does not count it as content.
-        handle = open(folder / LOCK_NAME, "a+b")
         try:
-            handle.seek(0)
-            msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
-        except OSError:
-            handle.close()
-            raise folder_busy(folder) from None
-        try:
+            handle = open(folder / LOCK_NAME, "a+b" if make else "r+b")
+        except FileNotFoundError:
+            if make:
+                raise
             yield None
-        finally:
+            return
+        with handle:
             handle.seek(0)
-            # Unlocked before closing: Windows may release a lock left to close() late.
-            msvcrt.locking(handle.fileno(), msvcrt.LK_UNLCK, 1)
-            handle.close()
+            try:
+                msvcrt.locking(handle.fileno(), msvcrt.LK_NBLCK, 1)
+            except OSError:
+                raise BlockingIOError(errno.EAGAIN, "locked", str(folder)) from None
+            try:
+                yield None
+            finally:
+                handle.seek(0)
+                # Unlocked before closing: Windows may release a lock left to close() late.
+                msvcrt.locking(handle.fileno(), msvcrt.LK_UNLCK, 1)
         return
     import fcntl
 
-    fd = _handed_lock(folder)
-    if fd is None:
-        fd = os.open(folder, os.O_RDONLY)
-    else:
-        del os.environ[LOCK_FD_VARIABLE]  # taken once: it closes with this block
+    fd = os.open(folder, os.O_RDONLY) if handed is None else handed
     try:
-        try:
-            # On a handed descriptor this succeeds: the lock is already this descriptor's.
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise folder_busy(folder) from None
+        # On a handed descriptor this succeeds: the lock is already this descriptor's.
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         yield fd
     finally:
         os.close(fd)  # which releases the lock
@@ -145,6 +165,15 @@ def remove_if_empty(folder: Path) -> None:
 
 # The environment variable that tells a child which inherited descriptor holds its folder.
 LOCK_FD_VARIABLE = "CURRICULUM_SDF_LOCK_FD"
+# The folders this process holds (hold_folder), by _identity: its own locks are no other
+# fit's, though a trial lock would find them taken.
+_held_here: set[tuple[int, int]] = set()
+
+
+def _identity(folder: Path | int) -> tuple[int, int]:
+    """The device and inode of ``folder`` (a path, or an open descriptor of it)."""
+    found = os.fstat(folder) if isinstance(folder, int) else os.stat(folder)
+    return found.st_dev, found.st_ino
 
 
 def handed_lock_env(fd: int | None) -> dict[str, str]:
@@ -156,49 +185,39 @@ def handed_lock_env(fd: int | None) -> dict[str, str]:
 def _handed_lock(folder: Path) -> int | None:
     """The descriptor the parent handed over (``handed_lock_env``), locked on ``folder``."""
     text = os.environ.get(LOCK_FD_VARIABLE)
-    if text is None:
+    if text is None or os.name == "nt":  # Windows cannot hand a lock over
         return None
     try:
         fd = int(text)
-        held, here = os.fstat(fd), os.stat(folder)
+        handed = _identity(fd) == _identity(folder)
     except (ValueError, OSError):
         return None
     # Another folder's (a parent's mistake): it stays held until this process ends.
-    return fd if (held.st_dev, held.st_ino) == (here.st_dev, here.st_ino) else None
+    return fd if handed else None
 
 
 def check_not_held(folder: Path, option: str = "folder") -> None:
-    """Refuse ``folder`` while another fit holds it (``hold_folder``), asked without taking
-    it: before its other checks, whose advice (--overwrite) would be wrong for it. Not for a
-    process that holds it itself, which would find its own lock.
-    """
+    """Refuse ``folder`` while another process holds it (``hold_folder``), asked without
+    taking it: before its other checks, whose advice (--overwrite) would be wrong for it."""
     if _held_elsewhere(folder):
         raise folder_busy(folder, option)
 
 
 def _held_elsewhere(folder: Path) -> bool:
-    """Only where the lock is the folder's own (POSIX); a lock its parent handed this process
-    is its own. On Windows the lock is taken, and refused, when the fit begins."""
+    """Whether another process holds ``folder`` (``hold_folder``), asked with a trial lock
+    that goes at once. This process's own locks, taken or handed to it, are not another's."""
     try:
-        if os.name == "nt" or not folder.is_dir():
+        if (not folder.is_dir() or _identity(folder) in _held_here
+                or _handed_lock(folder) is not None):
             return False
-    except OSError:
-        return False  # a path the system refuses (a name too long): the checks after say so
-    import fcntl
-
-    if _handed_lock(folder) is not None:
-        return False
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return False  # cannot be asked: the fit's own lock will answer
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with _locked(folder, make=False):
+            return False
     except BlockingIOError:
         return True
-    finally:
-        os.close(fd)  # and the trial lock with it
-    return False
+    except OSError:
+        # A path the system refuses (a name too long), or a folder that cannot be opened:
+        # the checks after, or the fit's own lock, will answer.
+        return False
 
 
 def folder_busy(folder: Path, option: str = "folder") -> UserError:
@@ -206,6 +225,92 @@ def folder_busy(folder: Path, option: str = "folder") -> UserError:
     user chooses another (the add-on's Output Folder)."""
     return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
                      f"choose another {option}")
+
+
+# What a report.json says of a fit that is no longer running but never said how it ended
+# (killed by SIGKILL, a crash or a power cut): see fit_status.
+INTERRUPTED = "interrupted"
+
+
+def read_report(folder: Path) -> dict | None:
+    """``folder``'s report.json as the fit wrote it; None where there is none, or it is not a
+    fit's (not JSON, not an object)."""
+    try:
+        report = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return report if isinstance(report, dict) else None
+
+
+def fit_status(folder: Path) -> str | None:
+    """The status of the fit in ``folder`` as it stands now: its report's (None without one),
+    but ``interrupted`` where the report says ``running`` while no process holds the folder.
+
+    A fit holds its folder for as long as it runs, and the lock goes with the process, so a
+    fit killed before it could record its end is told from a live one by the lock alone. (A
+    process that holds the folder itself is not the fit that wrote the report: the fit
+    never asks.)
+    """
+    # The lock first: a fit that ends in between has written its end before letting go, and
+    # one that starts in between writes its report only after sampling.
+    held = _held_elsewhere(folder)
+    report = read_report(folder)
+    status = None if report is None else report.get("status")
+    return INTERRUPTED if status == "running" and not held else status
+
+
+def check_extract_target(out: Path, model: Path) -> None:
+    """Refuse to mesh ``model`` into ``out`` where that would make a fit's report wrong:
+    ``out`` in a folder a fit is writing to, under a name its meshes have, or a mesh that the
+    report in ``out``'s folder describes as something else (see ``pipeline.write_extraction``).
+    Asked before the work; the write asks again, holding the folder."""
+    if named_like_fit_mesh(out):
+        check_not_held(out.parent, "--out")
+        extract_target_role(read_report(out.parent), out, model)
+
+
+def named_like_fit_mesh(path: Path) -> bool:
+    """Whether ``path`` has the name of a mesh a fit writes (final.ply, stage_N.ply)."""
+    # In any case: a disk that ignores case takes FINAL.PLY for final.ply.
+    return is_fit_output(path.name.lower(), FIT_MESHES)
+
+
+def is_report_mesh(out: Path, name: object) -> bool:
+    """Whether the mesh ``name`` of the report in ``out``'s folder is the file ``out``: the
+    same name, or one that differs only in case on a disk that ignores it. (Not any link to
+    it: writing ``out`` replaces the name, not the file it leads to.)"""
+    if not isinstance(name, str) or not is_fit_output(name, FIT_MESHES):
+        return False
+    there = out.parent / name
+    return name == out.name or (name.lower() == out.name.lower() and out.exists()
+                                and there.exists() and os.path.samefile(out, there))
+
+
+def extract_target_role(report: dict | None, out: Path, model: Path) -> str | None:
+    """What ``report`` (of ``out``'s folder) says ``out`` is, where ``model`` may be meshed
+    into it: "final", one of the "earlier" meshes, or None (not one of its files). Refuses a
+    stage's mesh, and the final mesh from another model than the fit's."""
+    folder = out.parent
+    try:
+        entry = report.get("final")
+        # A final field without a surface wrote no mesh: extract may write the one it lacks.
+        final = entry is not None and is_report_mesh(out, entry.get("mesh") or FINAL_MESH)
+        stages = [row for row in report.get("stages", []) if is_report_mesh(out, row.get("mesh"))]
+        earlier = any(is_report_mesh(out, name) for name in report.get("earlier_meshes", []))
+    except (AttributeError, TypeError):
+        return None  # no report, or not a fit's: it describes nothing
+    if final:
+        own = folder / "model.pt"
+        if not (own.exists() and os.path.samefile(model, own)):
+            raise UserError(f"{out}: is the final mesh of the fit in {folder} (its report.json "
+                            f"describes it), and {model} is not that fit's model; extract "
+                            f"{own} onto it, or choose another --out")
+        return "final"
+    if stages:
+        raise UserError(f"{out}: is the mesh of stage {stages[0].get('index')} of the fit in "
+                        f"{folder} (its report.json describes it), and extract meshes the "
+                        "model's final field; choose another --out")
+    return "earlier" if earlier else None
 
 
 def _umask() -> int:
@@ -260,7 +365,12 @@ def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--ou
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
     if not overwrite and folder_content(out_dir):  # listed only when it matters
-        raise UserError(f"{out_dir}: already holds files (an earlier fit?); "
+        status = fit_status(out_dir)
+        what = ("a fit that was interrupted: its report.json says running, but no process "
+                "is writing there" if status == INTERRUPTED else
+                f"a {status} fit" if status in ("complete", "cancelled", "failed") else
+                "an earlier fit?")
+        raise UserError(f"{out_dir}: already holds files ({what}); "
                         f"choose another {option} or pass --overwrite")
     check_writable(out_dir)
 
@@ -304,7 +414,7 @@ def check_output_file(path: Path, suffix: str, *inputs: Path, overwrite: bool = 
         if path.exists() and source.exists() and os.path.samefile(path, source):
             raise UserError(f"{path}: is the input file; choose another output")
     if path.exists() and not overwrite:
-        # A fit's own final.ply, say, whose report.json would then describe another mesh.
+        # A fit's own final.ply, say: the result of a long fit, not to be lost by a typo.
         raise UserError(f"{path}: already exists; choose another --out or pass --overwrite")
 
 

@@ -8,7 +8,6 @@ a ``status``, so an interrupted fit leaves a consistent folder that says how far
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -17,13 +16,19 @@ import numpy as np
 
 from .device import resolve_device
 from .errors import UserError, is_stop
-from .extraction import extract_surface
+from .extraction import Surface, extract_surface
 from .fileutil import (
+    FINAL_MESH,
     FIT_MESHES,
     FIT_OUTPUTS,
     check_output_dir,
+    extract_target_role,
+    hold_folder,
     hold_folder_when_made,
     is_fit_output,
+    is_report_mesh,
+    named_like_fit_mesh,
+    read_report,
     remove_temporaries,
     write_json,
 )
@@ -143,7 +148,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        "no_surface": row["mesh"] is None,
                        **public, "mesh": _abs(out_dir, row["mesh"])}
 
-            final = _extract(trainer, final_res, reference, norm, out_dir / "final.ply", seed)
+            final = _extract(trainer, final_res, reference, norm, out_dir / FINAL_MESH, seed)
             if final["open_at_grid_bounds"]:
                 yield {"event": "warning", "message": OPEN_AT_BOUNDS}
             save_model(out_dir / "model.pt", trainer.net, schedule, norm,
@@ -187,11 +192,11 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
 
     Only those are removed once this fit completes: a user's own files in the folder stay.
     """
+    earlier = read_report(out_dir)
     try:
-        earlier = json.loads((out_dir / "report.json").read_text(encoding="utf-8"))
         rows = [*earlier.get("stages", []), earlier.get("final") or {}]
         names = {row.get("mesh") for row in rows} | set(earlier.get("earlier_meshes", []))
-    except (OSError, ValueError, AttributeError, TypeError):
+    except (AttributeError, TypeError):
         return set()  # no report, or not ours: nothing here is known to be a fit's
     # A name is trusted only in the shape a fit gives it: a report cannot point elsewhere.
     return {name for name in names if isinstance(name, str) and is_fit_output(name, FIT_MESHES)}
@@ -233,15 +238,59 @@ def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normaliza
     """Mesh the current field, write it in the input's coordinates, and measure it."""
     t0 = time.perf_counter()
     surface = extract_surface(trainer.field(), resolution, device=trainer.device)
-    seconds = time.perf_counter() - t0
+    row = mesh_row(surface, resolution, time.perf_counter() - t0, path.name)
+    if surface is None:
+        return row
+    write_ply(path, norm.from_unit(surface.vertices), surface.faces)
+    metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
+    row |= {key: float(value) for key, value in metrics.items()}
+    return row
+
+
+def mesh_row(surface: Surface | None, resolution: int, seconds: float, name: str) -> dict:
+    """What a report says of ``surface`` (None: no zero level) meshed at ``resolution`` into
+    the file ``name``. Its metrics, which need the input mesh, are left None."""
     row = {"resolution": resolution, "extract_seconds": seconds, "vertices": 0, "faces": 0,
            "chamfer_x1e3": None, "mesh_accuracy": None, "emd": None, "mesh": None,
            "open_at_grid_bounds": False}
-    if surface is None:
-        return row
-    row["open_at_grid_bounds"] = surface.reaches_grid_bounds()
-    write_ply(path, norm.from_unit(surface.vertices), surface.faces)
-    metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
-    row |= {"vertices": len(surface.vertices), "faces": len(surface.faces), "mesh": path.name,
-            **{key: float(value) for key, value in metrics.items()}}
+    if surface is not None:
+        row |= {"vertices": len(surface.vertices), "faces": len(surface.faces), "mesh": name,
+                "open_at_grid_bounds": surface.reaches_grid_bounds()}
     return row
+
+
+def write_extraction(out: Path, model: Path, surface: Surface, normalization: Normalization,
+                     resolution: int, seconds: float, precision: str) -> bool:
+    """Write ``surface``, meshed from ``model``, to ``out`` in the input's coordinates, and
+    keep the report in its folder true to the folder's meshes. Returns whether the report's
+    ``final`` now describes ``out``.
+
+    Onto the fit's own final mesh (from its own model.pt) ``final`` is replaced by this
+    mesh's entry, marked ``re_extracted``, its metrics None (the folder has no input mesh to
+    measure against); the fit's own entry is kept as ``fitted_final``. Onto one of the
+    ``earlier_meshes`` that name leaves the list, so a later fit does not delete it as an
+    earlier fit's. A stage's mesh, or the final mesh from another model, is refused.
+    """
+    vertices = normalization.from_unit(surface.vertices)
+    folder = out.parent
+    if not (named_like_fit_mesh(out) and (folder / "report.json").exists()):
+        write_ply(out, vertices, surface.faces)
+        return False
+    with hold_folder(folder, "--out"):
+        # Read again now that no fit can write here: one may have ended into it meanwhile.
+        report = read_report(folder)
+        role = extract_target_role(report, out, model)
+        write_ply(out, vertices, surface.faces)
+        if role == "final":
+            final = report["final"]
+            report["fitted_final"] = report.get("fitted_final") or {
+                key: value for key, value in final.items() if key != "mesh"}
+            name = final.get("mesh") or FINAL_MESH
+            report["final"] = {**mesh_row(surface, resolution, seconds, name),
+                               "precision": precision, "re_extracted": True}
+        elif role == "earlier":
+            report["earlier_meshes"] = [name for name in report["earlier_meshes"]
+                                        if not is_report_mesh(out, name)]
+        if role is not None:
+            write_json(folder / "report.json", report)
+    return role == "final"

@@ -1,5 +1,5 @@
-"""Binary PLY read/write for triangle meshes with numpy only, and a reader of any PLY file
-for those that trimesh cannot read.
+"""PLY files with numpy only: binary triangle meshes written, and any PLY file read (this
+tool's own, and those that trimesh cannot read).
 
 Lives apart from ``mesh`` because the Blender add-on reads the worker's stage meshes with it,
 inside Blender's Python where trimesh is not installed.
@@ -45,32 +45,9 @@ def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) 
 
 
 def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PLY written by :func:`write_ply`; returns float64 vertices, int64 faces."""
-    data = Path(path).read_bytes()
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply\n") or end < 0:
-        raise UserError(f"{path}: not a PLY file")
-    header = data[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in header:
-        raise UserError(f"{path}: only binary little-endian PLY files from this tool are read")
-    counts = {line.split()[1]: int(line.split()[2])
-              for line in header if line.startswith("element")}
-    n_vertices, n_faces = counts.get("vertex", 0), counts.get("face", 0)
-    kinds = {line.split()[1] for line in header if line.startswith("property")
-             and line.split()[-1] in ("x", "y", "z")}
-    if len(kinds) != 1 or not kinds <= _COORDINATE_TYPES.keys():
-        raise UserError(f"{path}: vertex coordinates must be all float or all double")
-    coordinate = np.dtype(_COORDINATE_TYPES[kinds.pop()])
-    body = data[end + len(b"end_header\n"):]
-    vertex_bytes = n_vertices * 3 * coordinate.itemsize
-    face_dtype = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
-    if len(body) != vertex_bytes + n_faces * face_dtype.itemsize:
-        raise UserError(f"{path}: truncated or not a triangle mesh from this tool")
-    vertices = np.frombuffer(body[:vertex_bytes], dtype=coordinate).reshape(-1, 3)
-    faces = np.frombuffer(body[vertex_bytes:], dtype=face_dtype)
-    if n_faces and (faces["n"] != 3).any():
-        raise UserError(f"{path}: faces must be triangles")
-    return vertices.astype(np.float64), faces["v"].astype(np.int64)
+    """The vertices and faces of the PLY file ``path`` (one :func:`write_ply` wrote, or any
+    other: see :func:`read_any_ply`); float64 vertices, int64 faces."""
+    return read_any_ply(Path(path).read_bytes(), str(path))
 
 
 def _float32_is_too_coarse(vertices: np.ndarray) -> bool:
@@ -112,10 +89,10 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
     """The vertex positions and faces (polygons split into fans) of any PLY file, ASCII or
     binary; every other property is skipped. Returns float64 vertices, int64 faces.
 
-    For valid files that trimesh refuses: lists of different lengths in binary PLY (quads
-    and n-gons, as Blender writes them), or a property it trips over (an empty texcoord
-    list). A file that is not valid is refused saying where it fails: cut short, or with
-    more data than its header describes.
+    It reads this tool's own files (:func:`read_ply`), and valid files that trimesh refuses:
+    lists of different lengths in binary PLY (quads and n-gons, as Blender writes them), or
+    a property it trips over (an empty texcoord list). A file that is not valid is refused
+    saying where it fails: cut short, or with more data than its header describes.
     """
     form, elements, start = _ply_header(data, name)
     for element in elements:
@@ -200,8 +177,14 @@ class _Binary:
 
     def take(self, at: np.ndarray, kind: str) -> np.ndarray:
         """The value of type ``kind`` at each of the positions ``at``."""
-        picked = self.bytes[at[:, None] + np.arange(self.size(kind))]
-        return picked.view(self.order + kind).reshape(-1)
+        dtype = np.dtype(self.order + kind)
+        step = int(at[1] - at[0]) if len(at) > 1 else dtype.itemsize
+        if step > 0 and (np.diff(at) == step).all():
+            # Evenly spaced, as in records of one layout (this tool's files, and most others):
+            # read in place. Gathering each value's bytes took most of a big mesh's reading.
+            return np.ndarray(len(at), dtype, self.data, int(at[0]) if len(at) else 0, (step,))
+        picked = self.bytes[at[:, None] + np.arange(dtype.itemsize)]
+        return picked.view(dtype).reshape(-1)
 
 
 class _Ascii:

@@ -13,9 +13,11 @@ def format_seconds(seconds: float) -> str:
 
 
 class ProgressBar:
-    def __init__(self, stream: TextIO = sys.stderr, width: int = 24) -> None:
-        self.stream, self.width = stream, width
-        self.live = stream.isatty()
+    def __init__(self, stream: TextIO | None = None, width: int = 24) -> None:
+        # sys.stderr as it is now (a default argument would keep the one at import, which a
+        # host that swaps it, a test's capture, may have closed since).
+        self.stream, self.width = stream or sys.stderr, width
+        self.live = self.stream.isatty()
         self._open = False
 
     def _line(self, text: str) -> None:

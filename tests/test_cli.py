@@ -2,12 +2,16 @@
 
 import json
 import os
+import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from core import cli
+from core.fileutil import hold_folder
 from core.ply import read_ply
 
 from .helpers import ROOT, TINY, cli_argv, cli_env, run_cli
@@ -66,7 +70,8 @@ def test_fit_refuses_to_overwrite(fitted):
     out, _ = fitted
     before = (out / "report.json").read_bytes()
     line = one_line_error(run_cli("fit", "builtin:capsule", "--preset", TINY, "--out", out))
-    assert "already holds files" in line
+    assert line == (f"error: {out}: already holds files (a complete fit); choose another "
+                    "--out or pass --overwrite")
     assert (out / "report.json").read_bytes() == before
 
 
@@ -112,6 +117,75 @@ def test_extract_again_at_another_resolution(fitted, tmp_path):
     assert len(read_ply(target)[1]) == len(faces)
     assert run_cli(*finer, "--overwrite").returncode == 0
     assert len(read_ply(target)[1]) > len(faces)
+
+
+def copy_of(fitted, tmp_path, name="fit"):
+    """The fixture's fit folder copied, for a test that changes it."""
+    return Path(shutil.copytree(fitted[0], tmp_path / name))
+
+
+def extract(*args):
+    """``python -m core extract ARGS`` in this process (torch is imported here already)."""
+    return cli.main(["extract", *map(str, args), "--device", "cpu"])
+
+
+def test_extract_onto_a_fits_final_mesh_updates_its_report(fitted, tmp_path, capsys):
+    out = copy_of(fitted, tmp_path)
+    fitted_final = json.loads((out / "report.json").read_text())["final"]
+    original = (out / "final.ply").read_bytes()
+    assert extract(out / "model.pt", "--resolution", 24, "--out", out / "final.ply",
+                   "--overwrite") == 0
+    assert f"(and {out / 'report.json'}'s final entry)" in capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    vertices, faces = read_ply(out / "final.ply")
+    final = report["final"]
+    assert final["resolution"] == 24 and final["re_extracted"] and final["precision"] == "fp32"
+    assert (final["vertices"], final["faces"]) == (len(vertices), len(faces))
+    assert final["mesh"] == "final.ply" and final["open_at_grid_bounds"] is False
+    # Not measured: the folder has no input mesh. What the fit measured stays beside it.
+    assert final["chamfer_x1e3"] is final["mesh_accuracy"] is final["emd"] is None
+    assert report["fitted_final"] == {k: v for k, v in fitted_final.items() if k != "mesh"}
+    assert report["status"] == "complete" and len(report["stages"]) == 3
+    # Again, at the default resolution: the fit's own, which gives the fit's own mesh back.
+    assert extract(out / "model.pt", "--out", out / "final.ply", "--overwrite") == 0
+    assert (out / "final.ply").read_bytes() == original
+    report = json.loads((out / "report.json").read_text())
+    assert report["final"]["resolution"] == fitted_final["resolution"]
+    assert report["final"]["faces"] == fitted_final["faces"]
+    assert report["fitted_final"]["resolution"] == fitted_final["resolution"]  # the fit's
+
+
+def test_extract_refuses_what_would_make_a_fits_report_wrong(fitted, tmp_path):
+    out, other = copy_of(fitted, tmp_path), copy_of(fitted, tmp_path, "other")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    line = one_line_error(run_cli("extract", out / "model.pt", "--out", out / "stage_2.ply",
+                                  "--overwrite"))
+    assert line == (f"error: {out / 'stage_2.ply'}: is the mesh of stage 2 of the fit in {out} "
+                    "(its report.json describes it), and extract meshes the model's final "
+                    "field; choose another --out")
+    line = one_line_error(run_cli("extract", other / "model.pt", "--out", out / "final.ply",
+                                  "--overwrite"))
+    assert line == (f"error: {out / 'final.ply'}: is the final mesh of the fit in {out} (its "
+                    f"report.json describes it), and {other / 'model.pt'} is not that fit's "
+                    f"model; extract {out / 'model.pt'} onto it, or choose another --out")
+    with hold_folder(out):  # what a fit holds while it writes there
+        line = one_line_error(run_cli("extract", out / "model.pt", "--out", out / "final.ply",
+                                      "--overwrite"))
+    assert line == (f"error: {out}: another fit is writing to this folder; wait for it or "
+                    "choose another --out")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_extract_onto_an_earlier_fits_mesh_takes_it_off_the_report(fitted, tmp_path):
+    out = copy_of(fitted, tmp_path)
+    report = json.loads((out / "report.json").read_text())
+    # What a longer fit left, listed until the one in the folder completes and deletes it.
+    report |= {"status": "cancelled", "final": None, "earlier_meshes": ["stage_9.ply"]}
+    (out / "report.json").write_text(json.dumps(report))
+    (out / "stage_9.ply").write_bytes((out / "stage_3.ply").read_bytes())
+    assert extract(out / "model.pt", "--resolution", 16, "--out", out / "stage_9.ply",
+                   "--overwrite") == 0
+    assert json.loads((out / "report.json").read_text()) == report | {"earlier_meshes": []}
 
 
 def test_sample_writes_npz(tmp_path):

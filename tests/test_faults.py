@@ -588,3 +588,23 @@ def test_a_folder_holding_only_a_lock_file_counts_as_empty_when_removed(tmp_path
     remove_if_empty(kept)
     assert sorted(p.name for p in kept.iterdir()) == sorted([LOCK_NAME, "notes.txt"])
     remove_if_empty(tmp_path / "gone")  # nothing to do, and no error
+
+
+def test_read_ply_reads_any_ply_and_says_where_a_damaged_one_fails(tmp_path):
+    # One header parser for this tool's files and every other's: read_ply is not limited to
+    # the binary triangles write_ply writes.
+    quad = tmp_path / "quad.ply"
+    quad.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\n"
+                    "property float y\nproperty float z\nelement face 1\n"
+                    "property list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
+    vertices, faces = read_ply(quad)
+    assert vertices.dtype == np.float64 and faces.dtype == np.int64
+    assert vertices.tolist() == [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]
+    assert faces.tolist() == [[0, 1, 2], [0, 2, 3]]
+    cut = tmp_path / "cut.ply"
+    truncated_ply(cut)
+    with pytest.raises(UserError) as err:
+        read_ply(cut)
+    assert str(err.value) == (f"{cut}: cannot read mesh: the file seems cut short (it ends in "
+                              "face 11 of 12)")

@@ -41,3 +41,10 @@ def test_a_final_field_without_surface_says_so_on_the_final_line():
     _, final, done = shown(mesh_row(256, None))
     assert final == "final mesh at 256^3: no surface"
     assert done.startswith("trained, with no final mesh,")
+
+
+def test_it_writes_to_the_stderr_of_when_it_is_made(monkeypatch):
+    stream = io.StringIO()
+    monkeypatch.setattr("sys.stderr", stream)  # as a host (or a test's capture) swaps it
+    ProgressBar().show({"event": "warning", "message": "mind the gap"})
+    assert stream.getvalue() == "warning: mind the gap\n"

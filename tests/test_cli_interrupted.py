@@ -1,0 +1,79 @@
+"""A fit killed where it cannot say so (SIGKILL): its report.json still says "running", and
+whatever reads the folder tells it from a live fit by the folder's lock."""
+
+import json
+import signal
+import subprocess
+import sys
+
+from core.fileutil import fit_status, hold_folder, read_report, write_json
+
+from .helpers import ROOT, TINY, cli_argv, cli_env, run_cli
+from .test_cli import one_line_error
+
+# Another process that holds the folder it is given until its stdin closes.
+HOLDER = """
+import sys
+from pathlib import Path
+from core.fileutil import hold_folder
+with hold_folder(Path(sys.argv[1])):
+    print(flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_a_fit_killed_by_sigkill_reads_as_interrupted(tmp_path, slow_preset):
+    out = tmp_path / "fit"
+    process = subprocess.Popen(
+        cli_argv("fit", "builtin:sphere", "--preset", slow_preset, "--out", out, "--events",
+                 "--device", "cpu"),
+        env=cli_env(), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL, text=True)
+    try:
+        # Up to stage 1's mesh; stage 2 then trains for minutes.
+        for line in process.stdout:
+            if json.loads(line)["event"] == "stage_finished":
+                break
+        assert fit_status(out) == "running"  # alive: it holds the folder
+        busy = one_line_error(run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out))
+        assert "another fit is writing to this folder" in busy
+        process.send_signal(signal.SIGKILL)
+        assert process.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        process.stdout.close()
+
+    report = read_report(out)
+    assert report["status"] == "running" and len(report["stages"]) == 1  # as it was left
+    assert fit_status(out) == "interrupted"
+    refused = one_line_error(run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out))
+    assert refused == (f"error: {out}: already holds files (a fit that was interrupted: its "
+                       "report.json says running, but no process is writing there); choose "
+                       "another --out or pass --overwrite")
+    # The report is left as the fit wrote it (see fit_status): the next fit replaces it.
+    assert read_report(out) == report
+
+
+def test_fit_status_is_the_reports_but_for_a_running_one_nobody_holds(tmp_path):
+    assert fit_status(tmp_path) is None  # no report
+    write_json(tmp_path / "report.json", ["not", "a", "fit's"])
+    assert fit_status(tmp_path) is None
+    for status in ("complete", "cancelled", "failed"):
+        write_json(tmp_path / "report.json", {"status": status})
+        assert fit_status(tmp_path) == status
+    write_json(tmp_path / "report.json", {"status": "running"})
+    assert fit_status(tmp_path) == "interrupted"
+    # A process holding the folder itself is not the fit that wrote it: that one is gone.
+    with hold_folder(tmp_path):
+        assert fit_status(tmp_path) == "interrupted"
+    # Held by another process, it is running.
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(tmp_path)], env=cli_env(), cwd=ROOT,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        holder.stdout.readline()
+        assert fit_status(tmp_path) == "running"
+    finally:
+        holder.communicate("")
