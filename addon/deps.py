@@ -265,13 +265,21 @@ def _cache_key(python: TrainingPython) -> tuple[str, str]:
     return python.executable, python.env.get("PYTHONPATH", "")
 
 
+# The option that picks the training Python where the add-on runs inside a script that
+# has one: run_fit.py sets "--python PATH". Not bpy.app.background: a user's own
+# `blender -b --python script.py` is background too, and has no such option.
+python_option = ""
+# Where the preferences are, in Blender's interface.
+_PREFERENCES = "Preferences > Add-ons > Curriculum SDF"
+
+
 def _hint(python: TrainingPython) -> str:
     """What to do about a Python without the packages, where the user is."""
-    if bpy.app.background:  # run_fit.py: there are no preferences to click, but --python
-        return "pass --python PATH, a Python with torch"
+    if python_option:
+        return f"pass {python_option}, a Python with torch"
     if python.custom:
-        return "set a Python with torch in the add-on preferences"
-    return "use Install Dependencies or set a Python for training in the add-on preferences"
+        return f"set a Python with torch in {_PREFERENCES} > Python for Training"
+    return f"use Install Dependencies or set a Python for Training in {_PREFERENCES}"
 
 
 def _probe_missing(python: TrainingPython, hint: str) -> Status:

@@ -45,6 +45,8 @@ from .source import refusal, source_mesh
 
 # The Fit operator's name for output_dir, in messages; run_fit.py puts its own option there.
 OUTPUT_FOLDER = "Output Folder"
+# The scene's setting that a fit without an Output Folder writes under (properties).
+FITS_FOLDER = "Fits Folder"
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
 # What a fit's job folder holds before its worker writes anything.
 INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
@@ -54,38 +56,60 @@ JOB_FILES = (INPUT_MESH, WORKER_LOG, *FIT_OUTPUTS, "final_*.ply", "extract_*.log
              ".*.tmp")
 
 
-def output_folder(output_dir: str) -> Path | None:
-    """The Fit operator's Output Folder as an absolute path; None when none is given.
+def output_folder(output_dir: str, option: str = OUTPUT_FOLDER) -> Path | None:
+    """The Fit operator's Output Folder (or another folder setting, ``option``) as an
+    absolute path; None when none is given.
 
     The worker runs in the extension's folder, so a relative path would mean another place
     there: "//" is the .blend's folder, anything else relative is the working folder's.
     """
     if not output_dir:
         return None
-    deps.check_blend_relative(OUTPUT_FOLDER, output_dir, "folder")
+    deps.check_blend_relative(option, output_dir, "folder")
     return Path(os.path.abspath(os.path.expanduser(bpy.path.abspath(output_dir))))
 
 
-def check_output_folder(folder: Path, overwrite: bool) -> frozenset[str]:
+def fit_folder(context: bpy.types.Context, source: bpy.types.Object, output_dir: str
+               ) -> tuple[Path | None, str]:
+    """Where a fit of ``source`` writes, and the setting it came from (for messages): the
+    Output Folder when given, else the subfolder named for ``source`` of the scene's Fits
+    Folder, else None (a new job folder).
+
+    One Fits Folder serves every object, and a refit of one finds its own earlier fit
+    there, which check_output_folder lets it replace.
+    """
+    if output_dir:
+        return output_folder(output_dir), OUTPUT_FOLDER
+    fits = output_folder(context.scene.curriculum_sdf.fits_folder, FITS_FOLDER)
+    if fits is None:
+        return None, OUTPUT_FOLDER
+    return fits / folder_name(source.name), FITS_FOLDER
+
+
+def check_output_folder(folder: Path, overwrite: bool, option: str = OUTPUT_FOLDER
+                        ) -> frozenset[str]:
     """``folder`` can be made and written, and holds nothing the fit could replace unless
     it is an earlier job folder of this add-on's or ``overwrite`` says so. Returns the
-    names it holds.
+    names it holds. ``option`` is the setting the folder came from.
 
     The worker writes there with --overwrite, which would silently replace a final.ply or
     model.pt of the user's own.
     """
-    check_not_held(folder, OUTPUT_FOLDER)  # first: its overwrite would be the wrong advice
+    check_not_held(folder, option)  # first: its overwrite would be the wrong advice
     try:
-        check_output_dir(folder, overwrite=True, option=OUTPUT_FOLDER)
+        check_output_dir(folder, overwrite=True, option=option)
         names = frozenset(folder_content(folder))
     except OSError as exc:  # a folder that cannot be listed
         raise UserError(f"{folder}: cannot read it ({exc.strerror or exc})") from None
     ours = {INPUT_MESH, WORKER_LOG} <= names and all(is_fit_output(n, JOB_FILES) for n in names)
     if names and not ours and not overwrite:
+        # The panel has no overwrite: there, the files are the user's to move.
+        advice = ("move them elsewhere" if option == FITS_FOLDER else
+                  "set the operator's overwrite (run_fit: --overwrite)")
         raise UserError(f"{folder}: already holds files and is not an earlier job folder of "
                         "this add-on (the fit would replace any final.ply, model.pt, "
-                        f"report.json or stage_N.ply there); choose another {OUTPUT_FOLDER}, "
-                        "or set the operator's overwrite (run_fit: --overwrite)")
+                        f"report.json or stage_N.ply there); choose another {option}, "
+                        f"or {advice}")
     return names
 
 
@@ -104,8 +128,10 @@ def job_folder(source_name: str, folder: Path | None = None) -> Path:
     return folder
 
 
-def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
-    """``folder`` holds no other source's fit, running or imported.
+def check_folder_free(source: bpy.types.Object, folder: Path | None,
+                      option: str = OUTPUT_FOLDER) -> None:
+    """``folder`` (from the setting ``option``) holds no other source's fit, running or
+    imported.
 
     The worker writes into it with --overwrite: another source's model.pt there would be
     replaced, and that source's Re-extract would then build this one's shape.
@@ -116,7 +142,7 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
     key, ref = results.source_key(source), results.source_of(source)
     for job in jobs.running():
         if job.key != key and job.log_path.parent.resolve() == folder:
-            raise folder_busy(folder, OUTPUT_FOLDER)
+            raise folder_busy(folder, option)
     for obj in bpy.data.objects:
         if not results.is_result(obj):
             continue
@@ -127,7 +153,7 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None) -> None:
             path = results.stored_path(obj, path_key)
             if path is not None and path.parent.resolve() == folder:
                 raise UserError(f"{folder}: holds the fit of {owner[0]}; "
-                                "choose another folder")
+                                f"choose another {option}")
 
 
 def _ensure_idle(key: str, name: str) -> None:
@@ -141,8 +167,8 @@ def _ensure_idle(key: str, name: str) -> None:
 @dataclass(frozen=True)
 class FitPlan:
     """A fit's settings resolved against the scene's, the checked mesh to fit and the
-    output folder (None: a new job folder). The worker trains the preset file ``preset``
-    with its steps times ``steps_scale``."""
+    output folder (None: a new job folder), from the setting ``option``. The worker trains
+    the preset file ``preset`` with its steps times ``steps_scale``."""
 
     preset: str
     steps_scale: float
@@ -156,6 +182,7 @@ class FitPlan:
     # written by another fit meanwhile.
     content: frozenset[str] = frozenset()
     overwrite: bool = False
+    option: str = OUTPUT_FOLDER
 
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
@@ -164,19 +191,20 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
               overwrite: bool = False) -> FitPlan:
     """Everything that can refuse a fit of ``source``, checked before anything is made.
 
-    Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings"; a ``preset`` given here
-    also brings its own preview and final resolutions; ``overwrite`` allows an
-    ``output_dir`` holding files that are not an earlier fit's. run_fit.py calls this for
-    every object before it fits the first one.
+    Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings" (for ``output_dir``,
+    :func:`fit_folder`); a ``preset`` given here also brings its own preview and final
+    resolutions; ``overwrite`` allows an output folder holding files that are not an
+    earlier fit's. run_fit.py calls this for every object before it fits the first one.
     """
     settings = context.scene.curriculum_sdf
     problem = refusal(source)
     if problem:
         raise UserError(problem)
     _ensure_idle(results.source_key(source), source.name)
-    folder = output_folder(output_dir)
-    check_folder_free(source, folder)
-    content = check_output_folder(folder, overwrite) if folder is not None else frozenset()
+    folder, option = fit_folder(context, source, output_dir)
+    check_folder_free(source, folder, option)
+    content = (check_output_folder(folder, overwrite, option) if folder is not None
+               else frozenset())
     status = deps.status(wait=True)  # a script's call does not wait for a redraw
     if not status.ok:
         raise UserError(status.problem)
@@ -204,7 +232,8 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
         raise UserError(f"Device is CUDA, but the torch of {python.executable} sees no CUDA "
                         "device; set Device to CPU or Auto")
     return FitPlan(loaded.source, steps_scale, stage_resolution, resolution, device,
-                   settings.seed if seed < 0 else seed, mesh, folder, content, overwrite)
+                   settings.seed if seed < 0 else seed, mesh, folder, content, overwrite,
+                   option)
 
 
 def fit_device(context: bpy.types.Context, device: str) -> str:
@@ -230,12 +259,12 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             try:
                 lock = held.enter_context(hold_folder(folder))
             except UserError:
-                raise folder_busy(folder, OUTPUT_FOLDER) from None
+                raise folder_busy(folder, plan.option) from None
             if plan.folder is not None and not plan.overwrite:
                 # A fit that began after the check and already released the folder (its
                 # worker done): this one would replace its files.
                 if folder_content(folder) - plan.content:
-                    raise folder_busy(folder, OUTPUT_FOLDER)
+                    raise folder_busy(folder, plan.option)
             write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
         except BaseException as exc:
             held.close()  # let go first: Windows removes no folder with its lock file open

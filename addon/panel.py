@@ -53,11 +53,17 @@ class VIEW3D_PT_curriculum_sdf(bpy.types.Panel):
                      icon="ADD")
         row.operator(operators.SCENE_OT_curriculum_sdf_preset_delete.bl_idname, text="",
                      icon="REMOVE")
+        hidden = presets.hidden_copy(settings.preset)
+        if hidden is not None:
+            _paragraph(layout, f"This is the built-in {settings.preset}: your preset file "
+                               f"{hidden} has the same name and is never used; rename the "
+                               "file to use it", icon="ERROR")
         layout.prop(settings, "steps_scale")
         _draw_schedule(layout, settings)
 
         col = layout.column(align=True)
-        for name in ("stage_resolution", "resolution", "device", "seed", "layout"):
+        for name in ("stage_resolution", "resolution", "device", "seed", "layout",
+                     "fits_folder"):
             col.prop(settings, name)
 
         key = results.job_key(context.active_object)

@@ -56,8 +56,23 @@ def find(name: str) -> dict[str, Any] | None:
     return next((p for p in available() if p["name"] == name), None)
 
 
+def hidden_copy(name: str) -> Path | None:
+    """The user's preset file that the built-in ``name`` hides (a copy of paper.toml put in
+    the user folder to edit, say), or None: the name means the built-in wherever it goes
+    (the scene, the worker's --preset, report.json), so that file is never loaded.
+
+    Two file tests, not a listing: the panel asks on each redraw.
+    """
+    if not name or core_schedule.is_preset_path(name):
+        return None
+    path = user_dir() / f"{name}.toml"
+    if (core_schedule.BUILTIN_DIR / path.name).is_file() and path.is_file():
+        return path
+    return None
+
+
 # Characters some file system refuses in a name (Windows' reserved ones, both separators);
-# "<" also marks the menu's entry for a missing preset (MISSING).
+# "<" also marks the menu's own identifiers (MISSING, HIDDEN).
 _NOT_IN_NAMES = frozenset('/\\:*?"<>|')
 
 
@@ -159,6 +174,9 @@ def _value(value: Any) -> str:
 # The menu's entry for a chosen preset that is not there (its file deleted, say); "<" is
 # not allowed in a preset name.
 MISSING = "<missing>"
+# Before the name of a user file that a built-in of that name hides: an identifier of its
+# own, since two entries of one identifier are one entry to Blender.
+HIDDEN = "<hidden>"
 # Blender keeps only pointers to enum item strings: the list must outlive the callback.
 _enum_items: list[tuple[str, str, str]] = []
 
@@ -170,6 +188,9 @@ def _menu(current: str) -> list[tuple[str, str, str]]:
         presets = []
     items = [
         (p["name"], p["name"] if p["builtin"] else f"{p['name']} (user)", p["description"])
+        if p["usable"] else
+        (f"{HIDDEN}{p['name']}", f"{p['name']} (user, hidden by the built-in)",
+         p["description"])
         for p in presets
     ]
     if current not in [item[0] for item in items]:
@@ -181,6 +202,12 @@ def _menu(current: str) -> list[tuple[str, str, str]]:
 def menu_names(current: str) -> list[str]:
     """The identifiers of :func:`enum_items`, in order (for the menu's get and set)."""
     return [item[0] for item in _menu(current)]
+
+
+def chosen(identifier: str) -> str:
+    """The preset name that choosing the menu entry ``identifier`` sets: a hidden user
+    file's is its built-in's, which the panel then says hides it (:func:`hidden_copy`)."""
+    return identifier.removeprefix(HIDDEN)
 
 
 def enum_items(current: str = "") -> list[tuple[str, str, str]]:

@@ -15,7 +15,7 @@ from bpy.props import (
 
 from ..core.errors import UserError
 from ..core.schedule import MAX_RESOLUTION, MIN_RESOLUTION
-from . import presets
+from . import deps, presets
 
 DEVICES = [
     ("AUTO", "Auto", "CUDA when the training Python has a GPU, else CPU"),
@@ -51,7 +51,7 @@ def _menu_get(self: CurriculumSDFSettings) -> int:
 def _menu_set(self: CurriculumSDFSettings, index: int) -> None:
     names = presets.menu_names(self.preset)
     if 0 <= index < len(names) and names[index] != presets.MISSING:
-        self.preset = names[index]
+        self.preset = presets.chosen(names[index])
 
 
 _DEFAULT_EXTRACTION = presets.load(presets.DEFAULT).extraction
@@ -88,6 +88,12 @@ class CurriculumSDFSettings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", description="Sampling and initialisation seed",
                       default=0, min=0)
     layout: EnumProperty(name="Layout", items=LAYOUTS, default="OVERLAY")
+    fits_folder: StringProperty(
+        name="Fits Folder", subtype="DIR_PATH", options=deps.BLEND_RELATIVE,
+        description="Where fits are written, each into a subfolder named for its object "
+                    "(a refit replaces its own); empty = a new job folder per fit in the "
+                    "extension's user folder",
+    )
     new_preset_name: StringProperty(name="Name", description="Name of the preset to save")
 
 

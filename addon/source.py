@@ -37,6 +37,9 @@ def refusal(obj: bpy.types.Object | None) -> str:
     """
     if obj is None:
         return f"Select {_FITTABLE} to fit"
+    missing = missing_library(obj)
+    if missing:
+        return missing
     if obj.type not in FITTABLE_TYPES:
         instanced = obj.instance_collection if obj.instance_type == "COLLECTION" else None
         if instanced is not None:
@@ -62,6 +65,27 @@ def refusal(obj: bpy.types.Object | None) -> str:
                 f"{'modifiers are' if len(hidden) > 1 else 'modifier is'} hidden, so the fit "
                 f"would leave {these} out; leave Edit Mode, or show {these} in Edit Mode "
                 "(the modifier's Edit Mode button, where it has one)")
+    return ""
+
+
+def missing_library(obj: bpy.types.Object) -> str:
+    """Why ``obj`` cannot be fitted if it, or its data, is linked from a library file that
+    is gone (moved or renamed), or "".
+
+    Blender keeps such an object as a placeholder: an empty, or a mesh without faces, which
+    the user did not make and cannot fix where it is but by relinking the library.
+    """
+    for block in (obj, obj.data):
+        if block is None or not block.is_missing or block.library is None:
+            continue
+        library = block.library
+        # Relative to the file that links it: the .blend, or a library linking another.
+        path = bpy.path.abspath(library.filepath, library=library.parent)
+        what = obj.name if block == obj else f"{obj.name}'s data '{block.name}'"
+        # The file last: a long path must not push the advice past what a tooltip, or a
+        # script's poll error (200 characters), shows.
+        return (f"{what} is linked from a missing library: relink {library.name} in the "
+                f"Outliner's Blender File view (right-click it > Relocate); it was at {path}")
     return ""
 
 
@@ -164,7 +188,8 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
     # Blender lists the evaluated mesh of a curve, surface, text or metaball as an instance
     # of the object, as it lists the instances: taken from there, not from the object too.
     # An object hidden in the viewport (H) is not listed at all, nor is anything of it:
-    # its mesh is then the object's own, and its instances are missed.
+    # its mesh is then the object's own, and one that makes instances is refused (fitted
+    # without them, its shape would silently be another).
     holds_its_mesh, listed = source.type == "MESH", False
     if holds_its_mesh:
         yield from _mesh_of(evaluated, None)
@@ -179,8 +204,33 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
             same = instance.matrix_world == evaluated.matrix_world
             yield from _mesh_of(instance.object,
                                 None if same else inverse @ instance.matrix_world)
+    if not listed and _makes_instances(evaluated):
+        makers = " and ".join(_instance_makers(source)) or "modifiers"
+        raise UserError(f"{source.name} is hidden, so the instances made by its {makers} "
+                        "are not evaluated and the fit would leave them out; unhide it "
+                        "(Alt+H, or its eye icon in the Outliner) to fit them")
     if not (holds_its_mesh or listed):
         yield from _mesh_of(evaluated, None)
+
+
+def _makes_instances(evaluated: bpy.types.Object) -> bool:
+    """Whether the evaluated object's geometry holds instances (of geometry nodes, particles
+    or instancing), also where the depsgraph lists none of them (a hidden object)."""
+    if not evaluated.is_evaluated:  # nothing of it is: refused before unless a plain mesh
+        return False
+    geometry = getattr(evaluated, "evaluated_geometry", None)
+    if geometry is None:  # Blender 4.2 has no GeometrySet in Python: what could make them
+        return bool(_instance_makers(evaluated))
+    return bool(geometry().instance_references())
+
+
+def _instance_makers(obj: bpy.types.Object) -> list[str]:
+    """What of ``obj`` can make instances, as the user set it up: "geometry nodes", say."""
+    shown = {m.type for m in obj.modifiers if m.show_viewport}
+    return [what for what, present in (("geometry nodes", "NODES" in shown),
+                                       ("particles", "PARTICLE_SYSTEM" in shown),
+                                       ("instancing", obj.instance_type != "NONE"))
+            if present]
 
 
 def _mesh_of(obj: bpy.types.Object, matrix: Matrix | None

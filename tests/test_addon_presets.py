@@ -133,3 +133,33 @@ def test_saving_over_a_preset_says_so_and_another_case_is_refused(addon, blank_s
     assert "your preset 'mine' differs only in case" in message
     assert sorted(p.name for p in presets.user_dir().iterdir()) == ["mine.toml"]
     presets.delete("mine")
+
+
+def test_a_user_file_named_like_a_built_in_is_shown_hidden_by_it_with_the_fix(
+        addon, suzanne, tiny_preset):
+    # An artist copies paper.toml into the user presets folder to edit it. "paper" means
+    # the built-in wherever the name goes (the scene, the worker's --preset, report.json),
+    # so the copy is listed as hidden, under an identifier of its own, and the panel says
+    # how to use it.
+    presets, operators = addon.addon.presets, addon.addon.operators
+    settings = bpy.context.scene.curriculum_sdf
+    copy = presets.user_dir() / "paper.toml"
+    copy.write_text(tiny_preset.read_text(encoding="utf-8"), encoding="utf-8")
+    try:
+        items = presets.enum_items(settings.preset)
+        identifiers = [item[0] for item in items]
+        assert len(identifiers) == len(set(identifiers))  # Blender would merge two "paper"
+        hidden = next(item for item in items if item[0] != "paper" and "paper" in item[0])
+        assert hidden[1] == "paper (user, hidden by the built-in)"
+        assert "rename paper.toml" in hidden[2]
+        assert "hidden" not in " ".join(draw_panel(addon))  # preview: nothing hides it
+        settings.preset_menu = hidden[0]  # chosen, it is what its name means: the built-in
+        assert settings.preset == "paper" and settings.preset_menu == "paper"
+        assert (f"This is the built-in paper: your preset file {copy} has the same name "
+                "and is never used; rename the file to use it") in draw_panel(addon)
+        plan = operators.check_fit(bpy.context, suzanne)
+        assert plan.preset == str(addon.core.schedule.BUILTIN_DIR / "paper.toml")
+        assert presets.load("paper").total_steps == 2000  # not the copy's 80
+    finally:
+        copy.unlink()
+    assert "hidden" not in " ".join(draw_panel(addon))

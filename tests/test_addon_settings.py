@@ -1,11 +1,13 @@
 """The panel's settings in Blender: Steps × (the worker's --scale-steps) from the panel to the
-worker, the schedule shown and the preset saved."""
+worker, the schedule shown and the preset saved; the Fits Folder fits are written under."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
-from .addon_helpers import draw_panel, progress, result, save_preset
+from .addon_helpers import activate, draw_panel, fake_final, monkey, progress, result, save_preset
 from .conftest import TINY_STEPS
 
 bpy = pytest.importorskip("bpy")
@@ -65,3 +67,92 @@ def test_save_preset_holds_the_scaled_steps_and_steps_scale_goes_back_to_1(addon
         assert any(total in t for t in shown) and any(total in t for t in draw_panel(addon))
     finally:
         presets.delete("short")
+
+
+def test_the_fits_folder_holds_each_objects_fit_in_its_own_subfolder(
+        addon, suzanne, tiny_preset, tmp_path):
+    operators, results = addon.addon.operators, addon.addon.results
+    settings = bpy.context.scene.curriculum_sdf
+    prop = settings.bl_rna.properties["fits_folder"]
+    assert (prop.name, prop.subtype, settings.fits_folder) == ("Fits Folder", "DIR_PATH", "")
+    # Empty: a new job folder per fit, in the extension's user folder, as before.
+    jobs = addon.addon.deps.user_folder("jobs")
+    assert operators.check_fit(bpy.context, suzanne, preset=str(tiny_preset)).folder is None
+
+    fits = tmp_path / "fits"
+    settings.fits_folder = str(fits)
+    settings.preset = str(tiny_preset)
+    before = set(jobs.iterdir())
+    assert bpy.ops.object.curriculum_sdf_fit(device="CPU") == {"FINISHED"}
+    assert progress("Suzanne").status == "Finished", progress("Suzanne").error
+    final = results.final_object("Suzanne")
+    assert results.stored_path(final, results.MODEL_KEY) == fits / "Suzanne" / "model.pt"
+    assert [p.name for p in fits.iterdir()] == ["Suzanne"]
+    assert (fits / "Suzanne" / "report.json").is_file() and set(jobs.iterdir()) == before
+    # A refit goes into the same folder: its own earlier fit there is no refusal.
+    assert operators.check_fit(bpy.context, suzanne).folder == fits / "Suzanne"
+    # One setting serves every object: each its own subfolder, named as file names allow.
+    other = monkey("Rock: big")
+    assert operators.check_fit(bpy.context, other).folder == fits / "Rock_big"
+    # The Output Folder a script gives still wins.
+    assert operators.check_fit(bpy.context, other, output_dir=str(tmp_path / "mine")
+                               ).folder == tmp_path / "mine"
+
+
+def test_a_fits_folder_that_cannot_take_the_fit_is_refused_in_one_line(
+        addon, blank_scene, tiny_preset, tmp_path):
+    from curriculum_sdf.core.fileutil import hold_folder
+
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = str(tiny_preset)
+    activate(monkey("Rock"))
+    file = tmp_path / "file"
+    file.write_text("mine", encoding="utf-8")
+
+    def refusal(folder: str) -> str:
+        settings.fits_folder = folder
+        with pytest.raises(RuntimeError) as refused:
+            bpy.ops.object.curriculum_sdf_fit(device="CPU")
+        message = str(refused.value).strip()
+        assert "Traceback" not in message and "\n" not in message, message
+        return message.removeprefix("Error: ")
+
+    assert refusal(str(file)) == f"{file / 'Rock'}: cannot be made, {file} is a file"
+    if Path("/proc").is_dir():
+        assert refusal("/proc") == "/proc/Rock: cannot write in /proc (it takes no new files)"
+    assert not bpy.data.filepath
+    assert refusal("//fits") == ("Fits Folder //fits: relative to the .blend ('//'), but this "
+                                 "file is not saved yet; save it first or give an absolute "
+                                 "folder")
+    fits = tmp_path / "fits"
+    (fits / "Rock").mkdir(parents=True)
+    with hold_folder(fits / "Rock"):  # another Blender's, or run_fit's, fit of a Rock
+        assert refusal(str(fits)) == (f"{fits / 'Rock'}: another fit is writing to this "
+                                      "folder; wait for it or choose another Fits Folder")
+    (fits / "Rock" / "notes.txt").write_text("mine", encoding="utf-8")
+    assert refusal(str(fits)) == (
+        f"{fits / 'Rock'}: already holds files and is not an earlier job folder of this "
+        "add-on (the fit would replace any final.ply, model.pt, report.json or stage_N.ply "
+        "there); choose another Fits Folder, or move them elsewhere")
+    # An object whose name makes the same folder name: the folder holds the other's fit.
+    fake_final("Rock a", fits / "Rock_a" / "model.pt")
+    activate(monkey("Rock_a"))
+    assert refusal(str(fits)) == (f"{fits / 'Rock_a'}: holds the fit of Rock a; choose "
+                                  "another Fits Folder")
+    assert not addon.addon.jobs.running() and not bpy.data.collections
+    assert sorted(p.name for p in fits.iterdir()) == ["Rock"]
+
+
+def test_a_fits_folder_relative_to_the_blend_is_taken_from_its_folder(
+        addon, blank_scene, tiny_preset, tmp_path):
+    blend = tmp_path / "scene" / "scene.blend"
+    blend.parent.mkdir()
+    try:
+        assert bpy.ops.wm.save_as_mainfile(filepath=str(blend)) == {"FINISHED"}
+        settings = bpy.context.scene.curriculum_sdf
+        settings.fits_folder = "//fits/"
+        plan = addon.addon.operators.check_fit(bpy.context, monkey("Rock"),
+                                               preset=str(tiny_preset))
+        assert plan.folder == tmp_path / "scene" / "fits" / "Rock"
+    finally:
+        bpy.ops.wm.read_homefile(use_empty=True)  # unsaved again, for the other tests

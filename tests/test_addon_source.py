@@ -325,3 +325,101 @@ def test_modifiers_hidden_in_edit_mode_refuse_the_fit_and_are_named(addon, blank
         bpy.ops.object.mode_set(mode="OBJECT")
     mirror.show_in_editmode = False
     assert bpy.ops.object.curriculum_sdf_fit.poll()  # Object Mode: nothing is hidden
+
+
+def test_an_object_of_a_missing_library_is_refused_naming_the_file_and_how_to_relink(
+        addon, blank_scene, tmp_path):
+    # Link an object (and, to a local object, a mesh) from lib.blend, save, move lib.blend
+    # away, reopen: Blender keeps placeholders, an empty and a mesh without faces.
+    library, main = tmp_path / "lib.blend", tmp_path / "main.blend"
+    libby = monkey("Libby")
+    bpy.data.libraries.write(str(library), {libby, libby.data})
+    bpy.data.meshes.remove(libby.data)  # the object goes with its mesh's last user
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(main)) == {"FINISHED"}
+    try:
+        with bpy.data.libraries.load(str(library), link=True, relative=True) as (_, linked):
+            linked.objects, linked.meshes = ["Libby"], ["Libby"]
+        bpy.context.scene.collection.objects.link(linked.objects[0])
+        local = bpy.data.objects.new("Local", linked.meshes[0])
+        bpy.context.scene.collection.objects.link(local)
+        assert bpy.ops.wm.save_as_mainfile(filepath=str(main)) == {"FINISHED"}
+        library.rename(tmp_path / "moved.blend")
+        assert bpy.ops.wm.open_mainfile(filepath=str(main)) == {"FINISHED"}
+        relink = ("is linked from a missing library: relink lib.blend in the Outliner's "
+                  f"Blender File view (right-click it > Relocate); it was at {library}")
+        libby, local = bpy.data.objects["Libby"], bpy.data.objects["Local"]
+        assert libby.type == "EMPTY"  # what it was refused as before: an empty
+        for obj, what in ((libby, "Libby"), (local, "Local's data 'Libby'")):
+            activate(obj)
+            # A script's poll error cuts the line at 200 characters: the advice comes first.
+            assert f"poll() {what} {relink}"[:200] in fit_poll_message()
+            with pytest.raises(UserErrorType(addon)) as refused:
+                addon.addon.operators.check_fit(bpy.context, obj)
+            assert str(refused.value) == f"{what} {relink}"
+    finally:
+        bpy.ops.wm.read_homefile(use_empty=True)  # unsaved again, for the other tests
+
+
+def test_a_hidden_object_whose_shape_has_instances_is_refused_and_fitted_once_shown(
+        addon, blank_scene):
+    # Blender lists nothing of an object hidden in the viewport (H) as instances: fitted,
+    # only its own mesh would be (or nothing, for a shape made of instances alone).
+    fit_input = addon.addon.source
+
+    def on_grid(tree, geometry, keep_own=False):
+        grid = tree.nodes.new("GeometryNodeMeshGrid")
+        on_points = tree.nodes.new("GeometryNodeInstanceOnPoints")
+        tree.links.new(grid.outputs["Mesh"], on_points.inputs["Points"])
+        tree.links.new(geometry, on_points.inputs["Instance"])
+        if not keep_own:
+            return on_points.outputs["Instances"]
+        join = tree.nodes.new("GeometryNodeJoinGeometry")
+        tree.links.new(geometry, join.inputs[0])
+        tree.links.new(on_points.outputs["Instances"], join.inputs[0])
+        return join.outputs[0]
+
+    only = monkey("Only")
+    only.modifiers.new("grid", "NODES").node_group = _instancer("grid", on_grid)
+    mixed = monkey("Mixed")
+    mixed.modifiers.new("grid", "NODES").node_group = _instancer(
+        "grid and own", lambda tree, geometry: on_grid(tree, geometry, keep_own=True))
+    emitter, instanced = cube("Emitter"), cube("Particle")
+    settings = emitter.modifiers.new("particles", "PARTICLE_SYSTEM").particle_system.settings
+    settings.count, settings.frame_start, settings.frame_end = 3, 1, 1
+    settings.render_type, settings.instance_object = "OBJECT", instanced
+    parent, child = cube("Parent"), monkey("Child")
+    child.parent, parent.instance_type = parent, "VERTS"
+    plain = monkey("Plain")
+    bpy.context.scene.frame_set(1)
+    shown = {obj.name: fit_input.evaluated_face_count(bpy.context, obj)
+             for obj in (only, mixed, emitter, parent)}
+    one = len(plain.data.polygons)
+    assert shown == {"Only": 9 * one, "Mixed": 10 * one, "Emitter": 6 + 3 * 6,
+                     "Parent": 6 + 8 * one}
+    for obj in (only, mixed, emitter, parent, plain):
+        obj.hide_set(True)
+    bpy.context.view_layer.update()
+    for obj, makers in ((only, "geometry nodes"), (mixed, "geometry nodes"),
+                        (emitter, "particles"), (parent, "instancing")):
+        activate(obj)
+        expected = (f"{obj.name} is hidden, so the instances made by its {makers} are not "
+                    "evaluated and the fit would leave them out; unhide it (Alt+H, or its "
+                    "eye icon in the Outliner) to fit them")
+        with pytest.raises(UserErrorType(addon)) as refused:
+            fit_input.source_mesh(bpy.context, obj)
+        assert str(refused.value) == expected
+        with pytest.raises(RuntimeError, match=r"is hidden, so the instances made by"):
+            bpy.ops.object.curriculum_sdf_fit()
+    # Without instances, hidden is no matter: its own mesh is all of it.
+    activate(plain)
+    assert bpy.ops.object.curriculum_sdf_fit.poll()
+    assert len(fit_input.source_mesh(bpy.context, plain).faces) >= one
+    assert fit_input.evaluated_face_count(bpy.context, plain) == one
+    for obj in (only, mixed, emitter, parent):
+        obj.hide_set(False)
+    bpy.context.view_layer.update()
+    assert {obj.name: len(fit_input.source_mesh(bpy.context, obj).faces) > 0
+            for obj in (only, mixed, emitter, parent)} == dict.fromkeys(shown, True)
+    assert {obj.name: fit_input.evaluated_face_count(bpy.context, obj)
+            for obj in (only, mixed, emitter, parent)} == shown
+    assert not bpy.data.collections  # the refusals made nothing
