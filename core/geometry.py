@@ -7,6 +7,9 @@ correction, near nodes triangle by triangle with the exact solid angle). The win
 what makes the sign right on open, multi-part and self-intersecting meshes, where ray parity and
 normal votes fail.
 
+The same hierarchy over boxes tells which boxes hold a point (the shells of a mesh, by their
+bounding boxes).
+
 The kernels are numba-compiled with cache=True: the first call in a fresh environment pays the
 compile, later processes load the machine code from the cache.
 """
@@ -26,9 +29,10 @@ UNIT_RADIUS = 1.0 / 1.03
 
 LEAF_SIZE = 4
 # A node is replaced by its expansion when the query is farther than beta times the node's
-# radius. Only the side of 1/2 matters, so a loose first pass (measured |w - exact| <= 0.11 on
-# the bunny) is redone with a tight beta (<= 0.02) wherever it lands within MARGIN of 1/2;
-# that is under 1% of DeepSDF samples and halves the cost of Barill et al.'s beta = 2.
+# radius. Only the side of a level matters (1/2 for the sign), so a loose first pass (measured
+# |w - exact| <= 0.11 on the bunny) is redone with a tight beta (<= 0.02) wherever it lands
+# within MARGIN of the level; that is under 1% of DeepSDF samples and halves the cost of
+# Barill et al.'s beta = 2.
 BETA_FAST = 1.5
 BETA_SURE = 3.0
 MARGIN = 0.3
@@ -69,9 +73,11 @@ class TriangleTree:
         v = np.ascontiguousarray(vertices, dtype=np.float64)
         f = np.ascontiguousarray(faces, dtype=np.int64)
         self.faces = len(f)
-        corners = v[f]
-        lo, hi = corners.min(axis=1), corners.max(axis=1)
-        del corners
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        # Pairwise: ten times faster than numpy's reduction along the middle axis of (F, 3, 3).
+        lo = np.minimum(np.minimum(a, b), c)
+        hi = np.maximum(np.maximum(a, b), c)
+        del a, b, c
         self._order, self._box, self._first, self._count, self._span = _build(
             0.5 * (lo + hi), lo, hi, LEAF_SIZE
         )
@@ -104,11 +110,12 @@ class TriangleTree:
                 self._first, self._count, BLOCK, STACK,
             )
 
-    def winding_number(self, points: np.ndarray) -> np.ndarray:
+    def winding_number(self, points: np.ndarray, level: float = 0.5) -> np.ndarray:
         """Generalized winding number: about 1 inside a closed surface, 0 outside.
 
-        Within about 0.02 of the exact value near 1/2, looser (about 0.1) where it is far from
-        1/2: it is made to decide inside/outside.
+        Within about 0.02 of the exact value near ``level``, looser (about 0.1) where it is far
+        from it: it is made to decide which side of ``level`` a point is on (of 1/2: inside
+        or outside).
         """
         if self._expansion is None:
             self._expansion = _expansions(
@@ -116,7 +123,7 @@ class TriangleTree:
             )
         p = _as_points(points)
         w = self._winding(p, BETA_FAST)
-        unsure = np.flatnonzero(np.abs(w - 0.5) < MARGIN)
+        unsure = np.flatnonzero(np.abs(w - level) < MARGIN)
         if len(unsure):
             w[unsure] = self._winding(p[unsure], BETA_SURE)
         return w
@@ -171,6 +178,26 @@ def signed_distance(
 def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Generalized winding number of the triangle set at each point (see TriangleTree)."""
     return TriangleTree(vertices, faces).winding_number(points)
+
+
+def in_other_boxes(lo: np.ndarray, hi: np.ndarray, points: np.ndarray,
+                   owner: np.ndarray) -> np.ndarray:
+    """Whether each point lies in (or on) some box ``lo[k]``..``hi[k]`` other than its own,
+    ``owner[i]`` (-1 for none).
+
+    Through a hierarchy of the boxes, as for triangles, and a point stops at the first box
+    that holds it: thousands of boxes, overlapping or not, cost milliseconds, not a test of
+    every point against every box.
+    """
+    p = _as_points(points)
+    lo = np.ascontiguousarray(lo, dtype=np.float64)
+    hi = np.ascontiguousarray(hi, dtype=np.float64)
+    if not len(lo) or not len(p):
+        return np.zeros(len(p), dtype=bool)
+    order, box, first, count, _ = _build(0.5 * (lo + hi), lo, hi, LEAF_SIZE)
+    with numba.parallel_chunksize(1):
+        return _in_other_boxes(p, _spatial_order(p), np.ascontiguousarray(owner, np.int64),
+                               lo, hi, order, box, first, count, BLOCK, STACK)
 
 
 # --- kernels -------------------------------------------------------------------------------
@@ -558,4 +585,36 @@ def _winding(points, query_order, leaf_tri, first, count, table, beta, block, st
                     stack[top + 1] = first[node] + 1
                     top += 2
             out[i] = w / (4.0 * math.pi)
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _in_other_boxes(points, query_order, owner, lo, hi, order, box, first, count, block,
+                    stack_size):
+    n = points.shape[0]
+    out = np.zeros(n, np.bool_)
+    for b in numba.prange((n + block - 1) // block):
+        stack = np.empty(stack_size, np.int64)
+        for j in range(b * block, min(n, (b + 1) * block)):
+            i = query_order[j]
+            px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+            stack[0] = 0
+            top = 1
+            while top > 0 and not out[i]:
+                top -= 1
+                node = stack[top]
+                if _box_d2(box, node, px, py, pz) > 0.0:
+                    continue
+                if count[node] > 0:
+                    for t in range(first[node], first[node] + count[node]):
+                        k = order[t]
+                        if (k != owner[i] and lo[k, 0] <= px and px <= hi[k, 0]
+                                and lo[k, 1] <= py and py <= hi[k, 1]
+                                and lo[k, 2] <= pz and pz <= hi[k, 2]):
+                            out[i] = True
+                            break
+                else:
+                    stack[top] = first[node]
+                    stack[top + 1] = first[node] + 1
+                    top += 2
     return out

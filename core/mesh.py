@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import codecs
 import io
-import itertools
 import os
 import re
 import warnings
@@ -41,22 +40,21 @@ MIN_EXTENT = 1e-60
 # the diagonal wide: a cell of the final 256^3 extraction) is too small for a fit to show, so
 # which way it faces is not worth a winding-number query: it follows the mesh as a whole.
 _NEGLIGIBLE_VOLUME = 1e-7
-# A shell with more vertices is tested for lying inside another with this many of them, so
-# that a scan's second wall costs milliseconds, not a query per vertex.
+# A shell with more vertices is probed for what surrounds it at this many of them, so that a
+# scan's second wall costs milliseconds, not a query per vertex.
 _CONTAINMENT_PROBES = 4096
 # The directions along which a shell's farthest vertices are among those probes.
 _DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
                         [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],
                         [-1, 1, 1]], dtype=np.float64)
-# The cells a box touches in a grid whose cells are larger than it: its first along each
-# axis, and maybe the next.
-_CORNER_STEPS = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)])
 # Faces per batch where a pass over all of them would otherwise copy every triangle at once.
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
 _OBJ_REFERENCES = (b"f", b"l", b"p")
 # What those references count, in the order of the parts of a "v/vt/vn" reference.
 _OBJ_COUNTED = {b"v": "vertex", b"vt": "texture coordinate", b"vn": "normal"}
+# The fewest values of each OBJ statement a mesh is read from.
+_OBJ_VALUES = {b"v": 3, b"vt": 1, b"vn": 3, b"f": 3, b"l": 2, b"p": 1}
 
 
 @dataclass(frozen=True)
@@ -103,10 +101,11 @@ def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.
     import trimesh
 
     try:
-        # A damaged file (NaN face indices) makes numpy warn inside trimesh; the checks of
-        # what it read say what is wrong, in one line.
+        # A damaged file (NaN face indices, a number cut in the middle) makes numpy warn
+        # inside trimesh; the checks of what it read say what is wrong, in one line.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
             loaded = trimesh.load(_trimesh_source(path, suffix, file), file_type=suffix[1:],
                                   resolver=_assets(path), force="mesh", process=False)
     except UserError:
@@ -134,18 +133,20 @@ def _format_of(head: bytes, size: int) -> str | None:
     """The suffix of the format that a file's first bytes and its size show, None where
     they show none (OBJ has no signature; a binary STL is known by its size)."""
     text = head.lstrip()
+    # First: a binary STL's header is free text, which may well start with "solid" or "ply";
+    # its triangle count matching the size by chance would take a file of gigabytes.
+    if len(head) >= 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
+        return ".stl"
     if head.startswith(b"ply"):
         return ".ply"
     if head.startswith(b"glTF"):
         return ".glb"
-    if len(head) >= 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
-        return ".stl"  # its triangle count matches (its header may well say "solid")
     first = text.split(None, 1)[:1]
     if first and first[0].endswith(b"OFF"):  # COFF, NOFF, ...
         return ".off"
     if text.startswith(b"solid"):
         return ".stl"
-    if text.startswith(b"{"):
+    if re.match(rb'\{\s*["}]', text):  # a JSON object: its first key, or nothing
         return ".gltf"
     return None
 
@@ -173,19 +174,40 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
     elif suffix == ".obj":
         file.seek(0)
         data = file.read()
-        if not data.endswith(b"\n"):
+        last = data.rpartition(b"\n")[2]
+        if _cut_obj_line(last):
             line = data.count(b"\n") + 1
-            last = data.rpartition(b"\n")[2].decode("utf-8", "replace")
             return (f"the file seems cut short (it ends in the middle of line {line:,}: "
-                    f"{last[:40]!r})")
+                    f"{last.decode('utf-8', 'replace')[:40]!r})")
     return None
+
+
+def _cut_obj_line(last: bytes) -> bool:
+    """Whether an OBJ file's last line (what follows its last newline) is cut short: a
+    statement with fewer values than it takes, or ending in one that is not a number.
+
+    Many exporters end the last line without a newline, so that alone says nothing.
+    """
+    words = last.partition(b"#")[0].split()
+    if not words or words[0] not in _OBJ_VALUES:
+        return False  # a comment, a name or nothing: whole whatever it says
+    if len(words) <= _OBJ_VALUES[words[0]]:
+        return True
+    if words[0] in _OBJ_REFERENCES:
+        return not re.fullmatch(rb"-?\d+(/-?\d*){0,2}", words[-1])
+    try:
+        float(words[-1])
+    except ValueError:
+        return True
+    return False
 
 
 def _is_ascii_stl(head: bytes) -> bool:
     """Whether an STL file is text: it starts with "solid", as binary headers may too, and
-    its first bytes are all printable (a binary one's count and coordinates are not)."""
+    its first bytes hold no control characters, as a binary one's count and coordinates do
+    (a solid's name may be UTF-8 or Latin-1: bytes past ASCII say nothing)."""
     return (head.lstrip().startswith(b"solid")
-            and not re.search(rb"[^\t\n\r\x20-\x7e]", head))
+            and not re.search(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]", head))
 
 
 def _read_any_ply(path: Path, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:
@@ -371,30 +393,38 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
 
     Exporters and flipped normals produce inside-out shells: their winding number is -1
     inside, so their volume would count as outside and the fit would lose them. A shell
-    facing in (negative enclosed volume) is a cavity only inside a shell that contains it.
-    ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
+    facing in (negative enclosed volume) is a cavity only where the rest of the mesh is solid
+    all around it. ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
     """
     if merged is None:
         merged = _merge_equal_vertices(mesh.vertices)
     shell, count = _shells(mesh.faces, merged)
     face_shell = shell[mesh.faces[:, 0]]
+    tri = mesh.triangles
+    corner = tri[:, 0]
+    normal = np.cross(tri[:, 1] - corner, tri[:, 2] - corner)  # twice the area, outwards
     # An open shell encloses no volume, but measured from its own centre the "volume" still
     # says which way most of it faces: for a scan with holes it is nearly the real volume,
     # for a bowl it is positive with the bulge facing out. The whole-mesh test has always
     # judged open meshes so, and open shells are judged like closed ones.
     weight = np.maximum(np.bincount(shell, minlength=count), 1)[:, None]
     centre = np.stack([np.bincount(shell, axis, count) for axis in mesh.vertices.T], 1) / weight
-    tri = mesh.triangles - centre[face_shell][:, None]  # centred: less cancellation
-    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))
-    del tri
+    # Each from its own centre: less cancellation.
+    signed = np.einsum("ij,ij->i", corner - centre[face_shell], normal)
     volume = np.bincount(face_shell, signed, count) / 6.0
-    size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    # The mesh as a whole is measured from one point: open panels that close a surface
+    # together enclose what it does, where each from its own centre encloses nothing.
+    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    turned = float(np.einsum("ij,ij->", corner - (lo + hi) / 2, normal)) < 0
+    del tri, corner, normal, signed
+    size = float(np.linalg.norm(hi - lo))
     judged = np.flatnonzero(np.abs(volume) > _NEGLIGIBLE_VOLUME * size**3)
     # Shells too small to judge follow the mesh as a whole, as all shells did once; with no
-    # judged shell facing in there is no cavity to tell from a solid, and nothing to test.
-    flip = np.full(count, volume.sum() < 0)
-    flip[judged] = (volume[judged] < 0).any() and _inside_out(
-        mesh, shell, face_shell, judged, volume[judged])
+    # judged shell facing against it there is no cavity to tell from a solid, nothing to test.
+    flip = np.full(count, turned)
+    against = (volume[judged] < 0) != turned
+    if against.any():
+        flip[judged] = _inside_out(mesh, shell, count, judged, against, turned)
     if not flip.any():
         return mesh
     faces = mesh.faces.copy()
@@ -403,104 +433,79 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     return Mesh(vertices=mesh.vertices, faces=faces)
 
 
-def _inside_out(mesh: Mesh, shell: np.ndarray, face_shell: np.ndarray, shells: np.ndarray,
-                volume: np.ndarray) -> np.ndarray:
-    """Whether each of ``shells`` (enclosing ``volume``, signed) is to be turned around.
+def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
+                against: np.ndarray, turned: bool) -> np.ndarray:
+    """Whether each of the ``judged`` shells is to be turned around; ``against``: which of
+    them face against the mesh as a whole, which is inside out if ``turned``.
 
-    What surrounds a shell is the shells that contain it whole (each of its vertices inside
-    them by their own winding number), each counting +1 facing out, -1 facing in: about 1
-    in solid, 0 in empty space, -1 inside a shell that is itself inside out. A shell facing
-    in is a cavity in solid, an inside-out solid elsewhere; a shell facing out inside an
-    inside-out one is that solid's cavity, flipped with it. Shells that only cross leave
-    each other alone, so an inside-out part crossing another is a solid too, their union
-    (a single point beside a shell would land in whichever one it happened to cross).
-    Turning the whole mesh around turns every answer around, so the order of the shells
-    does not matter.
+    Described for a mesh facing out (turning the whole mesh around turns every answer
+    around): a shell facing in is a cavity where the mesh is solid all around it, a solid
+    inside out elsewhere; a shell facing out is the cavity of an inside-out solid where that
+    solid is all around it, and turns with it. Both are read off the whole mesh's winding
+    number at the shell's own vertices (for a big shell, some of them): there the other
+    shells add a whole number, +1 for each facing out that it lies in and -1 for each facing
+    in (separate panels that close a surface together count as one), and the shell's own
+    faces add less than 1, of its own sign. So the sum is positive at every vertex of a shell
+    facing in exactly when the rest is solid all around it, and negative at every vertex of
+    a shell facing out exactly when an inside-out solid is all around it. A shell that
+    crosses another has vertices on both sides: one facing in is then a solid, united with
+    the other (a single point beside it would land in whichever one it happened to cross),
+    and one facing out stays as it is.
     """
-    from .geometry import TriangleTree
+    from .geometry import TriangleTree, in_other_boxes
 
-    if len(shells) == 1:
-        return volume < 0  # alone (a whole mesh inside out, the usual case): nothing around it
-    rank = np.full(int(shell.max()) + 1, len(shells))
-    rank[shells] = np.arange(len(shells))
-    vertex_rank = rank[shell]
-    by_shell = np.argsort(vertex_rank, kind="stable")
-    starts = np.searchsorted(vertex_rank[by_shell], np.arange(len(shells) + 1))
-    members = [by_shell[a:b] for a, b in itertools.pairwise(starts)]
-    ordered = mesh.vertices[by_shell[: starts[-1]]]
+    order, starts = _grouped(shell, count)
+    ordered = mesh.vertices[order]
     lo = np.minimum.reduceat(ordered, starts[:-1])
     hi = np.maximum.reduceat(ordered, starts[:-1])
-    container, inner = _boxes_within(lo, hi)
-    # Only what can turn needs its containers: a shell facing in, or one boxed in by one.
-    facing_in = volume < 0
-    matters = facing_in.copy()
-    matters[inner[facing_in[container]]] = True
-    container, inner = container[matters[inner]], inner[matters[inner]]
-    if not len(container):
-        return facing_in  # none in another's box: each judged by its own volume alone
-    face_rank = rank[face_shell]
-    by_face = np.argsort(face_rank, kind="stable")
-    face_starts = np.searchsorted(face_rank[by_face], np.arange(len(shells) + 1))
-    around = np.zeros(len(shells))
-    by_outer = np.argsort(container, kind="stable")
-    container, inner = container[by_outer], inner[by_outer]
-    outers, begins = np.unique(container, return_index=True)
-    for outer, tested in zip(outers, np.split(inner, begins[1:]), strict=True):
-        tree = TriangleTree(mesh.vertices,
-                            mesh.faces[by_face[face_starts[outer]:face_starts[outer + 1]]])
-        probes = [_containment_probes(mesh.vertices[members[k]]) for k in tested]
-        inside = np.abs(tree.winding_number(np.concatenate(probes))) > 0.5
-        whole = np.logical_and.reduceat(inside, np.cumsum([0] + [len(p) for p in probes[:-1]]))
-        around[tested[whole]] += np.sign(volume[outer])
-    return around < np.where(facing_in, 0.5, -0.5)
-
-
-def _boxes_within(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The pairs (outer, inner) of boxes ``lo``..``hi`` where the inner one lies in the outer.
-
-    A shell inside another lies in its box; on real meshes few boxes hold others, so this
-    spares a winding-number query for all the rest. In about linear time, for thousands of
-    shells: each box is filed under the cells it touches of a grid as coarse as itself (at
-    most 2 x 2 x 2; one grid per power of two of size), and a box can only lie in those filed
-    where its centre is, at its own size or larger.
-    """
-    origin = lo.min(axis=0)
-    scale = float((hi.max(axis=0) - origin).max())
-    lo, hi = (lo - origin) / scale, (hi - origin) / scale  # small cell numbers below
-    level = np.floor(np.log2((hi - lo).max(axis=1))).astype(np.int64)
-    cell = np.exp2(level + 1.0)[:, None]
-    # Filed: every cell of its own grid that each box touches.
-    first, last = np.floor(lo / cell).astype(np.int64), np.floor(hi / cell).astype(np.int64)
-    spans = first[:, None] + _CORNER_STEPS[None]
-    touched = (spans <= last[:, None]).all(axis=2)
-    filed = np.flatnonzero(touched.ravel()) // len(_CORNER_STEPS)
-    filed_keys = np.column_stack([level[filed], spans[touched]])
-    # Asked: each box's centre in the grid of every size at least its own.
-    sizes = np.unique(level)
-    asker, size = np.nonzero(sizes[None] >= level[:, None])
-    centre = (lo[asker] + hi[asker]) / 2
-    asked_keys = np.column_stack(
-        [sizes[size], np.floor(centre / np.exp2(sizes[size] + 1.0)[:, None]).astype(np.int64)])
-    # One number per distinct cell.
-    group = _merge_equal_vertices(np.concatenate([filed_keys, asked_keys]))
-    filed_group, asked_group = group[: len(filed)], group[len(filed):]
-    # Every asker paired with every box filed under its cell.
-    order = np.argsort(filed_group, kind="stable")
-    count = np.bincount(filed_group, minlength=int(group.max()) + 1)
-    begin = np.cumsum(count) - count
-    pairs = count[asked_group]
-    inner = np.repeat(asker, pairs)
-    rank = np.arange(pairs.sum()) - np.repeat(np.cumsum(pairs) - pairs, pairs)
-    outer = filed[order[np.repeat(begin[asked_group], pairs) + rank]]
-    within = ((lo[outer] <= lo[inner]) & (hi[inner] <= hi[outer])).all(axis=1) & (outer != inner)
-    return outer[within], inner[within]
+    probes = [_containment_probes(ordered[starts[k]:starts[k + 1]]) for k in judged]
+    sizes = np.array([len(p) for p in probes])
+    begins = np.cumsum(sizes) - sizes
+    points = np.concatenate(probes)
+    owner = np.repeat(np.arange(len(judged)), sizes)
+    inward = against[owner]
+    # A winding number only where every probe lies in the box of another shell that could
+    # make a solid around it: for a shell facing in, any other, or the box of all unjudged
+    # ones together (an unwelded surface's panels are each flat); for a shell facing out,
+    # one facing in. Most shells that only cross others need none.
+    held = np.empty(len(points), dtype=bool)
+    held[inward] = in_other_boxes(lo, hi, points[inward], judged[owner[inward]])
+    unjudged = np.ones(count, dtype=bool)
+    unjudged[judged] = False
+    if unjudged.any():
+        held[inward] |= ((lo[unjudged].min(axis=0) <= points[inward])
+                         & (points[inward] <= hi[unjudged].max(axis=0))).all(axis=1)
+    held[~inward] = in_other_boxes(lo[judged[against]], hi[judged[against]],
+                                   points[~inward], np.full(int((~inward).sum()), -1))
+    # Whether each shell's probes all agree so far: facing in, all in solid (positive);
+    # facing out, all in an inside-out one (negative). Read in rounds, each twice as many
+    # probes of each shell still agreeing as the round before: a shell that crosses another
+    # mostly shows it within its first few (a big one's farthest vertices come first), so
+    # only shells that do lie in a solid cost all their probes, even among thousands.
+    agrees = np.logical_and.reduceat(held, begins)
+    if not agrees.any():
+        return against != turned
+    tree = TriangleTree(mesh.vertices, mesh.faces)
+    read = np.zeros(len(judged), dtype=np.int64)
+    sign = -1.0 if turned else 1.0
+    step = 1
+    while (live := np.flatnonzero(agrees & (read < sizes))).size:
+        take = np.minimum(step, sizes[live] - read[live])
+        ends = np.cumsum(take)
+        index = np.arange(ends[-1]) + np.repeat(begins[live] + read[live] - ends + take, take)
+        winding = tree.winding_number(points[index], level=0.0) * sign
+        agreeing = np.where(inward[index], winding > 0, winding < 0)
+        agrees &= np.bincount(owner[index], ~agreeing, len(judged)) == 0
+        read[live] += take
+        step *= 2
+    return (agrees != against) != turned
 
 
 def _containment_probes(points: np.ndarray) -> np.ndarray:
     """Up to about ``_CONTAINMENT_PROBES`` of a shell's vertices that show whether it lies
-    in another: all of them when it has few; else an even spread, with the farthest vertex
+    in a solid: all of them when it has few; else an even spread, with the farthest vertex
     in each of 13 directions (axes, face and space diagonals), where a part sticking out
-    of the other shell would show first."""
+    of the solid would show first."""
     if len(points) <= _CONTAINMENT_PROBES:
         return points
     reach = points @ _DIRECTIONS.T
@@ -524,6 +529,14 @@ def _shells(faces: np.ndarray, merged: np.ndarray) -> tuple[np.ndarray, int]:
     )
     count, part = connected_components(links, directed=True, connection="weak")
     return part[merged], int(count)
+
+
+def _grouped(labels: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The indices of ``labels`` (each in 0..count-1) sorted by label, and where each label's
+    run begins and ends: label k's are ``order[starts[k]:starts[k + 1]]``. One sort, where a
+    mask per label would cost labels x items."""
+    order = np.argsort(labels, kind="stable")
+    return order, np.concatenate([[0], np.cumsum(np.bincount(labels, minlength=count))])
 
 
 def _merge_equal_vertices(vertices: np.ndarray) -> np.ndarray:
@@ -569,8 +582,12 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     # Before any arithmetic on them, which would overflow with numpy's warnings.
     reach = float(np.abs(points).max())
     if reach > COORDINATE_LIMIT:
+        # Each bound halved, so that the difference cannot overflow.
+        half = float((points.max(axis=0) / 2 - points.min(axis=0) / 2).max())
+        advice = (f"the mesh is only {2 * half:.3g} across: move it toward the origin"
+                  if half <= COORDINATE_LIMIT else "scale the mesh down")
         raise UserError(f"{name}: coordinates reach {reach:.3g}, beyond the "
-                        f"±{COORDINATE_LIMIT:.0e} a fit can compute with; scale the mesh down")
+                        f"±{COORDINATE_LIMIT:.0e} a fit can compute with; {advice}")
     extent = float(np.ptp(points, axis=0).max())
     if extent == 0.0:
         raise UserError(f"{name}: all vertices are at one point")
@@ -621,10 +638,8 @@ def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> tuple[list[floa
         sizes = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         area += np.bincount(shell[mesh.faces[start:start + _CHUNK_FACES, 0]], weights=sizes,
                             minlength=count)
-    # The vertices of each part, grouped by one sort (a mask per part costs parts x vertices).
-    order = np.argsort(shell, kind="stable")
-    groups = np.split(order, np.cumsum(np.bincount(shell, minlength=count))[:-1])
-    extents = [_thinnest_extent(mesh.vertices[groups[k]])
+    order, starts = _grouped(shell, count)
+    extents = [_thinnest_extent(mesh.vertices[order[starts[k]:starts[k + 1]]])
                for k in np.flatnonzero(area >= share * area.sum())]
     return sorted(e for e in extents if e < width), len(extents)
 

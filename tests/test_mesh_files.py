@@ -55,12 +55,24 @@ def test_a_file_of_another_format_is_named_for_what_it_is(tmp_path, name, kind, 
     assert refusal(path) == f"{path}: cannot read mesh: it looks like {looks}"
 
 
-def test_a_binary_stl_whose_header_says_solid_is_read_as_binary(tmp_path):
-    # Some CAD exporters begin a binary header with "solid", as ASCII STL begins.
+@pytest.mark.parametrize("header", [b"solid cad", b"ply exported"], ids=["solid", "ply"])
+def test_a_binary_stl_whose_header_says_another_format_is_read_as_binary(tmp_path, header):
+    # Some CAD exporters begin a binary header with "solid", as ASCII STL begins; the header
+    # is free text, and only the triangle count matching the size tells.
     data = exported("stl")
     path = tmp_path / "cad.stl"
-    path.write_bytes(b"solid cad".ljust(80, b" ") + data[80:])
+    path.write_bytes(header.ljust(80, b" ") + data[80:])
     assert same_ball(path)
+
+
+def test_an_obj_whose_first_line_is_a_brace_is_read_and_gltf_json_is_not(tmp_path):
+    path = tmp_path / "brace.obj"
+    path.write_text("{\n" + "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in BALL.vertices.tolist())
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in BALL.faces.tolist()))
+    assert same_ball(path)
+    path.write_text('{\n  "asset": {"version": "2.0"}\n}\n')
+    assert refusal(path) == (f"{path}: cannot read mesh: it looks like a glTF file, not an OBJ "
+                             "one; rename it to .gltf")
 
 
 # --- files cut short ----------------------------------------------------------------------
@@ -80,10 +92,13 @@ def big_endian_ply() -> bytes:
 @pytest.mark.parametrize("name, data, reason", [
     ("ball.stl", exported("stl"), "(its header says 320 triangles, 16,084 bytes; it has 8,042)"),
     ("ball.stl", exported("stl_ascii"), "(an ASCII STL that does not end in 'endsolid')"),
+    ("ball.stl", b"solid W\xc3\xbcrfel" + exported("stl_ascii")[5:],
+     "(an ASCII STL that does not end in 'endsolid')"),
     ("ball.ply", big_endian_ply(), "(it ends in face "),
     ("ball.ply", exported("ply"), "(it ends in face "),
     ("ball.glb", exported("glb"), "(its header says"),
-], ids=["binary stl", "ascii stl", "big-endian ply", "little-endian ply", "glb"])
+], ids=["binary stl", "ascii stl", "ascii stl named in utf-8", "big-endian ply",
+        "little-endian ply", "glb"])
 def test_a_file_cut_short_says_so(tmp_path, name, data, reason):
     path = tmp_path / name
     path.write_bytes(data[: len(data) // 2])
@@ -100,17 +115,23 @@ def test_a_ply_cut_anywhere_is_refused_as_unreadable_never_with_a_crash(form):
             read_any_ply(data[:cut], "cut.ply")
 
 
-@pytest.mark.parametrize("cut", ["v 0.5 0.", "v 0.5 0.2 0.1"], ids=["mid-vertex", "mid-number"])
+@pytest.mark.parametrize("cut", ["v 0.5 0.", "v 0.5 0.2 1e", "f 1 2"],
+                         ids=["mid-vertex", "mid-number", "mid-face"])
 def test_an_obj_cut_mid_line_says_so_with_the_line(tmp_path, cut):
     path = tmp_path / "ball.obj"
     path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n" + cut)
-    assert refusal(path) == (f"{path}: cannot read mesh: the file seems cut short (it ends in "
-                             f"the middle of line 4: {cut!r})")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's, reading "1e" inside trimesh
+        message = refusal(path)
+    assert message == (f"{path}: cannot read mesh: the file seems cut short (it ends in "
+                       f"the middle of line 4: {cut!r})")
 
 
-def test_an_obj_of_points_that_ends_its_last_line_has_no_faces(tmp_path):
+@pytest.mark.parametrize("end", ["\n", "", "\n# the end"], ids=["newline", "none", "comment"])
+def test_an_obj_of_points_has_no_faces_however_its_last_line_ends(tmp_path, end):
+    # Many exporters write no newline after the last line: that alone is no sign of a cut.
     path = tmp_path / "points.obj"
-    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0" + end)
     assert "the mesh has no faces" in refusal(path)
 
 
@@ -205,23 +226,27 @@ def test_a_file_name_that_is_not_utf8_is_read(tmp_path, kind):
 # --- coordinates beyond float arithmetic ---------------------------------------------------
 
 
-def scaled_ball(path: Path, scale: float) -> Path:
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in (BALL.vertices * scale).tolist()]
+def scaled_ball(path: Path, scale: float, shift: float = 0.0) -> Path:
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in (BALL.vertices * scale + shift).tolist()]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in BALL.faces.tolist()]
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
-@pytest.mark.parametrize("scale, message", [
-    (1e110, "coordinates reach 1e+110, beyond the ±1e+60 a fit can compute with; scale the "
-            "mesh down"),
-    (1e160, "coordinates reach 1e+160, beyond"),
-    (1e-110, "the mesh is only 2e-110 across, below the 1e-60 a fit can compute with; scale "
-             "it up"),
-], ids=["1e110", "1e160", "1e-110"])
+@pytest.mark.parametrize("scale, shift, message", [
+    (1e110, 0, "coordinates reach 1e+110, beyond the ±1e+60 a fit can compute with; scale the "
+               "mesh down"),
+    (1e160, 0, "coordinates reach 1e+160, beyond"),
+    (1e-110, 0, "the mesh is only 2e-110 across, below the 1e-60 a fit can compute with; scale "
+                "it up"),
+    (1e50, 1e61, "coordinates reach 1e+61, beyond the ±1e+60 a fit can compute with; the mesh "
+                 "is only 2e+50 across: move it toward the origin"),
+    (3e60, 1e61, "coordinates reach 1.3e+61, beyond the ±1e+60 a fit can compute with; scale "
+                 "the mesh down"),
+], ids=["1e110", "1e160", "1e-110", "small but far", "large and far"])
 def test_coordinates_beyond_what_floats_handle_are_refused_without_warnings(
-        tmp_path, scale, message):
-    path = scaled_ball(tmp_path / "far.obj", scale)
+        tmp_path, scale, shift, message):
+    path = scaled_ball(tmp_path / "far.obj", scale, shift)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert refusal(path).startswith(f"{path}: {message}")

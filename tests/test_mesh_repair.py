@@ -15,8 +15,8 @@ from core.geometry import signed_distance
 from core.mesh import (
     Mesh,
     _absolute_obj_indices,
-    _boxes_within,
     _has_unusual_index,
+    facing_out,
     load_mesh,
     thin_parts,
 )
@@ -88,6 +88,19 @@ def test_an_open_part_inside_out_is_turned_outwards(tmp_path):
     assert signed_distance(mesh.vertices, mesh.faces, np.array([[0, 3, 0]]))[0] < 0
 
 
+def count_queries(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The number of points of each winding-number query from now on."""
+    queries: list[int] = []
+    real = geometry.TriangleTree.winding_number
+
+    def counted(self: geometry.TriangleTree, points: np.ndarray, **options: float) -> np.ndarray:
+        queries.append(len(points))
+        return real(self, points, **options)
+
+    monkeypatch.setattr(geometry.TriangleTree, "winding_number", counted)
+    return queries
+
+
 def test_thousands_of_tiny_pieces_cost_one_small_query(tmp_path, monkeypatch):
     rng = np.random.default_rng(0)
     # A scan's dust: specks of every orientation, too small for a fit to show.
@@ -95,17 +108,12 @@ def test_thousands_of_tiny_pieces_cost_one_small_query(tmp_path, monkeypatch):
     specks = [flipped(s) if k % 2 else s for k, s in enumerate(specks)]
     path = write_obj(tmp_path / "dusty.obj",
                      *combine([SHELL, flipped(CAVITY), BALL, flipped(BLOCK), *specks]))
-    queries: list[int] = []
-
-    def counted(self: geometry.TriangleTree, points: np.ndarray) -> np.ndarray:
-        queries.append(len(points))
-        return real(self, points)
-
-    real = geometry.TriangleTree.winding_number
-    monkeypatch.setattr(geometry.TriangleTree, "winding_number", counted)
+    queries = count_queries(monkeypatch)
     mesh = load_mesh(path)
-    # Only the cavity lies in another shell's box: its 8 corners, tested against that shell.
-    assert queries == [8]
+    # Only the two shells facing in are probed, the specks never: the block shows at its
+    # first corner that it lies in empty space, the cavity needs all 8 of its corners (read
+    # 1, 2, 4 and the last 1 at a time).
+    assert queries == [2, 2, 4, 1]
     sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[0, 3, 0], [0.45, 0, 0]]))
     assert sdf[0] < 0 < sdf[1]  # the block turned outwards, the cavity kept
 
@@ -140,30 +148,50 @@ def test_an_inside_out_part_crossing_another_is_united_with_it(tmp_path, parts, 
                          ids=["inside", "sticking out"])
 def test_a_big_inverted_part_is_a_cavity_only_while_it_lies_wholly_inside(
         tmp_path, offset, cavity):
-    # 10 242 vertices, more than are tested: the farthest ones in each direction are.
+    # 10 242 vertices, more than are probed: the farthest ones in each direction are. Moved
+    # along a diagonal it sticks out of the ball around it, not out of that ball's box.
     s = tc.icosphere(subdivisions=5, radius=0.5)
-    ball = (np.asarray(s.vertices) + (offset, 0, 0), np.asarray(s.faces)[:, ::-1])
-    path = write_obj(tmp_path / "hollow.obj", *combine([SHELL, ball]))
+    centre = np.full(3, offset / np.sqrt(3))
+    ball = (np.asarray(s.vertices) + centre, np.asarray(s.faces)[:, ::-1])
+    path = write_obj(tmp_path / "hollow.obj", *combine([sphere((0, 0, 0), 1.0), ball]))
     mesh = load_mesh(path)
-    sdf = signed_distance(mesh.vertices, mesh.faces, np.array([[offset, 0, 0]]))
+    sdf = signed_distance(mesh.vertices, mesh.faces, centre[None])
     assert (sdf[0] > 0) == cavity
 
 
-def test_boxes_within_others_are_found_as_by_comparing_every_pair():
-    rng = np.random.default_rng(0)
-    for trial in range(100):
-        count = int(rng.integers(3, 60))
-        centre = rng.uniform(0, 10, (count, 3))
-        half = np.exp(rng.uniform(-3, 2, (count, 3)))
-        half[: count // 2] = half[: count // 2, :1]  # cubes, and boxes of every shape
-        lo, hi = centre - half, centre + half
-        lo[1], hi[1] = lo[0], hi[0]  # the same box twice
-        lo[2], hi[2] = lo[0], hi[0] - 1e-3  # touching its container's sides
-        every = ((lo[:, None] <= lo[None]) & (hi[None] <= hi[:, None])).all(axis=2)
-        np.fill_diagonal(every, False)
-        outer, inner = _boxes_within(lo, hi)
-        assert sorted(zip(outer.tolist(), inner.tolist(), strict=True)) == sorted(
-            zip(*np.nonzero(every), strict=True)), trial
+def panels(centre: tuple[float, float, float], half: float) -> list[Part]:
+    """The 6 sides of a cube as 6 separate shells (unwelded: a hair apart at the edges)."""
+    vertices, faces = cube(centre, half)
+    sides = [vertices[faces[k:k + 2]].reshape(-1, 3) for k in range(0, 12, 2)]
+    return [(side + (side.mean(axis=0) - side) * 1e-3, np.arange(6).reshape(2, 3))
+            for side in sides]
+
+
+def solid_at(parts: list[Part], points: list[tuple[float, float, float]], tmp_path: Path,
+             ) -> list[bool]:
+    mesh = load_mesh(write_obj(tmp_path / "parts.obj", *combine(parts)))
+    return list(signed_distance(mesh.vertices, mesh.faces, np.array(points)) < 0)
+
+
+@pytest.mark.parametrize("turn", [lambda p: p, flipped], ids=["facing out", "inside out"])
+def test_a_cavity_in_an_outer_surface_of_separate_panels_stays_a_cavity(tmp_path, turn):
+    # No panel contains the cavity, and each encloses nothing measured on its own: only all
+    # of them together do.
+    parts = [*map(turn, panels((0, 0, 0), 1.0)), turn(flipped(CAVITY))]
+    assert solid_at(parts, [(0.8, 0, 0), (0, 0, 0), (0, 0.45, 0), (2, 0, 0)], tmp_path) == [
+        True, False, False, False]
+
+
+@pytest.mark.parametrize("turn", [lambda p: p, flipped], ids=["facing out", "inside out"])
+def test_a_cavity_in_two_overlapping_solids_that_neither_contains_stays_a_cavity(
+        tmp_path, turn):
+    left, right = cube((-0.5, 0, 0), 1.0), cube((0.5, 0, 0), 1.0)
+    parts = [turn(left), turn(right), turn(flipped(cube((0, 0, 0), 0.6)))]
+    # The cavity where one solid only, the solid around it; where both overlap it is inside
+    # one of them still (winding number 2 - 1), as it was.
+    points = [(-0.55, 0, 0), (0.55, 0, 0), (0, 0.55, 0), (-0.55, 0.8, 0), (-1.3, 0, 0),
+              (2, 0, 0)]
+    assert solid_at(parts, points, tmp_path) == [False, False, True, True, True, False]
 
 
 def test_thousands_of_separate_parts_half_inside_out_need_no_query(tmp_path, monkeypatch):
@@ -174,6 +202,55 @@ def test_thousands_of_separate_parts_half_inside_out_need_no_query(tmp_path, mon
     tri = mesh.triangles
     volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).reshape(-1, 12)
     assert (volume.sum(axis=1) > 0).all()
+
+
+def test_thousands_of_overlapping_parts_one_inside_out_take_little_memory():
+    # Same-size parts, all overlapping: testing each against every other took 2 GB.
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    vertices, faces = cube((0, 0, 0), 0.75)
+    centres = rng.uniform(0, 1, (5000, 1, 3))
+    every = faces + 8 * np.arange(len(centres))[:, None, None]
+    every[0] = every[0][:, ::-1]
+    mesh = Mesh((vertices + centres).reshape(-1, 3), every.reshape(-1, 3))
+    tracemalloc.start()
+    try:
+        fixed = facing_out(mesh)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 100 * 2**20, f"{peak / 2**20:.0f} MiB"
+    # The one facing in lies in solid all around: a cavity, kept.
+    assert np.array_equal(fixed.faces, mesh.faces)
+
+
+def test_points_in_other_boxes_are_found_as_by_comparing_every_pair():
+    rng = np.random.default_rng(0)
+    for trial in range(50):
+        count = int(rng.integers(1, 80))
+        centre = rng.uniform(0, 10, (count, 3))
+        half = np.exp(rng.uniform(-3, 2, (count, 3)))
+        lo, hi = centre - half, centre + half
+        points = np.concatenate([rng.uniform(-2, 12, (200, 3)), lo, hi])  # corners: on a side
+        owner = rng.integers(-1, count, len(points))
+        inside = (lo[None] <= points[:, None]) & (points[:, None] <= hi[None])
+        other = inside.all(axis=2) & (np.arange(count)[None] != owner[:, None])
+        found = geometry.in_other_boxes(lo, hi, points, owner)
+        assert np.array_equal(found, other.any(axis=1)), trial
+
+
+def test_the_winding_number_is_accurate_near_the_level_asked():
+    # A shell's vertex probes are decided against 0, not 1/2.
+    import igl
+
+    s = tc.icosphere(subdivisions=3)
+    vertices, faces = np.asarray(s.vertices), np.asarray(s.faces)
+    points = np.random.default_rng(0).normal(0, 0.5, (3000, 3)) + vertices[:1] * 1.5
+    exact = igl.winding_number(vertices, faces, points)
+    near = np.abs(exact) < 0.3
+    fast = geometry.TriangleTree(vertices, faces).winding_number(points, level=0.0)
+    assert near.sum() > 1000 and np.abs(fast - exact)[near].max() < 0.02
 
 
 def two_cubes_obj(path: Path, first_face: str = "f -8 -7 -5 -6") -> Path:
