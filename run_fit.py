@@ -125,9 +125,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--preset", default="", metavar="NAME|FILE",
                         help="preset name or TOML file (default: the scene's setting)")
     parser.add_argument("--resolution", type=int, metavar="N",
-                        help="final mesh grid (default: the preset's)")
+                        help="final mesh grid (default: --preset's, else the scene's Final "
+                             "Resolution)")
     parser.add_argument("--scale-steps", type=float, metavar="X",
                         help="multiply every stage's steps (default: the scene's Steps ×)")
+    parser.add_argument("--set", action="append", default=[], dest="overrides",
+                        metavar="SECTION.KEY=V",
+                        help="override a setting of the preset, e.g. training.batch=4096 or "
+                             "stages.lambda=0.2 for every stage (repeatable; as `python -m "
+                             "core fit --set`)")
+    parser.add_argument("--stage-resolution", type=int, metavar="N",
+                        help="each stage's mesh grid (default: --preset's, else the scene's "
+                             "Preview Resolution)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"),
+                        help="number format for training (default: the preset's)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--seed", type=int, metavar="N")
     parser.add_argument("--python", metavar="PATH",
@@ -579,11 +590,14 @@ class Session:
         schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
         print(f"{name}: fitting with preset {schedule.name}", flush=True)
         finished: dict = {}
+        started: dict = {}
 
         def show(event: dict) -> None:
             bar.show(event)
             if event.get("event") == "finished":
                 finished.update(event)
+            elif event.get("event") == "started":
+                started.update(event)
 
         with (watching_events(self.results, show),
               INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):
@@ -595,8 +609,12 @@ class Session:
                 if not message.startswith(f"{name}:"):
                     message = f"{name}: {message}"
                 # No progress entry: the operator refused the input before any worker ran.
-                refused = self.properties.progress(key) is None
-                raise (ScriptError if refused else FitFailed)(message) from None
+                item = self.properties.progress(key)
+                if item is None:
+                    raise ScriptError(message) from None
+                if "out_dir" in started:
+                    self.mark_failed(Path(started["out_dir"]), item.error or message)
+                raise FitFailed(message) from None
         if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
             raise FitCancelled
         item = self.properties.progress(key)
@@ -615,6 +633,24 @@ class Session:
         print(f"{name}: {len(stages)} stage objects"
               f"{' + final' if final else ''} in collection "
               f"'{collection.name if collection else ''}'; job folder {where}", flush=True)
+
+    def mark_failed(self, folder: Path, error: str) -> None:
+        """Record in ``folder``'s report.json that its fit failed with ``error``, where the
+        report still says running: the worker died without writing its end (kill -9, the
+        out-of-memory killer, a crash), and a farm reading the file must not wait for it.
+
+        Only while holding the folder (a retry that took it meanwhile writes there now),
+        and only a report still running: one the worker ended itself is its own word.
+        """
+        fileutil = self.fileutil
+        try:
+            with fileutil.hold_folder(folder):
+                report = fileutil.read_report(folder)
+                if report is not None and report.get("status") == "running":
+                    fileutil.write_json(folder / "report.json",
+                                        report | {"status": "failed", "error": error})
+        except (self.errors.UserError, OSError):
+            pass  # held by another fit, or gone: not this run's to mark
 
 
 def save_blend(path: Path) -> None:
@@ -700,7 +736,10 @@ def run(argv: list[str]) -> int:
     session = Session(extension_package())
     try:
         outputs.check_existing(session, args.overwrite)
-        return fit_and_write(session, args, outputs)
+        # Gone with the run: the worker reads a preset written there when it starts, and
+        # report.json and model.pt keep the schedule that ran.
+        with tempfile.TemporaryDirectory(prefix="run-fit-") as workspace:
+            return fit_and_write(session, args, outputs, Path(workspace))
     except session.errors.UserError as exc:
         outputs.remove_empty_new_folders(session)
         raise ScriptError(str(exc)) from None
@@ -713,10 +752,53 @@ def check_options(session: Session, args: argparse.Namespace) -> None:
     """The numbers, before anything is made (the worker would only refuse them later)."""
     if args.seed is not None:
         session.schedule.check_seed("--seed", args.seed)
-    if args.resolution is not None:
-        session.schedule.check_resolution("--resolution", args.resolution)
+    for label, value in (("--resolution", args.resolution),
+                         ("--stage-resolution", args.stage_resolution)):
+        if value is not None:
+            session.schedule.check_resolution(label, value)
     if args.scale_steps is not None:
         session.schedule.check_scale_steps("--scale-steps", args.scale_steps)
+
+
+def preset_options(session: Session, args: argparse.Namespace, workspace: Path
+                   ) -> dict[str, object]:
+    """The operator's ``preset`` and ``steps_scale`` for this run.
+
+    Without --set, --stage-resolution and --precision: --preset's file (by its absolute
+    path: the worker runs in the extension's folder) or the scene's preset, and --scale-steps
+    or the scene's Steps ×, which the operator applies. With them: the schedule `python -m
+    core fit` runs for the same options, already scaled, as a preset file in ``workspace``
+    named as the preset, so that report.json names it so too.
+    """
+    import bpy
+
+    changed = args.overrides or args.stage_resolution is not None or args.precision
+    if not changed:
+        return {"preset": str(Path(session.presets.load(args.preset).source).absolute())
+                if args.preset else "",
+                # 0 is the operator's "the scene's"; a 0 the user typed was refused before.
+                "steps_scale": args.scale_steps if args.scale_steps is not None else 0.0}
+    schedule_module, settings = session.schedule, bpy.context.scene.curriculum_sdf
+    schedule = session.presets.load(args.preset or settings.preset)
+    if not args.preset:
+        # The operator takes the scene's preset with the scene's resolutions, not its own.
+        schedule = schedule_module.replace_settings(
+            schedule, "extraction", resolution=settings.stage_resolution,
+            final_resolution=settings.resolution)
+    scale = (args.scale_steps if args.scale_steps is not None
+             else session.properties.as_typed(settings.steps_scale))
+    schedule = schedule_module.apply_overrides(schedule, args.overrides, scale)
+    # As the command line's options, these win over --set.
+    if args.stage_resolution is not None:
+        schedule = schedule_module.replace_settings(schedule, "extraction",
+                                                    resolution=args.stage_resolution)
+    if args.precision:
+        schedule = schedule_module.replace_settings(schedule, "training",
+                                                    precision=args.precision)
+    path = workspace / f"{schedule.name}.toml"
+    path.write_text(session.presets.to_toml(schedule_module.schedule_to_dict(schedule)),
+                    encoding="utf-8")
+    return {"preset": str(path), "steps_scale": 1.0}
 
 
 def check_device(session: Session, args: argparse.Namespace) -> None:
@@ -745,7 +827,10 @@ def discard_unstarted(session: Session, folder: Path, made: bool) -> None:
         session.fileutil.remove_if_empty(folder)
 
 
-def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:
+def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs,
+                  workspace: Path) -> int:
+    """Fit every target and write the outputs; ``workspace`` is a folder for the run's own
+    files, gone with it."""
     import bpy
 
     check_options(session, args)
@@ -763,13 +848,9 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     if not status.ok:
         raise ScriptError(status.problem)
     options = {
-        # A bad preset fails before anything is imported. A preset file goes by its absolute
-        # path: the worker runs in the extension's folder, not in ours.
-        "preset": str(Path(session.presets.load(args.preset).source).absolute())
-        if args.preset else "",
+        # A bad preset fails before anything is imported.
+        **preset_options(session, args, workspace),
         "resolution": args.resolution or 0,
-        # 0 is the operator's "the scene's"; a 0 the user typed was refused above.
-        "steps_scale": args.scale_steps if args.scale_steps is not None else 0.0,
         "seed": -1 if args.seed is None else args.seed,
         "device": args.device.upper() if args.device else "SETTINGS",
         # The output checks above refused a non-empty folder unless --overwrite: the
@@ -808,8 +889,11 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     if outputs.save is not None:
         save_blend(outputs.save)
         print(f"scene: {outputs.save}", flush=True)
-    if outputs.export_dir is not None:
+    if outputs.export_dir is not None and len(targets) == 1:
         print(f"meshes and report.json: {outputs.export_dir}", flush=True)
+    elif outputs.export_dir is not None:
+        for obj, folder in zip(targets, folders, strict=True):
+            print(f"meshes and report.json of {obj.name}: {folder}", flush=True)
     if not (outputs.files or outputs.folders):
         # The add-on's user folder is no place anyone looks for a run's results.
         folders = "job folder" if len(targets) == 1 else "job folders"

@@ -289,6 +289,10 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
     pixels = sheet_pixels(out / "sheet.png")
     assert pixels.shape == (1040, 1600, 3)  # two rows (two sources) of four panels
     assert_not_blank(pixels)
+    # The last lines name each object's own folder, where its report.json is.
+    assert result.stdout.splitlines()[-2:] == [
+        f"meshes and report.json of {source}: {out / 'meshes' / source}"
+        for source in ("Blob", imported)]
 
 
 @pytest.fixture(scope="module")
@@ -649,6 +653,49 @@ def test_ctrl_c_before_training_leaves_no_folder(workdir: Path, slow_preset: Pat
     assert result.returncode == 130, result.stdout + result.stderr
     assert result.stderr.splitlines() == ["cancelled"], result.stderr
     assert not out.exists()
+
+
+def descendants(pid: int) -> list[int]:
+    """The processes ``pid`` started, and theirs (Linux: /proc)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in map(int, (task / "children").read_text().split()):
+            found += [child, *descendants(child)]
+    return found
+
+
+def worker_of(pid: int) -> int:
+    """The `python -m core fit` worker that the run_fit process ``pid`` started."""
+    for child in descendants(pid):
+        argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+        if argv[1:4] == [b"-m", b"core", b"fit"]:
+            return child
+    raise AssertionError(f"no worker under process {pid}")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux's /proc")
+def test_a_killed_worker_leaves_a_failed_report(workdir: Path, slow_preset: Path) -> None:
+    from core.fileutil import fit_status
+
+    # kill -9 of the worker, as the out-of-memory killer does it: it writes nothing more.
+    out = workdir / "worker-killed"
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    for line in process.stdout:
+        if line.startswith("stage 1/"):
+            os.kill(worker_of(process.pid), signal.SIGKILL)
+            break
+    stdout, stderr = process.communicate(timeout=TIMEOUT)
+    assert process.returncode == 1, stdout + stderr
+    assert stderr.splitlines()[-1].startswith(
+        "error: Suzanne: the worker was killed (signal 9)"), stderr
+    # A farm reading report.json sees the end, not a fit still running.
+    report = json.loads((out / "meshes" / "report.json").read_text(encoding="utf-8"))
+    assert report["status"] == "failed" == fit_status(out / "meshes")
+    assert report["error"].startswith("the worker was killed (signal 9)")
+    assert len(report["stages"]) == 1 and (out / "meshes" / "stage_1.ply").is_file()
+    assert [p.name for p in out.iterdir()] == ["meshes"]  # no scene, no contact sheet
 
 
 def test_a_fit_without_a_final_surface_fails_and_saves_nothing(workdir: Path) -> None:

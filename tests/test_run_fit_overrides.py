@@ -1,0 +1,200 @@
+"""run_fit's schedule options (--set, --stage-resolution, --precision) taken as `python -m
+core fit` takes them, and an object whose name starts with "-".
+
+The fits run at the same time, and so do the refusals (which only import bpy).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("bpy")
+
+from core.modelfile import load_model  # noqa: E402
+
+from .test_run_fit import (  # noqa: E402
+    MICRO_PRESET,
+    ROOT,
+    SCRIPT,
+    TIMEOUT,
+    blender_style,
+    python,
+    run_at_once,
+    sphere,
+    write_obj,
+)
+
+pytestmark = pytest.mark.blender
+
+# A scene of two meshes whose own settings differ from the micro preset's: its resolutions
+# (16 and 32) and Steps × 1.
+MAKE_SCENE = """\
+import sys, bpy, bmesh
+sys.path.insert(0, sys.argv[2])
+import run_fit
+bpy.ops.wm.read_homefile(use_empty=True)
+run_fit.extension_package()
+for name, make in (("Ball", lambda bm: bmesh.ops.create_icosphere(bm, subdivisions=2,
+                                                                  radius=1.0)),
+                   ("Box", lambda bm: bmesh.ops.create_cube(bm, size=1.5))):
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    make(bm)
+    bm.to_mesh(mesh)
+    bpy.context.scene.collection.objects.link(bpy.data.objects.new(name, mesh))
+settings = bpy.context.scene.curriculum_sdf
+# After the preset, which brings its own resolutions.
+settings.preset = sys.argv[3]
+settings.stage_resolution, settings.resolution, settings.steps_scale = 10, 12, 0.5
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+"""
+SETS = ["network.width=16", "stages.2.lambda=0.25", "training.lr_decay_every=40",
+        "extraction.resolution=20", "extraction.final_resolution=20"]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("run-fit-overrides")
+    (folder / "micro.toml").write_text(MICRO_PRESET, encoding="utf-8")
+    write_obj(folder / "-dash.obj", *sphere(0.8, (0.0, 0.0, 0.0)))
+    result = python("-c", MAKE_SCENE, folder / "scene.blend", ROOT, folder / "micro.toml")
+    assert result.returncode == 0, result.stderr
+    return folder
+
+
+@pytest.fixture(scope="module")
+def runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
+    micro = workdir / "micro.toml"
+    sets = [f"--set={text}" for text in SETS]
+    argvs = {
+        # The command line's options win over --set, as in `python -m core fit`.
+        "preset": [SCRIPT, "--demo", "--preset", micro, *sets, "--stage-resolution", "12",
+                   "--resolution", "16", "--scale-steps", "0.5", "--precision", "fp32",
+                   "--out", workdir / "preset"],
+        # The scene's preset, resolutions and Steps ×; two objects.
+        "scene": blender_style(workdir / "scene.blend", "--object", "Ball", "--object", "Box",
+                               "--set", "network.width=16", "--precision", "fp32",
+                               "--out", workdir / "scene"),
+    }
+    # From the folder that holds it, so that even the path starts with "-" (run_fit hands it
+    # to the engine's reading); the object is named "-dash".
+    dash = subprocess.Popen([sys.executable, SCRIPT, "--mesh=-dash.obj", "--preset", micro,
+                             "--resolution", "16", "--export-dir", workdir / "dash"],
+                            cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=os.environ.copy())
+    done = run_at_once(argvs)
+    stdout, stderr = dash.communicate(timeout=TIMEOUT)
+    return {**done, "dash": subprocess.CompletedProcess(dash.args, dash.returncode, stdout,
+                                                        stderr)}
+
+
+def report_of(folder: Path) -> dict:
+    return json.loads((folder / "report.json").read_text(encoding="utf-8"))
+
+
+def assert_ok(result: subprocess.CompletedProcess) -> None:
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+
+
+def test_set_runs_the_schedule_the_command_line_runs(runs: dict, workdir: Path) -> None:
+    assert_ok(runs["preset"])
+    folder = workdir / "preset" / "meshes"
+    report = report_of(folder)
+    shown = python("-m", "core", "presets", "show", workdir / "micro.toml",
+                   *[f"--set={text}" for text in SETS], "--scale-steps", "0.5", "--json")
+    assert shown.returncode == 0, shown.stderr
+    expected = json.loads(shown.stdout)
+    # What `python -m core fit` records for --stage-resolution, --resolution, --precision.
+    expected["extraction"] = {"resolution": 12, "final_resolution": 16}
+    expected["training"]["precision"] = "fp32"
+    assert report["schedule"] == expected
+    assert (expected["network"]["width"], expected["stages"][1]["lambda"],
+            expected["training"]["lr_decay_every"]) == (16, 0.25, 20)
+    # Named as the preset, as the command line names it; what ran is what the model holds.
+    assert report["preset"] == "micro" and report["precision"] == "fp32"
+    assert [row["resolution"] for row in report["stages"]] == [12] * len(expected["stages"])
+    assert report["final"]["resolution"] == 16
+    model = load_model(folder / "model.pt", "cpu")
+    assert model.schedule.network.width == 16 and model.schedule.stages[1].lam == 0.25
+    assert model.schedule.extraction.resolution == 12
+
+
+def test_set_keeps_the_scenes_settings_it_does_not_change(runs: dict, workdir: Path) -> None:
+    result = runs["scene"]
+    assert_ok(result)
+    micro = json.loads(python("-m", "core", "presets", "show", workdir / "micro.toml",
+                              "--json").stdout)
+    for name in ("Ball", "Box"):
+        report = report_of(workdir / "scene" / "meshes" / name)
+        schedule = report["schedule"]
+        assert schedule["network"]["width"] == 16 and schedule["training"]["precision"] == "fp32"
+        # The scene's Preview and Final Resolution and its Steps ×, as without --set.
+        assert schedule["extraction"] == {"resolution": 10, "final_resolution": 12}
+        assert [s["steps"] for s in schedule["stages"]] == [
+            max(1, round(s["steps"] * 0.5)) for s in micro["stages"]]
+        assert report["preset"] == "micro"
+
+
+def test_several_objects_end_with_each_ones_folder(runs: dict, workdir: Path) -> None:
+    result = runs["scene"]
+    assert_ok(result)
+    meshes = workdir / "scene" / "meshes"
+    assert result.stdout.splitlines()[-2:] == [
+        f"meshes and report.json of Ball: {meshes / 'Ball'}",
+        f"meshes and report.json of Box: {meshes / 'Box'}"]
+    assert all((meshes / name / "report.json").is_file() for name in ("Ball", "Box"))
+    assert not (meshes / "report.json").exists()
+
+
+def test_an_object_named_like_an_option_is_fitted(runs: dict, workdir: Path) -> None:
+    # Its name reaches the worker's command line (--mesh-name), where "-dash" must not be
+    # read as an option.
+    result = runs["dash"]
+    assert_ok(result)
+    assert result.stdout.splitlines()[0] == "-dash: fitting with preset micro"
+    assert report_of(workdir / "dash")["status"] == "complete"
+    assert (workdir / "dash" / "final.ply").is_file()
+
+
+# name: (run_fit's option, its value); each refused as `python -m core fit` refuses it.
+REFUSED = {
+    "out of range": ("--set", "training.batch=0"),
+    "no key": ("--set", "nope"),
+    "unknown section": ("--set", "foo.bar=1"),
+    "no such stage": ("--set", "stages.9.lambda=0.1"),
+    "unknown key": ("--set", "network.widht=3"),
+    "stage resolution": ("--stage-resolution", "7"),
+    "precision": ("--precision", "fp16"),
+}
+
+
+@pytest.fixture(scope="module")
+def refusals(workdir: Path) -> dict[str, tuple[subprocess.CompletedProcess, ...]]:
+    micro = workdir / "micro.toml"
+    argvs = {}
+    for name, (option, value) in REFUSED.items():
+        argvs[name] = [SCRIPT, "--demo", "--preset", micro, f"{option}={value}",
+                       "--out", workdir / "refused" / name]
+        argvs[f"core {name}"] = ["-m", "core", "fit", "builtin:sphere", "--preset", micro,
+                                 f"{option}={value}", "--out", workdir / "refused" / name]
+    done = run_at_once(argvs)
+    return {name: (done[name], done[f"core {name}"]) for name in REFUSED}
+
+
+@pytest.mark.parametrize("case", list(REFUSED))
+def test_bad_schedule_options_are_refused_as_the_cli_refuses_them(
+        case: str, refusals: dict, workdir: Path) -> None:
+    result, cli = refusals[case]
+    assert result.returncode == cli.returncode == 2, result.stdout + result.stderr
+    # One line, before anything is made or fitted: no stage line, no folder.
+    [line] = [text for text in (result.stdout + result.stderr).splitlines() if text.strip()]
+    # Word for word; the command line's argparse adds where its help is.
+    assert cli.stderr.splitlines()[-1].removesuffix(" (see python -m core fit --help)") == line
+    assert not (workdir / "refused").exists()
