@@ -82,21 +82,40 @@ def check_blend_relative(label: str, path: str, kind: str) -> None:
                         f"saved yet; save it first or give an absolute {kind}")
 
 
-def user_folder(*parts: str) -> Path:
-    """The extension's writable folder (deps, presets, jobs), created on demand."""
+def user_path(*parts: str) -> Path | None:
+    """Where the extension's writable folder (deps, presets, jobs), or ``parts`` below it,
+    is, made or not; None where Blender names none. Reading needs none of it made.
+
+    Asked without Blender's ``create``: where it cannot make the folder (a read-only home,
+    BLENDER_USER_RESOURCES under a file) that answers "", which Path takes for the working
+    folder, so jobs/ went there and presets/ could be the built-in one.
+    """
     try:
-        base = Path(bpy.utils.extension_path_user(EXTENSION_PACKAGE, create=True))
+        base = bpy.utils.extension_path_user(EXTENSION_PACKAGE)
     except ValueError:
         # Not running as an installed extension (tests, development checkouts).
-        base = Path(bpy.utils.user_resource("DATAFILES", path=EXTENSION_PACKAGE, create=True))
-    folder = base.joinpath(*parts)
-    folder.mkdir(parents=True, exist_ok=True)
+        base = bpy.utils.user_resource("DATAFILES", path=EXTENSION_PACKAGE)
+    # Absolute: the worker, which gets paths below it, runs in another folder.
+    return Path(os.path.abspath(base)).joinpath(*parts) if base else None
+
+
+def user_folder(*parts: str) -> Path:
+    """:func:`user_path`, made if missing; UserError, saying where, when it cannot be."""
+    folder = user_path(*parts)
+    if folder is None:
+        raise UserError("Blender names no user folder for the extension (is there a home "
+                        "folder?)")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot make the extension's user folder {folder} "
+                        f"({exc.strerror or exc})") from None
     return folder
 
 
-def site_packages() -> Path:
-    """Where "Install dependencies" puts packages for Blender's own Python."""
-    return user_folder("site-packages")
+def site_packages() -> Path | None:
+    """Where "Install dependencies" puts packages for Blender's own Python, made or not."""
+    return user_path("site-packages")
 
 
 def preferences() -> bpy.types.AddonPreferences | None:
@@ -146,7 +165,7 @@ def training_python() -> TrainingPython:
 def blender_python() -> TrainingPython:
     """Blender's own Python, with the packages Install Dependencies puts in the user folder."""
     env = dict(os.environ)
-    paths = [str(site_packages()), env.get("PYTHONPATH", "")]
+    paths = [str(site_packages() or ""), env.get("PYTHONPATH", "")]
     env["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
     return TrainingPython(sys.executable, env, custom=False)
 
@@ -391,7 +410,8 @@ def install_command(target: Path, constraints: Path) -> list[str]:
     return [
         sys.executable, "-m", "pip", "install", "--disable-pip-version-check",
         "--no-input", "--progress-bar", "off", "--upgrade",
-        "--target", str(target), "--constraint", str(constraints),
+        # One item each, as every worker command line: a path never reads as an option.
+        f"--target={target}", f"--constraint={constraints}",
         *pinned_requirements(),
     ]
 

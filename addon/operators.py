@@ -11,6 +11,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from ..core.fileutil import (
     LOCK_NAME,
     check_not_held,
     check_output_dir,
+    check_writable,
     folder_busy,
     folder_content,
     folder_name,
@@ -86,6 +88,28 @@ def fit_folder(context: bpy.types.Context, source: bpy.types.Object, output_dir:
     return fits / folder_name(source.name), FITS_FOLDER
 
 
+def check_fits_folder_names(context: bpy.types.Context,
+                            sources: Sequence[bpy.types.Object]) -> None:
+    """Refuse ``sources`` when two of them would fit into one subfolder of the scene's
+    Fits Folder (``Rock a`` and ``Rock_a``, or names that differ only in case, which some
+    disks do not tell apart). run_fit.py calls this before it fits the first of them.
+
+    Checked one by one, each would pass while that folder is still empty, and the second
+    would be refused only after the first had trained, as holding another object's fit.
+    """
+    taken: dict[str, bpy.types.Object] = {}
+    for source in sources:
+        folder, _option = fit_folder(context, source, "")
+        if folder is None:
+            return
+        other = taken.setdefault(folder.name.casefold(), source)
+        if other is not source:
+            raise UserError(f"{other.name} and {source.name}: both would fit into {folder}, "
+                            f"the {FITS_FOLDER}'s subfolder named for each (names that clean "
+                            "up alike, or differ only in case, make one folder name); "
+                            "rename one, or pass --out DIR, which gives each its own")
+
+
 def check_output_folder(folder: Path, overwrite: bool, option: str = OUTPUT_FOLDER
                         ) -> frozenset[str]:
     """``folder`` can be made and written, and holds nothing the fit could replace unless
@@ -113,14 +137,27 @@ def check_output_folder(folder: Path, overwrite: bool, option: str = OUTPUT_FOLD
     return names
 
 
+def jobs_root() -> Path:
+    """Where a fit without an output folder gets its own job folder: the user folder's
+    jobs/; UserError, with the way around it, when that cannot be made or written (a
+    read-only home)."""
+    try:
+        root = deps.user_folder("jobs")
+        check_writable(root)
+    except UserError as exc:
+        raise UserError(f"{exc}; set a {FITS_FOLDER} in the sidebar (run_fit: --out DIR)"
+                        ) from None
+    return root
+
+
 def job_folder(source_name: str, folder: Path | None = None) -> Path:
-    """``folder`` (made if missing) when given, else a fresh folder per fit under the user
-    folder."""
+    """``folder`` (made if missing) when given, else a fresh folder per fit under
+    :func:`jobs_root`."""
     if folder is None:
         safe = folder_name(source_name, 40)
         # mkdtemp: unique even for two fits started within the same second.
         return Path(tempfile.mkdtemp(prefix=f"{safe}-{time.strftime('%Y%m%d-%H%M%S')}-",
-                                     dir=deps.user_folder("jobs")))
+                                     dir=jobs_root()))
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -203,8 +240,11 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     _ensure_idle(results.source_key(source), source.name)
     folder, option = fit_folder(context, source, output_dir)
     check_folder_free(source, folder, option)
-    content = (check_output_folder(folder, overwrite, option) if folder is not None
-               else frozenset())
+    if folder is None:
+        jobs_root()
+        content = frozenset()
+    else:
+        content = check_output_folder(folder, overwrite, option)
     status = deps.status(wait=True)  # a script's call does not wait for a redraw
     if not status.ok:
         raise UserError(status.problem)
@@ -280,15 +320,17 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             raise
 
         python = deps.training_python()
+        # Every value joined to its option: one the user names ("-dash", a folder or
+        # preset starting with "-") would read as an option of its own.
         argv = [
             # --overwrite: the folder already holds the input mesh and the log written here
             # (and anything else check_output_folder let through).
-            python.executable, "-m", "core", "fit", str(mesh_path), "--out", str(folder),
-            "--events", "--overwrite", "--mesh-name", source.name,
-            "--preset", plan.preset, "--scale-steps", str(plan.steps_scale),
-            "--device", plan.device.lower(),
-            "--seed", str(plan.seed), "--resolution", str(plan.resolution),
-            "--stage-resolution", str(plan.stage_resolution),
+            python.executable, "-m", "core", "fit", str(mesh_path), f"--out={folder}",
+            "--events", "--overwrite", f"--mesh-name={source.name}",
+            f"--preset={plan.preset}", f"--scale-steps={plan.steps_scale}",
+            f"--device={plan.device.lower()}",
+            f"--seed={plan.seed}", f"--resolution={plan.resolution}",
+            f"--stage-resolution={plan.stage_resolution}",
         ]
         run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
         return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock)
@@ -306,11 +348,14 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     if model is None or not model.is_file():
         raise UserError(f"{final.name}: its model file is missing "
                         f"({model or 'no path stored'})")
+    # Absolute: the worker runs in another folder, and a path starting with "-" would read
+    # as an option.
+    model = Path(os.path.abspath(model))
     out = model.parent / f"final_{resolution}.ply"
     python = deps.training_python()
     # The job folder's own file: Re-extract at a resolution again replaces it.
     argv = [python.executable, "-m", "core", "extract", str(model),
-            "--resolution", str(resolution), "--out", str(out), "--overwrite"]
+            f"--resolution={resolution}", f"--out={out}", "--overwrite"]
     run = results.ExtractRun(final, out, resolution)
     return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run,
                   (out.name,))

@@ -13,6 +13,7 @@ from pathlib import Path
 import bpy
 from bpy.props import StringProperty
 
+from ..core.errors import UserError
 from . import deps, jobs, properties
 
 INSTALL_KEY = "deps:install"
@@ -48,7 +49,8 @@ class CurriculumSDFPreferences(bpy.types.AddonPreferences):
         box = layout.box()
         box.label(text="Install Dependencies downloads torch, scipy, scikit-image, trimesh, "
                        "libigl and numba (several GB with CUDA)")
-        box.label(text=f"into {deps.site_packages()}; Blender's numpy is never changed.")
+        where = deps.site_packages() or "the extension's user folder"
+        box.label(text=f"into {where}; Blender's numpy is never changed.")
         message = properties.status().deps_message
         if message:
             layout.label(text=message, icon="INFO")
@@ -71,6 +73,13 @@ def _log_path(name: str) -> Path:
     return deps.user_folder("logs") / name
 
 
+def _refuse(operator: bpy.types.Operator, message: str) -> set[str]:
+    """``message`` in the preferences and as the operator's error report."""
+    properties.status().deps_message = message
+    operator.report({"ERROR"}, message)
+    return {"CANCELLED"}
+
+
 class PREFERENCES_OT_curriculum_sdf_install(bpy.types.Operator):
     """Download the training dependencies into the extension's user folder (needs Internet)"""
 
@@ -85,7 +94,10 @@ class PREFERENCES_OT_curriculum_sdf_install(bpy.types.Operator):
         if jobs.get(INSTALL_KEY) is not None:
             self.report({"ERROR"}, "already installing")
             return {"CANCELLED"}
-        target = deps.site_packages()
+        try:
+            target = deps.user_folder("site-packages")
+        except UserError as exc:
+            return _refuse(self, f"Install failed: {exc}")
         argv = deps.install_command(target, target.parent / "constraints.txt")
         lines: list[str] = []
 
@@ -104,9 +116,12 @@ class PREFERENCES_OT_curriculum_sdf_install(bpy.types.Operator):
             else:
                 status.deps_message = f"Installed into {target}"
 
-        job = jobs.Job(INSTALL_KEY, argv, cwd=target, env=deps.blender_python().env,
-                       log_path=_log_path("install.log"), on_line=on_line, on_exit=on_exit,
-                       label="pip")
+        try:
+            job = jobs.Job(INSTALL_KEY, argv, cwd=target, env=deps.blender_python().env,
+                           log_path=_log_path("install.log"), on_line=on_line,
+                           on_exit=on_exit, label="pip")
+        except UserError as exc:  # its log cannot be written
+            return _refuse(self, f"Install failed: {exc}")
         properties.status().deps_message = "Installing…"
         return _launch(self, job, "Install failed")
 
@@ -123,9 +138,7 @@ class PREFERENCES_OT_curriculum_sdf_check(bpy.types.Operator):
         # after deps.PROBE_SECONDS), not left to a later redraw.
         status = deps.status(wait=True)
         if not status.ok:
-            properties.status().deps_message = status.problem
-            self.report({"ERROR"}, status.problem)
-            return {"CANCELLED"}
+            return _refuse(self, status.problem)
         python = deps.training_python()
         output: list[str] = []
 
@@ -137,10 +150,13 @@ class PREFERENCES_OT_curriculum_sdf_check(bpy.types.Operator):
                 message = f"Check failed: {job.error or job.stderr_tail() or 'no output'}"
             properties.status().deps_message = message
 
-        job = jobs.Job(CHECK_KEY, deps.check_command(python), cwd=deps.EXTENSION_ROOT,
-                       env=python.env, log_path=_log_path("check.log"),
-                       on_line=output.append, on_exit=on_exit,
-                       label="the Python for training")
+        try:
+            job = jobs.Job(CHECK_KEY, deps.check_command(python), cwd=deps.EXTENSION_ROOT,
+                           env=python.env, log_path=_log_path("check.log"),
+                           on_line=output.append, on_exit=on_exit,
+                           label="the Python for training")
+        except UserError as exc:  # its log cannot be written
+            return _refuse(self, f"Check failed: {exc}")
         properties.status().deps_message = "Checking…"
         return _launch(self, job, "Check failed")
 

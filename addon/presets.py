@@ -15,7 +15,7 @@ from typing import Any
 from ..core import schedule as core_schedule
 from ..core.errors import UserError
 from ..core.fileutil import atomic_path, is_windows_device
-from .deps import user_folder
+from .deps import user_folder, user_path
 
 DEFAULT = "preview"
 # A name of at most this many characters, and this many bytes of UTF-8: its file name, and
@@ -26,12 +26,20 @@ MAX_NAME_BYTES = 200
 
 
 def user_dir() -> Path:
+    """The user's presets folder, made if missing (Save Preset writes there); UserError
+    saying where when it cannot be."""
     return user_folder("presets")
+
+
+def _listed_dir() -> Path | None:
+    """Where the user's presets are read from, made or not: a user folder that cannot be
+    made holds none, and must not keep the built-ins from loading."""
+    return user_path("presets")
 
 
 def available() -> list[dict[str, Any]]:
     """Built-ins then user presets: name, path, description, builtin."""
-    return core_schedule.list_presets(user_dir())
+    return core_schedule.list_presets(_listed_dir())
 
 
 def load(name_or_path: str) -> core_schedule.Schedule:
@@ -46,10 +54,10 @@ def load(name_or_path: str) -> core_schedule.Schedule:
     if not core_schedule.is_preset_path(text):
         # Two file tests, not a listing of every preset: the panel loads it on each redraw.
         try:
-            core_schedule.resolve_preset_path(text, user_dir())
+            core_schedule.resolve_preset_path(text, _listed_dir())
         except UserError:
             raise UserError(f"preset {text!r} not found") from None
-    return core_schedule.load_preset(text, user_dir())
+    return core_schedule.load_preset(text, _listed_dir())
 
 
 def find(name: str) -> dict[str, Any] | None:
@@ -63,9 +71,10 @@ def hidden_copy(name: str) -> Path | None:
 
     Two file tests, not a listing: the panel asks on each redraw.
     """
-    if not name or core_schedule.is_preset_path(name):
+    folder = _listed_dir()
+    if not name or folder is None or core_schedule.is_preset_path(name):
         return None
-    path = user_dir() / f"{name}.toml"
+    path = folder / f"{name}.toml"
     if (core_schedule.BUILTIN_DIR / path.name).is_file() and path.is_file():
         return path
     return None
@@ -128,9 +137,13 @@ def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
             raise UserError(f"preset name {name!r}: your preset {preset['name']!r} differs "
                             "only in case, which some disks do not tell apart; save as "
                             f"{preset['name']!r} to replace it, or choose another name")
+    try:
+        folder = user_dir()
+    except UserError as exc:
+        raise UserError(f"cannot save preset {name}: {exc}") from None
     data = core_schedule.schedule_to_dict(schedule)
     data["name"] = name
-    path = user_dir() / f"{name}.toml"
+    path = folder / f"{name}.toml"
     replaced = path.is_file()
     try:
         with atomic_path(path) as tmp:

@@ -1,14 +1,21 @@
 """The panel's settings in Blender: Steps × (the worker's --scale-steps) from the panel to the
-worker, the schedule shown and the preset saved; the Fits Folder fits are written under."""
+worker, the schedule shown and the preset saved; the Fits Folder fits are written under, and
+the extension's user folder, where they go without one."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from .addon_helpers import activate, draw_panel, fake_final, monkey, progress, result, save_preset
-from .conftest import TINY_STEPS
+from .conftest import ADDON_MODULE, ROOT, TINY_STEPS
 
 bpy = pytest.importorskip("bpy")
 
@@ -156,3 +163,137 @@ def test_a_fits_folder_relative_to_the_blend_is_taken_from_its_folder(
         assert plan.folder == tmp_path / "scene" / "fits" / "Rock"
     finally:
         bpy.ops.wm.read_homefile(use_empty=True)  # unsaved again, for the other tests
+
+
+def test_objects_that_would_share_a_fits_folder_subfolder_are_refused_together(
+        addon, blank_scene, tmp_path):
+    operators, UserError = addon.addon.operators, addon.core.errors.UserError
+    settings = bpy.context.scene.curriculum_sdf
+    spaced, underscored, other = monkey("Rock a"), monkey("Rock_a"), monkey("Stone")
+    # No Fits Folder: each fit gets a job folder of its own.
+    operators.check_fits_folder_names(bpy.context, [spaced, underscored])
+    fits = tmp_path / "fits"
+    settings.fits_folder = str(fits)
+    operators.check_fits_folder_names(bpy.context, [spaced, other])
+    # Checked one by one both pass while the folder is empty; the second was then refused
+    # as holding the first's fit, after that one had trained.
+    with pytest.raises(UserError) as refused:
+        operators.check_fits_folder_names(bpy.context, [spaced, other, underscored])
+    assert str(refused.value) == (
+        f"Rock a and Rock_a: both would fit into {fits / 'Rock_a'}, the Fits Folder's "
+        "subfolder named for each (names that clean up alike, or differ only in case, make "
+        "one folder name); rename one, or pass --out DIR, which gives each its own")
+    with pytest.raises(UserError, match=r"^Stone and stone: both would fit into "):
+        operators.check_fits_folder_names(bpy.context, [other, monkey("stone")])
+    assert not fits.exists()
+
+
+# Run in a Blender of its own: bpy reads its user folders once, at import.
+_NO_USER_FOLDER = """
+import sys
+import bpy
+import addon_utils
+sys.path.insert(0, sys.argv[1])
+addon_utils.enable("curriculum_sdf", default_set=True, handle_error=print)
+ops, settings = bpy.ops, bpy.context.scene.curriculum_sdf
+from curriculum_sdf.addon import operators, presets
+
+def said(call, **kwargs):
+    try:
+        call(**kwargs)
+    except RuntimeError as exc:
+        print("REFUSED", str(exc).strip())
+
+mesh = bpy.data.meshes.new("Rock")
+mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], [],
+                 [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)])
+rock = bpy.data.objects.new("Rock", mesh)
+bpy.context.scene.collection.objects.link(rock)
+bpy.context.view_layer.objects.active = rock
+settings.preset = sys.argv[2]
+said(ops.object.curriculum_sdf_fit, device="CPU")
+said(ops.scene.curriculum_sdf_preset_save, name="mine")
+said(ops.preferences.curriculum_sdf_check)
+bpy.context.preferences.system.use_online_access = True
+said(ops.preferences.curriculum_sdf_install)
+print("BUILTINS", sorted(p["name"] for p in presets.available()) == sorted(
+    p.stem for p in presets.core_schedule.BUILTIN_DIR.glob("*.toml")))
+settings.fits_folder = sys.argv[3]
+print("FOLDER", operators.check_fit(bpy.context, rock, device="CPU").folder)
+"""
+
+
+def test_a_user_folder_that_cannot_be_made_is_refused_where_needed_never_the_working_one(
+        tmp_path, tiny_preset):
+    # A folder below a regular file can never be made, whoever runs the test (root too).
+    blocker = tmp_path / "file"
+    blocker.write_text("", encoding="utf-8")
+    (tmp_path / "addons").mkdir()
+    (tmp_path / "addons" / ADDON_MODULE).symlink_to(ROOT, target_is_directory=True)
+    work = tmp_path / "work"  # the working folder, where jobs/, presets/ and logs/ went
+    work.mkdir()
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(blocker / "x"), PIP_NO_INDEX="1")
+    done = subprocess.run(
+        [sys.executable, "-c", _NO_USER_FOLDER, str(tmp_path / "addons"), str(tiny_preset),
+         str(tmp_path / "fits")],
+        env=env, cwd=work, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    user = blocker / "x" / "datafiles" / ADDON_MODULE
+    cannot = "cannot make the extension's user folder {} (Not a directory)"
+    assert [line.removeprefix("REFUSED Error: ") for line in done.stdout.splitlines()
+            if line.startswith("REFUSED")] == [
+        cannot.format(user / "jobs") + "; set a Fits Folder in the sidebar (run_fit: --out DIR)",
+        "cannot save preset mine: " + cannot.format(user / "presets"),
+        "Check failed: " + cannot.format(user / "logs"),
+        "Install failed: " + cannot.format(user / "site-packages"),
+    ]
+    # The built-in presets still load, and a fit with a Fits Folder needs no user folder.
+    assert "BUILTINS True" in done.stdout
+    assert f"FOLDER {tmp_path / 'fits' / 'Rock'}" in done.stdout
+    assert list(work.iterdir()) == []
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+
+
+@contextmanager
+def immutable(folder: Path) -> Iterator[None]:
+    """``folder`` takes no new files while inside, for root too (as a read-only home)."""
+    chattr = shutil.which("chattr")
+    if chattr is None or subprocess.run([chattr, "+i", str(folder)],
+                                        capture_output=True).returncode != 0:
+        pytest.skip("cannot make a folder immutable here (chattr +i)")
+    try:
+        yield
+    finally:
+        subprocess.run([chattr, "-i", str(folder)], check=True)
+
+
+def test_a_user_folder_that_takes_no_files_is_refused_before_the_fit(
+        addon, suzanne, tiny_preset):
+    jobs = addon.addon.deps.user_folder("jobs")
+    before = set(jobs.iterdir())
+    with immutable(jobs), pytest.raises(RuntimeError) as refused:
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU")
+    message = str(refused.value).strip().removeprefix("Error: ")
+    assert message == (f"{jobs}: cannot write in {jobs} (Operation not permitted); set a Fits "
+                       "Folder in the sidebar (run_fit: --out DIR)")
+    assert set(jobs.iterdir()) == before
+    assert not addon.addon.jobs.running() and not bpy.data.collections
+
+
+def test_check_and_install_whose_log_cannot_be_written_say_so(addon, monkeypatch, tmp_path):
+    logs = addon.addon.deps.user_folder("logs")
+    monkeypatch.setenv("PIP_NO_INDEX", "1")  # were pip to run, it would fail at once
+    system = bpy.context.preferences.system
+    system.use_online_access = True
+    try:
+        with immutable(logs):
+            for call, what in ((bpy.ops.preferences.curriculum_sdf_check, "Check"),
+                               (bpy.ops.preferences.curriculum_sdf_install, "Install")):
+                with pytest.raises(RuntimeError) as refused:
+                    call()
+                assert str(refused.value).strip() == (
+                    f"Error: {what} failed: {logs}: cannot write here (Operation not "
+                    "permitted)")
+    finally:
+        system.use_online_access = False
+    assert not addon.addon.jobs.running()
