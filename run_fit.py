@@ -864,6 +864,11 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs,
     # The device and every object's evaluated mesh, before the first fit: a run must not
     # fit one object for minutes and then refuse the next.
     check_device(session, args)
+    try:
+        if outputs.export_dir is None:  # the scene's Fits Folder, one subfolder per name
+            session.operators.check_fits_folder_names(bpy.context, targets)
+    except session.errors.UserError as exc:
+        raise ScriptError(_one_line(exc)) from None
     for obj, folder in zip(targets, folders, strict=True):
         try:
             session.operators.check_fit(bpy.context, obj, output_dir=str(folder or ""),

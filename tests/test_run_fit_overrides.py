@@ -198,3 +198,36 @@ def test_bad_schedule_options_are_refused_as_the_cli_refuses_them(
     # Word for word; the command line's argparse adds where its help is.
     assert cli.stderr.splitlines()[-1].removesuffix(" (see python -m core fit --help)") == line
     assert not (workdir / "refused").exists()
+
+
+# Two objects whose names clean up to one folder name, in a scene with a Fits Folder.
+MAKE_CLASHING_SCENE = """\
+import sys, bpy, bmesh
+sys.path.insert(0, sys.argv[2])
+import run_fit
+bpy.ops.wm.read_homefile(use_empty=True)
+run_fit.extension_package()
+for name in ("a b", "a_b"):
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=1.0)
+    bm.to_mesh(mesh)
+    bpy.context.scene.collection.objects.link(bpy.data.objects.new(name, mesh))
+bpy.context.scene.curriculum_sdf.fits_folder = sys.argv[3]
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+"""
+
+
+def test_objects_sharing_a_fits_folder_subfolder_are_refused_before_any_fit(
+        tmp_path: Path) -> None:
+    fits = tmp_path / "fits"
+    made = python("-c", MAKE_CLASHING_SCENE, tmp_path / "clash.blend", ROOT, fits)
+    assert made.returncode == 0, made.stderr
+    result = python(*blender_style(tmp_path / "clash.blend", "--object", "a b", "--object",
+                                   "a_b", "--preset", "preview"))
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr and "stage" not in result.stdout
+    # One line (besides Blender's own "Read blend" when it opens the file).
+    [line] = result.stderr.strip().splitlines()
+    assert line.startswith(f"error: a b and a_b: both would fit into {fits / 'a_b'}")
+    assert not fits.exists()  # nothing trained, nothing made
