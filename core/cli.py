@@ -10,6 +10,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -26,6 +27,7 @@ from .version import version
 
 if TYPE_CHECKING:
     from .mesh import Mesh
+    from .schedule import Schedule
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
 EXIT_CANCELLED = 130  # 128 + SIGINT, what shells report for Ctrl+C
@@ -94,17 +96,15 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .fileutil import check_not_held, check_output_dir, is_fit_output
     from .schedule import (
         MAX_RESOLUTION,
-        apply_overrides,
         check_resolution,
         check_seed,
-        load_preset,
     )
 
     # Everything a typo can break is checked before torch is imported (2-3 s), so the
     # user's mistake comes back at once, and before any folder is made.
     check_seed("--seed", args.seed)
     check_device_name(args.device)
-    schedule = apply_overrides(load_preset(args.preset), args.overrides, args.scale_steps)
+    schedule, short = resolve_schedule(args.preset, args)
     for label, value in (("--resolution", args.resolution),
                          ("--stage-resolution", args.stage_resolution)):
         if value is not None:
@@ -129,8 +129,8 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     # An event, so that the add-on shows it too (where a preset of the user's asks for bf16).
     slow = emulated_bf16_warning(args.precision or schedule.training.precision,
                                  resolve_device(args.device))
-    if slow:
-        emit({"event": "warning", "message": slow})
+    for warning in filter(None, (short, slow)):
+        emit({"event": "warning", "message": warning})
     cancel = _stdin_cancel_flag() if args.events else None
     finished: dict = {}
     events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
@@ -157,6 +157,17 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
               file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
+
+
+def resolve_schedule(name: str, args: argparse.Namespace) -> tuple[Schedule, str | None]:
+    """The preset ``name`` with ``--set`` and ``--scale-steps`` applied, as a fit trains it,
+    and a warning when the scaling leaves a stage too few steps to train."""
+    from .schedule import apply_overrides, load_preset, short_stages_warning
+
+    preset = load_preset(name)
+    schedule = apply_overrides(preset, args.overrides, args.scale_steps)
+    return schedule, short_stages_warning(apply_overrides(preset, args.overrides), schedule,
+                                          "--scale-steps", args.scale_steps)
 
 
 def _extract_command(model: Path, resolution: int) -> str:
@@ -238,24 +249,14 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .schedule import (
-        apply_overrides,
-        list_presets,
-        load_preset,
-        schedule_to_dict,
-        user_preset_dir,
-    )
+    from .schedule import list_presets, schedule_to_dict, user_preset_dir
 
-    if args.action == "list" and (args.name or args.json or args.overrides
-                                  or args.scale_steps != 1.0):
-        raise UserError("presets list takes no name, --json, --set or --scale-steps; use: "
-                        "presets show NAME [--set ...] [--json]")
     if args.action == "show":
-        if not args.name:
-            raise UserError("presets show needs a preset name or file")
         # As a fit with the same options would run it.
-        data = schedule_to_dict(apply_overrides(load_preset(args.name), args.overrides,
-                                                args.scale_steps))
+        schedule, short = resolve_schedule(args.name, args)
+        if short:
+            print(f"warning: {short}", file=sys.stderr)
+        data = schedule_to_dict(schedule)
         if args.json:
             print(json.dumps(data, indent=2))
         else:
@@ -283,17 +284,37 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports a mistake in one line, as every other error is, not with the
     usage block; the subcommands' parsers are of this class too."""
 
+    _given: tuple[str, ...] = ()  # the words this parser was given, for _dash_hint
+
     def error(self, message: str, prog: str | None = None) -> NoReturn:
-        raise _UsageError(f"{message} (see {prog or self.prog} --help)")
+        raise _UsageError(f"{message}{self._dash_hint(message)} (see {prog or self.prog} --help)")
+
+    def _dash_hint(self, message: str) -> str:
+        """argparse takes every word that starts with "-" for an option: a preset file
+        ``-fast.toml`` or an object ``-dash`` must be passed so that it cannot be one."""
+        option = re.match(r"argument (--[\w-]+): expected one argument", message)
+        given = self._given[:self._given.index("--")] if "--" in self._given else self._given
+        dashed = [word for word in given if word.startswith("-")
+                  and not word.startswith("--") and word not in self._option_string_actions
+                  and not self._negative_number_matcher.match(word)]
+        if not dashed:
+            return ""
+        if option:
+            return f"; a value that starts with - goes after =: {option[1]}={dashed[0]}"
+        return f"; a name that starts with - goes last, after --: -- {dashed[0]}"
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._given = tuple(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
 
     def parse_args(self, args=None, namespace=None) -> argparse.Namespace:
         # argparse finds unknown options only after the subcommand has parsed, and reports
         # them from the top level; the help that lists the right options is the subcommand's.
         parsed, extra = self.parse_known_args(args, namespace)
         if extra:
-            command = getattr(parsed, "command", None)
+            commands = [getattr(parsed, dest, None) for dest in ("command", "action")]
             self.error(f"unrecognized arguments: {' '.join(extra)}",
-                       f"{self.prog} {command}" if command else None)
+                       " ".join([self.prog, *filter(None, commands)]))
         return parsed
 
 
@@ -318,7 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
     fit.add_argument("--events", action="store_true", help="JSON lines on stdout, nothing else")
     fit.add_argument("--mesh-name", help="what errors call the mesh (default: its path; the "
-                                         "add-on gives its object's name)")
+                                         "add-on gives its object's name; one that starts "
+                                         "with - as --mesh-name=-NAME)")
+    add_threads_option(fit)
     fit.set_defaults(run=cmd_fit)
 
     sample = sub.add_parser("sample", help="write SDF training samples of a mesh as .npz")
@@ -328,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     sample.add_argument("--out", required=True, help="the .npz to write")
     sample.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    add_threads_option(sample)
     sample.set_defaults(run=cmd_sample)
 
     extract = sub.add_parser("extract", help="mesh a saved model again")
@@ -339,20 +363,32 @@ def build_parser() -> argparse.ArgumentParser:
                          help="number format (default: the one the fit used)")
     extract.add_argument("--out", required=True, help="the .ply to write")
     extract.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    add_threads_option(extract)
     extract.set_defaults(run=cmd_extract)
 
     presets = sub.add_parser("presets", help="list presets, or show one resolved")
-    presets.add_argument("action", nargs="?", choices=("list", "show"), default="list")
-    presets.add_argument("name", nargs="?")
-    presets.add_argument("--json", action="store_true")
-    presets.set_defaults(run=cmd_presets)
+    presets.set_defaults(run=cmd_presets, action="list")
+    # Subcommands, so that show's name may come after its options (show --json paper).
+    actions = presets.add_subparsers(dest="action", metavar="{list,show}")
+    actions.add_parser("list", help="the built-in presets and yours (the default)")
+    show = actions.add_parser("show", help="one preset's stages, resolved")
+    show.add_argument("name", help="a preset's name or TOML file")
+    show.add_argument("--json", action="store_true", help="the whole resolved schedule")
 
     from .evaluate import add_parser as add_evaluate
 
     add_schedule_options(fit, "the preset")
-    add_schedule_options(presets, "the preset shown")
+    add_schedule_options(show, "the preset shown")
     add_evaluate(sub)
     return parser
+
+
+def add_threads_option(parser: argparse.ArgumentParser) -> None:
+    """--threads: how many CPU threads torch and numba may use."""
+    parser.add_argument("--threads", type=int,
+                        help="CPU threads for torch, numba and BLAS, 1 up to the CPUs this "
+                             "process may use (default: OMP_NUM_THREADS for torch, "
+                             "NUMBA_NUM_THREADS for numba, else one per CPU)")
 
 
 def add_schedule_options(parser: argparse.ArgumentParser, what: str) -> None:
@@ -422,6 +458,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if getattr(args, "out", None) is not None and not str(args.out).strip():
             raise UserError("--out is empty; give a folder or file name")
+        if getattr(args, "threads", None) is not None:
+            from .device import limit_threads
+
+            limit_threads(args.threads)
         return args.run(args, emit)
     except UserError as exc:
         return fail("user", one_line(exc), EXIT_USER)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import re
+import sys
 from typing import TYPE_CHECKING
 
 from .errors import UserError
@@ -71,3 +73,42 @@ def autocast(device: torch.device, precision: str) -> torch.autocast:
     import torch
 
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on: its affinity where the system has one (a container's
+    or ``taskset``'s share), else all of them."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on macOS or Windows
+        return os.cpu_count() or 1
+
+
+def limit_threads(threads: int) -> None:
+    """Run torch, numba and the BLAS libraries on at most ``threads`` threads each.
+
+    Through the variables they read when they load, which for the command line comes after
+    this: numba sizes its pool by NUMBA_NUM_THREADS once and for all, and OpenMP (torch's
+    threads, BLAS) reads OMP_NUM_THREADS. They replace what the environment said: the option
+    is the more explicit wish.
+    """
+    cpus = usable_cpus()
+    if not 1 <= threads <= cpus:
+        raise UserError(f"--threads must be 1..{cpus}, the CPUs this process may use "
+                        f"(got {threads})")
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[name] = str(threads)
+    # A caller in this process may have loaded them already; their pools are made by now.
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+    if "numba" in sys.modules:
+        numba = sys.modules["numba"]
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
+def thread_counts() -> dict[str, int]:
+    """How many threads torch's operations and numba's kernels run on now."""
+    import numba
+    import torch
+
+    return {"torch": torch.get_num_threads(), "numba": numba.get_num_threads()}

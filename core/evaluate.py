@@ -40,6 +40,7 @@ from .schedule import (
     apply_overrides,
     load_preset,
     schedule_to_dict,
+    short_stages_warning,
 )
 
 if TYPE_CHECKING:
@@ -56,6 +57,7 @@ _NOT_IN_LABELS = frozenset('/\\:*?"<>|')
 class Variant:
     label: str
     schedule: Schedule
+    warning: str | None = None  # its stages scaled too short to train
 
 
 def label_problem(label: str) -> str | None:
@@ -101,11 +103,16 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
     A ``--presets`` entry is labelled by its preset's name, its file's stem.
     """
     out = []
+
+    def add(label: str, schedule: Schedule, own: list[str]) -> None:
+        scaled = apply_overrides(schedule, own, scale_steps, label)
+        out.append(Variant(label, scaled, short_stages_warning(
+            apply_overrides(schedule, own, label=label), scaled, "--scale-steps", scale_steps)))
+
     for entry in filter(None, (p.strip() for p in presets.split(","))):
         schedule = load_preset(entry)
         hint = f" (give it one with --variant LABEL={entry})"
-        label = _check_label(schedule.name, f"--presets {entry!r}{hint}")
-        out.append(Variant(label, apply_overrides(schedule, overrides, scale_steps, label)))
+        add(_check_label(schedule.name, f"--presets {entry!r}{hint}"), schedule, overrides)
     for text in variants:
         label, sep, spec = text.partition("=")
         label = label.strip()
@@ -113,9 +120,7 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
             raise UserError(f"--variant {text!r}: expected LABEL=PRESET[:key=value...]")
         _check_label(label, f"--variant {text!r}")
         preset, *own = spec.split(":")
-        schedule = load_preset(preset)
-        out.append(Variant(label, apply_overrides(schedule, [*overrides, *own], scale_steps,
-                                                  label)))
+        add(label, load_preset(preset), [*overrides, *own])
     seen: dict[str, str] = {}
     for label in (v.label for v in out):
         earlier = seen.get(folder_key(label))
@@ -264,6 +269,9 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
             check_encloses_volume(samples_for(label, seed, variant), specs[label])
         make_and_hold()
         write_json(out_dir / EVALUATION_MARK, _MARK)
+        for variant in variants:  # once every mistake has had its say
+            if variant.warning:
+                log(f"warning: variant {variant.label}: {variant.warning}")
         fits = []
         for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
             step = f"[{n}/{len(plan)}] {label} · {variant.label} · seed {seed}"
@@ -477,7 +485,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from .cli import add_schedule_options
+    from .cli import add_schedule_options, add_threads_option
 
     p = sub.add_parser("evaluate", help="compare presets on meshes (paper-style table)")
     p.add_argument("meshes", nargs="+", help="mesh files or builtin:NAME")
@@ -493,6 +501,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="use an --out that holds other files than an earlier evaluation's "
                         "(results.* and the plots there are replaced)")
     add_schedule_options(p, "every variant")
+    add_threads_option(p)
     p.set_defaults(run=cmd_evaluate)
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .device import resolve_device
+from .device import resolve_device, thread_counts
 from .errors import UserError, is_stop
 from .extraction import Surface, extract_surface
 from .fileutil import (
@@ -82,8 +82,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     device = str(resolve_device(device))  # "auto" made concrete for the events and report
 
     report: dict = {"status": "running", "version": version(), "preset": schedule.name,
-                    "device": device,
-                    "precision": None, "seed": seed, "samples": None, "sampling_seconds": None,
+                    "device": device, "precision": None, "threads": None,
+                    "seed": seed, "samples": None, "sampling_seconds": None,
                     "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
                     "final": None, "earlier_meshes": []}
     yield {"event": "started", "preset": schedule.name, "device": device,
@@ -119,6 +119,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
             trainer = Trainer(samples, schedule, device=device, seed=seed)
             report["precision"] = trainer.precision
+            report["threads"] = thread_counts()
             write_json(out_dir / "report.json", report)
 
             for event in trainer.run(cancel):
@@ -143,10 +144,9 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                 earlier.discard(row["mesh"])
                 report["earlier_meshes"] = sorted(earlier)
                 write_json(out_dir / "report.json", report)
-                public = {key: value for key, value in row.items() if key != "loss_curve"}
                 yield {"event": "stage_finished", "stage": k, "stages": len(schedule.stages),
                        "no_surface": row["mesh"] is None,
-                       **public, "mesh": _abs(out_dir, row["mesh"])}
+                       **row, "mesh": _abs(out_dir, row["mesh"])}
 
             final = _extract(trainer, final_res, reference, norm, out_dir / FINAL_MESH, seed)
             if final["open_at_grid_bounds"]:

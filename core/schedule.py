@@ -28,6 +28,9 @@ MAX_SAMPLES = 50_000_000  # about 1 GB of samples; more does not fit a laptop's 
 # typo, and one near 2**63 overflows the loss history's allocation.
 MAX_STEPS = 10_000_000
 MAX_SEED = 2**31 - 1  # a Blender integer property's range, so a seed works everywhere
+# A stage scaled to fewer steps hardly trains: its fade-in and the learning rate's decay
+# move in whole steps, and 1e-9 rounds every stage up to a single step.
+FEW_STEPS = 10
 
 
 @dataclass(frozen=True)
@@ -251,6 +254,22 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     if label:
         data["name"] = label
     return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
+
+
+def short_stages_warning(unscaled: Schedule, scaled: Schedule, label: str,
+                         scale_steps: float) -> str | None:
+    """What to say when scaling by ``scale_steps`` (the option ``label``) cut a stage of
+    ``unscaled`` to under FEW_STEPS steps in ``scaled``, or None when it cut none."""
+    short = [(k, before.steps, after.steps) for k, (before, after)
+             in enumerate(zip(unscaled.stages, scaled.stages, strict=True), 1)
+             if after.steps < min(FEW_STEPS, before.steps)]
+    if not short:
+        return None
+    enough = max(min(FEW_STEPS, before) / before for _, before, _ in short)
+    listed = ", ".join(f"stage {k}: {after} of {before}" for k, before, after in short)
+    return (f"{label} {scale_steps:g} leaves {len(short)} of {len(scaled.stages)} stages with "
+            f"under {FEW_STEPS} steps ({listed}), too few to train; {label} "
+            f"{enough:.2g} or more avoids it")
 
 
 def _stages_named(stages: list[dict[str, Any]], key: str, text: str

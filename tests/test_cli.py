@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from core import cli
+from core.device import limit_threads, usable_cpus
 from core.fileutil import hold_folder
 from core.ply import read_ply
 
@@ -55,6 +56,13 @@ def test_fit_events_are_json_lines_only(fitted):
     assert finished["final_mesh"] == str(out.resolve() / "final.ply")
     stage_meshes = [e["mesh"] for e in events if e["event"] == "stage_finished"]
     assert stage_meshes == [str(out.resolve() / f"stage_{k}.ply") for k in (1, 2, 3)]
+    # Each carries the report's stage fields, the loss curve among them.
+    report = json.loads((out / "report.json").read_text())
+    for event, row in zip([e for e in events if e["event"] == "stage_finished"],
+                          report["stages"], strict=True):
+        assert len(row["loss_curve"]) > 1
+        assert {key: event[key] for key in row if key != "mesh"} == {
+            key: value for key, value in row.items() if key != "mesh"}
 
 
 def test_fit_writes_every_result(fitted):
@@ -64,6 +72,8 @@ def test_fit_writes_every_result(fitted):
                      "stage_3.ply"]  # and no temporary files left
     report = json.loads((out / "report.json").read_text())
     assert report["preset"] == "tiny" and len(report["stages"]) == 3
+    # Without --threads, as many as torch and numba take by themselves.
+    assert all(report["threads"][lib] >= 1 for lib in ("torch", "numba"))
 
 
 def test_fit_refuses_to_overwrite(fitted):
@@ -255,7 +265,14 @@ def test_bad_meshes(tmp_path, content, message):
     (["fit", "{mesh}", "--out", ""], "--out is empty"),
     (["fit", "{text_folder}"], "is a folder, not a file"),
     (["fit", "{mesh}", "--preset", "{text_folder}"], "is a folder, not a file"),
-    (["presets", "list", "paper"], "presets list takes no name"),
+    (["presets", "list", "paper"],
+     "unrecognized arguments: paper (see python -m core presets list --help)"),
+    *[(args, f"--threads must be 1..{usable_cpus()}, the CPUs this process may use")
+      for args in (["fit", "{mesh}", "--threads", "0"],
+                   ["fit", "{mesh}", "--threads", str(usable_cpus() + 1)],
+                   ["sample", "{mesh}", "--threads", "-1", "--out", "x.npz"],
+                   ["extract", "{text}", "--threads", "0", "--out", "x.ply"],
+                   ["evaluate", "{mesh}", "--threads", "0", "--out", "ev"])],
     (["extract", "{text}", "--out", "x.obj"], "name it *.ply"),
     (["extract", "{text}", "--out", "nowhere/x.ply"], "nowhere: no such folder"),
     (["extract", "{mesh_ply}", "--out", "{mesh_ply}"], "is the input file"),
@@ -397,4 +414,77 @@ def test_presets_show_applies_overrides_as_a_fit_would():
     stages = json.loads(result.stdout)["stages"]
     assert stages[1]["lambda"] == 0.3 and stages[0]["lambda"] == 0.0
     assert [s["steps"] for s in stages] == [100] * 6 + [400]
-    assert "takes no name" in one_line_error(run_cli("presets", "--set", "stages.lambda=0"))
+    assert "unrecognized arguments: --set" in one_line_error(
+        run_cli("presets", "list", "--set", "stages.lambda=0"))
+    # The name may come after the options too.
+    assert json.loads(run_cli("presets", "show", "--json", "paper").stdout)["name"] == "paper"
+
+
+def test_a_scaling_that_leaves_stages_too_short_says_so(tmp_path):
+    shown = run_cli("presets", "show", TINY, "--scale-steps", "1e-9")
+    assert shown.returncode == 0, shown.stderr
+    assert shown.stderr == ("warning: --scale-steps 1e-09 leaves 3 of 3 stages with under 10 "
+                            "steps (stage 1: 1 of 30, stage 2: 1 of 60, stage 3: 1 of 120), too "
+                            "few to train; --scale-steps 0.33 or more avoids it\n")
+    fit = run_cli("fit", "builtin:sphere", "--preset", TINY, "--scale-steps", "1e-9",
+                  "--device", "cpu", "--out", tmp_path / "fit", "--events", "--threads", "1")
+    assert fit.returncode == 0, fit.stderr
+    events = [json.loads(line) for line in fit.stdout.splitlines()]
+    assert events[0] == {"event": "warning", "message": shown.stderr[9:-1]}
+    # --threads is what torch and numba ran on.
+    report = json.loads((tmp_path / "fit" / "report.json").read_text())
+    assert report["threads"] == {"torch": 1, "numba": 1}
+
+
+def test_threads_in_a_process_that_loaded_torch_and_numba_already(monkeypatch):
+    import numba
+
+    before = torch.get_num_threads(), numba.get_num_threads()
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        monkeypatch.delenv(name, raising=False)  # put back as they were afterwards
+    try:
+        limit_threads(1)
+        assert (torch.get_num_threads(), numba.get_num_threads()) == (1, 1)
+        assert os.environ["OMP_NUM_THREADS"] == os.environ["NUMBA_NUM_THREADS"] == "1"
+    finally:
+        torch.set_num_threads(before[0])
+        numba.set_num_threads(before[1])
+
+
+@pytest.fixture
+def dashed_preset(tmp_path, monkeypatch):
+    """A user preset whose file name starts with a dash: ``-fast.toml``."""
+    shutil.copy(TINY, tmp_path / "-fast.toml")
+    monkeypatch.setenv("CURRICULUM_SDF_USER_PRESETS", str(tmp_path))
+
+
+def test_a_name_that_starts_with_a_dash_goes_after_two(dashed_preset, capsys):
+    assert cli.main(["presets", "show", "-fast"]) == 2
+    assert capsys.readouterr().err == (
+        "error: the following arguments are required: name; a name that starts with - goes "
+        "last, after --: -- -fast (see python -m core presets show --help)\n")
+    for argv in (["presets", "show", "--", "-fast"], ["presets", "show", "--json", "--", "-fast"]):
+        assert cli.main(argv) == 0
+        assert capsys.readouterr().out.startswith(("-fast: test schedule", "{"))
+    assert cli.main(["fit", "--preset", "-fast", "builtin:sphere"]) == 2
+    assert "a value that starts with - goes after =: --preset=-fast" in capsys.readouterr().err
+
+
+def test_a_mesh_name_that_starts_with_a_dash(tmp_path, capsys):
+    assert cli.main(["fit", "--mesh-name", "-dash", "builtin:sphere"]) == 2
+    assert capsys.readouterr().err == (
+        "error: argument --mesh-name: expected one argument; a value that starts with - goes "
+        "after =: --mesh-name=-dash (see python -m core fit --help)\n")
+    # As the add-on passes it: the name is what errors call the mesh (this one has no inside).
+    tetrahedron = ["f 1 3 2", "f 1 2 4", "f 1 4 3", "f 2 3 4"]
+    doubled = [*tetrahedron, *(f"f {a} {c} {b}" for a, b, c in (f.split()[1:]
+                                                                for f in tetrahedron))]
+    mesh = write(tmp_path / "doubled.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
+                 + "\n".join(doubled) + "\n")
+    assert cli.main(["fit", str(mesh), "--mesh-name=-dash", "--preset", str(TINY),
+                     "--out", str(tmp_path / "out"), "--device", "cpu"]) == 2
+    assert capsys.readouterr().err.startswith("error: -dash: the mesh encloses no volume")
+    # A mesh file's own name after --.
+    assert cli.main(["fit", "--preset", str(TINY), "--out", str(tmp_path / "out"), "--",
+                     "-missing.obj"]) == 2
+    assert "error: -missing.obj: no such file" in capsys.readouterr().err

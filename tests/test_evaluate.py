@@ -191,6 +191,11 @@ def test_overrides_and_sweeps():
         apply_overrides(paper, ["optimizer.lr=1"])
     with pytest.raises(UserError, match="named twice"):
         build_variants("paper,paper", [], [], 1.0)
+    # Each variant whose stages a scaling cuts under 10 steps, by its own steps.
+    scaled = build_variants("paper", ["short=paper:stages.1.steps=40"], [], 0.1)
+    assert [v.warning for v in scaled] == [
+        None, "--scale-steps 0.1 leaves 1 of 7 stages with under 10 steps (stage 1: 4 of 40), "
+              "too few to train; --scale-steps 0.25 or more avoids it"]
 
 
 @pytest.mark.parametrize("args, message", [
@@ -314,3 +319,6 @@ def test_evaluate_passes_on_a_fits_warning(tmp_path):
                      "--out", tmp_path / "ev", "--device", "cpu")
     assert result.returncode == 0, result.stderr
     assert "seed 0: warning: a part of the mesh is only 0.02 thick" in result.stderr
+    # Its stages cut to 2, 3 and 6 steps, before any fit.
+    assert result.stderr.startswith("warning: variant tiny: --scale-steps 0.05 leaves 3 of 3 "
+                                    "stages with under 10 steps (stage 1: 2 of 30,")

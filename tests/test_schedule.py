@@ -4,7 +4,13 @@ import pytest
 
 from core.errors import UserError
 from core.schedule import BUILTIN_DIR as BUILTIN
-from core.schedule import list_presets, load_preset, schedule_to_dict
+from core.schedule import (
+    apply_overrides,
+    list_presets,
+    load_preset,
+    schedule_to_dict,
+    short_stages_warning,
+)
 
 TABLE_1 = [  # steps, layers, fade-in (residual), epsilon, lambda
     (200, 5, False, 0.025, 0.0), (200, 6, True, 0.01, 0.1), (200, 6, False, 0.01, 0.1),
@@ -180,3 +186,26 @@ def test_a_whole_number_may_be_written_as_toml_writes_floats():
         apply_overrides(preview, ["network.width=1.5"])
     with pytest.raises(UserError, match=r"steps: must be 1..10000000 \(got 1000000000000\)"):
         apply_overrides(preview, ["stages.steps=1e12"])
+
+
+def test_a_scaling_that_cuts_a_stage_under_ten_steps_is_warned_of():
+    preview = load_preset("preview")  # 100, 130, 170, 200 steps
+
+    def warning(scale, schedule=preview):
+        return short_stages_warning(schedule, apply_overrides(schedule, [], scale),
+                                    "--scale-steps", scale)
+
+    assert warning(1e-9) == (
+        "--scale-steps 1e-09 leaves 4 of 4 stages with under 10 steps (stage 1: 1 of 100, "
+        "stage 2: 1 of 130, stage 3: 1 of 170, stage 4: 1 of 200), too few to train; "
+        "--scale-steps 0.1 or more avoids it")
+    assert warning(0.08) == ("--scale-steps 0.08 leaves 1 of 4 stages with under 10 steps "
+                             "(stage 1: 8 of 100), too few to train; --scale-steps 0.1 or more "
+                             "avoids it")
+    # What the advice says is enough is.
+    assert warning(0.1) is None and warning(0.5) is None and warning(2.0) is None
+    # A stage the preset itself makes short is the preset's choice, until scaling cuts it.
+    short_first = apply_overrides(preview, ["stages.1.steps=4"])
+    assert warning(0.5, short_first) is not None and warning(1.0, short_first) is None
+    assert warning(0.1, short_first).endswith("stage 1: 1 of 4), too few to train; "
+                                              "--scale-steps 1 or more avoids it")
