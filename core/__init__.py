@@ -14,10 +14,7 @@ from __future__ import annotations
 import os
 import stat
 import sys
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from collections.abc import Mapping
+from collections.abc import Mapping
 
 # numba's OpenMP threads (sampling) and torch's (training) each busy-wait for work by
 # default and steal the cores from each other: training ran up to 50x slower on two cores.
