@@ -247,10 +247,13 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     if scale_steps != 1.0:
         for stage in data["stages"]:
             stage["steps"] = max(1, round(stage["steps"] * scale_steps))
-        # The learning rate's decay is counted in steps too: unscaled, a shortened fit
-        # would never decay it, and a lengthened one would decay it too often.
+        # The decay period stretches with a longer fit, which would otherwise decay the
+        # learning rate to nothing (4x paper: 16 halvings), but does not shrink with a
+        # shorter one: a fit cut short is still far from converged, and halving its rate
+        # early costs more than fine-tuning gains (the README's evaluation: a quarter of
+        # paper's steps at a quarter of its period doubled the mean Chamfer distance).
         training = data["training"]
-        training["lr_decay_every"] = max(1, round(training["lr_decay_every"] * scale_steps))
+        training["lr_decay_every"] = round(training["lr_decay_every"] * max(1.0, scale_steps))
     if label:
         data["name"] = label
     return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")

@@ -166,14 +166,19 @@ def test_an_override_sets_one_stage_by_its_number():
             apply_overrides(paper, [f"stages.{number}.lambda=0.1"])
 
 
-def test_scaling_the_steps_scales_the_learning_rate_decay_with_them():
+def test_longer_fits_stretch_the_learning_rate_decay_shorter_ones_keep_it():
     from core.schedule import apply_overrides
 
     paper = load_preset("paper")
     quarter = apply_overrides(paper, [], scale_steps=0.25)
     assert [s.steps for s in quarter.stages] == [round(s.steps / 4) for s in paper.stages]
-    # Unscaled, a quarter-length paper fit would never decay its learning rate.
-    assert quarter.training.lr_decay_every == paper.training.lr_decay_every // 4
+    # A short fit keeps the preset's period: it has not converged yet, so decaying early
+    # hurts it (measured: the README's evaluation).
+    assert quarter.training.lr_decay_every == paper.training.lr_decay_every
+    # Unstretched, a 4x fit would halve the rate 16 times.
+    longer = apply_overrides(paper, [], scale_steps=4)
+    assert longer.training.lr_decay_every == 4 * paper.training.lr_decay_every
+    assert [s.steps for s in longer.stages] == [4 * s.steps for s in paper.stages]
 
 
 def test_a_whole_number_may_be_written_as_toml_writes_floats():
