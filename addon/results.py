@@ -15,6 +15,10 @@ object has, so one that later takes the name does not take over its results. Onl
 without the pointer at all (from an add-on version before it) belongs to the object its
 recorded name names.
 
+Lookups by source run on every redraw (the panel, the polls), so they do not walk every
+object: a walk finds where the marked data are (_Marks), and the lookups reuse it until
+something may have changed them.
+
 A result object's own transform is location, rotation and scale; what else the source's
 world matrix holds (shear) is baked into its mesh: see place.
 """
@@ -23,18 +27,21 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import uuid
 from collections import Counter
 from collections.abc import Callable, Iterator
+from contextlib import suppress
 from itertools import chain
 from pathlib import Path
 from typing import Any
 
 import bpy
 import numpy as np
-from mathutils import Matrix, Vector
+from mathutils import Matrix
 
-from ..core.errors import no_surface
+from ..core.errors import UserError, no_surface
+from ..core.fileutil import LOCK_NAME, hold_folder, remove_if_empty
 from ..core.ply import read_ply
 from . import properties
 
@@ -55,6 +62,14 @@ REPORT_KEY = "curriculum_sdf_report"
 # that carry another run's id, found anew for every object it adds: undo brings back
 # objects (and kills the references to them) at any moment.
 RUN_KEY = "curriculum_sdf_run"
+# The name the add-on gave a result object or collection (Blender's, after its ".001"). One
+# that no longer has it was renamed by the user: a refit keeps such an object as the user's
+# own, and renames only a collection that still has its given name.
+NAME_KEY = "curriculum_sdf_name"
+# On the scene, while a fit runs: {run id: the objects it has made, by _delivery}. An undo
+# loads a state with its own record: what the fit made after that state is put back, and
+# what the state had and lacks now the user deleted (FitRun.restore).
+DELIVERED_KEY = "curriculum_sdf_delivered"
 # Keys holding file paths: relative to the .blend in a saved file (see _paths_for_save).
 PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 # What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
@@ -108,10 +123,20 @@ def library_of(obj: bpy.types.ID) -> str:
     Absolute: saving makes Blender's own path relative to the .blend ("//lib.blend"), and a
     recorded library must still match after that.
     """
-    library = obj.library
-    if library is None:
-        return ""
+    return "" if obj.library is None else _library_path(obj.library)
+
+
+def _library_path(library: bpy.types.Library) -> str:
     return os.path.normpath(bpy.path.abspath(library.filepath, library=library.parent))
+
+
+def _object_named(name: str, library: str) -> bpy.types.Object | None:
+    """The object of that name from that file ("": local), looked up by Blender rather than
+    searched for: names are unique within a file."""
+    if not library:
+        return bpy.data.objects.get((name, None))
+    linked = next((lib for lib in bpy.data.libraries if _library_path(lib) == library), None)
+    return None if linked is None else bpy.data.objects.get((name, linked.filepath))
 
 
 def source_key(source: bpy.types.Object) -> str:
@@ -119,7 +144,12 @@ def source_key(source: bpy.types.Object) -> str:
     return f"uid:{source.session_uid}"
 
 
-def find_by_uid(uid: int) -> bpy.types.Object | None:
+def find_by_uid(uid: int, seen: tuple[str, str] = ("", "")) -> bpy.types.Object | None:
+    """The object of session ``uid``; ``seen`` is its (name, library) when last seen, looked
+    up first: every object is walked only where it changed (renamed, or gone)."""
+    found = _object_named(*seen) if seen[0] else None
+    if found is not None and found.session_uid == uid:
+        return found
     return next((o for o in bpy.data.objects if o.session_uid == uid), None)
 
 
@@ -160,14 +190,11 @@ def _owner(data: bpy.types.ID) -> tuple[str, str]:
     return data[SOURCE_KEY], library
 
 
-def _belongs_to(data: bpy.types.ID, source_name: str, library: str) -> bool:
-    return is_result(data) and _owner(data) == (source_name, library)
-
-
 def _mark(data: bpy.types.ID, source_name: str, library: str,
           source: bpy.types.Object | None) -> None:
     """Mark ``data`` as a result of ``source``, or of the deleted source of that name and
     library where it is None."""
+    _forget_marks()
     data[SOURCE_KEY] = source_name
     if library:
         data[SOURCE_LIBRARY_KEY] = library
@@ -184,11 +211,135 @@ def _held_only_by_pointers(obj: bpy.types.Object, pointers: int | None = None) -
     it has one user: from a fitted source it just unlinks it from the scene, and the
     pointers would keep it, invisible, in the file.
     """
-    if obj.users_collection:  # a user besides the pointers: not deleted, nothing to count
-        return False
     if pointers is None:
-        pointers = sum(1 for d in _marked() if d.get(SOURCE_OBJECT_KEY) == obj)
-    return obj.users <= pointers
+        uid = obj.session_uid
+        pointers = len(_walked(lambda marks, walked: _read(
+            marks.pointing.get(uid, ()), lambda d: _pointer(d) == obj, walked)))
+    return obj.users <= pointers  # a collection holding it would be one more
+
+
+# How a result is found again without a walk: (collection or object, the collection that
+# holds the object or None, its name, its library's file path as Blender keeps it or None,
+# session_uid). Blender finds a name by comparing it with every name there: in the holding
+# collection (the result collection, as a rule) that is a few, in bpy.data.objects all.
+_Entry = tuple[bool, str | None, str, str | None, int]
+
+
+class _Marks:
+    """Where the marked data are: one walk over every object and collection. A lookup checks
+    that what it lists is still there and still so (_read); what it cannot see (a result
+    copied, a source renamed) _marks_changed does."""
+
+    def __init__(self) -> None:
+        # Results by what they belong to (_owner); all that points at a source (results,
+        # copies kept by deleting their marker), by the source's session_uid.
+        self.by_owner: dict[tuple[str, str], list[_Entry]] = {}
+        self.pointing: dict[int, list[_Entry]] = {}
+        # The owner of every marked datum (None: not a result), by its session_uid, and the
+        # name of every source pointed at.
+        self.owners: dict[int, tuple[str, str] | None] = {}
+        self.sources: dict[int, str] = {}
+        for data in _marked():
+            owner = _owner(data) if is_result(data) else None
+            self.owners[data.session_uid] = owner
+            entry = _entry(data)
+            if owner is not None:
+                self.by_owner.setdefault(owner, []).append(entry)
+            source = _pointer(data)
+            if source is not None:
+                self.sources[source.session_uid] = source.name
+                self.pointing.setdefault(source.session_uid, []).append(entry)
+
+
+def _entry(data: bpy.types.ID) -> _Entry:
+    is_collection = isinstance(data, bpy.types.Collection)
+    library = None if data.library is None else data.library.filepath
+    # Only a local object is looked for in a collection, whose objects know no library; not
+    # through users_collection, which lists every object of every collection in Python.
+    holder = None if is_collection or library is not None else next(
+        (c.name for c in bpy.data.collections
+         if c.library is None and c.objects.get(data.name) == data), None)
+    return is_collection, holder, data.name, library, data.session_uid
+
+
+def _datum(entry: _Entry) -> bpy.types.ID | None:
+    """What ``entry`` names, if it is still there (its name and place unchanged)."""
+    is_collection, holder, name, library, uid = entry
+    if is_collection:
+        data = bpy.data.collections.get((name, library))
+    else:
+        held = bpy.data.collections.get(holder) if holder is not None else None
+        data = (held.objects.get(name) if held is not None
+                else bpy.data.objects.get((name, library)))
+    return data if data is not None and data.session_uid == uid else None
+
+
+_marks: _Marks | None = None
+# Whether lookups reuse the last walk. Only a Blender with a window redraws, and it evaluates
+# the depsgraph after every change and before every redraw, so _marks_changed sees what the
+# user changed. A script in background Blender (run_fit.py, the tests) changes data with no
+# evaluation in between: there every lookup walks.
+REUSE_MARKS = not bpy.app.background
+
+
+def _forget_marks() -> None:
+    """Marked data may have changed: the next lookup walks every object again."""
+    global _marks
+    _marks = None
+
+
+def _walked(read: Callable[[_Marks, bool], list[bpy.types.ID] | None], fresh: bool = False
+            ) -> list[bpy.types.ID]:
+    """What ``read`` finds in the walk, given whether it was just made; walked anew when
+    ``fresh``, and when ``read`` finds the walk out of date (None)."""
+    global _marks
+    while True:
+        walked = fresh or not REUSE_MARKS or _marks is None
+        if walked:
+            _marks = _Marks()
+        found = read(_marks, walked)
+        if found is not None:
+            return found
+        fresh = True
+
+
+def _read(entries: list[_Entry], still: Callable[[bpy.types.ID], bool], walked: bool
+          ) -> list[bpy.types.ID] | None:
+    """The data of ``entries`` for which ``still`` holds; None where one is gone, renamed,
+    moved or no longer so, unless the walk was just made (then the entry is left out)."""
+    found = []
+    for entry in entries:
+        data = _datum(entry)
+        if data is not None and still(data):
+            found.append(data)
+        elif not walked:
+            return None
+    return found
+
+
+def _results(source_name: str, library: str, fresh: bool = False) -> list[bpy.types.ID]:
+    """Every object and collection that is a result of the source (name, library), in the
+    order of a walk (bpy.data's: by name). ``fresh``: walked now, whatever was walked."""
+    owner = (source_name, library)
+
+    def read(marks: _Marks, walked: bool) -> list[bpy.types.ID] | None:
+        # A deleted source's results were another's until Blender cleared their pointers,
+        # which _marks_changed does not see: a lookup that finds none walks once more.
+        if not walked and owner not in marks.by_owner and library.startswith(DELETED_PREFIX):
+            return None
+        return _read(marks.by_owner.get(owner, ()), lambda d: _belongs_to(d, *owner), walked)
+
+    return _walked(read, fresh)
+
+
+def _belongs_to(data: bpy.types.ID, source_name: str, library: str) -> bool:
+    return is_result(data) and _owner(data) == (source_name, library)
+
+
+def _result_objects(source_name: str, library: str, fresh: bool = False
+                    ) -> list[bpy.types.Object]:
+    return [d for d in _results(source_name, library, fresh)
+            if isinstance(d, bpy.types.Object)]
 
 
 def source_of(obj: bpy.types.Object | None) -> tuple[str, str]:
@@ -197,15 +348,20 @@ def source_of(obj: bpy.types.Object | None) -> tuple[str, str]:
         return "", ""
     if is_result(obj):
         return _owner(obj)
+    marks = _marks
+    if marks is not None and marks.sources.get(obj.session_uid, obj.name) != obj.name:
+        _forget_marks()  # renamed since the walk, which lists its results by its old name
     return obj.name, library_of(obj)
 
 
 def find_source(source_name: str, library: str = "") -> bpy.types.Object | None:
     """The source object itself: by name *and* library, as names alone may be shared; None
     where it is deleted, also where only its results' pointers still keep it."""
-    found = next((o for o in bpy.data.objects if o.name == source_name
-                  and library_of(o) == library and not is_result(o)), None)
-    return None if found is None or _held_only_by_pointers(found) else found
+    # Its results point at it: no lookup by name, which compares it with every object's.
+    found = next((p for p in map(_pointer, _results(source_name, library)) if p is not None),
+                 None) or _object_named(source_name, library)
+    return (None if found is None or is_result(found) or _held_only_by_pointers(found)
+            else found)
 
 
 def in_edit_mode(source_name: str, library: str = "") -> bpy.types.Object | None:
@@ -215,14 +371,13 @@ def in_edit_mode(source_name: str, library: str = "") -> bpy.types.Object | None
     the object's mesh when Edit Mode ends, and frees it only then, so a swapped mesh is lost
     and a removed object leaks it.
     """
-    return next((o for o in bpy.data.objects
-                 if o.mode == "EDIT" and _belongs_to(o, source_name, library)), None)
+    return next((o for o in _result_objects(source_name, library) if o.mode == "EDIT"), None)
 
 
 def result_collection(source_name: str, library: str = "") -> bpy.types.Collection | None:
     """The collection a fit of this source put its results in (found by its marker)."""
-    return next((c for c in bpy.data.collections if _belongs_to(c, source_name, library)),
-                None)
+    return next((c for c in _results(source_name, library)
+                 if isinstance(c, bpy.types.Collection)), None)
 
 
 def job_key(obj: bpy.types.Object | None) -> str:
@@ -269,11 +424,16 @@ def place(obj: bpy.types.Object, matrix: Matrix) -> None:
     basis = np.array(obj.matrix_basis, dtype=np.float64)
     wanted = np.array(matrix, dtype=np.float64)
     miss = np.linalg.norm(wanted[:3, :3] - basis[:3, :3], axis=0)
-    if (miss <= PLACEMENT_TOLERANCE * np.linalg.norm(wanted[:3, :3], axis=0)).all():
-        return  # an ordinary transform: the mesh stays as extracted
-    rest = np.linalg.solve(basis, wanted)
-    _bake(obj.data, rest)
-    obj[MESH_MATRIX_KEY] = rest.ravel().tolist()
+    # Beyond that, not an ordinary transform (else the mesh stays as extracted).
+    if (miss > PLACEMENT_TOLERANCE * np.linalg.norm(wanted[:3, :3], axis=0)).any():
+        rest = np.linalg.solve(basis, wanted)
+        _bake(obj.data, rest)
+        obj[MESH_MATRIX_KEY] = rest.ravel().tolist()
+    # Its world matrix now, not at the depsgraph's next evaluation: what reads it meanwhile
+    # (a script in background Blender, which evaluates nothing by itself) sees it in place.
+    # Setting it decomposes it again, which moves the transform by a rounding: set anew.
+    obj.matrix_world = Matrix(basis.tolist())
+    obj.matrix_basis = matrix
 
 
 def _bake(mesh: bpy.types.Mesh, matrix: np.ndarray) -> None:
@@ -285,10 +445,44 @@ def _bake(mesh: bpy.types.Mesh, matrix: np.ndarray) -> None:
     mesh.update()
 
 
-def world_width(source: bpy.types.Object) -> float:
-    """Extent of the source's world-space bounding box along X (the side-by-side spacing)."""
-    xs = [(source.matrix_world @ Vector(corner)).x for corner in source.bound_box]
-    return max(xs) - min(xs)
+def world_width(matrix: Matrix, points: np.ndarray) -> float:
+    """Extent along the world's X of ``points`` (N x 3, in the source's frame) placed by
+    ``matrix``: the Side by Side spacing."""
+    m = np.array(matrix, dtype=np.float64)
+    xs = np.asarray(points, dtype=np.float64) @ m[0, :3] + m[0, 3]
+    return float(xs.max() - xs.min())
+
+
+def _renamed(data: bpy.types.ID) -> bool:
+    """Whether the user renamed ``data``, a result or its collection: it no longer has the
+    name the add-on gave it, give or take the number Blender gives a copy. Data of an earlier
+    version, which did not record the name, counts as not renamed."""
+    given = data.get(NAME_KEY)
+    return isinstance(given, str) and _unnumbered(data.name) != _unnumbered(given)
+
+
+def _unnumbered(name: str) -> str:
+    """``name`` without the ".001" Blender adds to make a name unique (Shift+D's)."""
+    return re.sub(r"\.\d{3,}$", "", name)
+
+
+def _delivery(stage: int | None) -> int:
+    """How DELIVERED_KEY records an object of ``stage``: its number, 0 for the final."""
+    return 0 if stage is None else stage
+
+
+def discard_job_folder(folder: Path) -> None:
+    """Remove ``folder``, a job folder made for one fit alone that ended before anything came
+    of it: every file in it is that fit's (its input, log and report). Left as it is while
+    another fit holds it (someone chose it as Output Folder meanwhile)."""
+    try:
+        with hold_folder(folder):
+            for entry in folder.iterdir():
+                if entry.name != LOCK_NAME and entry.is_file():
+                    entry.unlink()
+    except (UserError, OSError):
+        return
+    remove_if_empty(folder)
 
 
 def parse_event(line: str) -> dict[str, Any] | None:
@@ -313,22 +507,39 @@ class FitRun:
     this source are removed when an object of this fit arrives, not before: a refit that
     fails or is cancelled before producing anything leaves them as they were, and one that
     produced something leaves no stale stage of the old one, also after an undo brought
-    them back.
+    them back. Earlier results the user renamed or is editing stay, as the user's own.
+
+    The whole fit is one undo step, pushed when it ends (see close and restore).
     """
 
-    def __init__(self, source: bpy.types.Object, scene: bpy.types.Scene, layout: str) -> None:
+    def __init__(self, source: bpy.types.Object, scene: bpy.types.Scene, layout: str,
+                 vertices: np.ndarray | None = None, job_folder: Path | None = None) -> None:
+        """``vertices``: the fitted mesh's, in the source's frame, which Side by Side spaces
+        the stages by (without them, the source's bounding box, which leaves out instances);
+        ``job_folder``: the folder made for this fit alone, removed if it ends before
+        anything came of it (None for a folder the user chose)."""
         self.key = source_key(source)
         self.uid = source.session_uid
         self.ref = (source.name, library_of(source))  # (name, library), as results are marked
         self.scene_name = scene.name
         self.layout = layout
-        # Last known transform: objects created after the source is deleted still line up.
+        # The transform the mesh was taken with (now): every object of this fit is placed by
+        # it, however the source moves meanwhile (or its animation, as the frame changes),
+        # also once it is deleted, so the stages line up with each other and the mesh fitted.
         self.matrix = source.matrix_world.copy()
-        self.width = world_width(source)
+        self.width = world_width(self.matrix, np.array(source.bound_box)
+                                 if vertices is None else vertices)
+        self.job_folder = job_folder
         self.stages: dict[int, dict[str, Any]] = {}
         self.run_id = uuid.uuid4().hex  # unique also against runs saved in a .blend
         self.error = self.warning = ""
+        # The objects this run made, in order: (stage or None, mesh file, stage info, what
+        # the final object carries besides), so that restore can make them again.
+        self.imported: list[tuple[int | None, str, dict[str, Any], dict[str, Any]]] = []
+        self.replaced: set[str] = set()  # earlier results removed, by name
         self.kept: list[str] = []  # earlier results left alone: they were in Edit Mode
+        self.renamed: list[str] = []  # earlier results left alone: the user renamed them
+        self.changed = False  # whether this run changed the file: an undo step at the end
         self.notes: list[str] = []  # the worker's warnings (parts too thin for the grid)
         self.finished = False
         self.cancelled = False
@@ -341,7 +552,7 @@ class FitRun:
 
     def owner(self) -> tuple[str, str]:
         """What this run's results are found by, as ``source_of`` one of them says."""
-        return self._owner(find_by_uid(self.uid))
+        return self._owner(find_by_uid(self.uid, self.ref))
 
     def _owner(self, source: bpy.types.Object | None) -> tuple[str, str]:
         """:meth:`owner`, given the source as just found by its uid."""
@@ -377,7 +588,7 @@ class FitRun:
         elif kind == "stage_finished":
             self.stages[event["stage"]] = event
             if event.get("mesh"):
-                push_undo(self._add_object(event["stage"], event["mesh"], event).name)
+                self._import(event["stage"], event["mesh"], event, {})
             else:  # an early, coarse stage may not have found the zero level yet
                 item.status = f"Stage {event['stage']}: no surface yet"
         elif kind == "finished":
@@ -391,11 +602,9 @@ class FitRun:
                 # The last stage's settings, with the final mesh's own resolution and metrics.
                 last = self.stages[max(self.stages)] if self.stages else {}
                 info = {**last, **event.get("final", {})}
-                final = self._add_object(None, event["final_mesh"], info)
-                final["resolution"] = info["resolution"]
-                final[MODEL_KEY] = event["model"]
-                final[REPORT_KEY] = event["report"]
-                push_undo(final.name)
+                self._import(None, event["final_mesh"], info, {
+                    "resolution": info["resolution"], MODEL_KEY: event["model"],
+                    REPORT_KEY: event["report"]})
         elif kind == "warning":  # shown while it trains: the fit may be worth stopping
             self.notes.append(event["message"])
             item.warning = "; ".join(self.notes)
@@ -404,8 +613,14 @@ class FitRun:
         elif kind == "error":
             self.error = event.get("message", "unknown error")
 
+    def _import(self, stage: int | None, ply: str, info: dict[str, Any],
+                extra: dict[str, Any]) -> None:
+        self.imported.append((stage, ply, info, extra))
+        self._add_object(stage, ply, info, extra)
+
     def close(self, error: str, cancelled: bool) -> None:
-        """The worker has exited: leave a one-line outcome in the progress entry."""
+        """The worker has exited: leave a one-line outcome in the progress entry, make what
+        the fit did one undo step, and remove its own job folder if nothing came of it."""
         _runs.pop(self.key, None)
         item = properties.progress(self.key, create=True)
         item.running = False
@@ -419,12 +634,55 @@ class FitRun:
             item.warning = self.warning
         else:
             item.status, item.error = "Finished" if self.finished else "Stopped", ""
+        if self.replaced:
+            count = len(self.replaced)
+            item.status += f"; replaced {count} earlier result{'s' if count > 1 else ''}"
         notes = list(self.notes)
         if self.kept:
             notes.append(f"{', '.join(self.kept)} stayed as your own (in Edit Mode when this "
                          "fit's results arrived), no longer a result")
+        if self.renamed:
+            notes.append(f"{', '.join(self.renamed)} stayed as your own (renamed by you, so "
+                         "not replaced), no longer a result")
         if notes and not item.error:
             item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
+        self._record(None)
+        if self.changed:
+            push_undo(f"fit of {self.ref[0]}")
+        if self.job_folder is not None and not (self.imported or self.finished):
+            discard_job_folder(self.job_folder)
+
+    def restore(self) -> None:
+        """After an undo or redo while the worker runs: the objects of this fit that the
+        state Blender loaded predates are made again (from their files), which removes the
+        earlier results it brought back. So Ctrl+Z meanwhile undoes the user's own last step,
+        not a stage, and loses none. An object the loaded state had received (DELIVERED_KEY)
+        and lacks, the user deleted: it stays deleted."""
+        delivered = set(self._record(()))
+        for stage, ply, info, extra in self.imported:
+            if _delivery(stage) not in delivered:
+                with suppress(OSError):  # its file deleted meanwhile: nothing to make it from
+                    self._add_object(stage, ply, info, extra)
+
+    def _record(self, delivered: tuple[int, ...] | None) -> list[int]:
+        """This run's entry of the scene's DELIVERED_KEY before ``delivered`` is added to it;
+        None removes it (the fit is over: a saved file does not keep it)."""
+        scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
+        record = scene.get(DELIVERED_KEY)
+        before = list(record.get(self.run_id, ())) if record is not None else []
+        if scene.library is not None:  # linked: not written from here
+            return before
+        if delivered is None:
+            if record is not None:
+                record.pop(self.run_id, None)
+                if not record:
+                    del scene[DELIVERED_KEY]
+        elif delivered:
+            if record is None:
+                scene[DELIVERED_KEY] = {}
+                record = scene[DELIVERED_KEY]
+            record[self.run_id] = [*before, *delivered]
+        return before
 
     def _follow_source(self) -> bpy.types.Object | None:
         """Take the source's current name and library (the user may rename it mid-fit) and
@@ -434,7 +692,7 @@ class FitRun:
         earlier version's results), is this source's and is marked anew, so it stays
         together: found by the panel, Re-extract and the next refit, replaced by this one.
         """
-        source = find_by_uid(self.uid)
+        source = find_by_uid(self.uid, self.ref)
         if source is None:
             return None
         ref = (source.name, library_of(source))
@@ -455,7 +713,8 @@ class FitRun:
     def _collection(self, source: bpy.types.Object | None, owner: tuple[str, str]
                     ) -> bpy.types.Collection:
         """The source's result collection, found by its marker (``owner``): still the same
-        one after the user renamed it, and left where the user moved it."""
+        one after the user renamed it, and left where the user moved it. Not renamed by the
+        user, it takes the source's current name."""
         collection = result_collection(*owner)
         if collection is None:
             # An unmarked one of that name: made by an add-on version before the marker.
@@ -463,6 +722,13 @@ class FitRun:
             found = bpy.data.collections.get(name)
             collection = (found if found is not None and found.library is None
                           and SOURCE_KEY not in found else bpy.data.collections.new(name))
+        # An earlier version's collection has no NAME_KEY: given the name of the source
+        # it records.
+        given = collection.get(NAME_KEY, collection_name(collection.get(SOURCE_KEY, "")))
+        if _unnumbered(collection.name) == _unnumbered(given):
+            if _unnumbered(collection.name) != collection_name(self.ref[0]):
+                collection.name = collection_name(self.ref[0])
+            collection[NAME_KEY] = collection.name
         # Also one found by name alone (an earlier version's): it gets the pointer.
         _mark(collection, *self.ref, source)
         scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
@@ -471,9 +737,7 @@ class FitRun:
             scene.collection.children.link(collection)
         return collection
 
-    def _placement(self, source: bpy.types.Object | None, stage: int | None) -> Matrix:
-        if source is not None:
-            self.matrix = source.matrix_world.copy()
+    def _placement(self, stage: int | None) -> Matrix:
         if self.layout != "SIDE_BY_SIDE":
             return self.matrix
         k = stage if stage is not None else max(self.stages, default=0) + 1
@@ -484,34 +748,43 @@ class FitRun:
         report paths where it has just replaced those files (a refit into the same Output
         Folder): Re-extract would mesh the new, surface-less field as theirs."""
         replaced = Path(model).resolve()
-        for old in [o for o in bpy.data.objects
-                    if _belongs_to(o, *self.owner()) and o.get(RUN_KEY) != self.run_id]:
+        for old in [o for o in _result_objects(*self.owner(), fresh=True)
+                    if o.get(RUN_KEY) != self.run_id]:
             path = stored_path(old, MODEL_KEY)
             if path is not None and path.resolve() == replaced:
                 for key in PATH_KEYS:
                     old.pop(key, None)
+                self.changed = True
 
-    def _add_object(self, stage: int | None, ply: str, info: dict[str, Any]) -> bpy.types.Object:
+    def _add_object(self, stage: int | None, ply: str, info: dict[str, Any],
+                    extra: dict[str, Any]) -> bpy.types.Object:
         """Create the result object for ``stage`` (None = final), replacing every result
-        of the source that this run did not make."""
-        source = self._follow_source()  # found once: each lookup walks every object
+        of the source that this run did not make; ``extra``: more properties it carries."""
+        source = self._follow_source()  # found once: collection, placement and owner take it
         owner = self._owner(source)
-        for old in [o for o in bpy.data.objects
-                    if _belongs_to(o, *owner) and o.get(RUN_KEY) != self.run_id]:
+        # Fresh: what it removes must be what is there now.
+        for old in [o for o in _result_objects(*owner, fresh=True)
+                    if o.get(RUN_KEY) != self.run_id]:
             if old.mode == "EDIT":
                 # The user is editing it (Fit refuses to start then; this one entered Edit
                 # Mode mid-fit): removing it would leak its edit data. It becomes the
                 # user's object, like a copy whose mark they deleted.
                 unmark(old)
                 self.kept.append(old.name)
+            elif _renamed(old):
+                # A name of the user's says they mean to keep it.
+                unmark(old)
+                self.renamed.append(old.name)
             else:
+                self.replaced.add(old.name)
                 remove_object(old)
         name = stage_object_name(self.ref[0], stage)
         collection = self._collection(source, owner)
         obj = bpy.data.objects.new(name, mesh_from_ply(ply, name))
         collection.objects.link(obj)
-        place(obj, self._placement(source, stage))
+        place(obj, self._placement(stage))
         _mark(obj, *self.ref, source)
+        obj[NAME_KEY] = obj.name
         obj[RUN_KEY] = self.run_id
         obj[STAGE_KEY] = int(info.get("stage", stage or 0))
         for key in STAGE_KEYS:
@@ -519,6 +792,10 @@ class FitRun:
                 obj[key] = info[key]
         if stage is None:
             obj[FINAL_KEY] = True
+        for key, value in extra.items():
+            obj[key] = value
+        self._record((_delivery(stage),))
+        self.changed = True
         return obj
 
 
@@ -537,10 +814,10 @@ _runs: dict[str, FitRun | ExtractRun] = {}
 
 
 def push_undo(what: str) -> None:
-    """Make an import its own undo step.
+    """Make what the add-on just changed (a fit's objects, a Re-extract's mesh) an undo step.
 
     Objects added from a timer belong to no step, so undoing anything done after them
-    would go back to a state before them, and imported stages would silently vanish.
+    would go back to a state before them, and they would silently vanish.
     """
     if bpy.ops.ed.undo_push.poll():  # no undo stack in some background sessions
         bpy.ops.ed.undo_push(message=f"Curriculum SDF: {what}")
@@ -548,12 +825,14 @@ def push_undo(what: str) -> None:
 
 def unmark(obj: bpy.types.Object) -> None:
     """Make a result object an ordinary one: no fit finds, replaces or re-extracts it."""
+    _forget_marks()
     for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, SOURCE_OBJECT_KEY, RUN_KEY, STAGE_KEY,
-                FINAL_KEY, MESH_MATRIX_KEY, *PATH_KEYS):
+                FINAL_KEY, MESH_MATRIX_KEY, NAME_KEY, *PATH_KEYS):
         obj.pop(key, None)
 
 
 def remove_object(obj: bpy.types.Object) -> None:
+    _forget_marks()
     mesh = obj.data
     bpy.data.objects.remove(obj)
     if mesh is not None and mesh.users == 0:
@@ -580,15 +859,13 @@ def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> Non
 
 def result_objects(source_name: str, library: str = "") -> list[bpy.types.Object]:
     """This source's stage objects (final excluded), in stage order."""
-    found = [o for o in bpy.data.objects
-             if _belongs_to(o, source_name, library) and not o.get(FINAL_KEY)
-             and o.get(STAGE_KEY) is not None]
+    found = [o for o in _result_objects(source_name, library)
+             if not o.get(FINAL_KEY) and o.get(STAGE_KEY) is not None]
     return sorted(found, key=lambda o: o[STAGE_KEY])
 
 
 def final_object(source_name: str, library: str = "") -> bpy.types.Object | None:
-    return next((o for o in bpy.data.objects
-                 if _belongs_to(o, source_name, library) and o.get(FINAL_KEY)), None)
+    return next((o for o in _result_objects(source_name, library) if o.get(FINAL_KEY)), None)
 
 
 def final_for(obj: bpy.types.Object | None) -> bpy.types.Object | None:
@@ -658,6 +935,7 @@ def _update_marks(for_saving: bool) -> None:
     file, as deleting the source outright would leave it, so the file does not keep the
     deleted object; the session keeps it (see _pointers_after_save).
     """
+    _forget_marks()  # a file just opened has data of its own
     marked = list(_marked())
     held = Counter(p.session_uid for p in map(_pointer, marked) if p is not None)
     for data in marked:
@@ -675,6 +953,7 @@ def _update_marks(for_saving: bool) -> None:
                 if is_result(data):
                     _mark(data, source.name, library_of(source), None)
                 else:  # a kept copy whose marker the user deleted: only its pointer is left
+                    _forget_marks()
                     data[SOURCE_OBJECT_KEY] = None
         elif is_result(data):
             _mark(data, source.name, library_of(source), source)
@@ -701,6 +980,7 @@ def _pointers_after_save(*_args: object) -> None:
     no longer be its own.
     """
     if _cleared_pointers:
+        _forget_marks()
         by_uid = {d.session_uid: d for d in chain(bpy.data.objects, bpy.data.collections)}
     for data_uid, uid in _cleared_pointers:
         data = by_uid.get(data_uid)
@@ -715,13 +995,53 @@ def _marks_after_load(*_args: object) -> None:
     _update_marks(for_saving=False)
 
 
+@bpy.app.handlers.persistent
+def _after_undo(*_args: object) -> None:
+    """undo_post and redo_post: Blender loaded another state, with data of its own; the
+    running fits put back what it predates (FitRun.restore)."""
+    _forget_marks()
+    for run in list(_runs.values()):
+        if isinstance(run, FitRun):
+            run.restore()
+
+
+@bpy.app.handlers.persistent
+def _marks_changed(_scene: bpy.types.Scene, depsgraph: bpy.types.Depsgraph) -> None:
+    """depsgraph_update_post: the walk is forgotten where an update shows what a lookup
+    cannot: a marked object or collection it does not list (a copy made) or whose owner
+    changed, or a source renamed. Others (the ones a scene is full of, moved, edited) leave
+    it as it is."""
+    marks = _marks
+    if marks is None:
+        return
+    for update in depsgraph.updates:
+        data = update.id.original
+        if not isinstance(data, (bpy.types.Object, bpy.types.Collection)):
+            continue
+        uid = data.session_uid
+        if uid in marks.sources and marks.sources[uid] != data.name:
+            _forget_marks()
+            return
+        if uid in marks.owners:
+            owner = _owner(data) if is_result(data) else None
+            if owner != marks.owners[uid]:
+                _forget_marks()
+                return
+        elif SOURCE_KEY in data or SOURCE_OBJECT_KEY in data:
+            _forget_marks()
+            return
+
+
 _HANDLERS = ((bpy.app.handlers.save_pre, _paths_for_save),
              (bpy.app.handlers.save_pre, _marks_for_save),
              (bpy.app.handlers.save_post, _paths_after_save),
              (bpy.app.handlers.save_post, _pointers_after_save),
              (bpy.app.handlers.save_post_fail, _paths_after_save),
              (bpy.app.handlers.save_post_fail, _pointers_after_save),
-             (bpy.app.handlers.load_post, _marks_after_load))
+             (bpy.app.handlers.load_post, _marks_after_load),
+             (bpy.app.handlers.undo_post, _after_undo),
+             (bpy.app.handlers.redo_post, _after_undo),
+             (bpy.app.handlers.depsgraph_update_post, _marks_changed))
 
 
 def register() -> None:
@@ -741,6 +1061,7 @@ class ExtractRun:
 
     def __init__(self, final: bpy.types.Object, out: Path, resolution: int) -> None:
         self.object_name = final.name
+        self.seen = (final.name, library_of(final))
         self.uid = final.session_uid
         self.ref = source_of(final)
         self.key = job_key(final)
@@ -755,7 +1076,7 @@ class ExtractRun:
 
     def owner(self) -> tuple[str, str]:
         """What the results of the final object's source are found by (see FitRun.owner)."""
-        final = find_by_uid(self.uid)
+        final = find_by_uid(self.uid, self.seen)
         return self.ref if final is None else source_of(final)
 
     def handle_line(self, line: str) -> None:
@@ -767,7 +1088,7 @@ class ExtractRun:
         _runs.pop(self.key, None)
         item = properties.progress(self.key, create=True)
         item.running = False
-        obj = find_by_uid(self.uid)
+        obj = find_by_uid(self.uid, self.seen)
         if not (cancelled or self.error or error) and obj is not None and obj.mode == "EDIT":
             # It entered Edit Mode while the worker ran: leaving it would write the old mesh
             # back over the new one, under the new resolution's label.

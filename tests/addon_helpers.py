@@ -160,3 +160,37 @@ def save_preset(name: str) -> str:
     except RuntimeError as exc:
         return str(exc).strip()
     return said.getvalue().strip()
+
+
+def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    from curriculum_sdf.core.ply import write_ply as write
+
+    write(path, vertices, faces)
+
+
+def tetra(path: Path) -> str:
+    write_ply(path, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]),
+              np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    return str(path)
+
+
+def feed(run, ply: str, *stages: int, final: bool = False) -> None:
+    """The worker's events for finished stages (and the final mesh)."""
+    for k in stages:
+        run.apply({"event": "stage_finished", "stage": k, "stages": 2, "mesh": ply,
+                   "chamfer_x1e3": float(k)})
+    if final:
+        run.apply({"event": "finished", "final_mesh": ply, "model": ply, "report": ply,
+                   "final": {"resolution": 32}})
+
+
+def fitted(addon: ModuleType, source, ply: str) -> None:
+    """A finished two-stage fit of ``source``, its worker's events fed by hand."""
+    run = addon.addon.results.FitRun(source, bpy.context.scene, "OVERLAY")
+    feed(run, ply, 1, 2, final=True)
+    run.close("", cancelled=False)
+
+
+def marked_names(addon: ModuleType) -> list[str]:
+    is_result = addon.addon.results.is_result
+    return sorted(d.name for d in (*bpy.data.objects, *bpy.data.collections) if is_result(d))

@@ -190,9 +190,9 @@ def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny
                                                             tmp_path):
     jobs, operators = addon.addon.jobs, addon.addon.operators
     bpy.context.scene.curriculum_sdf.layout = "SIDE_BY_SIDE"
-    width = addon.addon.results.world_width(suzanne)
     job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(tiny_preset),
                                          output_dir=str(tmp_path / "job")))
+    width = addon.addon.results._runs[job.key].width  # see test_addon_results_refit
     assert bpy.app.timers.is_registered(jobs.tick)
     seen_while_running: set[str] = set()
     progress_texts: list[str] = []

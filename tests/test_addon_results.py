@@ -22,9 +22,14 @@ from .addon_helpers import (
     activate,
     draw_panel,
     fake_final,
+    feed,
+    fitted,
+    marked_names,
     monkey,
     progress,
+    tetra,
     tick_until,
+    write_ply,
 )
 from .conftest import tiny_schedule_toml
 
@@ -127,7 +132,7 @@ def test_job_follows_a_renamed_source_and_results_land_on_the_linked_one(
     bpy.context.view_layer.update()
     run = results.FitRun(linked_twin, bpy.context.scene, "OVERLAY")
     assert run.key != results.source_key(twin)
-    assert run._placement(run._follow_source(), 1) == linked_twin.matrix_world
+    assert run._placement(1) == linked_twin.matrix_world
     run.close("", cancelled=True)
 
 
@@ -167,12 +172,6 @@ def test_a_long_named_sources_second_final_keeps_its_suffix(addon, blank_scene):
     first, second = (bpy.data.objects.new(name, None) for _ in range(2))
     assert first.name == name
     assert second.name == f"{name}.001"  # Blender's de-duplication cut nothing
-
-
-def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    from curriculum_sdf.core.ply import write_ply as write
-
-    write(path, vertices, faces)
 
 
 def test_name_limit_follows_the_blender_version(addon):
@@ -237,22 +236,6 @@ def test_a_refit_into_the_same_folder_without_any_surface_leaves_no_stale_model(
     assert results.stored_path(earlier, results.REPORT_KEY) is None
 
 
-def tetra(path: Path) -> str:
-    write_ply(path, np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]),
-              np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
-    return str(path)
-
-
-def feed(run, ply: str, *stages: int, final: bool = False) -> None:
-    """The worker's events for finished stages (and the final mesh)."""
-    for k in stages:
-        run.apply({"event": "stage_finished", "stage": k, "stages": 2, "mesh": ply,
-                   "chamfer_x1e3": float(k)})
-    if final:
-        run.apply({"event": "finished", "final_mesh": ply, "model": ply, "report": ply,
-                   "final": {"resolution": 32}})
-
-
 def test_undo_during_a_refit_leaves_one_set_of_results(addon, blank_scene, tmp_path):
     results = addon.addon.results
     ply = tetra(tmp_path / "tetra.ply")
@@ -265,12 +248,14 @@ def test_undo_during_a_refit_leaves_one_set_of_results(addon, blank_scene, tmp_p
     refit = results.FitRun(bpy.data.objects["A"], bpy.context.scene, "OVERLAY")
     feed(refit, ply, 1)
     assert [o.name for o in bpy.data.objects if results.is_result(o)] == ["A · stage 1"]
-    bpy.ops.ed.undo()  # back to the first fit's results, while the refit goes on
-    assert len(results.result_objects("A")) == 2
+    # An undo while the refit goes on loads a state with the first fit's results: the
+    # refit's stage, made after that state, comes back and they go again.
+    bpy.ops.ed.undo()
+    assert [o.name for o in bpy.data.objects if results.is_result(o)] == ["A · stage 1"]
     feed(refit, ply, 2, final=True)
     refit.close("", cancelled=False)
     assert sorted(o.name for o in bpy.data.objects if results.is_result(o)) == [
-        "A · final", "A · stage 2"]
+        "A · final", "A · stage 1", "A · stage 2"]
 
 
 def test_a_worker_that_dies_of_a_requested_stop_is_cancelled(addon, tmp_path):
@@ -476,18 +461,6 @@ def test_long_messages_are_wrapped_to_the_sidebar_and_lose_nothing(addon):
 POINTER = "curriculum_sdf_source_object"
 
 
-def fitted(addon, source, ply: str) -> None:
-    """A finished two-stage fit of ``source``, its worker's events fed by hand."""
-    run = addon.addon.results.FitRun(source, bpy.context.scene, "OVERLAY")
-    feed(run, ply, 1, 2, final=True)
-    run.close("", cancelled=False)
-
-
-def marked_names(addon) -> list[str]:
-    is_result = addon.addon.results.is_result
-    return sorted(d.name for d in (*bpy.data.objects, *bpy.data.collections) if is_result(d))
-
-
 def delete(obj) -> None:
     """Blender's Delete (X) of ``obj`` alone."""
     for other in bpy.context.scene.objects:
@@ -530,8 +503,9 @@ def test_a_source_renamed_after_its_fit_keeps_its_results(addon, blank_scene, tm
     assert refusal(source).startswith("Rock · final is in Edit Mode")
     leave_edit_mode()
 
-    fitted(addon, source, ply)  # replaces the first fit's set, in the same collection
-    assert marked_names(addon) == ["Curriculum SDF: Rock", "Stone · final", "Stone · stage 1",
+    # Replaces the first fit's set, in the same collection, which takes the new name.
+    fitted(addon, source, ply)
+    assert marked_names(addon) == ["Curriculum SDF: Stone", "Stone · final", "Stone · stage 1",
                                    "Stone · stage 2"]
     assert {d[results.SOURCE_KEY] for d in bpy.data.objects if results.is_result(d)} == {"Stone"}
 
@@ -633,7 +607,7 @@ def test_results_keep_their_sources_through_saving_and_reopening(addon, blank_sc
     assert results.final_for(source).name == "Rock · final"
     fitted(addon, source, ply)
     mine = [n for n in marked_names(addon) if "Rock" in n or "Pebble" in n]
-    assert mine == ["Curriculum SDF: Rock", "Pebble · final", "Pebble · stage 1",
+    assert mine == ["Curriculum SDF: Pebble", "Pebble · final", "Pebble · stage 1",
                     "Pebble · stage 2"]
     assert len(marked_names(addon)) == 12  # and three objects and a collection of each other
 
@@ -759,7 +733,7 @@ def test_results_line_up_under_a_sheared_parent_also_after_reextract(addon, blan
     run = results.FitRun(source, bpy.context.scene, layout)
     feed(run, ply, 1, 2, final=True)
     run.close("", cancelled=False)
-    width = results.world_width(source) if layout == "SIDE_BY_SIDE" else 0.0
+    width = run.width if layout == "SIDE_BY_SIDE" else 0.0
     placed = [*results.result_objects("Src"), results.final_object("Src")]
 
     def expected(k: int, path) -> np.ndarray:
@@ -826,3 +800,4 @@ def test_a_kept_copy_stays_when_its_source_is_renamed_during_a_refit(addon, blan
     feed(refit, ply, 1)
     assert keeper.name in bpy.data.objects and not results.is_result(keeper)
     assert [o.name for o in results.result_objects("Stone")] == ["Stone · stage 1"]
+    refit.close("", cancelled=True)  # a run left open would act on later tests' undo

@@ -228,7 +228,8 @@ def test_undo_mid_fit_keeps_imported_stages(addon, suzanne, tiny_preset, tmp_pat
     bpy.ops.ed.undo_push(message="move")
     bpy.ops.ed.undo()
     assert bpy.data.objects["Suzanne"].location.x == pytest.approx(1.0)
-    assert result("Suzanne · stage 1") is not None  # the import was its own undo step
+    # The undo loaded a state from before the stage arrived: the running fit put it back.
+    assert result("Suzanne · stage 1") is not None
     tick_until(addon, lambda: not progress("Suzanne").running)
     assert job.error == "" and progress("Suzanne").status == "Finished"
     collection = bpy.data.collections["Curriculum SDF: Suzanne"]
