@@ -991,8 +991,12 @@ def _pointers_after_save(*_args: object) -> None:
 
 @bpy.app.handlers.persistent
 def _marks_after_load(*_args: object) -> None:
-    """load_post: the opened file's markers, up to date (_update_marks)."""
+    """load_post: the opened file's markers, up to date (_update_marks); no record of a fit
+    that ran when it was saved (no fit outlives a load)."""
     _update_marks(for_saving=False)
+    for scene in bpy.data.scenes:
+        if scene.library is None:
+            scene.pop(DELIVERED_KEY, None)
 
 
 @bpy.app.handlers.persistent

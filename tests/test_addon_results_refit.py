@@ -255,6 +255,20 @@ def test_undo_during_a_fit_undoes_the_users_step_and_keeps_the_stages(addon, bla
     assert "curriculum_sdf_delivered" not in bpy.context.scene  # nothing of it in a saved file
 
 
+def test_a_file_saved_while_a_fit_ran_opens_without_its_record(addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    run = results.FitRun(monkey("Saved"), bpy.context.scene, "OVERLAY")
+    feed(run, tetra(tmp_path / "tetra.ply"), 1)
+    assert "curriculum_sdf_delivered" in bpy.context.scene
+    blend = tmp_path / "mid-fit.blend"
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True) == {"FINISHED"}
+    run.close("", cancelled=True)
+    assert bpy.ops.wm.open_mainfile(filepath=str(blend)) == {"FINISHED"}
+    assert "curriculum_sdf_delivered" not in bpy.context.scene
+    assert [o.name for o in results.result_objects("Saved")] == ["Saved · stage 1"]
+    bpy.ops.wm.read_homefile(use_empty=True)  # unsaved again, for the other tests
+
+
 def test_lookups_see_results_copied_renamed_moved_or_unmarked_since_the_last(
         addon, blank_scene, tmp_path, monkeypatch):
     results = addon.addon.results
