@@ -9,6 +9,7 @@ Real bpy and the real worker, with the tiny presets of conftest; most checks nee
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,7 +32,7 @@ from .addon_helpers import (
     tick_until,
     write_ply,
 )
-from .conftest import tiny_schedule_toml
+from .conftest import ROOT, tiny_schedule_toml
 
 bpy = pytest.importorskip("bpy")
 
@@ -394,16 +395,24 @@ def test_results_in_edit_mode_are_neither_swapped_nor_removed(addon, blank_scene
 
 def test_a_folder_another_fit_holds_or_wrote_meanwhile_is_refused_untouched(
         addon, blank_scene, tiny_preset, tmp_path, monkeypatch):
-    from curriculum_sdf.core.fileutil import hold_folder
-
     operators = addon.addon.operators
     activate(monkey("Late"))
     other = tmp_path / "other"
     other.mkdir()
     (other / "input.ply").write_bytes(b"the other fit's mesh")
-    # Another process's fit (its worker, run_fit, another Blender) holds the folder.
-    with hold_folder(other):  # said first: the overwrite "already holds files" offers is no help
+    # Another process's fit (its worker, run_fit, another Blender) holds the folder; a lock
+    # this process held would be its own.
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); "
+         "from pathlib import Path; from core.fileutil import hold_folder\n"
+         "with hold_folder(Path(sys.argv[2])):\n print('held', flush=True); sys.stdin.read()",
+         str(ROOT), str(other)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        # Said first: the overwrite "already holds files" offers is no help.
         message = fit_error(preset=str(tiny_preset), output_dir=str(other))
+    finally:
+        holder.communicate("", timeout=30)
     assert message.strip().endswith(f"{other}: another fit is writing to this folder; wait "
                                     "for it or choose another Output Folder")
     assert sorted(p.name for p in other.iterdir()) == ["input.ply"]  # no worker.log either
