@@ -141,6 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="number format for training (default: the preset's)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--seed", type=int, metavar="N")
+    parser.add_argument("--threads", type=int, metavar="N",
+                        help="CPU threads for the worker's torch, numba and BLAS, 1 up to the "
+                             "CPUs this process may use (as `python -m core fit --threads`; "
+                             "default: the add-on preference Training Threads)")
     parser.add_argument("--python", metavar="PATH",
                         help="the Python with torch that trains (sets the add-on preference "
                              "for this run; default: the preference, else this Python)")
@@ -566,6 +570,7 @@ class Session:
         self.schedule = module("core.schedule")
         self.deps = module("addon.deps")
         self.deps.python_option = "--python PATH"  # what picks the training Python here
+        self.deps.threads_option = "--threads N"  # and what sets the worker's threads
         self.presets = module("addon.presets")
         self.properties = module("addon.properties")
         self.results = module("addon.results")
@@ -579,8 +584,8 @@ class Session:
         """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
         ``options`` are the operator's own overrides (preset, resolution, steps scale, seed,
-        device, overwrite); ``option`` is the one ``output_dir`` came from, named in messages
-        where the add-on says Output Folder.
+        device, threads, overwrite); ``option`` is the one ``output_dir`` came from, named
+        in messages where the add-on says Output Folder.
         """
         import bpy
 
@@ -590,14 +595,11 @@ class Session:
         schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
         print(f"{name}: fitting with preset {schedule.name}", flush=True)
         finished: dict = {}
-        started: dict = {}
 
         def show(event: dict) -> None:
             bar.show(event)
             if event.get("event") == "finished":
                 finished.update(event)
-            elif event.get("event") == "started":
-                started.update(event)
 
         with (watching_events(self.results, show),
               INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):
@@ -612,8 +614,8 @@ class Session:
                 item = self.properties.progress(key)
                 if item is None:
                     raise ScriptError(message) from None
-                if "out_dir" in started:
-                    self.mark_failed(Path(started["out_dir"]), item.error or message)
+                # A worker that died mid-fit has its report.json marked failed by the
+                # operator (core.fileutil.mark_failed), for a farm reading the file.
                 raise FitFailed(message) from None
         if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
             raise FitCancelled
@@ -633,24 +635,6 @@ class Session:
         print(f"{name}: {len(stages)} stage objects"
               f"{' + final' if final else ''} in collection "
               f"'{collection.name if collection else ''}'; job folder {where}", flush=True)
-
-    def mark_failed(self, folder: Path, error: str) -> None:
-        """Record in ``folder``'s report.json that its fit failed with ``error``, where the
-        report still says running: the worker died without writing its end (kill -9, the
-        out-of-memory killer, a crash), and a farm reading the file must not wait for it.
-
-        Only while holding the folder (a retry that took it meanwhile writes there now),
-        and only a report still running: one the worker ended itself is its own word.
-        """
-        fileutil = self.fileutil
-        try:
-            with fileutil.hold_folder(folder):
-                report = fileutil.read_report(folder)
-                if report is not None and report.get("status") == "running":
-                    fileutil.write_json(folder / "report.json",
-                                        report | {"status": "failed", "error": error})
-        except (self.errors.UserError, OSError):
-            pass  # held by another fit, or gone: not this run's to mark
 
 
 def save_blend(path: Path) -> None:
@@ -758,6 +742,8 @@ def check_options(session: Session, args: argparse.Namespace) -> None:
             session.schedule.check_resolution(label, value)
     if args.scale_steps is not None:
         session.schedule.check_scale_steps("--scale-steps", args.scale_steps)
+    if args.threads is not None:
+        session.operators.check_threads(args.threads)
 
 
 def preset_options(session: Session, args: argparse.Namespace, workspace: Path
@@ -853,6 +839,8 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs,
         "resolution": args.resolution or 0,
         "seed": -1 if args.seed is None else args.seed,
         "device": args.device.upper() if args.device else "SETTINGS",
+        # -1: the operator's "the preference's".
+        "threads": -1 if args.threads is None else args.threads,
         # The output checks above refused a non-empty folder unless --overwrite: the
         # operator may write where they let it.
         "overwrite": args.overwrite,

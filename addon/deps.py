@@ -288,8 +288,11 @@ def _cache_key(python: TrainingPython) -> tuple[str, str]:
 # has one: run_fit.py sets "--python PATH". Not bpy.app.background: a user's own
 # `blender -b --python script.py` is background too, and has no such option.
 python_option = ""
+# Likewise the option that sets a worker's threads there, instead of the preference:
+# run_fit.py's "--threads N".
+threads_option = ""
 # Where the preferences are, in Blender's interface.
-_PREFERENCES = "Preferences > Add-ons > Curriculum SDF"
+PREFERENCES = "Preferences > Add-ons > Curriculum SDF"
 
 
 def _hint(python: TrainingPython) -> str:
@@ -297,8 +300,8 @@ def _hint(python: TrainingPython) -> str:
     if python_option:
         return f"pass {python_option}, a Python with torch"
     if python.custom:
-        return f"set a Python with torch in {_PREFERENCES} > Python for Training"
-    return f"use Install Dependencies or set a Python for Training in {_PREFERENCES}"
+        return f"set a Python with torch in {PREFERENCES} > Python for Training"
+    return f"use Install Dependencies or set a Python for Training in {PREFERENCES}"
 
 
 def _probe_missing(python: TrainingPython, hint: str) -> Status:

@@ -18,6 +18,7 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..core.device import usable_cpus
 from ..core.errors import UserError
 from ..core.fileutil import (
     FIT_OUTPUTS,
@@ -30,6 +31,7 @@ from ..core.fileutil import (
     folder_name,
     hold_folder,
     is_fit_output,
+    mark_failed,
     remove_if_empty,
     remove_temporaries,
 )
@@ -193,6 +195,40 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None,
                                 f"choose another {option}")
 
 
+def check_threads(threads: int, label: str = "--threads", least: int = 1,
+                  advice: str = "") -> None:
+    """Refuse ``threads`` outside ``least``..the CPUs this process may use, as ``python -m
+    core fit --threads`` does (``label`` names the setting; ``advice`` ends the line).
+
+    A worker inherits this process's CPUs (its affinity), so it would refuse the same
+    number, but only once started, in its command line's words, with a job folder made.
+    """
+    cpus = usable_cpus()
+    if not least <= threads <= cpus:
+        raise UserError(f"{label} must be {least}..{cpus}, the CPUs this process may use "
+                        f"(got {threads}){advice}")
+
+
+def worker_threads(threads: int = -1) -> int:
+    """The CPU threads a worker is given (its --threads): ``threads``, or for -1 the
+    preference's Training Threads; 0 leaves them unlimited (every CPU, unless the
+    environment's OMP_NUM_THREADS says otherwise)."""
+    if threads != -1:
+        check_threads(threads, "threads", 0)
+        return threads
+    prefs = deps.preferences()
+    preferred = prefs.threads if prefs is not None else 0
+    advice = (f"; pass {deps.threads_option}" if deps.threads_option else
+              f"; set it in {deps.PREFERENCES} (0: all of them)")
+    check_threads(preferred, "Training Threads", 0, advice)
+    return preferred
+
+
+def threads_argv(threads: int) -> list[str]:
+    """The worker's --threads for :func:`worker_threads`' answer."""
+    return [f"--threads={threads}"] if threads else []
+
+
 def _ensure_idle(key: str, name: str) -> None:
     """A source runs one job at a time, a fit or a Re-extract of its final: say which."""
     if jobs.get(key) is not None:
@@ -220,18 +256,20 @@ class FitPlan:
     content: frozenset[str] = frozenset()
     overwrite: bool = False
     option: str = OUTPUT_FOLDER
+    threads: int = 0  # the worker's --threads; 0: not limited
 
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
               preset: str = "", resolution: int = 0, device: str = "SETTINGS",
               seed: int = -1, steps_scale: float = 0.0, output_dir: str = "",
-              overwrite: bool = False) -> FitPlan:
+              overwrite: bool = False, threads: int = -1) -> FitPlan:
     """Everything that can refuse a fit of ``source``, checked before anything is made.
 
     Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings" (for ``output_dir``,
-    :func:`fit_folder`); a ``preset`` given here also brings its own preview and final
-    resolutions; ``overwrite`` allows an output folder holding files that are not an
-    earlier fit's. run_fit.py calls this for every object before it fits the first one.
+    :func:`fit_folder`; for ``threads``, the preference's: :func:`worker_threads`); a
+    ``preset`` given here also brings its own preview and final resolutions; ``overwrite``
+    allows an output folder holding files that are not an earlier fit's. run_fit.py calls
+    this for every object before it fits the first one.
     """
     settings = context.scene.curriculum_sdf
     problem = refusal(source)
@@ -261,6 +299,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
         stage_resolution, resolution = settings.stage_resolution, resolution or settings.resolution
     check_resolution("final resolution", resolution)
     check_resolution("preview resolution", stage_resolution)
+    threads = worker_threads(threads)
     mesh = source_mesh(context, source)
     device = fit_device(context, device)
     # Last: the first answer takes seconds (the training Python imports torch), which a
@@ -273,7 +312,7 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
                         "device; set Device to CPU or Auto")
     return FitPlan(loaded.source, steps_scale, stage_resolution, resolution, device,
                    settings.seed if seed < 0 else seed, mesh, folder, content, overwrite,
-                   option)
+                   option, threads)
 
 
 def fit_device(context: bpy.types.Context, device: str) -> str:
@@ -283,11 +322,12 @@ def fit_device(context: bpy.types.Context, device: str) -> str:
 
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
               output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
-              seed: int = -1, steps_scale: float = 0.0, overwrite: bool = False) -> jobs.Job:
+              seed: int = -1, steps_scale: float = 0.0, overwrite: bool = False,
+              threads: int = -1) -> jobs.Job:
     """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
     plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
                      seed=seed, steps_scale=steps_scale, output_dir=output_dir,
-                     overwrite=overwrite)
+                     overwrite=overwrite, threads=threads)
     made = plan.folder is not None and not plan.folder.exists()
     folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
@@ -330,16 +370,18 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             f"--preset={plan.preset}", f"--scale-steps={plan.steps_scale}",
             f"--device={plan.device.lower()}",
             f"--seed={plan.seed}", f"--resolution={plan.resolution}",
-            f"--stage-resolution={plan.stage_resolution}",
+            f"--stage-resolution={plan.stage_resolution}", *threads_argv(plan.threads),
         ]
         run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
         return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock)
 
 
-def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
-    """Start ``python -m core extract`` on the final object's model at ``resolution``."""
+def start_reextract(final: bpy.types.Object, resolution: int, threads: int = -1) -> jobs.Job:
+    """Start ``python -m core extract`` on the final object's model at ``resolution``, on
+    ``threads`` CPU threads (:func:`worker_threads`)."""
     # Here, not by the worker: a refused try must not leave an extract_N.log behind.
     check_resolution("resolution", resolution)
+    threads = worker_threads(threads)
     key = results.job_key(final)
     _ensure_idle(key, results.source_of(final)[0])
     if final.mode == "EDIT":
@@ -355,7 +397,8 @@ def start_reextract(final: bpy.types.Object, resolution: int) -> jobs.Job:
     python = deps.training_python()
     # The job folder's own file: Re-extract at a resolution again replaces it.
     argv = [python.executable, "-m", "core", "extract", str(model),
-            f"--resolution={resolution}", f"--out={out}", "--overwrite"]
+            f"--resolution={resolution}", f"--out={out}", "--overwrite",
+            *threads_argv(threads)]
     run = results.ExtractRun(final, out, resolution)
     return _spawn(key, argv, python, model.parent / f"extract_{resolution}.log", run,
                   (out.name,))
@@ -379,7 +422,11 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
 
     def on_exit(job: jobs.Job) -> None:
         clear_temporaries(log_path.parent, writes)
-        run.close(job.error or run.error, job.cancelled)
+        error = run.error or job.error  # the panel's (run.close's) one line
+        if error and not job.cancelled and "report.json" in writes:
+            # A worker that died without recording its end left its report running.
+            mark_failed(log_path.parent, error)
+        run.close(error, job.cancelled)
 
     try:
         return jobs.Job(key, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
@@ -489,6 +536,11 @@ def awaited_check(context: bpy.types.Context, device: str) -> str:
     return ""
 
 
+# The operators' override of the preference's Training Threads.
+THREADS_DESCRIPTION = ("CPU threads the worker may use (-1 = the preference's Training "
+                       "Threads, 0 = not limited)")
+
+
 def waiting_line(awaited: str) -> str:
     """The status bar's line while Fit waits for ``awaited`` (see :func:`awaited_check`)."""
     return f"{awaited} Fit starts once it answers (Esc cancels)"
@@ -505,14 +557,16 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     output_dir: StringProperty(name=OUTPUT_FOLDER, subtype="DIR_PATH",
                                description="Where the worker writes ('' = a new job folder)",
                                options=deps.BLEND_RELATIVE)
-    # Soft limits only, here and in Re-extract: a script's 5000 is refused with the range
-    # like its 4, not clamped into a 1024³ run.
+    # Soft limits only, here and in Re-extract (resolution, threads): a script's 5000 is
+    # refused with the range like its 4, not clamped into a 1024³ run.
     resolution: IntProperty(name="Final Resolution", default=0, soft_min=0,
                             soft_max=MAX_RESOLUTION, description="Final mesh grid (0 = settings)")
     device: EnumProperty(name="Device", items=_OVERRIDE_DEVICE, default="SETTINGS")
     seed: IntProperty(name="Seed", default=-1, min=-1, description="-1 = settings")
     steps_scale: FloatProperty(name="Steps ×", default=0.0, soft_min=0.0, soft_max=10.0,
                                description="Multiplies every stage's steps (0 = settings)")
+    threads: IntProperty(name="Threads", default=-1, soft_min=-1,
+                         description=THREADS_DESCRIPTION)
     overwrite: BoolProperty(
         name="Overwrite", default=False,
         description="Let the fit write into an Output Folder that holds other files, "
@@ -592,7 +646,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             job = start_fit(
                 context, source, preset=self.preset, output_dir=self.output_dir,
                 resolution=self.resolution, device=self.device, seed=self.seed,
-                steps_scale=self.steps_scale, overwrite=self.overwrite,
+                steps_scale=self.steps_scale, overwrite=self.overwrite, threads=self.threads,
             )
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
@@ -625,6 +679,8 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
 
     resolution: IntProperty(name="Resolution", default=0, soft_min=0, soft_max=MAX_RESOLUTION,
                             description="Marching-cubes grid (0 = the panel's final resolution)")
+    threads: IntProperty(name="Threads", default=-1, soft_min=-1,
+                         description=THREADS_DESCRIPTION)
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
@@ -641,7 +697,7 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
         final = results.final_for(context.active_object)
         resolution = self.resolution or context.scene.curriculum_sdf.resolution
         try:
-            job = start_reextract(final, resolution)
+            job = start_reextract(final, resolution, self.threads)
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

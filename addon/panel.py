@@ -7,7 +7,7 @@ import textwrap
 import bpy
 
 from ..core.errors import UserError
-from ..core.schedule import apply_overrides
+from ..core.schedule import apply_overrides, short_stages_warning
 from . import deps, jobs, operators, presets, properties, results
 
 # Average width of a character of Blender's interface font, in pixels at UI scale 1.
@@ -96,13 +96,18 @@ def _draw_dependencies(layout: bpy.types.UILayout) -> None:
 
 def _draw_schedule(layout: bpy.types.UILayout,
                    settings: properties.CurriculumSDFSettings) -> None:
-    """The stages a Fit trains: the preset's, with their steps times Steps ×."""
+    """The stages a Fit trains: the preset's, with their steps times Steps ×, and under
+    Steps × the warning the worker gives when that leaves stages too short to train."""
+    scale = properties.as_typed(settings.steps_scale)
     try:
-        schedule = apply_overrides(presets.load(settings.preset), [],
-                                   properties.as_typed(settings.steps_scale))
+        preset = presets.load(settings.preset)
+        schedule = apply_overrides(preset, [], scale)
     except UserError as exc:
         _paragraph(layout, str(exc), icon="ERROR")
         return
+    short = short_stages_warning(preset, schedule, "Steps ×", scale)
+    if short:
+        _paragraph(layout, short, icon="ERROR")
     net = schedule.network
     scaled = f" (preset × {settings.steps_scale:g})" if settings.steps_scale != 1.0 else ""
     layout.label(text=f"{net.depth}×{net.width} network, {schedule.total_steps} steps{scaled}")

@@ -11,10 +11,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import bpy
-from bpy.props import StringProperty
+from bpy.props import IntProperty, StringProperty
 
+from ..core.device import usable_cpus
 from ..core.errors import UserError
-from . import deps, jobs, properties
+from . import deps, jobs, operators, properties
 
 INSTALL_KEY = "deps:install"
 CHECK_KEY = "deps:check"
@@ -33,6 +34,14 @@ class CurriculumSDFPreferences(bpy.types.AddonPreferences):
         description="A Python interpreter with torch installed; empty = Blender's own Python "
                     "with the dependencies installed below",
     )
+    # No hard maximum: the CPUs differ between machines that share these preferences, and
+    # a number above this one's is refused, saying so, when Fit is pressed.
+    threads: IntProperty(
+        name="Training Threads", default=0, min=0, soft_max=usable_cpus(),
+        description="CPU threads each fit and Re-extract may use (torch, numba, BLAS); "
+                    "0 = all CPUs (unless OMP_NUM_THREADS says otherwise). Fewer than the "
+                    "CPUs keep Blender responsive while it trains",
+    )
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
@@ -43,6 +52,11 @@ class CurriculumSDFPreferences(bpy.types.AddonPreferences):
         else:
             col.label(text=status.problem, icon="SORTTIME" if status.checking else "ERROR")
         layout.prop(self, "python_path")
+        layout.prop(self, "threads")
+        try:
+            operators.worker_threads()
+        except UserError as exc:
+            layout.label(text=str(exc), icon="ERROR")
         row = layout.row()
         row.operator(PREFERENCES_OT_curriculum_sdf_check.bl_idname, icon="VIEWZOOM")
         row.operator(PREFERENCES_OT_curriculum_sdf_install.bl_idname, icon="IMPORT")

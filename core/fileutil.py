@@ -259,6 +259,24 @@ def fit_status(folder: Path) -> str | None:
     return INTERRUPTED if status == "running" and not held else status
 
 
+def mark_failed(folder: Path, error: str) -> None:
+    """Record in ``folder``'s report.json that its fit failed with ``error``, where the report
+    still says running: for the caller that saw the fit's process die without writing its
+    end (kill -9, the out-of-memory killer, a crash), so that whoever reads the file (a farm,
+    a script) does not wait for it.
+
+    Only while holding the folder, and only over a report still running: a fit that took
+    the folder meanwhile writes there now, and a report the fit ended itself is its own word.
+    """
+    try:
+        with hold_folder(folder):
+            report = read_report(folder)
+            if report is not None and report.get("status") == "running":
+                write_json(folder / "report.json", report | {"status": "failed", "error": error})
+    except (UserError, OSError):
+        pass  # held by another fit, or gone: not the caller's to mark
+
+
 def check_extract_target(out: Path, model: Path) -> None:
     """Refuse to mesh ``model`` into ``out`` where that would make a fit's report wrong:
     ``out`` in a folder a fit is writing to, under a name its meshes have, or a mesh that the

@@ -55,6 +55,21 @@ def test_a_steps_scale_out_of_range_is_refused(addon, suzanne, tiny_preset):
     assert addon.addon.properties.as_typed(bpy.context.scene.curriculum_sdf.steps_scale) == 0.3
 
 
+def test_a_steps_scale_that_leaves_stages_too_short_is_warned_of_under_it(addon, blank_scene,
+                                                                          tiny_preset):
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset, settings.steps_scale = str(tiny_preset), 0.25  # 10 steps a stage
+    assert not any("too few to train" in text for text in draw_panel(addon))
+    settings.steps_scale = 0.1
+    texts = draw_panel(addon)
+    # The command line's warning for --scale-steps, in the panel's words.
+    warning = ("Steps × 0.1 leaves 2 of 2 stages with under 10 steps (stage 1: 4 of "
+               f"{TINY_STEPS}, stage 2: 4 of {TINY_STEPS}), too few to train; Steps × 0.25 or "
+               "more avoids it")
+    assert warning in texts
+    assert texts.index(warning) < texts.index("4×32 network, 8 steps (preset × 0.1)")
+
+
 def test_save_preset_holds_the_scaled_steps_and_steps_scale_goes_back_to_1(addon,
                                                                            blank_scene):
     presets = addon.addon.presets

@@ -1,5 +1,5 @@
-"""run_fit's schedule options (--set, --stage-resolution, --precision) taken as `python -m
-core fit` takes them, and an object whose name starts with "-".
+"""run_fit's schedule options (--set, --stage-resolution, --precision) and --threads taken as
+`python -m core fit` takes them, and an object whose name starts with "-".
 
 The fits run at the same time, and so do the refusals (which only import bpy).
 """
@@ -31,6 +31,8 @@ from .test_run_fit import (  # noqa: E402
 )
 
 pytestmark = pytest.mark.blender
+
+CPUS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 # A scene of two meshes whose own settings differ from the micro preset's: its resolutions
 # (16 and 32) and Steps × 1.
@@ -76,7 +78,7 @@ def runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
         # The command line's options win over --set, as in `python -m core fit`.
         "preset": [SCRIPT, "--demo", "--preset", micro, *sets, "--stage-resolution", "12",
                    "--resolution", "16", "--scale-steps", "0.5", "--precision", "fp32",
-                   "--out", workdir / "preset"],
+                   "--threads", "1", "--out", workdir / "preset"],
         # The scene's preset, resolutions and Steps ×; two objects.
         "scene": blender_style(workdir / "scene.blend", "--object", "Ball", "--object", "Box",
                                "--set", "network.width=16", "--precision", "fp32",
@@ -115,10 +117,12 @@ def test_set_runs_the_schedule_the_command_line_runs(runs: dict, workdir: Path) 
     expected["extraction"] = {"resolution": 12, "final_resolution": 16}
     expected["training"]["precision"] = "fp32"
     assert report["schedule"] == expected
+    # --scale-steps 0.5 keeps the decay period --set gave: only above 1 does it stretch it.
     assert (expected["network"]["width"], expected["stages"][1]["lambda"],
-            expected["training"]["lr_decay_every"]) == (16, 0.25, 20)
+            expected["training"]["lr_decay_every"]) == (16, 0.25, 40)
     # Named as the preset, as the command line names it; what ran is what the model holds.
     assert report["preset"] == "micro" and report["precision"] == "fp32"
+    assert report["threads"] == {"torch": 1, "numba": 1}  # --threads 1 reached the worker
     assert [row["resolution"] for row in report["stages"]] == [12] * len(expected["stages"])
     assert report["final"]["resolution"] == 16
     model = load_model(folder / "model.pt", "cpu")
@@ -172,6 +176,8 @@ REFUSED = {
     "unknown key": ("--set", "network.widht=3"),
     "stage resolution": ("--stage-resolution", "7"),
     "precision": ("--precision", "fp16"),
+    "no threads": ("--threads", "0"),
+    "more threads than CPUs": ("--threads", str(CPUS + 1)),
 }
 
 

@@ -1,0 +1,70 @@
+"""A fit's worker killed where it cannot say so (SIGKILL, as the out-of-memory killer does):
+the add-on, which sees it end, marks its report.json failed with the reason the panel shows,
+so that whoever reads the file does not wait for a fit that is gone."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import pytest
+
+from .addon_helpers import draw_panel, progress, result, tick_until
+from .helpers import live_children, temporaries
+
+bpy = pytest.importorskip("bpy")
+
+pytestmark = [pytest.mark.blender,
+              pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")]
+
+
+def test_a_worker_killed_mid_fit_leaves_a_failed_report_and_its_stages(
+        addon, suzanne, slow_preset, tmp_path):
+    from curriculum_sdf.core.fileutil import fit_status
+
+    out = tmp_path / "job"
+    # As the Fit button starts it; the test ticks the timer as Blender would.
+    job = addon.addon.jobs.start(addon.addon.operators.start_fit(
+        bpy.context, suzanne, preset=str(slow_preset), output_dir=str(out), device="CPU"))
+    tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
+    assert json.loads((out / "report.json").read_text(encoding="utf-8"))["status"] == "running"
+    os.kill(job.process.pid, signal.SIGKILL)
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
+
+    item = progress("Suzanne")
+    assert item.status == "Failed"
+    assert item.error.startswith("the worker was killed (signal 9)") and "\n" not in item.error
+    assert item.error in draw_panel(addon)  # the panel's line under Fit
+    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    assert report["status"] == "failed" == fit_status(out)
+    assert report["error"] == item.error
+    # What it had done stays, in the folder and in the scene.
+    assert len(report["stages"]) == 1 and (out / "stage_1.ply").is_file()
+    assert len(result("Suzanne · stage 1").data.polygons) > 100
+    assert result("Suzanne · final") is None
+    assert not live_children() and not temporaries(out)
+
+
+def test_a_report_is_marked_only_where_it_still_runs_and_the_folder_is_free(addon, tmp_path):
+    from curriculum_sdf.core import fileutil
+
+    def report(status: str) -> dict:
+        (tmp_path / "report.json").write_text(json.dumps({"status": status, "stages": []}),
+                                              encoding="utf-8")
+        return json.loads((tmp_path / "report.json").read_text(encoding="utf-8"))
+
+    # A fit that ended itself said how: that stays its word.
+    for status in ("complete", "cancelled", "failed"):
+        before = report(status)
+        fileutil.mark_failed(tmp_path, "the worker was killed (signal 9)")
+        assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == before
+    # A fit holding the folder (a retry that took it meanwhile) writes there now.
+    before = report("running")
+    with fileutil.hold_folder(tmp_path):
+        fileutil.mark_failed(tmp_path, "the worker was killed (signal 9)")
+    assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == before
+    fileutil.mark_failed(tmp_path, "the worker was killed (signal 9)")
+    assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == {
+        "status": "failed", "stages": [], "error": "the worker was killed (signal 9)"}
+    fileutil.mark_failed(tmp_path / "gone", "x")  # a folder that went: nothing to mark
