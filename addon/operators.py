@@ -372,7 +372,10 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             f"--seed={plan.seed}", f"--resolution={plan.resolution}",
             f"--stage-resolution={plan.stage_resolution}", *threads_argv(plan.threads),
         ]
-        run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout)
+        # Side by Side spaces the stages by the mesh fitted (instances too); a job folder
+        # made for this fit alone goes if nothing comes of it.
+        run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout,
+                             plan.mesh.vertices, job_folder=folder if plan.folder is None else None)
         return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock)
 
 

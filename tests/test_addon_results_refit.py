@@ -83,6 +83,21 @@ def test_side_by_side_spaces_stages_by_the_fitted_mesh_with_its_instances(addon,
         assert left == pytest.approx(right, abs=1e-4)  # side by side, none overlapping
 
 
+def test_fit_spaces_a_real_side_by_side_fit_by_the_mesh_it_sends(addon, blank_scene,
+                                                                  tiny_preset, tmp_path):
+    # Fit itself hands the run the mesh it sends the worker (not only FitRun's own test).
+    source = gn_instancer("Row", cube("Brick", size=1.0))
+    bpy.context.scene.curriculum_sdf.layout = "SIDE_BY_SIDE"
+    activate(source)
+    bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU",
+                                      output_dir=str(tmp_path / "fit"))
+    placed = [*addon.addon.results.result_objects("Row"),
+              addon.addon.results.final_object("Row")]
+    steps = np.diff([np.array(obj.matrix_world.translation) for obj in placed], axis=0)
+    # The three bricks span 5 along the row; the instancer's own half-size cube about 0.6.
+    assert len(placed) == 3 and np.all(np.linalg.norm(steps, axis=1) > 4.5)
+
+
 def test_every_stage_lands_where_the_source_was_when_its_mesh_was_taken(addon, blank_scene,
                                                                         tmp_path):
     results = addon.addon.results

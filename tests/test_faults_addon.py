@@ -331,6 +331,13 @@ def test_a_worker_refusing_the_mesh_names_the_object_not_its_input_file(addon, b
     error = progress("Doubled").error
     assert error.startswith("Doubled: the mesh encloses no volume"), error
     assert "input.ply" not in error
+    # The panel's own job folder goes with a fit nothing came of (a chosen one stays).
+    assert (tmp_path / "job" / "input.ply").exists()
+    before = job_folders(addon)
+    with pytest.raises(RuntimeError):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU")
+    assert progress("Doubled").error == error
+    assert job_folders(addon) == before
 
 
 def test_an_output_folder_the_system_refuses_is_one_line(addon, tmp_path):
