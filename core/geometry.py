@@ -10,6 +10,9 @@ normal votes fail.
 The same hierarchy over boxes tells which boxes hold a point (the shells of a mesh, by their
 bounding boxes).
 
+Polygons read from mesh files are split into triangles here too: a fan where it covers the
+polygon, ear clipping in the polygon's plane where it does not (a concave polygon).
+
 The kernels are numba-compiled with cache=True: the first call in a fresh environment pays the
 compile, later processes load the machine code from the cache.
 """
@@ -40,6 +43,9 @@ MARGIN = 0.3
 # two cores share the work evenly whatever order the points come in.
 BLOCK = 256
 STACK = 128
+# A polygon's triangle faces against it where its signed area along the polygon's normal is
+# below minus this fraction of the polygon's size: below it is rounding, a corner on a line.
+_FOLD = 1e-9
 
 
 @dataclass(frozen=True)
@@ -198,6 +204,38 @@ def in_other_boxes(lo: np.ndarray, hi: np.ndarray, points: np.ndarray,
     with numba.parallel_chunksize(1):
         return _in_other_boxes(p, _spatial_order(p), np.ascontiguousarray(owner, np.int64),
                                lo, hi, order, box, first, count, BLOCK, STACK)
+
+
+def triangulate(vertices: np.ndarray, corners: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Triangles covering polygons, in the polygons' order: polygon k has ``lengths[k]``
+    corners (indices of ``vertices``), which follow one another in ``corners``.
+
+    A polygon's fan from its first corner covers it exactly when every triangle of the fan
+    faces the polygon's way, along its Newell normal: so for every convex polygon and many
+    concave ones, and that fan is kept. The others (a dart quad, an L, a star) are cut ear
+    by ear in their plane, where the fan would lay triangles outside them. A polygon with
+    no normal (degenerate) or with corners that are not vertices keeps its fan, for
+    check_mesh to drop or refuse; one of fewer than 3 corners (a point, an edge) gives none.
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    corners = np.asarray(corners, dtype=np.int64)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    made = np.maximum(lengths - 2, 0)
+    begins = np.cumsum(lengths) - lengths
+    places = np.cumsum(made) - made
+    faces = np.empty((int(made.sum()), 3), dtype=np.int64)
+    # One pass per corner count, over a rectangular array of its polygons.
+    for n in np.unique(lengths[lengths >= 3]).tolist():
+        which = np.flatnonzero(lengths == n)
+        polygons = corners[begins[which, None] + np.arange(n)]
+        triangles = np.stack([np.repeat(polygons[:, :1], n - 2, axis=1), polygons[:, 1:-1],
+                              polygons[:, 2:]], axis=-1)  # the fan from the first corner
+        if n > 3:
+            folded = np.flatnonzero(_folded_fans(v, polygons))
+            if len(folded):  # a kernel compiled only for meshes that have such polygons
+                triangles[folded] = _clip_ears(v, polygons[folded])
+        faces[places[which, None] + np.arange(n - 2)] = triangles
+    return faces
 
 
 # --- kernels -------------------------------------------------------------------------------
@@ -617,4 +655,123 @@ def _in_other_boxes(points, query_order, owner, lo, hi, order, box, first, count
                     stack[top] = first[node]
                     stack[top + 1] = first[node] + 1
                     top += 2
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _fan_cross(vertices, corners, k):
+    # Twice the vector area of the fan's triangle 0, k, k + 1, from corner 0: exact far from
+    # the origin.
+    o, p, r = corners[0], corners[k], corners[k + 1]
+    ax = vertices[p, 0] - vertices[o, 0]
+    ay = vertices[p, 1] - vertices[o, 1]
+    az = vertices[p, 2] - vertices[o, 2]
+    bx = vertices[r, 0] - vertices[o, 0]
+    by = vertices[r, 1] - vertices[o, 1]
+    bz = vertices[r, 2] - vertices[o, 2]
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+@numba.njit(cache=True)
+def _folded_fans(vertices, polygons):
+    # Whether a triangle of each polygon's fan faces against the polygon's normal (Newell's,
+    # the sum of the fan's), beyond rounding. NaN compares false, as do corners that are no
+    # vertex: such a polygon keeps its fan.
+    count, n = polygons.shape
+    folded = np.zeros(count, np.bool_)
+    for q in range(count):
+        corners = polygons[q]
+        valid = True
+        for k in range(n):
+            valid = valid and 0 <= corners[k] < vertices.shape[0]
+        if not valid:
+            continue
+        nx, ny, nz, size = 0.0, 0.0, 0.0, 0.0
+        for k in range(1, n - 1):
+            cx, cy, cz = _fan_cross(vertices, corners, k)
+            nx, ny, nz = nx + cx, ny + cy, nz + cz
+            size += math.sqrt(cx * cx + cy * cy + cz * cz)
+        bound = -_FOLD * size * math.sqrt(nx * nx + ny * ny + nz * nz)
+        for k in range(1, n - 1):
+            cx, cy, cz = _fan_cross(vertices, corners, k)
+            folded[q] = folded[q] or cx * nx + cy * ny + cz * nz < bound
+    return folded
+
+
+@numba.njit(cache=True, inline="always")
+def _turn(x, y, a, b, c):
+    # Twice the signed area of the triangle of points a, b, c: positive counter-clockwise.
+    return (x[b] - x[a]) * (y[c] - y[a]) - (y[b] - y[a]) * (x[c] - x[a])
+
+
+@numba.njit(cache=True)
+def _clip_ears(vertices, polygons):
+    # Each polygon's triangles, cut ear by ear in its plane: through its first corner, square
+    # to Newell's normal, with axes u, w such that it runs counter-clockwise.
+    count, n = polygons.shape
+    out = np.empty((count, n - 2, 3), np.int64)
+    x, y = np.empty(n), np.empty(n)
+    before, after = np.empty(n, np.int64), np.empty(n, np.int64)
+    for q in range(count):
+        corners = polygons[q]
+        nx, ny, nz = 0.0, 0.0, 0.0
+        for k in range(1, n - 1):
+            cx, cy, cz = _fan_cross(vertices, corners, k)
+            nx, ny, nz = nx + cx, ny + cy, nz + cz
+        length = math.sqrt(nx * nx + ny * ny + nz * nz)
+        nx, ny, nz = nx / length, ny / length, nz / length
+        # u: square to the normal and to the axis the normal is least along.
+        if abs(nx) <= abs(ny) and abs(nx) <= abs(nz):
+            ux, uy, uz = 0.0, nz, -ny
+        elif abs(ny) <= abs(nz):
+            ux, uy, uz = -nz, 0.0, nx
+        else:
+            ux, uy, uz = ny, -nx, 0.0
+        length = math.sqrt(ux * ux + uy * uy + uz * uz)
+        ux, uy, uz = ux / length, uy / length, uz / length
+        wx, wy, wz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+        reach = 0.0
+        for k in range(n):
+            dx = vertices[corners[k], 0] - vertices[corners[0], 0]
+            dy = vertices[corners[k], 1] - vertices[corners[0], 1]
+            dz = vertices[corners[k], 2] - vertices[corners[0], 2]
+            x[k], y[k] = dx * ux + dy * uy + dz * uz, dx * wx + dy * wy + dz * wz
+            reach = max(reach, x[k] * x[k] + y[k] * y[k])
+            before[k], after[k] = (k - 1) % n, (k + 1) % n
+        tolerance = _FOLD * reach
+        made, left, at, tried = 0, n, 0, 0
+        while left > 3 and tried < left:
+            a, c = before[at], after[at]
+            turn = _turn(x, y, a, at, c)
+            # A corner on the line of its neighbours is cut off as it is: a triangle of no
+            # area, which leaves the outline as it was.
+            ear = abs(turn) <= tolerance
+            if turn > tolerance:
+                ear = True
+                k = after[c]
+                while k != a and ear:
+                    same = ((x[k] == x[a] and y[k] == y[a]) or (x[k] == x[c] and y[k] == y[c])
+                            or (x[k] == x[at] and y[k] == y[at]))
+                    # A corner inside the ear, or on its edge, is cut by its new side.
+                    ear = same or not (_turn(x, y, a, at, k) >= -tolerance
+                                       and _turn(x, y, at, c, k) >= -tolerance
+                                       and _turn(x, y, c, a, k) >= -tolerance)
+                    k = after[k]
+            if ear:
+                out[q, made, 0], out[q, made, 1] = corners[a], corners[at]
+                out[q, made, 2] = corners[c]
+                made += 1
+                after[a], before[c] = c, a
+                left -= 1
+                at, tried = a, 0
+            else:
+                at = c
+                tried += 1
+        # What is left: the last triangle, or, where no corner is an ear (a polygon that
+        # crosses itself), a fan.
+        while made < n - 2:
+            out[q, made, 0], out[q, made, 1] = corners[at], corners[after[at]]
+            out[q, made, 2] = corners[after[after[at]]]
+            after[at] = after[after[at]]
+            made += 1
     return out

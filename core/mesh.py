@@ -55,6 +55,12 @@ _OBJ_REFERENCES = (b"f", b"l", b"p")
 _OBJ_COUNTED = {b"v": "vertex", b"vt": "texture coordinate", b"vn": "normal"}
 # The fewest values of each OBJ statement a mesh is read from.
 _OBJ_VALUES = {b"v": 3, b"vt": 1, b"vn": 3, b"f": 3, b"l": 2, b"p": 1}
+# The formats that hold polygons, read with their corners; STL and glTF hold triangles.
+_POLYGON_FORMATS = (".obj", ".off", ".ply")
+_NEWLINE = ord("\n")
+# The OFF headers whose vertices begin with x, y and z (colours, normals and texture
+# coordinates follow them); 4OFF and nOFF are other dimensions.
+_OFF_HEADER = re.compile(rb"(ST)?C?N?OFF")
 
 
 @dataclass(frozen=True)
@@ -89,7 +95,14 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
 def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:
     """The vertices and faces in ``file``, which is ``path``; a UserError that says why not
-    where the file is not what its name says, cut short, or otherwise unreadable."""
+    where the file is not what its name says, cut short, or otherwise unreadable.
+
+    trimesh splits every polygon into a fan from its first corner, which lays triangles
+    outside a concave one, so polygons are read with their corners and triangulated here:
+    a PLY by the engine's own reader (trimesh only for one it refuses), an OFF by its own
+    (trimesh for one it does not take for plain OFF), an OBJ with a face of more than 3
+    corners by its own. trimesh reads the rest, and says why a file cannot be read.
+    """
     head = file.read(_HEAD_BYTES)
     size = os.fstat(file.fileno()).st_size
     file.seek(0)
@@ -98,6 +111,59 @@ def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.
         # Read as what it is, the file would still fail in every tool that goes by its name.
         raise UserError(f"{path}: cannot read mesh: it looks like {_FORMATS[actual]} file, not "
                         f"{_FORMATS[suffix]} one; rename it to {actual}")
+    if suffix not in _POLYGON_FORMATS:
+        return _read_by_trimesh(path, suffix, file, head, size)
+    data = file.read()
+    file.seek(0)
+    if suffix == ".ply":
+        return _read_ply(path, file, data, head, size)
+    if suffix == ".off":
+        return (_triangulated(_off_polygons(data, str(path)))
+                or _read_by_trimesh(path, suffix, file, head, size))
+    return _read_obj(path, file, data, head, size)
+
+
+def _read_ply(path: Path, file: BinaryIO, data: bytes, head: bytes, size: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices and faces of PLY ``file`` (``path``), whose bytes are ``data``."""
+    from .ply import read_any_ply
+
+    try:
+        return read_any_ply(data, str(path))
+    except UserError as refusal:
+        # A file it refuses that trimesh reads (one cut between two faces) is read as far
+        # as it goes; where trimesh fails too, the refusal says where the file does.
+        try:
+            vertices, faces = _read_by_trimesh(path, ".ply", file, head, size)
+        except UserError:
+            raise refusal from None
+        if not faces.size:
+            raise refusal from None
+        return vertices, faces
+
+
+def _read_obj(path: Path, file: BinaryIO, data: bytes, head: bytes, size: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices and faces of OBJ ``file`` (``path``), whose bytes are ``data``."""
+    text = _obj_text(data, str(path))
+    # The first face says whether the file is of polygons (quads, say): then trimesh is not
+    # worth its time. A file of triangles with polygons further on is found by trimesh
+    # making more triangles than the file has faces.
+    polygons = _first_face_is_polygon(text)
+    read = _triangulated(_obj_polygons(text)) if polygons else None
+    if read:
+        return read
+    source = None if text is data else io.BytesIO(text)
+    vertices, faces = _read_by_trimesh(path, ".obj", file, head, size, source)
+    if not polygons and len(faces) != _face_statements(text):
+        read = _triangulated(_obj_polygons(text))
+    return read or (vertices, faces)
+
+
+def _read_by_trimesh(path: Path, suffix: str, file: BinaryIO, head: bytes, size: int,
+                     source: BinaryIO | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices and faces trimesh reads in ``file`` (``path``), or in ``source`` that
+    stands for it (an OBJ's text made plain), or a UserError saying why it cannot."""
     import trimesh
 
     try:
@@ -106,13 +172,9 @@ def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
-            loaded = trimesh.load(_trimesh_source(path, suffix, file), file_type=suffix[1:],
-                                  resolver=_assets(path), force="mesh", process=False)
-    except UserError:
-        raise
+            loaded = trimesh.load(source or file, file_type=suffix[1:], resolver=_assets(path),
+                                  force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files
-        if suffix == ".ply":
-            return _read_any_ply(path, file)
         where = _vertex_past_the_end(path) if isinstance(exc, IndexError) else None
         damage = _damage(suffix, file, head, size)
         raise UserError(where or f"{path}: cannot read mesh"
@@ -121,8 +183,6 @@ def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     if not faces.size:  # readers find no faces in a file cut short, and stop there
-        if suffix == ".ply":
-            return _read_any_ply(path, file)
         damage = _damage(suffix, file, head, size)
         if damage:
             raise UserError(f"{path}: cannot read mesh: {damage}")
@@ -210,14 +270,6 @@ def _is_ascii_stl(head: bytes) -> bool:
             and not re.search(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]", head))
 
 
-def _read_any_ply(path: Path, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:
-    """A PLY file that trimesh did not read, read by ``read_any_ply`` or explained by it."""
-    from .ply import read_any_ply
-
-    file.seek(0)
-    return read_any_ply(file.read(), str(path))
-
-
 def _assets(path: Path) -> FilePathResolver:
     """What finds the files ``path`` refers to (materials, glTF buffers), beside it."""
     import trimesh
@@ -229,23 +281,19 @@ def _assets(path: Path) -> FilePathResolver:
     return resolver
 
 
-def _trimesh_source(path: Path, suffix: str, file: BinaryIO) -> BinaryIO:
-    """What trimesh is given to read ``file`` (``path``): the file, or an OBJ with its indices
-    checked and made absolute.
+def _obj_text(data: bytes, name: str) -> bytes:
+    """OBJ text ``data`` (of file ``name``) with its indices checked and made absolute, and a
+    byte-order mark left out; ``data`` itself where that changes nothing.
 
     trimesh counts an OBJ's negative indices back from the end of the file instead of from
     where they stand, so every part written with them would land on the last part's vertices;
     it reads index 0, which OBJ does not have, as the last vertex; and an editor's byte-order
     mark hides the first line's keyword from it.
     """
-    if suffix != ".obj":
-        return file
-    data = file.read()
-    file.seek(0)
     text = data.removeprefix(codecs.BOM_UTF8)
     if text is data and not _has_unusual_index(data):
-        return file  # the common file is read exactly as before
-    return io.BytesIO(_absolute_obj_indices(text, str(path)))
+        return data  # the common file is read exactly as it is
+    return _absolute_obj_indices(text, name)
 
 
 def _has_unusual_index(data: bytes) -> bool:
@@ -318,6 +366,150 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
                             f"({count[kind]} so far)")
         parts[slot] = b"%d" % index
     return b"/".join(parts)
+
+
+def _first_face_is_polygon(text: bytes) -> bool:
+    """Whether the first face statement of OBJ text has more than 3 corners."""
+    start = 0
+    while text[start:start + 2] not in (b"f ", b"f\t"):  # another line, or "fo"
+        start = text.find(b"\nf", start) + 1
+        if not start:
+            return False
+    end = text.find(b"\n", start)
+    return len(text[start:end if end >= 0 else len(text)].partition(b"#")[0].split()) > 4
+
+
+def _face_statements(text: bytes) -> int:
+    """How many face statements OBJ text has, or more (a line starting "f" that is another
+    statement counts too): one scan of the bytes, as it is asked of every OBJ of triangles."""
+    return text.count(b"\nf") + text.startswith(b"f")
+
+
+def _triangulated(polygons: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The vertices and triangles of what ``_obj_polygons`` or ``_off_polygons`` read."""
+    if polygons is None:
+        return None
+    from .geometry import triangulate
+
+    vertices, corners, lengths = polygons
+    return vertices, triangulate(vertices, corners, lengths)
+
+
+def _obj_polygons(text: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The vertex positions and the faces of OBJ text with absolute indices, the faces as
+    polygons: their corners (counting from 0), one face after another, and how many each
+    has (a face of fewer than 3, as at the end of a file cut short, carries no surface).
+    None where the text has a statement this does not read as trimesh would, or one for
+    trimesh to explain: an indented line, a vertex of fewer than 3 values or with one that
+    is not a number, a reference that is not numbers and slashes or names a vertex the file
+    does not have.
+
+    Vectorised over the bytes, without a Python step per line: a file of a million quads
+    is read in less time than trimesh takes.
+    """
+    if b"\\" in text:
+        text = re.sub(rb"\\\r?\n", b"", text)  # a statement continued on the next line
+    chars = np.frombuffer(text + b"\n", dtype=np.uint8)
+    ends = np.flatnonzero(chars == _NEWLINE)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    first, spaced = chars[starts], _blanks(chars[np.minimum(starts + 1, ends)])
+    if ((first == ord(" ")) | (first == ord("\t"))).any():
+        return None
+    vertex, face = (first == ord("v")) & spaced, (first == ord("f")) & spaced
+    if not face.any():
+        return None
+    values = chars.copy()
+    values[starts[vertex | face]] = ord(" ")  # the keywords: what is left is values
+    if b"#" in text:  # a comment runs from its '#' to the end of its line
+        hashes = np.flatnonzero(chars == ord("#"))
+        line, first_hash = np.unique(np.searchsorted(ends, hashes), return_index=True)
+        toggles = np.zeros(len(chars) + 1, dtype=np.int8)
+        toggles[hashes[first_hash]] = 1
+        toggles[ends[line]] = -1
+        values[np.cumsum(toggles[:-1], dtype=np.int8).view(bool)] = ord(" ")
+    size = ends - starts + 1
+    points = _obj_positions(values[np.repeat(vertex, size)])
+    if points is None:
+        return None
+    references = values[np.repeat(face, size)]
+    blank = _blanks(references)
+    digit = references - ord("0") < 10  # below '0' the difference wraps round
+    if not (blank | digit | (references == ord("/"))).all():
+        return None
+    begins = np.flatnonzero(~blank[1:] & blank[:-1]) + 1  # the section starts with a blank
+    if not len(begins) or not digit[begins].all():
+        return None
+    # Each reference's vertex index, up to its first slash or blank: as many digits as the
+    # vertex count has at most (a longer one names no vertex of the file).
+    index = np.zeros(len(begins), dtype=np.int64)
+    running = np.ones(len(begins), dtype=bool)
+    for place in range(len(str(len(points))) + 1):
+        figure = references[np.minimum(begins + place, len(references) - 1)] - ord("0")
+        running &= figure < 10
+        index = np.where(running, index * 10 + figure, index)
+    if running.any() or index.min() < 1 or index.max() > len(points):
+        return None
+    lengths = np.diff(np.searchsorted(begins, np.flatnonzero(references == _NEWLINE)),
+                      prepend=0)
+    return points, index - 1, lengths
+
+
+def _obj_positions(values: np.ndarray) -> np.ndarray | None:
+    """The positions in the bytes of OBJ vertex statements (keywords blanked, each line
+    ending in its newline): each statement's first 3 values; None where one has fewer, or
+    a value is not a number."""
+    words = values.tobytes().split()
+    blank = _blanks(values)
+    begins = np.flatnonzero(~blank & np.concatenate([[True], blank[:-1]]))
+    counts = np.diff(np.searchsorted(begins, np.flatnonzero(values == _NEWLINE)), prepend=0)
+    if (counts < 3).any() or counts.sum() != len(words):
+        return None
+    try:
+        numbers = np.array(words, dtype=np.float64)
+    except ValueError:
+        return None
+    if (counts == 3).all():
+        return numbers.reshape(-1, 3)
+    return numbers[(np.cumsum(counts) - counts)[:, None] + np.arange(3)]
+
+
+def _blanks(chars: np.ndarray) -> np.ndarray:
+    """Which of the bytes ``chars`` are whitespace, as ``bytes.split()`` has it: space, and
+    tab to carriage return."""
+    return (chars == ord(" ")) | (chars - ord("\t") < 5)  # below tab the difference wraps
+
+
+def _off_polygons(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The vertex positions and the faces of OFF file ``name``, as ``_obj_polygons`` gives
+    them; None where the file is not plain OFF (its header, counts and lines as the format
+    has them, though a file cut between two faces has the faces before the cut), for trimesh
+    to read or explain. A face naming a vertex the file does not have is a UserError."""
+    lines = [words for line in data.split(b"\n") if (words := line.partition(b"#")[0].split())]
+    if not lines or not _OFF_HEADER.fullmatch(lines[0][0]):
+        return None
+    # The counts follow the header on its line or on the next.
+    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
+    body = lines[1:] if len(lines[0]) > 1 else lines[2:]
+    try:
+        vertex_count, face_count = int(counts[0]), int(counts[1])
+        faces = [(words, int(words[0])) for words in body[vertex_count:][:face_count]]
+        if (min(vertex_count, face_count) < 0 or len(body) < vertex_count
+                or any(len(words) < 3 for words in body[:vertex_count])
+                or any(not 0 <= n < len(words) for words, n in faces)):
+            return None
+        points = np.array([words[:3] for words in body[:vertex_count]], dtype=np.float64)
+        corners = np.array([index for words, n in faces for index in words[1:n + 1]],
+                           dtype=np.int64)
+    except (IndexError, ValueError, OverflowError):
+        return None
+    wrong = np.flatnonzero((corners < 0) | (corners >= vertex_count))
+    if len(wrong):  # trimesh's own words for it are numpy's
+        face = int(np.searchsorted(np.cumsum([n for _, n in faces]), wrong[0], side="right"))
+        raise UserError(f"{name}: cannot read mesh: face {face + 1:,} names vertex "
+                        f"{corners[wrong[0]]}, but the file has {vertex_count:,} (counting "
+                        "from 0)")
+    return points.reshape(-1, 3), corners, np.array([n for _, n in faces], dtype=np.int64)
 
 
 def _vertex_past_the_end(path: Path) -> str | None:

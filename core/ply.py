@@ -1,8 +1,9 @@
 """PLY files with numpy only: binary triangle meshes written, and any PLY file read (this
-tool's own, and those that trimesh cannot read).
+tool's own, and every PLY a fit is given).
 
 Lives apart from ``mesh`` because the Blender add-on reads the worker's stage meshes with it,
-inside Blender's Python where trimesh is not installed.
+inside Blender's Python where trimesh is not installed; numba (``geometry``) is imported only
+for polygons of more than 3 corners, which those meshes never have.
 """
 
 from __future__ import annotations
@@ -86,13 +87,15 @@ class _Element:
 
 
 def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """The vertex positions and faces (polygons split into fans) of any PLY file, ASCII or
-    binary; every other property is skipped. Returns float64 vertices, int64 faces.
+    """The vertex positions and faces (polygons split into triangles, concave ones too) of
+    any PLY file, ASCII or binary; every other property is skipped. Returns float64
+    vertices, int64 faces.
 
-    It reads this tool's own files (:func:`read_ply`), and valid files that trimesh refuses:
-    lists of different lengths in binary PLY (quads and n-gons, as Blender writes them), or
-    a property it trips over (an empty texcoord list). A file that is not valid is refused
-    saying where it fails: cut short, or with more data than its header describes.
+    It reads this tool's own files (:func:`read_ply`) and every PLY a fit is given, also
+    valid files that trimesh refuses: lists of different lengths in binary PLY (quads and
+    n-gons, as Blender writes them), or a property it trips over (an empty texcoord list). A
+    file that is not valid is refused saying where it fails: cut short, or with more data
+    than its header describes.
     """
     form, elements, start = _ply_header(data, name)
     for element in elements:
@@ -103,7 +106,7 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
                                     f"{element.count:,} {element.name} records)")
     body = _Ascii(data[start:], name) if form == "ascii" else _Binary(data, start, form)
     columns: dict[str, np.ndarray] = {}
-    faces = np.empty((0, 3), dtype=np.int64)
+    corners, counts = np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
     try:
         for element in elements:
             wanted = {"vertex": _POSITION, "face": _CORNERS}.get(element.name, ())
@@ -115,7 +118,8 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
                     columns[prop.name] = body.take(where[prop.name],
                                                    prop.kind).astype(np.float64)
                 elif element.name == "face" and prop.length is not None:
-                    faces = _fans(body, where[prop.name], lengths[prop.name], prop.kind)
+                    corners, counts = _polygons(body, where[prop.name], lengths[prop.name],
+                                                prop.kind, name)
     except (ValueError, OverflowError) as exc:  # a list length of nan, inf or -3, say
         raise _unreadable(name, f"the file seems damaged ({one_line(exc)})") from None
     if body.position != body.end:
@@ -123,7 +127,12 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
                                 f"{body.unit} more than its header describes)")
     if not set(_POSITION) <= columns.keys():
         raise _unreadable(name, "the file has no vertex positions (x, y, z)")
-    return np.stack([columns[axis] for axis in _POSITION], axis=1), faces
+    vertices = np.stack([columns[axis] for axis in _POSITION], axis=1)
+    if (counts == 3).all():  # no numba needed: Blender reads its stage meshes here
+        return vertices, corners.reshape(-1, 3)
+    from .geometry import triangulate
+
+    return vertices, triangulate(vertices, corners, counts)
 
 
 def _ply_header(data: bytes, name: str) -> tuple[str, list[_Element], int]:
@@ -268,17 +277,28 @@ def _list_length(body: _Binary | _Ascii, at: int, kind: str, element: _Element, 
     return items
 
 
-def _fans(body: _Binary | _Ascii, first: np.ndarray, lengths: np.ndarray, kind: str
-          ) -> np.ndarray:
-    """Triangles of the polygons whose corner indices start at ``first``: each a fan from
-    its first corner. Lists of fewer than 3 corners (points, edges) carry no surface."""
-    triangles = [np.empty((0, 3), dtype=np.int64)]
-    for corners in np.unique(lengths[lengths >= 3]):
+def _polygons(body: _Binary | _Ascii, first: np.ndarray, lengths: np.ndarray, kind: str,
+              name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The corners of the polygons whose lists start at ``first``, one polygon after another,
+    and how many each has; grouped by that count, each group read column by column (in place
+    where its records are evenly spaced). Lists of fewer than 3 corners (points, edges)
+    carry no surface and are left out."""
+    groups = [(0, np.empty((0, 0), dtype=np.int64))]
+    for corners in np.unique(lengths[lengths >= 3]).tolist():
         at = first[lengths == corners]
         polygon = np.stack([body.take(at + k * body.size(kind), kind)
-                            for k in range(corners)], axis=1).astype(np.int64)
-        triangles += [polygon[:, [0, k, k + 1]] for k in range(1, corners - 1)]
-    return np.concatenate(triangles)
+                            for k in range(corners)], axis=1)
+        # An ASCII file's values are read as floats: nan, 1.5 or 1e30 is no vertex index
+        # (and casting it would warn).
+        if polygon.dtype.kind == "f":
+            whole = np.abs(polygon) < 2.0**53
+            whole[whole] = polygon[whole] == np.round(polygon[whole])
+            if not whole.all():
+                raise _unreadable(name, f"the file seems damaged (a face has the index "
+                                        f"{polygon[~whole][0]:g})")
+        groups.append((corners, polygon.astype(np.int64)))
+    return (np.concatenate([polygon.reshape(-1) for _, polygon in groups]),
+            np.concatenate([np.full(len(polygon), n) for n, polygon in groups]))
 
 
 def _unreadable(name: str, reason: str) -> UserError:

@@ -346,7 +346,9 @@ def test_only_objs_with_negative_or_zero_indices_are_rewritten(tmp_path, monkeyp
     monkeypatch.setattr(trimesh, "load", recorded)
     plain = write_obj(tmp_path / "plain.obj", *BLOCK)
     load_mesh(plain)
-    load_mesh(two_cubes_obj(tmp_path / "two.obj"))
+    relative = tmp_path / "relative.obj"
+    relative.write_text(TETRA_OBJ.replace("f 1 3 2", "f -4 -2 -3"))
+    load_mesh(relative)
     # The plain file is given to trimesh as it is, the other rewritten.
     assert not isinstance(given[0], io.BytesIO) and isinstance(given[1], io.BytesIO)
 
