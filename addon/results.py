@@ -239,10 +239,11 @@ class _Marks:
         # name of every source pointed at.
         self.owners: dict[int, tuple[str, str] | None] = {}
         self.sources: dict[int, str] = {}
+        holders = _holders()
         for data in _marked():
             owner = _owner(data) if is_result(data) else None
             self.owners[data.session_uid] = owner
-            entry = _entry(data)
+            entry = _entry(data, holders)
             if owner is not None:
                 self.by_owner.setdefault(owner, []).append(entry)
             source = _pointer(data)
@@ -251,14 +252,25 @@ class _Marks:
                 self.pointing.setdefault(source.session_uid, []).append(entry)
 
 
-def _entry(data: bpy.types.ID) -> _Entry:
+def _holders() -> dict[int, bpy.types.Collection]:
+    """The first local collection holding each object, by the object's session_uid: one pass
+    over every collection's objects, where asking each marked object's collections
+    (users_collection, or a lookup in every collection) costs a pass per object."""
+    holders: dict[int, bpy.types.Collection] = {}
+    for collection in bpy.data.collections:
+        if collection.library is None:
+            for obj in collection.objects:
+                holders.setdefault(obj.session_uid, collection)
+    return holders
+
+
+def _entry(data: bpy.types.ID, holders: dict[int, bpy.types.Collection]) -> _Entry:
     is_collection = isinstance(data, bpy.types.Collection)
     library = None if data.library is None else data.library.filepath
-    # Only a local object is looked for in a collection, whose objects know no library; not
-    # through users_collection, which lists every object of every collection in Python.
-    holder = None if is_collection or library is not None else next(
-        (c.name for c in bpy.data.collections
-         if c.library is None and c.objects.get(data.name) == data), None)
+    # Only a local object is looked for in a collection, whose objects know no library; and
+    # only where its name finds it there, not a linked object of the same name.
+    held = None if is_collection or library is not None else holders.get(data.session_uid)
+    holder = held.name if held is not None and held.objects.get(data.name) == data else None
     return is_collection, holder, data.name, library, data.session_uid
 
 
