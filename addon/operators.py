@@ -11,13 +11,14 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
+from ..core.cli import EXIT_USER
 from ..core.device import usable_cpus
 from ..core.errors import UserError
 from ..core.fileutil import (
@@ -376,7 +377,8 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         # made for this fit alone goes if nothing comes of it.
         run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout,
                              plan.mesh.vertices, job_folder=folder if plan.folder is None else None)
-        return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock)
+        return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock,
+                      held.close)
 
 
 def start_reextract(final: bpy.types.Object, resolution: int, threads: int = -1) -> jobs.Job:
@@ -416,11 +418,13 @@ def reextract_in_edit_mode(final: bpy.types.Object) -> str:
 
 def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Path,
            run: results.FitRun | results.ExtractRun, writes: tuple[str, ...],
-           folder_lock: int | None = None) -> jobs.Job:
+           folder_lock: int | None = None,
+           release_lock: Callable[[], None] = lambda: None) -> jobs.Job:
     """Start the worker for ``run``; a worker that cannot start still closes its progress.
 
     ``writes``: globs of the files the worker writes into its folder (the log's);
-    ``folder_lock``: that folder's lock, held here, for the worker to take over.
+    ``folder_lock``: that folder's lock, held here, for the worker to take over;
+    ``release_lock`` lets go of it where no worker started.
     """
 
     def on_exit(job: jobs.Job) -> None:
@@ -429,6 +433,12 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
         if error and not job.cancelled and "report.json" in writes:
             # A worker that died without recording its end left its report running.
             mark_failed(log_path.parent, error)
+        if (isinstance(run, results.FitRun) and job.error and not job.cancelled
+                and not run.error and job.process.returncode != EXIT_USER):
+            # It crashed or was killed rather than refusing the input (its error event,
+            # or the command line's exit status for a user's mistake): its own job folder
+            # stays, whose log and report say why.
+            run.job_folder = None
         run.close(error, job.cancelled)
 
     try:
@@ -436,6 +446,8 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
                         log_path=log_path, on_line=run.handle_line, on_exit=on_exit,
                         folder_lock=folder_lock)
     except UserError as exc:
+        # First: the folder is to be removed, which this process's own lock would refuse.
+        release_lock()
         run.close(str(exc), cancelled=False)
         raise
 

@@ -7,10 +7,11 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 
 import pytest
 
-from .addon_helpers import draw_panel, progress, result, tick_until
+from .addon_helpers import draw_panel, progress, result, set_training_python, tick_until
 from .helpers import live_children, temporaries
 
 bpy = pytest.importorskip("bpy")
@@ -68,3 +69,58 @@ def test_a_report_is_marked_only_where_it_still_runs_and_the_folder_is_free(addo
     assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == {
         "status": "failed", "stages": [], "error": "the worker was killed (signal 9)"}
     fileutil.mark_failed(tmp_path / "gone", "x")  # a folder that went: nothing to mark
+
+
+@pytest.fixture
+def wrapped_python(addon, tmp_path):
+    """A training Python that runs the real one, except for ``-m core fit``, which does what
+    the file ``fit.sh`` beside it says; returns that file."""
+    fit = tmp_path / "fit.sh"
+    fit.write_text("", encoding="utf-8")
+    python = tmp_path / "python"
+    python.write_text(f'#!/bin/sh\nif [ "$1" = "-m" ] && [ "$3" = "fit" ]; then . "{fit}"; fi\n'
+                      f'exec "{sys.executable}" "$@"\n', encoding="utf-8")
+    python.chmod(0o755)
+    set_training_python(addon, str(python))
+    try:
+        assert addon.addon.deps.status(wait=True).ok
+        yield fit
+    finally:
+        set_training_python(addon, "")
+
+
+def new_job_folders(addon, fit) -> list[tuple[str, ...]]:
+    """What the job folders made by ``fit()`` (a Fit that fails) hold."""
+    root = addon.addon.deps.user_folder("jobs")
+    before = set(root.iterdir())
+    with pytest.raises(RuntimeError):
+        fit()
+    return [tuple(sorted(p.name for p in folder.iterdir()))
+            for folder in set(root.iterdir()) - before]
+
+
+def test_a_crashed_worker_keeps_its_job_folder_a_refusing_one_does_not(addon, suzanne,
+                                                                       wrapped_python):
+    fit = bpy.ops.object.curriculum_sdf_fit
+    wrapped_python.write_text('echo "Traceback (most recent call last):" >&2\n'
+                              'echo "RuntimeError: CUDA error: an illegal memory access" >&2\n'
+                              "exit 1\n", encoding="utf-8")
+    # Before, it went with the traceback its log held.
+    [kept] = new_job_folders(addon, fit)
+    assert kept == ("input.ply", "worker.log")
+    assert progress("Suzanne").error == ("the worker stopped with exit status 1: RuntimeError: "
+                                         "CUDA error: an illegal memory access")
+    # The command line's own refusal of the input (its exit status for a user's mistake).
+    wrapped_python.write_text('echo "error: Suzanne: the mesh encloses no volume" >&2\nexit 2\n',
+                              encoding="utf-8")
+    assert new_job_folders(addon, fit) == []
+    assert progress("Suzanne").error == "Suzanne: the mesh encloses no volume"
+
+
+def test_a_worker_that_cannot_start_leaves_no_job_folder(addon, suzanne, wrapped_python):
+    # The Python goes between its check and Fit: the job folder was refused by this
+    # process's own lock on it, and stayed.
+    python = wrapped_python.parent / "python"
+    python.unlink()
+    assert new_job_folders(addon, bpy.ops.object.curriculum_sdf_fit) == []
+    assert progress("Suzanne").error == f"cannot start {python}: No such file or directory"
