@@ -505,7 +505,9 @@ class _JobOperator:
 
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
         job = jobs.get(self._key)
-        if job is not None and event.type == "ESC":
+        # The press only: the release of an Esc that cancelled a grab or closed a menu
+        # reaches this handler too.
+        if job is not None and event.type == "ESC" and event.value == "PRESS":
             job.cancel()
         elif job is not None:
             return {"PASS_THROUGH"}
@@ -625,7 +627,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
         if self._key:  # fitting
             return super().modal(context, event)
-        if event.type == "ESC":
+        if event.type == "ESC" and event.value == "PRESS":  # as the running fit's modal
             self.end_modal(context)
             self.report({"INFO"}, "Fit cancelled: the Python for training was still being "
                                   "checked")
