@@ -297,6 +297,8 @@ def test_a_user_folder_that_takes_no_files_is_refused_before_the_fit(
 
 def test_check_and_install_whose_log_cannot_be_written_say_so(addon, monkeypatch, tmp_path):
     logs = addon.addon.deps.user_folder("logs")
+    for name in ("check.log", "install.log"):  # an earlier test's would still take writes
+        (logs / name).unlink(missing_ok=True)
     monkeypatch.setenv("PIP_NO_INDEX", "1")  # were pip to run, it would fail at once
     system = bpy.context.preferences.system
     system.use_online_access = True

@@ -36,6 +36,8 @@ def test_a_python_without_torch_is_met_with_the_preference_outside_run_fit(
     # As a user's own `blender -b --python script.py` calling the operator: background
     # Blender, where run_fit's --python is no option.
     assert bpy.app.background
+    # run_fit sets it for the rest of its process (a test that ran it here came first).
+    monkeypatch.setattr(deps, "python_option", "")
     try:
         set_training_python(addon, str(python_without_torch))
         problem = deps.status(wait=True).problem
