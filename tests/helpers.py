@@ -26,6 +26,15 @@ def run_cli(*args: object, cwd: Path | None = None, stdin: str | None = None,
                           preexec_fn=with_limits(limits) if limits else None)
 
 
+def start_fit(out: Path, preset: object) -> subprocess.Popen:
+    """``python -m core fit builtin:sphere --events`` running on: its events on stdout."""
+    return subprocess.Popen(
+        cli_argv("fit", "builtin:sphere", "--preset", preset, "--out", out, "--events",
+                 "--device", "cpu"),
+        env=cli_env(), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL, text=True)
+
+
 def with_limits(limits: dict[int, int]) -> Callable[[], None]:
     """A preexec_fn that sets ``{resource.RLIMIT_*: bytes}`` in the child only."""
     import resource

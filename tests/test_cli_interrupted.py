@@ -8,7 +8,7 @@ import sys
 
 from core.fileutil import fit_status, hold_folder, read_report, write_json
 
-from .helpers import ROOT, TINY, cli_argv, cli_env, run_cli
+from .helpers import ROOT, TINY, cli_env, run_cli, start_fit
 from .test_cli import one_line_error
 
 # Another process that holds the folder it is given until its stdin closes.
@@ -24,11 +24,7 @@ with hold_folder(Path(sys.argv[1])):
 
 def test_a_fit_killed_by_sigkill_reads_as_interrupted(tmp_path, slow_preset):
     out = tmp_path / "fit"
-    process = subprocess.Popen(
-        cli_argv("fit", "builtin:sphere", "--preset", slow_preset, "--out", out, "--events",
-                 "--device", "cpu"),
-        env=cli_env(), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL, text=True)
+    process = start_fit(out, slow_preset)
     try:
         # Up to stage 1's mesh; stage 2 then trains for minutes.
         for line in process.stdout:

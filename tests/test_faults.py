@@ -43,6 +43,7 @@ from .helpers import (
     live_children,
     plant_malicious_pickle,
     run_cli,
+    start_fit,
     temporaries,
     write_obj,
 )
@@ -217,11 +218,7 @@ def test_every_preset_field_names_itself_when_invalid():
 def test_worker_killed_at_a_random_moment_leaves_a_consistent_folder(tmp_path, slow_preset, how):
     rng = random.Random(int(how))  # seeded: the same "random" moment on every run
     out = tmp_path / "fit"
-    process = subprocess.Popen(
-        cli_argv("fit", "builtin:sphere", "--preset", slow_preset, "--out", out, "--events",
-                 "--device", "cpu"),
-        env=cli_env(), cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL, text=True)
+    process = start_fit(out, slow_preset)
     # Somewhere between the start and mid stage 2 (after stage 1's mesh was written).
     seen = [json.loads(process.stdout.readline())["event"] for _ in range(rng.randint(1, 25))]
     time.sleep(rng.uniform(0.0, 0.3))
