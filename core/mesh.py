@@ -674,9 +674,10 @@ def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
     # probes of each shell still agreeing as the round before: a shell that crosses another
     # mostly shows it within its first few (a big one's farthest vertices come first), so
     # only shells that do lie in a solid cost all their probes, even among thousands.
-    agrees = np.logical_and.reduceat(held, begins)
-    if not agrees.any():
+    gated = np.logical_and.reduceat(held, begins)
+    if not gated.any():
         return against != turned
+    agrees = gated.copy()
     tree = TriangleTree(mesh.vertices, mesh.faces)
     read = np.zeros(len(judged), dtype=np.int64)
     sign = -1.0 if turned else 1.0
@@ -690,7 +691,43 @@ def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
         agrees &= np.bincount(owner[index], ~agreeing, len(judged)) == 0
         read[live] += take
         step *= 2
+    for k in np.flatnonzero(gated & against & ~agrees):
+        agrees[k] = _cavity_beside_crossing(
+            mesh, shell, judged, against, lo, hi, k, points[begins[k]:begins[k] + sizes[k]],
+            sign)
     return (agrees != against) != turned
+
+
+def _cavity_beside_crossing(mesh: Mesh, shell: np.ndarray, judged: np.ndarray,
+                            against: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int,
+                            probes: np.ndarray, sign: float) -> bool:
+    """Whether the facing-in shell ``judged[k]``, whose probes are not all in solid, is
+    still a cavity once the other facing-in shells that cross it are left out (``sign``
+    -1 where the mesh is inside out, and "in" means against the mesh).
+
+    Two overlapping cavities each take 1 from the winding number inside the other, so
+    there the sum is below 0 though the solid is all around both. A facing-in shell that
+    only partly holds this one's probes crosses it and is left out; one that holds all of
+    them is a cavity this shell lies in, and stays (a solid inside out within a cavity is
+    then told as one). Facing-out shells always count: a facing-in shell crossing one of
+    them is still a solid united with it.
+    """
+    from .geometry import TriangleTree
+
+    me = judged[k]
+    overlap = ((lo[judged] <= hi[me]) & (lo[me] <= hi[judged])).all(axis=1) & against
+    overlap[k] = False
+    crossing = []
+    for other in judged[overlap]:
+        faces = mesh.faces[shell[mesh.faces[:, 0]] == other]
+        held = np.abs(TriangleTree(mesh.vertices, faces).winding_number(probes)) > 0.5
+        if held.any() and not held.all():
+            crossing.append(other)
+    if not crossing:
+        return False
+    kept = ~np.isin(shell[mesh.faces[:, 0]], crossing)
+    winding = TriangleTree(mesh.vertices, mesh.faces[kept]).winding_number(probes, level=0.0)
+    return bool((winding * sign > 0).all())
 
 
 def _containment_probes(points: np.ndarray) -> np.ndarray:

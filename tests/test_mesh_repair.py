@@ -194,6 +194,26 @@ def test_a_cavity_in_two_overlapping_solids_that_neither_contains_stays_a_cavity
     assert solid_at(parts, points, tmp_path) == [False, False, True, True, True, False]
 
 
+@pytest.mark.parametrize("turn", [lambda p: p, flipped], ids=["facing out", "inside out"])
+def test_two_overlapping_cavities_in_a_solid_both_stay_cavities(tmp_path, turn):
+    # Inside the other cavity each one's vertices have a winding number of 1 - 1 - 1/2: the
+    # cavity crossing it is left out of its test, so it is not taken for a solid.
+    parts = [turn(sphere((0, 0, 0), 3.0)), turn(flipped(sphere((-0.5, 0, 0), 1.0))),
+             turn(flipped(sphere((0.5, 0, 0), 1.0)))]
+    assert solid_at(parts, [(-0.9, 0, 0), (0, 0, 0), (0.9, 0, 0), (2.5, 0, 0), (4, 0, 0)],
+                    tmp_path) == [False, False, False, True, False]
+
+
+@pytest.mark.parametrize("turn", [lambda p: p, flipped], ids=["facing out", "inside out"])
+def test_an_inside_out_part_in_a_cavity_is_a_solid(tmp_path, turn):
+    # The cavity holds all of the small part, so it is no crossing one to leave out: the
+    # small part lies in empty space, a solid inside out.
+    parts = [turn(sphere((0, 0, 0), 3.0)), turn(flipped(sphere((0, 0, 0), 2.0))),
+             turn(flipped(sphere((0, 0, 0), 1.0)))]
+    assert solid_at(parts, [(0, 0, 0), (1.5, 0, 0), (2.5, 0, 0), (4, 0, 0)], tmp_path) == [
+        True, False, True, False]
+
+
 def test_thousands_of_separate_parts_half_inside_out_need_no_query(tmp_path, monkeypatch):
     cubes = [cube((3 * i, 3 * j, 0), 0.5) for i in range(40) for j in range(25)]
     cubes = [flipped(c) if k % 2 else c for k, c in enumerate(cubes)]
