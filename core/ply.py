@@ -98,6 +98,9 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
     than its header describes.
     """
     form, elements, start = _ply_header(data, name)
+    own = _own_layout(data, form, elements, start)
+    if own is not None:
+        return own
     for element in elements:
         # Every record takes at least a byte, or is a property-less one nothing reads: a
         # count beyond the file's size would only allocate memory for nothing.
@@ -133,6 +136,35 @@ def read_any_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
     from .geometry import triangulate
 
     return vertices, triangulate(vertices, corners, counts)
+
+
+def _own_layout(data: bytes, form: str, elements: list[_Element], start: int
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The vertices and faces of a file laid out exactly as :func:`write_ply` writes them
+    (every face a triangle), read as two arrays of records at once; None for any other file.
+
+    The general reader finds the same, but checking every record's list length for a
+    layout of lists costs several times the reading itself on the worker's big stage
+    meshes.
+    """
+    if form != "binary_little_endian" or [e.name for e in elements] != ["vertex", "face"]:
+        return None
+    vertex, face = elements
+    kinds = {p.kind for p in vertex.properties}
+    if (tuple(p.name for p in vertex.properties) != _POSITION or len(kinds) != 1
+            or any(p.length is not None for p in vertex.properties)
+            or face.properties != (_Property("vertex_indices", "i4", "u1"),)):
+        return None
+    kind = "<" + kinds.pop()
+    vertex_bytes = vertex.count * 3 * np.dtype(kind).itemsize
+    record = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
+    if len(data) != start + vertex_bytes + face.count * record.itemsize:
+        return None
+    faces = np.frombuffer(data, record, face.count, start + vertex_bytes)
+    if not (faces["n"] == 3).all():
+        return None
+    vertices = np.frombuffer(data, kind, vertex.count * 3, start).reshape(-1, 3)
+    return vertices.astype(np.float64), faces["v"].astype(np.int64)
 
 
 def _ply_header(data: bytes, name: str) -> tuple[str, list[_Element], int]:

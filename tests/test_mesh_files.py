@@ -204,6 +204,22 @@ def test_read_any_ply_reads_what_write_ply_writes_and_skips_other_properties(tmp
     assert np.allclose(vertices, BALL.vertices, atol=1e-6) and np.array_equal(faces, BALL.faces)
 
 
+@pytest.mark.parametrize("far, stored", [(0.0, np.float32), (1e7, np.float64)],
+                         ids=["float", "double"])
+def test_what_write_ply_writes_is_read_without_walking_its_records(tmp_path, monkeypatch, far,
+                                                                     stored):
+    # The worker's stage meshes are millions of triangles: their layout is known from the
+    # header and the file's size, so no list length is checked record by record (4x slower).
+    path = tmp_path / "ours.ply"
+    write_ply(path, BALL.vertices + far, BALL.faces)
+    monkeypatch.setattr("core.ply._records", None)  # never called
+    vertices, faces = read_ply(path)
+    assert vertices.dtype == np.float64 and faces.dtype == np.int64
+    assert np.array_equal(vertices, (BALL.vertices + far).astype(stored))
+    assert np.array_equal(faces, BALL.faces)
+    assert vertices.flags.writeable and faces.flags.writeable
+
+
 # --- what is not a regular file, names that are not UTF-8 ---------------------------------
 
 
