@@ -239,6 +239,11 @@ class _Marks:
         # name of every source pointed at.
         self.owners: dict[int, tuple[str, str] | None] = {}
         self.sources: dict[int, str] = {}
+        # The newest datum's session_uid: Blender numbers data in the order it makes them,
+        # so an object or collection made since (a result copied, appended) has a higher
+        # one, which _marks_changed tells without looking at every datum an update lists.
+        self.newest = max((d.session_uid for d in chain(bpy.data.objects,
+                                                         bpy.data.collections)), default=0)
         holders = _holders()
         for data in _marked():
             owner = _owner(data) if is_result(data) else None
@@ -1014,36 +1019,43 @@ def _marks_after_load(*_args: object) -> None:
 @bpy.app.handlers.persistent
 def _after_undo(*_args: object) -> None:
     """undo_post and redo_post: Blender loaded another state, with data of its own; the
-    running fits put back what it predates (FitRun.restore)."""
+    running fits put back what it predates (FitRun.restore). Its record of fits that have
+    ended since goes, as their close removed it: a saved file would keep it."""
     _forget_marks()
-    for run in list(_runs.values()):
-        if isinstance(run, FitRun):
-            run.restore()
+    fits = [run for run in _runs.values() if isinstance(run, FitRun)]
+    live = {run.run_id for run in fits}
+    for scene in bpy.data.scenes:
+        record = scene.get(DELIVERED_KEY) if scene.library is None else None
+        if record is not None:
+            for run_id in set(record.keys()) - live:
+                del record[run_id]
+            if not record:
+                del scene[DELIVERED_KEY]
+    for run in fits:
+        run.restore()
 
 
 @bpy.app.handlers.persistent
 def _marks_changed(_scene: bpy.types.Scene, depsgraph: bpy.types.Depsgraph) -> None:
     """depsgraph_update_post: the walk is forgotten where an update shows what a lookup
-    cannot: a marked object or collection it does not list (a copy made) or whose owner
-    changed, or a source renamed. Others (the ones a scene is full of, moved, edited) leave
-    it as it is."""
+    cannot: a marked object or collection made since (a copy of a result), a marked one
+    whose owner changed, or a source renamed. The others that existed then (the ones a
+    scene is full of, moved, edited) are not looked at: they would cost every update for
+    the rest of the session."""
     marks = _marks
     if marks is None:
         return
     for update in depsgraph.updates:
-        data = update.id.original
-        if not isinstance(data, (bpy.types.Object, bpy.types.Collection)):
-            continue
-        uid = data.session_uid
-        if uid in marks.sources and marks.sources[uid] != data.name:
-            _forget_marks()
-            return
-        if uid in marks.owners:
-            owner = _owner(data) if is_result(data) else None
-            if owner != marks.owners[uid]:
-                _forget_marks()
-                return
-        elif SOURCE_KEY in data or SOURCE_OBJECT_KEY in data:
+        data = update.id.original  # the evaluated copy has a session_uid of its own: 0
+        uid = data.session_uid  # unique among all data, not only among one type's
+        if uid > marks.newest:  # made since the walk
+            changed = (isinstance(data, (bpy.types.Object, bpy.types.Collection))
+                       and (SOURCE_KEY in data or SOURCE_OBJECT_KEY in data))
+        elif uid in marks.owners:
+            changed = (_owner(data) if is_result(data) else None) != marks.owners[uid]
+        else:
+            changed = False
+        if changed or marks.sources.get(uid, data.name) != data.name:
             _forget_marks()
             return
 

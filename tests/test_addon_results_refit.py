@@ -270,6 +270,27 @@ def test_undo_during_a_fit_undoes_the_users_step_and_keeps_the_stages(addon, bla
     assert "curriculum_sdf_delivered" not in bpy.context.scene  # nothing of it in a saved file
 
 
+def test_an_undo_after_a_fit_ended_brings_back_no_record_of_it(addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    source, other = monkey("U"), monkey("Other")
+    bpy.ops.ed.undo_push(message="before the fit")
+    ended = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    feed(ended, ply, 1)
+    other.location.x = 3.0
+    bpy.ops.ed.undo_push(message="the user moves Other")  # a state with the fit's record
+    running = results.FitRun(other, bpy.context.scene, "OVERLAY")
+    feed(running, ply, 1)
+    feed(ended, ply, 2, final=True)
+    ended.close("", cancelled=False)
+    bpy.ops.ed.undo()
+    # Before, the ended fit's entry came back with the state, and went into a saved file.
+    assert list(bpy.context.scene["curriculum_sdf_delivered"].keys()) == [running.run_id]
+    running.close("", cancelled=True)
+    bpy.ops.ed.undo()
+    assert "curriculum_sdf_delivered" not in bpy.context.scene
+
+
 def test_a_file_saved_while_a_fit_ran_opens_without_its_record(addon, blank_scene, tmp_path):
     results = addon.addon.results
     run = results.FitRun(monkey("Saved"), bpy.context.scene, "OVERLAY")
