@@ -72,14 +72,22 @@ def numba_cache_fallback(package_dir: str, environ: Mapping[str, str] = os.envir
     except OSError:
         info = None
     # numba loads machine code from its cache: in a shared /tmp the folder must be this
-    # user's alone, or another user could plant code for us to run. Otherwise a fresh
-    # private one, which caches for this process only.
-    if (info is None or not stat.S_ISDIR(info.st_mode) or info.st_mode & 0o022
-            or (uid is not None and info.st_uid != uid)):
+    # user's alone, or another user could plant code for us to run. Windows' %TEMP% is the
+    # user's own, and Python reports every writable folder there as 0o777, with no owner.
+    # Otherwise a fresh private one, which caches for this process only.
+    if (info is None or not stat.S_ISDIR(info.st_mode) or (os.name != "nt" and (
+            info.st_mode & 0o022 or (uid is not None and info.st_uid != uid)))):
         try:
-            return tempfile.mkdtemp(prefix="curriculum-sdf-numba-")
+            fresh = tempfile.mkdtemp(prefix="curriculum-sdf-numba-")
         except OSError:
             return None
+        import atexit
+        import shutil
+
+        # Its kernels serve no later process. A child started meanwhile inherits the
+        # variable and shares the folder; numba makes it again should the child outlive us.
+        atexit.register(shutil.rmtree, fresh, ignore_errors=True)
+        return fresh
     return folder
 
 

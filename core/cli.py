@@ -162,12 +162,9 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 def resolve_schedule(name: str, args: argparse.Namespace) -> tuple[Schedule, str | None]:
     """The preset ``name`` with ``--set`` and ``--scale-steps`` applied, as a fit trains it,
     and a warning when the scaling leaves a stage too few steps to train."""
-    from .schedule import apply_overrides, load_preset, short_stages_warning
+    from .schedule import load_preset, scaled_schedule
 
-    preset = load_preset(name)
-    schedule = apply_overrides(preset, args.overrides, args.scale_steps)
-    return schedule, short_stages_warning(apply_overrides(preset, args.overrides), schedule,
-                                          "--scale-steps", args.scale_steps)
+    return scaled_schedule(load_preset(name), args.overrides, args.scale_steps, "--scale-steps")
 
 
 def _extract_command(model: Path, resolution: int) -> str:
@@ -213,13 +210,15 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         resolve_device,
         resolve_precision,
     )
-    from .fileutil import check_extract_target, check_output_file
+    from .fileutil import check_extract_target, check_input_file, check_output_file
     from .schedule import check_resolution
 
     if args.resolution is not None:
         check_resolution("--resolution", args.resolution)
     check_device_name(args.device)
     out, model_path = Path(args.out), Path(args.model)
+    # First: the checks of the output compare it with the model, which must be there.
+    check_input_file(model_path)
     check_output_file(out, ".ply", model_path, overwrite=args.overwrite)
     check_extract_target(out, model_path)
 

@@ -37,10 +37,9 @@ from .fileutil import (
 )
 from .schedule import (
     Schedule,
-    apply_overrides,
     load_preset,
+    scaled_schedule,
     schedule_to_dict,
-    short_stages_warning,
 )
 
 if TYPE_CHECKING:
@@ -105,9 +104,8 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
     out = []
 
     def add(label: str, schedule: Schedule, own: list[str]) -> None:
-        scaled = apply_overrides(schedule, own, scale_steps, label)
-        out.append(Variant(label, scaled, short_stages_warning(
-            apply_overrides(schedule, own, label=label), scaled, "--scale-steps", scale_steps)))
+        out.append(Variant(label, *scaled_schedule(schedule, own, scale_steps, "--scale-steps",
+                                                   label)))
 
     for entry in filter(None, (p.strip() for p in presets.split(","))):
         schedule = load_preset(entry)

@@ -273,9 +273,11 @@ def write_extraction(out: Path, model: Path, surface: Surface, normalization: No
     """
     vertices = normalization.from_unit(surface.vertices)
     folder = out.parent
-    if not (named_like_fit_mesh(out) and (folder / "report.json").exists()):
+    if not named_like_fit_mesh(out):
         write_ply(out, vertices, surface.faces)
         return False
+    # Held with or without a report: a fit that has not written its report yet (sampling,
+    # training) holds its folder and will write a mesh of this name.
     with hold_folder(folder, "--out"):
         # Read again now that no fit can write here: one may have ended into it meanwhile.
         report = read_report(folder)

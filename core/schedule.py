@@ -230,9 +230,24 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
     """``schedule`` with ``--set`` overrides and every stage's steps scaled, validated like
     a file; ``label`` renames it. ``scale_steps`` (in (0, 100]) scales every stage's steps
     and the learning rate's decay period."""
+    return _overridden(schedule, overrides, scale_steps, label)[0]
+
+
+def scaled_schedule(schedule: Schedule, overrides: list[str], scale_steps: float,
+                    option: str, label: str | None = None) -> tuple[Schedule, str | None]:
+    """``apply_overrides`` and the warning ``short_stages_warning`` gives for it (``option``
+    names the scaling), judged against the overridden steps before scaling: those need not
+    be a valid schedule's (15M steps at 0.5 trains 7.5M), only the scaled ones must."""
+    scaled, unscaled_steps = _overridden(schedule, overrides, scale_steps, label)
+    return scaled, _short_stages(unscaled_steps, scaled, option, scale_steps)
+
+
+def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
+                label: str | None) -> tuple[Schedule, list[float]]:
+    """``apply_overrides``, and each stage's steps after the overrides, before scaling."""
     check_scale_steps("--scale-steps", scale_steps)
     if not overrides and scale_steps == 1.0 and not label:
-        return schedule
+        return schedule, [stage.steps for stage in schedule.stages]
     data = schedule_to_dict(schedule)
     for text in overrides:
         section, key, value = parse_override(text)
@@ -244,9 +259,12 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
             data[section][key] = value
         else:
             raise UserError(f"override {text!r}: unknown section {section!r}")
+    unscaled_steps = [stage["steps"] for stage in data["stages"]]
     if scale_steps != 1.0:
         for stage in data["stages"]:
-            stage["steps"] = max(1, round(stage["steps"] * scale_steps))
+            # A steps value that is no number is left for validation to reject by name.
+            if isinstance(stage["steps"], int | float) and not isinstance(stage["steps"], bool):
+                stage["steps"] = max(1, round(stage["steps"] * scale_steps))
         # The decay period stretches with a longer fit, which would otherwise decay the
         # learning rate to nothing (4x paper: 16 halvings), but does not shrink with a
         # shorter one: a fit cut short is still far from converged, and halving its rate
@@ -256,16 +274,23 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
         training["lr_decay_every"] = round(training["lr_decay_every"] * max(1.0, scale_steps))
     if label:
         data["name"] = label
-    return schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
+    scaled = schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
+    return scaled, unscaled_steps
 
 
 def short_stages_warning(unscaled: Schedule, scaled: Schedule, label: str,
                          scale_steps: float) -> str | None:
     """What to say when scaling by ``scale_steps`` (the option ``label``) cut a stage of
     ``unscaled`` to under FEW_STEPS steps in ``scaled``, or None when it cut none."""
-    short = [(k, before.steps, after.steps) for k, (before, after)
-             in enumerate(zip(unscaled.stages, scaled.stages, strict=True), 1)
-             if after.steps < min(FEW_STEPS, before.steps)]
+    return _short_stages([stage.steps for stage in unscaled.stages], scaled, label, scale_steps)
+
+
+def _short_stages(unscaled_steps: list[float], scaled: Schedule, label: str,
+                  scale_steps: float) -> str | None:
+    """``short_stages_warning`` with the steps of each stage before scaling."""
+    short = [(k, before, after.steps) for k, (before, after)
+             in enumerate(zip(unscaled_steps, scaled.stages, strict=True), 1)
+             if after.steps < min(FEW_STEPS, before)]
     if not short:
         return None
     enough = max(min(FEW_STEPS, before) / before for _, before, _ in short)

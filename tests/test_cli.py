@@ -165,7 +165,7 @@ def test_extract_onto_a_fits_final_mesh_updates_its_report(fitted, tmp_path, cap
     assert report["fitted_final"]["resolution"] == fitted_final["resolution"]  # the fit's
 
 
-def test_extract_refuses_what_would_make_a_fits_report_wrong(fitted, tmp_path):
+def test_extract_refuses_what_would_make_a_fits_report_wrong(fitted, tmp_path, capsys):
     out, other = copy_of(fitted, tmp_path), copy_of(fitted, tmp_path, "other")
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     line = one_line_error(run_cli("extract", out / "model.pt", "--out", out / "stage_2.ply",
@@ -183,6 +183,10 @@ def test_extract_refuses_what_would_make_a_fits_report_wrong(fitted, tmp_path):
                                       "--overwrite"))
     assert line == (f"error: {out}: another fit is writing to this folder; wait for it or "
                     "choose another --out")
+    # A missing model is said to be missing, before the output is compared with it.
+    assert extract(tmp_path / "nope" / "model.pt", "--out", out / "final.ply",
+                   "--overwrite") == 2
+    assert capsys.readouterr().err == f"error: {tmp_path / 'nope' / 'model.pt'}: no such file\n"
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
@@ -418,6 +422,11 @@ def test_presets_show_applies_overrides_as_a_fit_would():
         run_cli("presets", "list", "--set", "stages.lambda=0"))
     # The name may come after the options too.
     assert json.loads(run_cli("presets", "show", "--json", "paper").stdout)["name"] == "paper"
+    # Steps past the limit that the scaling brings within it are what it trains.
+    halved = run_cli("presets", "show", "paper", "--set", "stages.steps=15000000",
+                     "--scale-steps", "0.5", "--json")
+    assert halved.returncode == 0 and halved.stderr == "", halved.stderr
+    assert [s["steps"] for s in json.loads(halved.stdout)["stages"]] == [7_500_000] * 7
 
 
 def test_a_scaling_that_leaves_stages_too_short_says_so(tmp_path):

@@ -6,7 +6,14 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
+import pytest
+
+from core.errors import UserError
+from core.extraction import Surface
 from core.fileutil import fit_status, hold_folder, read_report, write_json
+from core.geometry import Normalization
+from core.pipeline import write_extraction
 
 from .helpers import ROOT, TINY, cli_env, run_cli, start_fit
 from .test_cli import one_line_error
@@ -73,3 +80,28 @@ def test_fit_status_is_the_reports_but_for_a_running_one_nobody_holds(tmp_path):
         assert fit_status(tmp_path) == "running"
     finally:
         holder.communicate("")
+
+
+def test_extract_writes_no_fit_mesh_into_a_folder_a_fit_holds_before_its_report(tmp_path):
+    # A fit that has not written its report yet (still sampling) holds its folder.
+    surface = Surface(np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], float),
+                      np.array([[0, 1, 2]]))
+    norm = Normalization(np.zeros(3), 1.0)
+    (tmp_path / "model.pt").write_bytes(b"")
+
+    def write(name):
+        return write_extraction(tmp_path / name, tmp_path / "model.pt", surface, norm, 16, 0.1,
+                                "fp32")
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(tmp_path)], env=cli_env(), cwd=ROOT,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        holder.stdout.readline()
+        for name in ("final.ply", "stage_1.ply", "FINAL.PLY"):
+            with pytest.raises(UserError, match="another fit is writing to this folder"):
+                write(name)
+        assert write("mine.ply") is False  # no name a fit writes
+    finally:
+        holder.communicate("")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.ply", "model.pt"]

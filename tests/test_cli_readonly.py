@@ -107,6 +107,8 @@ def test_a_cache_folder_others_can_write_to_is_not_used(install):
     assert used["twice"] == 42
     assert Path(used["NUMBA_CACHE_DIR"]).parent == temp
     assert Path(used["NUMBA_CACHE_DIR"]) != planted and not any(planted.iterdir())
+    # That fresh folder caches for its process only, which removes it when it ends.
+    assert not Path(used["NUMBA_CACHE_DIR"]).exists()
 
 
 def test_a_writable_install_is_left_to_numba(tmp_path):
@@ -114,3 +116,18 @@ def test_a_writable_install_is_left_to_numba(tmp_path):
     assert core.numba_cache_fallback(str(tmp_path), {}) is None
     # A folder the user chose is theirs, however unwritable the rest is.
     assert core.numba_cache_fallback("/nonexistent", {"NUMBA_CACHE_DIR": "/mine"}) is None
+
+
+def test_on_windows_the_users_own_cache_folder_is_used_whatever_its_mode(tmp_path, monkeypatch):
+    # Python reports a writable Windows folder as 0o777 and has no owners there; %TEMP% is
+    # the user's own. A fresh folder each run would compile the kernels again each run.
+    monkeypatch.setattr(core, "_writable", lambda folder: False)  # a read-only install
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    folder = tmp_path / "curriculum-sdf-numba"
+    folder.mkdir(mode=0o777)
+    folder.chmod(0o777)
+    monkeypatch.setattr(os, "name", "nt")
+    monkeypatch.delattr(os, "getuid")
+    found = core.numba_cache_fallback("/nonexistent", {})
+    monkeypatch.undo()
+    assert found == str(folder)

@@ -196,6 +196,10 @@ def test_overrides_and_sweeps():
     assert [v.warning for v in scaled] == [
         None, "--scale-steps 0.1 leaves 1 of 7 stages with under 10 steps (stage 1: 4 of 40), "
               "too few to train; --scale-steps 0.25 or more avoids it"]
+    # Shared steps past the limit that the scaling brings within it are what each trains.
+    halved = build_variants("preview", [], ["stages.steps=15000000"], 0.5)
+    assert [s.steps for s in halved[0].schedule.stages] == [7_500_000] * 4
+    assert halved[0].warning is None
 
 
 @pytest.mark.parametrize("args, message", [

@@ -8,6 +8,7 @@ from core.schedule import (
     apply_overrides,
     list_presets,
     load_preset,
+    scaled_schedule,
     schedule_to_dict,
     short_stages_warning,
 )
@@ -214,3 +215,18 @@ def test_a_scaling_that_cuts_a_stage_under_ten_steps_is_warned_of():
     assert warning(0.5, short_first) is not None and warning(1.0, short_first) is None
     assert warning(0.1, short_first).endswith("stage 1: 1 of 4), too few to train; "
                                               "--scale-steps 1 or more avoids it")
+
+
+def test_steps_past_the_limit_are_judged_only_once_scaled():
+    preview = load_preset("preview")
+    # 15M steps is past MAX_STEPS, but a half of it trains 7.5M, within it.
+    halved, warning = scaled_schedule(preview, ["stages.steps=15000000"], 0.5, "--scale-steps")
+    assert [s.steps for s in halved.stages] == [7_500_000] * 4 and warning is None
+    _, warning = scaled_schedule(preview, ["stages.steps=20000000"], 1e-9, "--scale-steps")
+    assert warning.startswith("--scale-steps 1e-09 leaves 4 of 4 stages with under 10 steps "
+                              "(stage 1: 1 of 20000000, ")
+    with pytest.raises(UserError, match=r"steps: must be 1..10000000 \(got 15000000\)"):
+        scaled_schedule(preview, ["stages.steps=15000000"], 1.0, "--scale-steps")
+    # A steps value that is no number is refused by name, not multiplied.
+    with pytest.raises(UserError, match=r"stage 1: steps: must be a whole number \(got 'abc'\)"):
+        scaled_schedule(preview, ["stages.steps=abc"], 0.5, "--scale-steps")
