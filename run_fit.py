@@ -773,7 +773,12 @@ def preset_options(session: Session, args: argparse.Namespace, workspace: Path
             final_resolution=settings.resolution)
     scale = (args.scale_steps if args.scale_steps is not None
              else session.properties.as_typed(settings.steps_scale))
-    schedule = schedule_module.apply_overrides(schedule, args.overrides, scale)
+    # Said here: the worker runs the steps scaled already (--scale-steps=1), which cuts none.
+    schedule, short = schedule_module.scaled_schedule(
+        schedule, args.overrides, scale,
+        "--scale-steps" if args.scale_steps is not None else "Steps ×")
+    if short:
+        print(f"warning: {short}", file=sys.stderr, flush=True)
     # As the command line's options, these win over --set.
     if args.stage_resolution is not None:
         schedule = schedule_module.replace_settings(schedule, "extraction",

@@ -112,6 +112,11 @@ def test_set_runs_the_schedule_the_command_line_runs(runs: dict, workdir: Path) 
     shown = python("-m", "core", "presets", "show", workdir / "micro.toml",
                    *[f"--set={text}" for text in SETS], "--scale-steps", "0.5", "--json")
     assert shown.returncode == 0, shown.stderr
+    # Its warning of stages scaled too short, word for word: before, none, as the worker is
+    # handed the steps scaled already.
+    [warning] = [line for line in shown.stderr.splitlines() if line.startswith("warning: ")]
+    assert "--scale-steps 0.5 leaves 1 of 3 stages" in warning
+    assert warning in runs["preset"].stderr.splitlines()
     expected = json.loads(shown.stdout)
     # What `python -m core fit` records for --stage-resolution, --resolution, --precision.
     expected["extraction"] = {"resolution": 12, "final_resolution": 16}
@@ -144,6 +149,8 @@ def test_set_keeps_the_scenes_settings_it_does_not_change(runs: dict, workdir: P
         assert [s["steps"] for s in schedule["stages"]] == [
             max(1, round(s["steps"] * 0.5)) for s in micro["stages"]]
         assert report["preset"] == "micro"
+    # The scene's Steps × leaves its last stage 2 of 5 steps: said once, in the panel's name.
+    assert result.stderr.count("warning: Steps × 0.5 leaves 1 of 3 stages") == 1
 
 
 def test_several_objects_end_with_each_ones_folder(runs: dict, workdir: Path) -> None:
