@@ -262,8 +262,7 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
     unscaled_steps = [stage["steps"] for stage in data["stages"]]
     if scale_steps != 1.0:
         for stage in data["stages"]:
-            # A steps value that is no number is left for validation to reject by name.
-            if isinstance(stage["steps"], int | float) and not isinstance(stage["steps"], bool):
+            if _is_number(stage["steps"]):
                 stage["steps"] = max(1, round(stage["steps"] * scale_steps))
         # The decay period stretches with a longer fit, which would otherwise decay the
         # learning rate to nothing (4x paper: 16 halvings), but does not shrink with a
@@ -271,11 +270,18 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
         # early costs more than fine-tuning gains (the README's evaluation: a quarter of
         # paper's steps at a quarter of its period doubled the mean Chamfer distance).
         training = data["training"]
-        training["lr_decay_every"] = round(training["lr_decay_every"] * max(1.0, scale_steps))
+        if _is_number(training["lr_decay_every"]):
+            training["lr_decay_every"] = round(training["lr_decay_every"] * max(1.0, scale_steps))
     if label:
         data["name"] = label
     scaled = schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
     return scaled, unscaled_steps
+
+
+def _is_number(value: object) -> bool:
+    """Whether scaling may multiply ``value``: what is no number is left for validation to
+    refuse by its setting's name, not to fail as an internal error."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def short_stages_warning(unscaled: Schedule, scaled: Schedule, label: str,

@@ -230,3 +230,5 @@ def test_steps_past_the_limit_are_judged_only_once_scaled():
     # A steps value that is no number is refused by name, not multiplied.
     with pytest.raises(UserError, match=r"stage 1: steps: must be a whole number \(got 'abc'\)"):
         scaled_schedule(preview, ["stages.steps=abc"], 0.5, "--scale-steps")
+    with pytest.raises(UserError, match=r"lr_decay_every: must be a whole number"):
+        scaled_schedule(preview, ["training.lr_decay_every=abc"], 2.0, "--scale-steps")
