@@ -19,6 +19,8 @@ from .fileutil import check_input_file
 if TYPE_CHECKING:
     from trimesh.resolvers import FilePathResolver
 
+    from .geometry import TriangleTree
+
 # Each format by its suffix, as a message names it.
 _FORMATS = {".obj": "an OBJ", ".ply": "a PLY", ".stl": "an STL", ".off": "an OFF",
             ".glb": "a GLB (binary glTF)", ".gltf": "a glTF"}
@@ -691,19 +693,24 @@ def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
         agrees &= np.bincount(owner[index], ~agreeing, len(judged)) == 0
         read[live] += take
         step *= 2
-    for k in np.flatnonzero(gated & against & ~agrees):
-        agrees[k] = _cavity_beside_crossing(
-            mesh, shell, judged, against, lo, hi, k, points[begins[k]:begins[k] + sizes[k]],
-            sign)
+    retried = np.flatnonzero(gated & against & ~agrees)
+    if retried.size:
+        face_order, face_starts = _grouped(shell[mesh.faces[:, 0]], count)
+        own_faces = [mesh.faces[face_order[face_starts[j]:face_starts[j + 1]]] for j in judged]
+        for k in retried:
+            agrees[k] = _cavity_beside_crossing(
+                mesh.vertices, own_faces, tree, against, lo[judged], hi[judged], k,
+                points[begins[k]:begins[k] + sizes[k]], sign)
     return (agrees != against) != turned
 
 
-def _cavity_beside_crossing(mesh: Mesh, shell: np.ndarray, judged: np.ndarray,
-                            against: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int,
-                            probes: np.ndarray, sign: float) -> bool:
-    """Whether the facing-in shell ``judged[k]``, whose probes are not all in solid, is
-    still a cavity once the other facing-in shells that cross it are left out (``sign``
-    -1 where the mesh is inside out, and "in" means against the mesh).
+def _cavity_beside_crossing(vertices: np.ndarray, own_faces: list[np.ndarray],
+                            tree: TriangleTree, against: np.ndarray, lo: np.ndarray,
+                            hi: np.ndarray, k: int, probes: np.ndarray, sign: float) -> bool:
+    """Whether the facing-in shell ``k`` of the judged ones (their faces ``own_faces``, their
+    boxes ``lo``..``hi``; ``tree`` over the whole mesh), whose ``probes`` are not all in
+    solid, is still a cavity once the other facing-in shells that cross it are left out
+    (``sign`` -1 where the mesh is inside out, and "in" means against the mesh).
 
     Two overlapping cavities each take 1 from the winding number inside the other, so
     there the sum is below 0 though the solid is all around both. A facing-in shell that
@@ -714,20 +721,21 @@ def _cavity_beside_crossing(mesh: Mesh, shell: np.ndarray, judged: np.ndarray,
     """
     from .geometry import TriangleTree
 
-    me = judged[k]
-    overlap = ((lo[judged] <= hi[me]) & (lo[me] <= hi[judged])).all(axis=1) & against
+    overlap = ((lo <= hi[k]) & (lo[k] <= hi)).all(axis=1) & against
     overlap[k] = False
-    crossing = []
-    for other in judged[overlap]:
-        faces = mesh.faces[shell[mesh.faces[:, 0]] == other]
-        held = np.abs(TriangleTree(mesh.vertices, faces).winding_number(probes)) > 0.5
+    # Left out by taking their own winding numbers off the whole mesh's: a tree over the
+    # small shells only, not another over the whole mesh for each shell retried.
+    crossing = np.zeros(len(probes))
+    crossed = False
+    for other in np.flatnonzero(overlap):
+        theirs = TriangleTree(vertices, own_faces[other]).winding_number(probes)
+        held = np.abs(theirs) > 0.5
         if held.any() and not held.all():
-            crossing.append(other)
-    if not crossing:
+            crossing += theirs
+            crossed = True
+    if not crossed:
         return False
-    kept = ~np.isin(shell[mesh.faces[:, 0]], crossing)
-    winding = TriangleTree(mesh.vertices, mesh.faces[kept]).winding_number(probes, level=0.0)
-    return bool((winding * sign > 0).all())
+    return bool(((tree.winding_number(probes, level=0.0) - crossing) * sign > 0).all())
 
 
 def _containment_probes(points: np.ndarray) -> np.ndarray:
