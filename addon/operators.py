@@ -19,7 +19,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..core.cli import EXIT_USER
-from ..core.device import usable_cpus
+from ..core.device import check_threads
 from ..core.errors import UserError
 from ..core.fileutil import (
     FIT_OUTPUTS,
@@ -194,20 +194,6 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None,
             if path is not None and path.parent.resolve() == folder:
                 raise UserError(f"{folder}: holds the fit of {owner[0]}; "
                                 f"choose another {option}")
-
-
-def check_threads(threads: int, label: str = "--threads", least: int = 1,
-                  advice: str = "") -> None:
-    """Refuse ``threads`` outside ``least``..the CPUs this process may use, as ``python -m
-    core fit --threads`` does (``label`` names the setting; ``advice`` ends the line).
-
-    A worker inherits this process's CPUs (its affinity), so it would refuse the same
-    number, but only once started, in its command line's words, with a job folder made.
-    """
-    cpus = usable_cpus()
-    if not least <= threads <= cpus:
-        raise UserError(f"{label} must be {least}..{cpus}, the CPUs this process may use "
-                        f"(got {threads}){advice}")
 
 
 def worker_threads(threads: int = -1) -> int:

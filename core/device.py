@@ -84,6 +84,17 @@ def usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
+def check_threads(threads: int, label: str = "--threads", least: int = 1,
+                  advice: str = "") -> None:
+    """Refuse ``threads`` outside ``least``..the CPUs this process may use (``label`` names
+    the setting; ``advice`` ends the line). A worker inherits this process's CPUs (its
+    affinity), so a caller that starts one can refuse the number before the worker would."""
+    cpus = usable_cpus()
+    if not least <= threads <= cpus:
+        raise UserError(f"{label} must be {least}..{cpus}, the CPUs this process may use "
+                        f"(got {threads}){advice}")
+
+
 def limit_threads(threads: int) -> None:
     """Run torch, numba and the BLAS libraries on at most ``threads`` threads each.
 
@@ -92,10 +103,7 @@ def limit_threads(threads: int) -> None:
     threads, BLAS) reads OMP_NUM_THREADS. They replace what the environment said: the option
     is the more explicit wish.
     """
-    cpus = usable_cpus()
-    if not 1 <= threads <= cpus:
-        raise UserError(f"--threads must be 1..{cpus}, the CPUs this process may use "
-                        f"(got {threads})")
+    check_threads(threads)
     for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[name] = str(threads)
     # A caller in this process may have loaded them already; their pools are made by now.
