@@ -825,13 +825,14 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
                   if half <= COORDINATE_LIMIT else "scale the mesh down")
         raise UserError(f"{name}: coordinates reach {reach:.3g}, beyond the "
                         f"±{COORDINATE_LIMIT:.0e} a fit can compute with; {advice}")
-    extent = float(np.ptp(points, axis=0).max())
+    span = np.ptp(points, axis=0)
+    extent = float(span.max())
     if extent == 0.0:
         raise UserError(f"{name}: all vertices are at one point")
     if extent < MIN_EXTENT:
         raise UserError(f"{name}: the mesh is only {extent:.3g} across, below the "
                         f"{MIN_EXTENT:.0e} a fit can compute with; scale it up")
-    size = float(np.linalg.norm(np.ptp(points, axis=0)))
+    size = float(np.linalg.norm(span))
     tri = vertices[faces]
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     keep = area2 > (1e-12 * size) ** 2

@@ -23,6 +23,11 @@ _FLOAT32_TOLERANCE = 1e-6
 _COORDINATE_TYPES = {"float": "<f4", "double": "<f8"}
 
 
+# A face as write_ply writes it and read_ply's fast path reads it: a count of 3, then the
+# three corners.
+_FACE_RECORD = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
+
+
 def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Write a binary little-endian PLY atomically (a reader never sees half a file)."""
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -36,7 +41,7 @@ def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) 
         f"element face {len(faces)}\n"
         "property list uchar int vertex_indices\nend_header\n"
     ).encode("ascii")
-    face_records = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face_records = np.empty(len(faces), dtype=_FACE_RECORD)
     face_records["n"] = 3
     face_records["v"] = faces
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
@@ -157,10 +162,9 @@ def _own_layout(data: bytes, form: str, elements: list[_Element], start: int
         return None
     kind = "<" + kinds.pop()
     vertex_bytes = vertex.count * 3 * np.dtype(kind).itemsize
-    record = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
-    if len(data) != start + vertex_bytes + face.count * record.itemsize:
+    if len(data) != start + vertex_bytes + face.count * _FACE_RECORD.itemsize:
         return None
-    faces = np.frombuffer(data, record, face.count, start + vertex_bytes)
+    faces = np.frombuffer(data, _FACE_RECORD, face.count, start + vertex_bytes)
     if not (faces["n"] == 3).all():
         return None
     vertices = np.frombuffer(data, kind, vertex.count * 3, start).reshape(-1, 3)
