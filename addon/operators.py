@@ -468,10 +468,8 @@ class _JobOperator:
         if context.window is None:
             return {"FINISHED"}
         if self._timer is None:  # not modal yet (a Fit that waited for the check is)
-            wm = context.window_manager
             # Only to notice the end and report it; the work is done by jobs.tick.
-            self._timer = wm.event_timer_add(0.5, window=context.window)
-            wm.modal_handler_add(self)
+            self.begin_modal(context, 0.5)
         return {"RUNNING_MODAL"}
 
     def outcome(self, key: str) -> set[str]:
@@ -503,6 +501,12 @@ class _JobOperator:
     def cancel(self, context: bpy.types.Context) -> None:
         """Blender ends the modal itself (a file loaded, the window closed)."""
         self.end_modal(context)
+
+    def begin_modal(self, context: bpy.types.Context, seconds: float) -> None:
+        """Go modal, woken by a timer every ``seconds``."""
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(seconds, window=context.window)
+        wm.modal_handler_add(self)
 
     def end_modal(self, context: bpy.types.Context) -> None:
         context.window_manager.event_timer_remove(self._timer)
@@ -604,9 +608,7 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             return self.execute(context)
         self._source_uid = context.active_object.session_uid
         waiting_fits.add(self._source_uid)
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(CHECK_WAIT_SECONDS, window=context.window)
-        wm.modal_handler_add(self)
+        self.begin_modal(context, CHECK_WAIT_SECONDS)
         context.workspace.status_text_set(waiting_line(awaited))
         return {"RUNNING_MODAL"}
 
