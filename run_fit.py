@@ -615,9 +615,11 @@ class Session:
                 if item is None:
                     raise ScriptError(message) from None
                 # A worker that died mid-fit has its report.json marked failed by the
-                # operator (core.fileutil.mark_failed), for a farm reading the file.
+                # operator (core.fileutil.mark_ended), for a farm reading the file.
                 raise FitFailed(message) from None
         if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
+            # A worker that had to be killed for it has its report.json marked cancelled by
+            # the operator too.
             raise FitCancelled
         item = self.properties.progress(key)
         if finished.get("no_surface") and item is not None and not item.error:

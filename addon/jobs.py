@@ -129,7 +129,8 @@ class Job:
         self.stop()
 
     def stop(self) -> None:
-        """Ask the worker to stop, then insist; returns when it has exited."""
+        """Ask the worker to stop, then insist; returns when it has exited. One killed
+        here records no end of its own: ``on_exit`` sees to its files."""
         process = self.process
         if process.poll() is None:
             try:

@@ -32,7 +32,7 @@ from ..core.fileutil import (
     folder_name,
     hold_folder,
     is_fit_output,
-    mark_failed,
+    mark_ended,
     remove_if_empty,
     remove_temporaries,
 )
@@ -416,9 +416,14 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
     def on_exit(job: jobs.Job) -> None:
         clear_temporaries(log_path.parent, writes)
         error = run.error or job.error  # the panel's (run.close's) one line
-        if error and not job.cancelled and "report.json" in writes:
-            # A worker that died without recording its end left its report running.
-            mark_failed(log_path.parent, error)
+        if "report.json" in writes:
+            # A worker that ended without recording it (it died, or ignored a cancel until
+            # jobs.Job.stop killed it) left its report running: it gets the end the panel
+            # shows, in the status the worker writes itself.
+            if job.cancelled:
+                mark_ended(log_path.parent, "cancelled")
+            elif error:
+                mark_ended(log_path.parent, "failed", error)
         if (isinstance(run, results.FitRun) and job.error and not job.cancelled
                 and not run.error and job.process.returncode != EXIT_USER):
             # It crashed or was killed rather than refusing the input (its error event,

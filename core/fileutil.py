@@ -259,22 +259,29 @@ def fit_status(folder: Path) -> str | None:
     return INTERRUPTED if status == "running" and not held else status
 
 
-def mark_failed(folder: Path, error: str) -> None:
-    """Record in ``folder``'s report.json that its fit failed with ``error``, where the report
-    still says running: for the caller that saw the fit's process die without writing its
-    end (kill -9, the out-of-memory killer, a crash), so that whoever reads the file (a farm,
-    a script) does not wait for it.
+def mark_ended(folder: Path, status: str, error: str | None = None) -> None:
+    """Record in ``folder``'s report.json that its fit ended with ``status``, as the fit
+    itself would have: "failed" with ``error``, or "cancelled"; where the report still says
+    running. For the caller that saw the fit's process end without writing its end (kill -9,
+    the out-of-memory killer, a crash, or a cancel it ignored until it was killed), so that
+    whoever reads the file (a farm, a script) does not wait for it.
 
     Only while holding the folder, and only over a report still running: a fit that took
     the folder meanwhile writes there now, and a report the fit ended itself is its own word.
     """
+    end = {"status": status} if error is None else {"status": status, "error": error}
     try:
         with hold_folder(folder):
             report = read_report(folder)
             if report is not None and report.get("status") == "running":
-                write_json(folder / "report.json", report | {"status": "failed", "error": error})
+                write_json(folder / "report.json", report | end)
     except (UserError, OSError):
         pass  # held by another fit, or gone: not the caller's to mark
+
+
+def mark_failed(folder: Path, error: str) -> None:
+    """:func:`mark_ended` for a fit that failed with ``error``."""
+    mark_ended(folder, "failed", error)
 
 
 def check_extract_target(out: Path, model: Path) -> None:
