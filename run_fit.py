@@ -577,6 +577,9 @@ class Session:
         self.source = module("addon.source")
         self.jobs = module("addon.jobs")
         self.operators = module("addon.operators")
+        # Where Fit warns of stages scaled too short, a factor run_fit gave it is its
+        # --scale-steps; the scene's Steps × keeps the panel's name.
+        self.operators.steps_scale_option = "--scale-steps"
         self.contact_sheet = module("addon.contact_sheet")
 
     def fit(self, obj: bpy.types.Object, options: dict[str, object],
@@ -622,11 +625,13 @@ class Session:
             # the operator too.
             raise FitCancelled
         item = self.properties.progress(key)
-        if finished.get("no_surface") and item is not None and not item.error:
+        run = self.results.ended_run(key)
+        outcome = run.outcome if run is not None else None
+        if outcome is self.results.Outcome.NO_SURFACE:
             # As `python -m core fit`: a run checked by its exit status must not take a fit
             # without a final mesh for a result, so nothing is saved or rendered after it.
             raise FitFailed(self.results.no_surface_message(name, finished, "--resolution"))
-        if item is None or item.status != "Finished":
+        if outcome is not self.results.Outcome.FINISHED:
             raise FitFailed(f"{name}: {item.status if item else 'did not run'}")
         ref = self.results.source_of(obj)
         final = self.results.final_object(*ref)
@@ -634,9 +639,11 @@ class Session:
         collection = self.results.result_collection(*ref)
         report = self.results.stored_path(final, self.results.REPORT_KEY) if final else None
         where = report.parent if report else output_dir
+        replaced = run.replaced_note()
         print(f"{name}: {len(stages)} stage objects"
               f"{' + final' if final else ''} in collection "
-              f"'{collection.name if collection else ''}'; job folder {where}", flush=True)
+              f"'{collection.name if collection else ''}'; job folder {where}"
+              f"{f'; {replaced}' if replaced else ''}", flush=True)
 
 
 def save_blend(path: Path) -> None:

@@ -40,10 +40,12 @@ from ..core.mesh import Mesh
 from ..core.ply import write_ply
 from ..core.schedule import (
     MAX_RESOLUTION,
+    Schedule,
     apply_overrides,
     check_resolution,
     check_scale_steps,
     replace_settings,
+    scaled_schedule,
 )
 from . import deps, jobs, presets, properties, results
 from .source import refusal, source_mesh
@@ -52,6 +54,11 @@ from .source import refusal, source_mesh
 OUTPUT_FOLDER = "Output Folder"
 # The scene's setting that a fit without an Output Folder writes under (properties).
 FITS_FOLDER = "Fits Folder"
+# The scene's factor of every stage's steps, as the panel names it (properties).
+STEPS_SCALE = "Steps ×"
+# What names a factor the caller gives Fit (its steps_scale) in the warning of stages scaled
+# too short: the operator's own name, the panel's; run_fit.py puts its option there.
+steps_scale_option = STEPS_SCALE
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
 # What a fit's job folder holds before its worker writes anything.
 INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
@@ -232,6 +239,7 @@ class FitPlan:
 
     preset: str
     steps_scale: float
+    schedule: Schedule  # the preset's, its steps times steps_scale
     stage_resolution: int
     resolution: int
     device: str
@@ -244,6 +252,9 @@ class FitPlan:
     overwrite: bool = False
     option: str = OUTPUT_FOLDER
     threads: int = 0  # the worker's --threads; 0: not limited
+    # The warning of the stages steps_scale leaves too short to train (None: none), naming
+    # the setting or option it came from.
+    short_steps: str | None = None
 
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
@@ -274,11 +285,12 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     if not status.ok:
         raise UserError(status.problem)
     loaded = presets.load(preset or settings.preset)
+    scaled_by = steps_scale_option if steps_scale else STEPS_SCALE
     steps_scale = properties.as_typed(steps_scale or settings.steps_scale)
-    check_scale_steps("Steps ×", steps_scale)
-    # Scaled as the worker will (its --scale-steps): a stage scaled past the step limit is
-    # refused here, before anything is made.
-    schedule = apply_overrides(loaded, [], steps_scale)
+    check_scale_steps(STEPS_SCALE, steps_scale)
+    # Scaled here, and the worker given the steps scaled (scaled_steps_argv): a stage scaled
+    # past the step limit is refused before anything is made.
+    schedule, short_steps = scaled_schedule(loaded, [], steps_scale, scaled_by)
     if preset:
         stage_resolution = schedule.extraction.resolution
         resolution = resolution or schedule.extraction.final_resolution
@@ -297,9 +309,22 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     if device == "CUDA" and not deps.has_cuda(python, wait=True):
         raise UserError(f"Device is CUDA, but the torch of {python.executable} sees no CUDA "
                         "device; set Device to CPU or Auto")
-    return FitPlan(loaded.source, steps_scale, stage_resolution, resolution, device,
+    return FitPlan(loaded.source, steps_scale, schedule, stage_resolution, resolution, device,
                    settings.seed if seed < 0 else seed, mesh, folder, content, overwrite,
-                   option, threads)
+                   option, threads, short_steps)
+
+
+def scaled_steps_argv(plan: FitPlan) -> list[str]:
+    """The worker's options that give it ``plan``'s steps, scaled already.
+
+    As --set rather than its --scale-steps, which would warn of stages scaled too short in
+    the command line's words: Fit says that itself, naming the setting (FitPlan.short_steps).
+    """
+    if plan.steps_scale == 1.0:
+        return []
+    return [*(f"--set=stages.{k}.steps={stage.steps}"
+              for k, stage in enumerate(plan.schedule.stages, 1)),
+            f"--set=training.lr_decay_every={plan.schedule.training.lr_decay_every}"]
 
 
 def fit_device(context: bpy.types.Context, device: str) -> str:
@@ -354,7 +379,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             # (and anything else check_output_folder let through).
             python.executable, "-m", "core", "fit", str(mesh_path), f"--out={folder}",
             "--events", "--overwrite", f"--mesh-name={source.name}",
-            f"--preset={plan.preset}", f"--scale-steps={plan.steps_scale}",
+            f"--preset={plan.preset}", *scaled_steps_argv(plan),
             f"--device={plan.device.lower()}",
             f"--seed={plan.seed}", f"--resolution={plan.resolution}",
             f"--stage-resolution={plan.stage_resolution}", *threads_argv(plan.threads),
@@ -363,6 +388,8 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
         # made for this fit alone goes if nothing comes of it.
         run = results.FitRun(source, context.scene, context.scene.curriculum_sdf.layout,
                              plan.mesh.vertices, job_folder=folder if plan.folder is None else None)
+        if plan.short_steps:  # as the worker's own warnings: shown while it trains, and after
+            run.apply({"event": "warning", "message": plan.short_steps})
         return _spawn(run.key, argv, python, folder / WORKER_LOG, run, FIT_OUTPUTS, lock,
                       held.close)
 
@@ -381,6 +408,11 @@ def start_reextract(final: bpy.types.Object, resolution: int, threads: int = -1)
     if model is None or not model.is_file():
         raise UserError(f"{final.name}: its model file is missing "
                         f"({model or 'no path stored'})")
+    if results.replaced_model(final, model):
+        # A refit into the same folder, and then an undo or an older saved version of the
+        # file: the folder's model.pt is that refit's, a field of another shape.
+        raise UserError(f"{final.name}: its model {model.name} was replaced by a later fit "
+                        f"into {model.parent}; fit again to re-extract")
     # Absolute: the worker runs in another folder, and a path starting with "-" would read
     # as an option.
     model = Path(os.path.abspath(model))
@@ -490,7 +522,9 @@ class _JobOperator:
             self.report({"WARNING"}, item.warning)
         else:
             self.report({"INFO"}, f"{item.label}: {item.status}")
-        return {"CANCELLED"} if item.status == "Cancelled" else {"FINISHED"}
+        run = results.ended_run(key)
+        cancelled = run is not None and run.outcome is results.Outcome.CANCELLED
+        return {"CANCELLED"} if cancelled else {"FINISHED"}
 
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
         job = jobs.get(self._key)

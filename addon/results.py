@@ -25,6 +25,8 @@ world matrix holds (shear) is baked into its mesh: see place.
 
 from __future__ import annotations
 
+import enum
+import hashlib
 import json
 import os
 import re
@@ -72,6 +74,11 @@ NAME_KEY = "curriculum_sdf_name"
 DELIVERED_KEY = "curriculum_sdf_delivered"
 # Keys holding file paths: relative to the .blend in a saved file (see _paths_for_save).
 PATH_KEYS = (MODEL_KEY, REPORT_KEY)
+# On a final object: the SHA-256 of the model.pt its fit wrote, taken as the fit finished.
+# A later fit into the same folder (an Output or Fits Folder used again) rewrites that file,
+# and an undo or an older saved .blend brings back a final it is no longer the model of:
+# Re-extract compares the file with it. Finals of earlier versions have none.
+MODEL_DIGEST_KEY = "curriculum_sdf_model_sha256"
 # What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
 METRIC_KEYS = ("chamfer_x1e3",)
 # Only where the source's world matrix has a part an object's transform cannot hold (shear):
@@ -560,7 +567,9 @@ class FitRun:
         self.notes: list[str] = []  # the worker's warnings (parts too thin for the grid)
         self.finished = False
         self.cancelled = False
+        self.outcome: Outcome | None = None  # once it has ended (close)
         _runs[self.key] = self
+        _ended.pop(self.key, None)
         item = properties.progress(self.key, create=True)
         item.label = source.name
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
@@ -619,9 +628,12 @@ class FitRun:
                 # The last stage's settings, with the final mesh's own resolution and metrics.
                 last = self.stages[max(self.stages)] if self.stages else {}
                 info = {**last, **event.get("final", {})}
-                self._import(None, event["final_mesh"], info, {
-                    "resolution": info["resolution"], MODEL_KEY: event["model"],
-                    REPORT_KEY: event["report"]})
+                extra = {"resolution": info["resolution"], MODEL_KEY: event["model"],
+                         REPORT_KEY: event["report"]}
+                digest = model_digest(event["model"])
+                if digest is not None:  # else Re-extract finds it missing
+                    extra[MODEL_DIGEST_KEY] = digest
+                self._import(None, event["final_mesh"], info, extra)
         elif kind == "warning":  # shown while it trains: the fit may be worth stopping
             self.notes.append(event["message"])
             item.warning = "; ".join(self.notes)
@@ -639,21 +651,22 @@ class FitRun:
         """The worker has exited: leave a one-line outcome in the progress entry, make what
         the fit did one undo step, and remove its own job folder if nothing came of it."""
         _runs.pop(self.key, None)
+        _ended[self.key] = self
         item = properties.progress(self.key, create=True)
         item.running = False
-        item.warning = ""
         if cancelled or self.cancelled:
-            item.status, item.error = "Cancelled", ""
+            self.outcome = Outcome.CANCELLED
         elif self.error or error:
-            item.status, item.error = "Failed", self.error or error
+            self.outcome = Outcome.FAILED
         elif self.warning:
-            item.status, item.error = "Finished without a final surface", ""
-            item.warning = self.warning
+            self.outcome = Outcome.NO_SURFACE
         else:
-            item.status, item.error = "Finished" if self.finished else "Stopped", ""
+            self.outcome = Outcome.FINISHED if self.finished else Outcome.STOPPED
+        item.status = self.outcome.value
+        item.error = (self.error or error) if self.outcome is Outcome.FAILED else ""
+        item.warning = self.warning if self.outcome is Outcome.NO_SURFACE else ""
         if self.replaced:
-            count = len(self.replaced)
-            item.status += f"; replaced {count} earlier result{'s' if count > 1 else ''}"
+            item.status += f"; {self.replaced_note()}"
         notes = list(self.notes)
         if self.kept:
             notes.append(f"{', '.join(self.kept)} stayed as your own (in Edit Mode when this "
@@ -668,6 +681,11 @@ class FitRun:
             push_undo(f"fit of {self.ref[0]}")
         if self.job_folder is not None and not (self.imported or self.finished):
             discard_job_folder(self.job_folder)
+
+    def replaced_note(self) -> str:
+        """How many earlier results this run replaced, as its status says it; "" for none."""
+        count = len(self.replaced)
+        return f"replaced {count} earlier result{'s' if count > 1 else ''}" if count else ""
 
     def restore(self) -> None:
         """After an undo or redo while the worker runs: the objects of this fit that the
@@ -769,7 +787,7 @@ class FitRun:
                     if o.get(RUN_KEY) != self.run_id]:
             path = stored_path(old, MODEL_KEY)
             if path is not None and path.resolve() == replaced:
-                for key in PATH_KEYS:
+                for key in (*PATH_KEYS, MODEL_DIGEST_KEY):
                     old.pop(key, None)
                 self.changed = True
 
@@ -828,6 +846,26 @@ def no_surface_message(name: str, finished: dict[str, Any], option: str = "Final
 # The runs whose worker is running, by job key: a result whose source was deleted still
 # finds the job making it (job_key).
 _runs: dict[str, FitRun | ExtractRun] = {}
+# The run of each job key that ended last, until the next one starts.
+_ended: dict[str, FitRun | ExtractRun] = {}
+
+
+class Outcome(enum.Enum):
+    """How a run ended: what callers (the operators, run_fit.py) decide by, where the
+    progress entry's status is a line for people that carries notes ("Finished; replaced 3
+    earlier results"). Each value is a fit's status line."""
+
+    FINISHED = "Finished"
+    NO_SURFACE = "Finished without a final surface"
+    CANCELLED = "Cancelled"
+    FAILED = "Failed"
+    STOPPED = "Stopped"  # the worker exited without saying how
+
+
+def ended_run(key: str) -> FitRun | ExtractRun | None:
+    """The last run of job ``key`` to end, with its ``outcome``; None while one runs, or
+    where none has."""
+    return _ended.get(key)
 
 
 def push_undo(what: str) -> None:
@@ -844,7 +882,7 @@ def unmark(obj: bpy.types.Object) -> None:
     """Make a result object an ordinary one: no fit finds, replaces or re-extracts it."""
     _forget_marks()
     for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, SOURCE_OBJECT_KEY, RUN_KEY, STAGE_KEY,
-                FINAL_KEY, MESH_MATRIX_KEY, NAME_KEY, *PATH_KEYS):
+                FINAL_KEY, MESH_MATRIX_KEY, NAME_KEY, MODEL_DIGEST_KEY, *PATH_KEYS):
         obj.pop(key, None)
 
 
@@ -897,6 +935,24 @@ def stored_path(obj: bpy.types.Object, key: str) -> Path | None:
     """A path kept on a result object; a relative one ("//…") is to the open .blend."""
     value = obj.get(key)
     return Path(bpy.path.abspath(value)) if isinstance(value, str) and value else None
+
+
+def model_digest(path: str | Path) -> str | None:
+    """The SHA-256 of the file ``path`` (MODEL_DIGEST_KEY); None where it cannot be read.
+    Of the contents, not the size or time: a refit rewrites a model of the same size, and
+    a copied folder keeps its models."""
+    try:
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+    except OSError:
+        return None
+
+
+def replaced_model(final: bpy.types.Object, model: Path) -> bool:
+    """Whether ``model``, the file ``final`` names as its model, is no longer the one its
+    fit wrote. A final without the record (an earlier version's) is taken at its word."""
+    recorded = final.get(MODEL_DIGEST_KEY)
+    return isinstance(recorded, str) and model_digest(model) != recorded
 
 
 # (object name, key, absolute path) of the values _paths_for_save changed, to put back.
@@ -1096,7 +1152,9 @@ class ExtractRun:
         self.out = out
         self.resolution = resolution
         self.error = ""
+        self.outcome: Outcome | None = None  # once it has ended (close)
         _runs[self.key] = self
+        _ended.pop(self.key, None)
         item = properties.progress(self.key, create=True)
         item.label = self.ref[0]
         item.kind, item.running, item.error, item.warning = "extract", True, "", ""
@@ -1114,9 +1172,11 @@ class ExtractRun:
 
     def close(self, error: str, cancelled: bool) -> None:
         _runs.pop(self.key, None)
+        _ended[self.key] = self
         item = properties.progress(self.key, create=True)
         item.running = False
         obj = find_by_uid(self.uid, self.seen)
+        self.outcome = Outcome.FAILED
         if not (cancelled or self.error or error) and obj is not None and obj.mode == "EDIT":
             # It entered Edit Mode while the worker ran: leaving it would write the old mesh
             # back over the new one, under the new resolution's label.
@@ -1127,8 +1187,10 @@ class ExtractRun:
         elif not (cancelled or self.error or error) and obj is not None and self.out.is_file():
             replace_mesh(obj, self.out, self.resolution)
             push_undo(f"{obj.name} at {self.resolution}³")
+            self.outcome = Outcome.FINISHED
             item.status, item.error = f"Re-extracted at {self.resolution}³", ""
         elif cancelled:
+            self.outcome = Outcome.CANCELLED
             item.status, item.error = "Cancelled", ""
         else:
             self.error = self.error or error or f"{self.object_name} is gone"
