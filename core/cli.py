@@ -192,9 +192,15 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         raise UserError(f"--points must be 100..{MAX_SAMPLES} (got {args.points})")
     check_output_file(Path(args.out), ".npz", Path(args.mesh), overwrite=args.overwrite)
     mesh = load_input(args.mesh)
+    # Only now, after every check a typo can fail, and outside the time reported: the fit's
+    # own check comes with torch, which its module imports.
+    from .pipeline import check_encloses_volume
+
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
     t0 = time.perf_counter()
     samples = sample_sdf(mesh, settings, args.seed)
+    # As fit refuses it: the samples of a mesh with no inside are no SDF to train on.
+    check_encloses_volume(samples, args.mesh)
     save_samples(args.out, samples)
     print(f"{len(samples.sdf):,} samples in {time.perf_counter() - t0:.2f}s → {args.out}",
           file=sys.stderr)
@@ -248,7 +254,7 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
 
 
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    from .schedule import list_presets, schedule_to_dict, user_preset_dir
+    from .schedule import builtin_preset_names, list_presets, schedule_to_dict, user_preset_dir
 
     if args.action == "show":
         # As a fit with the same options would run it.
@@ -259,7 +265,11 @@ def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         if args.json:
             print(json.dumps(data, indent=2))
         else:
-            print(f"{data['name']}: {data['description']}")
+            named = data["name"]
+            if schedule.file is not None and named in builtin_preset_names():
+                # A file is named by its stem: a copy of paper.toml is "paper" too.
+                named += f" ({schedule.file})"
+            print(f"{named}: {data['description']}")
             print("stage  steps  layers  fade-in  epsilon  lambda")
             for k, stage in enumerate(data["stages"], 1):
                 print(f"{k:>5}  {stage['steps']:>5}  {stage['layers']:>6}  "

@@ -37,6 +37,7 @@ from .fileutil import (
 )
 from .schedule import (
     Schedule,
+    builtin_preset_names,
     load_preset,
     scaled_schedule,
     schedule_to_dict,
@@ -99,7 +100,8 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
                    scale_steps: float) -> list[Variant]:
     """``--presets a,b`` plus ``--variant LABEL=PRESET[:key=value...]``, with shared overrides.
 
-    A ``--presets`` entry is labelled by its preset's name, its file's stem.
+    A ``--presets`` entry is labelled by its preset's name, its file's stem; a preset file's
+    label is numbered where that is a built-in's or an earlier entry's (``paper-2``).
     """
     out = []
 
@@ -107,10 +109,20 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         out.append(Variant(label, *scaled_schedule(schedule, own, scale_steps, "--scale-steps",
                                                    label)))
 
-    for entry in filter(None, (p.strip() for p in presets.split(","))):
-        schedule = load_preset(entry)
+    entries = [(entry, load_preset(entry))
+               for entry in filter(None, (p.strip() for p in presets.split(",")))]
+    check_distinct_preset_files(entries)
+    builtins = {folder_key(name) for name in builtin_preset_names()}
+    for entry, schedule in entries:
+        label, n = schedule.name, 1
+        # A copy of paper.toml, edited, must not read as the built-in paper in the results,
+        # nor two files mine.toml as one variant.
+        while schedule.file is not None and folder_key(label) in (
+                builtins | {folder_key(v.label) for v in out}):
+            n += 1
+            label = f"{schedule.name}-{n}"
         hint = f" (give it one with --variant LABEL={entry})"
-        add(_check_label(schedule.name, f"--presets {entry!r}{hint}"), schedule, overrides)
+        add(_check_label(label, f"--presets {entry!r}{hint}"), schedule, overrides)
     for text in variants:
         label, sep, spec = text.partition("=")
         label = label.strip()
@@ -131,6 +143,19 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
     if not out:
         raise UserError("nothing to evaluate: give --presets or --variant")
     return out
+
+
+def check_distinct_preset_files(entries: list[tuple[str, Schedule]]) -> None:
+    """Each preset file once among the ``--presets`` (entry, preset) pairs: its label would
+    be numbered, and the one file fitted twice. A built-in twice is one label twice."""
+    files = [(entry, schedule.file) for entry, schedule in entries if schedule.file is not None]
+    for i, (entry, file) in enumerate(files):
+        for earlier, other in files[:i]:
+            if os.path.samefile(file, other):
+                raise UserError(f"preset {entry!r} is named twice; name each preset once"
+                                if entry == earlier else
+                                f"presets {earlier!r} and {entry!r} are the same file (a link?); "
+                                "name each preset once")
 
 
 def _mesh_labels(specs: list[str]) -> list[str]:
@@ -299,6 +324,8 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                     del samples[done]
         results = summarize(fits, [v.label for v in variants], list(meshes), seeds, baseline)
         results["schedules"] = {v.label: schedule_to_dict(v.schedule) for v in variants}
+        # A label is a name: which file each came from (null: a built-in) says what it is.
+        results["preset_files"] = {v.label: v.schedule.file for v in variants}
         write_json(out_dir / "results.json", results)
         with atomic_path(out_dir / "results.md") as tmp:
             Path(tmp).write_text(markdown_table(results), encoding="utf-8")
@@ -386,6 +413,7 @@ def markdown_table(results: dict) -> str:
     # No baseline among the variants, no column of dashes against it.
     lines = [f"Meshes: {', '.join(results['meshes'])}; seeds per fit: {results['seeds']}.",
              "Final meshes; Chamfer ×10³ (lower is better), EMD, mesh accuracy ×10¹.", "",
+             *_preset_files_line(results),
              "| Variant | Meshes | CD mean | CD median | EMD mean | Accuracy mean |"
              + (f" CD vs {base} |" if base else ""),
              "|---|---:|---:|---:|---:|---:|" + ("---:|" if base else "")]
@@ -416,6 +444,15 @@ def markdown_table(results: dict) -> str:
             missing = f" ({e['no_surface']} without surface)" if e["no_surface"] else ""
             lines.append(f"| {mesh} | {variant}{missing} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _preset_files_line(results: dict) -> list[str]:
+    """The line of results.md that names the files of variants from preset files, if any."""
+    files = {label: file for label, file in results.get("preset_files", {}).items() if file}
+    if not files:
+        return []
+    return ["Variants from preset files: "
+            + "; ".join(f"{label}: {file}" for label, file in files.items()) + ".", ""]
 
 
 def plot_results(results: dict, out_dir: Path) -> list[Path]:

@@ -89,6 +89,9 @@ class Schedule:
     extraction: ExtractionSettings = field(default_factory=ExtractionSettings)
     description: str = ""
     source: str = ""
+    # The preset file it was loaded from; None for a built-in. A file is named by its stem,
+    # so a copy of paper.toml is "paper" too: this is what tells the two apart.
+    file: str | None = None
 
     @property
     def total_steps(self) -> int:
@@ -112,25 +115,31 @@ def user_preset_dir() -> Path | None:
     return Path(value) if value else None
 
 
+def builtin_preset_names() -> set[str]:
+    return {path.stem for path in BUILTIN_DIR.glob("*.toml") if path.is_file()}
+
+
 def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, Any]]:
     """Built-in presets, then user presets: name, path, description, builtin, usable (False
-    for a user file that a built-in of the same name hides)."""
+    for a user file that a built-in of the same name hides), valid (False for a file that
+    does not load; its description says why)."""
     found = []
     user = Path(user_dir) if user_dir else user_preset_dir()
+    builtin_names = builtin_preset_names()
     for folder, builtin in ((BUILTIN_DIR, True), (user, False)):
         if folder is None or not folder.is_dir():
             continue
-        builtin_names = {p["name"] for p in found}
         for path in sorted(p for p in folder.glob("*.toml") if p.is_file()):
+            valid = True
             try:
                 description = load_preset(path).description
             except UserError as exc:
-                description = f"(invalid: {exc})"
+                description, valid = f"(invalid: {exc})", False
             usable = builtin or path.stem not in builtin_names
             if not usable:
                 description = f"(ignored: a built-in preset has this name; rename {path.name})"
             found.append({"name": path.stem, "path": str(path), "description": description,
-                          "builtin": builtin, "usable": usable})
+                          "builtin": builtin, "usable": usable, "valid": valid})
     return found
 
 
@@ -151,8 +160,13 @@ def resolve_preset_path(name_or_path: str | os.PathLike,
     for folder in (BUILTIN_DIR, user):
         if folder is not None and (folder / f"{text}.toml").is_file():
             return folder / f"{text}.toml"
-    names = ", ".join(p["name"] for p in list_presets(user_dir) if p["usable"])
-    raise UserError(f"unknown preset {text!r} (available: {names})")
+    listed = [p for p in list_presets(user_dir) if p["usable"]]
+    names = ", ".join(p["name"] for p in listed if p["valid"])
+    # Marked as `presets` lists them: a file that does not load is no choice, but it is
+    # there, and may be the one meant.
+    invalid = ", ".join(p["name"] for p in listed if not p["valid"])
+    also = f"; invalid: {invalid} (python -m core presets says why)" if invalid else ""
+    raise UserError(f"unknown preset {text!r} (available: {names}{also})")
 
 
 def load_preset(name_or_path: str | os.PathLike,
@@ -166,12 +180,17 @@ def load_preset(name_or_path: str | os.PathLike,
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
     # Named by its file, as it is found and listed: a copy of paper.toml that still says
-    # name = "paper" inside must not report itself as the built-in.
-    return schedule_from_dict({**data, "name": path.stem}, source=str(path))
+    # name = "paper" inside must not report itself as the built-in. One in another folder
+    # is "paper" by its file name alone, so its file goes with it.
+    builtin = path.parent.samefile(BUILTIN_DIR)
+    return schedule_from_dict({**data, "name": path.stem}, source=str(path),
+                              file=None if builtin else str(path.resolve()))
 
 
-def schedule_from_dict(data: dict[str, Any], source: str = "preset") -> Schedule:
-    """Build and validate a Schedule from parsed TOML (or the JSON of ``schedule_to_dict``)."""
+def schedule_from_dict(data: dict[str, Any], source: str = "preset",
+                       file: str | None = None) -> Schedule:
+    """Build and validate a Schedule from parsed TOML (or the JSON of ``schedule_to_dict``);
+    ``file``: the preset file it came from, None for a built-in (``Schedule.file``)."""
     where = source
     allowed = {"name", "description", "stages", *_SECTIONS}
     _reject_unknown(data, allowed, where)
@@ -186,7 +205,7 @@ def schedule_from_dict(data: dict[str, Any], source: str = "preset") -> Schedule
         raise UserError(f"{where}: needs at least one [[stages]] table")
     stages = tuple(_stage(raw, f"{where}: stage {k}") for k, raw in enumerate(raw_stages, 1))
     schedule = Schedule(name=name, stages=stages, description=description, source=source,
-                        **sections)
+                        file=file, **sections)
     _validate(schedule, where)
     return schedule
 
@@ -208,7 +227,7 @@ def replace_settings(schedule: Schedule, section: str, **changes: Any) -> Schedu
     """A copy with some settings of one section changed, validated like a file."""
     data = schedule_to_dict(schedule)
     data[section].update(changes)
-    return schedule_from_dict(data, source=schedule.source or schedule.name)
+    return schedule_from_dict(data, source=schedule.source or schedule.name, file=schedule.file)
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -274,7 +293,8 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
             training["lr_decay_every"] = round(training["lr_decay_every"] * max(1.0, scale_steps))
     if label:
         data["name"] = label
-    scaled = schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)")
+    scaled = schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)",
+                                file=schedule.file)
     return scaled, unscaled_steps
 
 
