@@ -184,7 +184,7 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     import time
 
     from .fileutil import check_output_file
-    from .samples import sample_sdf, save_samples
+    from .samples import check_encloses_volume, sample_sdf, save_samples
     from .schedule import MAX_SAMPLES, SamplingSettings, check_seed
 
     check_seed("--seed", args.seed)
@@ -192,10 +192,6 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         raise UserError(f"--points must be 100..{MAX_SAMPLES} (got {args.points})")
     check_output_file(Path(args.out), ".npz", Path(args.mesh), overwrite=args.overwrite)
     mesh = load_input(args.mesh)
-    # Only now, after every check a typo can fail, and outside the time reported: the fit's
-    # own check comes with torch, which its module imports.
-    from .pipeline import check_encloses_volume
-
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
     t0 = time.perf_counter()
     samples = sample_sdf(mesh, settings, args.seed)

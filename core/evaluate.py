@@ -258,8 +258,8 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     meshes = {label: load_input(spec) for label, spec in specs.items()}
 
     from .device import resolve_device
-    from .pipeline import check_encloses_volume, run_fit
-    from .samples import sample_sdf
+    from .pipeline import run_fit
+    from .samples import check_encloses_volume, sample_sdf
 
     # A second evaluation into OUT would remove the fits this one makes. An existing OUT
     # is held before its fits are read or anything is sampled, so that one is refused at

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .device import resolve_device, thread_counts
-from .errors import UserError, is_stop
+from .errors import is_stop
 from .extraction import Surface, extract_surface
 from .fileutil import (
     FINAL_MESH,
@@ -37,7 +37,7 @@ from .mesh import FLAT_RATIO, Mesh, thin_parts
 from .metrics import surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
-from .samples import Normalization, SampleSet, sample_sdf
+from .samples import Normalization, SampleSet, check_encloses_volume, sample_sdf
 from .schedule import Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 from .version import version
@@ -82,6 +82,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     device = str(resolve_device(device))  # "auto" made concrete for the events and report
 
     report: dict = {"status": "running", "version": version(), "preset": schedule.name,
+                    "preset_file": schedule.file,
                     "device": device, "precision": None, "threads": None,
                     "seed": seed, "samples": None, "sampling_seconds": None,
                     "total_seconds": None, "schedule": schedule_to_dict(schedule), "stages": [],
@@ -176,15 +177,6 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             except OSError:
                 pass  # the folder itself may be what failed; the original error matters more
             raise
-
-
-def check_encloses_volume(samples: SampleSet, mesh_name: str) -> None:
-    """A surface with no inside (every face doubled back to back, say) has no SDF to learn:
-    the network would learn "outside" everywhere and the fit end with no mesh at all."""
-    if not (samples.sdf < 0).any():
-        raise UserError(f"{mesh_name}: the mesh encloses no volume: none of its "
-                        f"{len(samples.sdf):,} samples is inside (are its faces doubled, "
-                        "back to back?)")
 
 
 def _earlier_meshes(out_dir: Path) -> set[str]:

@@ -23,6 +23,15 @@ class SampleSet:
     normalization: Normalization
 
 
+def check_encloses_volume(samples: SampleSet, mesh_name: str) -> None:
+    """A surface with no inside (every face doubled back to back, say) has no SDF to learn:
+    the network would learn "outside" everywhere and the fit end with no mesh at all."""
+    if not (samples.sdf < 0).any():
+        raise UserError(f"{mesh_name}: the mesh encloses no volume: none of its "
+                        f"{len(samples.sdf):,} samples is inside (are its faces doubled, "
+                        "back to back?)")
+
+
 def sample_sdf(mesh: Mesh, settings: SamplingSettings, seed: int) -> SampleSet:
     """DeepSDF's sample set: area-weighted surface points perturbed once per Gaussian band,
     plus a uniform share in [-1, 1]^3; exact distances, winding-number signs."""

@@ -107,7 +107,7 @@ def test_an_evaluation_records_the_file_of_a_preset_named_like_a_built_in(tmp_pa
     assert results["preset_files"] == {"preview-2": str(copy.resolve())}
     report = json.loads((out / "fits" / "sphere" / "preview-2" / "seed-0" / "report.json")
                         .read_text())
-    assert report["preset"] == "preview-2"
+    assert report["preset"] == "preview-2" and report["preset_file"] == str(copy.resolve())
     assert f"Variants from preset files: preview-2: {copy.resolve()}." in \
         (out / "results.md").read_text()
 
