@@ -53,6 +53,9 @@ def refusal(obj: bpy.types.Object | None) -> str:
             return (f"{obj.name} is a result of fitting {name}, which is no longer in this "
                     "file (deleted or renamed)")
         return f"{obj.name} is a result of fitting {name}; select {name} to fit it again"
+    disabled = not_evaluated(obj, bpy.context.view_layer)
+    if disabled:
+        return disabled
     editing = in_edit_mode(*source_of(obj))
     if editing is not None:
         # A refit replaces it, and Blender cannot free an object's edit data from here.
@@ -177,14 +180,12 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
     geometry would look empty. A generator, each mesh valid only until the next is asked
     for: an instance's object is only valid while the depsgraph iteration stands on it.
     """
+    # Also here, not only in refusal(): the contact sheet reads a source it did not check.
+    problem = not_evaluated(source, context.view_layer)
+    if problem:
+        raise UserError(problem)
     depsgraph = context.evaluated_depsgraph_get()
     evaluated = source.evaluated_get(depsgraph)
-    # A metaball's data has no shape keys; a curve's geometry exists only once evaluated.
-    shape_keys = getattr(source.data, "shape_keys", None)
-    if not evaluated.is_evaluated and (source.type != "MESH" or source.modifiers or shape_keys):
-        # Disabled in viewports (or in an excluded collection): Blender evaluates nothing,
-        # so its base mesh would be fitted without modifiers or shape keys.
-        raise UserError(_not_evaluated_reason(context, source))
     # Blender lists the evaluated mesh of a curve, surface, text or metaball as an instance
     # of the object, as it lists the instances: taken from there, not from the object too.
     # An object hidden in the viewport (H) is not listed at all, nor is anything of it:
@@ -216,8 +217,6 @@ def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object
 def _makes_instances(evaluated: bpy.types.Object) -> bool:
     """Whether the evaluated object's geometry holds instances (of geometry nodes, particles
     or instancing), also where the depsgraph lists none of them (a hidden object)."""
-    if not evaluated.is_evaluated:  # nothing of it is: refused before unless a plain mesh
-        return False
     geometry = getattr(evaluated, "evaluated_geometry", None)
     if geometry is None:  # Blender 4.2 has no GeometrySet in Python: what could make them
         return bool(_instance_makers(evaluated))
@@ -245,47 +244,65 @@ def _mesh_of(obj: bpy.types.Object, matrix: Matrix | None
         obj.to_mesh_clear()
 
 
-def _not_evaluated_reason(context: bpy.types.Context, source: bpy.types.Object) -> str:
-    """Why Blender does not evaluate ``source``: its own monitor icon, or a collection's.
+def not_evaluated(obj: bpy.types.Object, view_layer: bpy.types.ViewLayer) -> str:
+    """Why Blender does not evaluate ``obj`` in ``view_layer``, in one line, or "".
 
-    A collection's icon is a different switch in a different place (the Outliner shows it
-    only once its filter enables it), so the message names the one that is off.
+    Disabled in viewports (its monitor icon, or that of every collection it is in, or their
+    exclusion from the view layer), an object is left out of the depsgraph: nothing of it is
+    evaluated, neither its shape (modifiers, shape keys, a curve's mesh) nor its placement
+    (its world matrix is the identity in a file just opened, so its results would go to the
+    origin). Read from these switches, as Blender's depsgraph does: ``is_evaluated`` does
+    not tell, since an object that a custom property points at (a result's source) has an
+    evaluated copy whose geometry and matrix were never evaluated. A hidden object (H) is
+    evaluated, only not drawn.
     """
-    why = ("so Blender does not evaluate its modifiers" if source.type == "MESH"
-           else "so Blender does not evaluate its geometry")
-    if source.hide_viewport:
-        return (f"{source.name} is disabled in viewports, {why}; enable it (its monitor "
-                "icon in the Outliner, or Object Properties > Visibility) to fit it")
-    layer = context.view_layer.layer_collection
-    for collection in _collections_above(source, context.scene.collection):
-        if collection.hide_viewport:
-            return (f"{source.name} is in collection '{collection.name}', which is disabled "
-                    f"in viewports, {why}; enable the collection's monitor icon (Outliner > "
-                    "Filter > Restriction Toggles > Disable in Viewports) to fit it")
-        found = _layer_collection(layer, collection)
-        if found is not None and found.exclude:
-            return (f"{source.name} is in collection '{collection.name}', which is excluded "
-                    f"from view layer '{context.view_layer.name}', {why}; tick its checkbox "
-                    "in the Outliner to fit it")
-    return (f"{source.name} is not evaluated in this view layer, {why}; make it visible "
-            "in the viewport to fit it")
+    why = "so Blender does not evaluate its placement or shape"
+    if obj.hide_viewport:
+        return (f"{obj.name} is disabled in viewports, {why}; enable it (its monitor icon in "
+                "the Outliner, or Object Properties > Visibility) to fit it")
+    root = view_layer.layer_collection
+    if _links(root.collection, obj):  # the scene's own collection, never disabled
+        return ""
+    holders = obj.users_collection
+    blocked = None  # where one path to it is disabled: all of them must be for Blender
+    for layer, block in _layer_paths(root):
+        if layer.collection in holders:
+            if block is None:
+                return ""
+            blocked = blocked or block
+    if blocked is None:
+        return (f"{obj.name} is not in view layer '{view_layer.name}' of scene "
+                f"'{view_layer.id_data.name}', {why}; link it to a collection of this scene "
+                "to fit it")
+    name = blocked.collection.name
+    if blocked.exclude:
+        return (f"{obj.name} is in collection '{name}', excluded from view layer "
+                f"'{view_layer.name}', {why}; tick its checkbox in the Outliner to fit it")
+    # A collection's icon is another switch in another place (the Outliner shows it only
+    # once its filter enables it): the message names the one that is off. Short enough for
+    # a script's poll error (cut at about 200 characters) to keep the advice.
+    return (f"{obj.name} is in collection '{name}', disabled in viewports, {why}; enable its "
+            "monitor icon (Outliner > Filter > Restriction Toggles) to fit it")
 
 
-def _collections_above(obj: bpy.types.Object, root: bpy.types.Collection
-                       ) -> list[bpy.types.Collection]:
-    """Every collection of ``root``'s tree that holds ``obj``, directly or further down."""
-    return [c for c in root.children_recursive if any(o == obj for o in c.all_objects)]
+def _links(collection: bpy.types.Collection, obj: bpy.types.Object) -> bool:
+    """Whether ``obj`` is directly in ``collection``: looked up by name, and only where
+    that finds another object (a linked one of the same name) by going through them all."""
+    found = collection.objects.get(obj.name)
+    return found is not None and (found == obj or any(o == obj for o in collection.objects))
 
 
-def _layer_collection(layer: bpy.types.LayerCollection, collection: bpy.types.Collection
-                      ) -> bpy.types.LayerCollection | None:
-    if layer.collection == collection:
-        return layer
+def _layer_paths(layer: bpy.types.LayerCollection,
+                 block: bpy.types.LayerCollection | None = None
+                 ) -> Iterator[tuple[bpy.types.LayerCollection, bpy.types.LayerCollection | None]]:
+    """Every layer collection under ``layer`` (one per path: a collection in two parents
+    has two), with the first on its path that is excluded or disabled in viewports."""
     for child in layer.children:
-        found = _layer_collection(child, collection)
-        if found is not None:
-            return found
-    return None
+        here = block
+        if here is None and (child.exclude or child.collection.hide_viewport):
+            here = child
+        yield child, here
+        yield from _layer_paths(child, here)
 
 
 def evaluated_mesh(context: bpy.types.Context, source: bpy.types.Object, name: str
