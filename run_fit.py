@@ -187,9 +187,10 @@ class Outputs:
 
     @property
     def folders(self) -> list[tuple[Path, str]]:
-        """(folder, option) of the output folders given."""
+        """(folder, option) of the output folders given, --out before the folder of the
+        fit's files (--export-dir, or --out's meshes/)."""
         return [(folder, option) for folder, option in ((self.out, "--out"),
-                                                        (self.export_dir, "--export-dir"))
+                                                        (self.export_dir, self.folder_option))
                 if folder is not None]
 
     @property
@@ -207,9 +208,19 @@ class Outputs:
         leaves on Windows is no content) must be run_fit's too. They need the extension's
         modules, hence after from_args; still before any folder is made.
         """
-        for folder, option in self.folders:
+        # First whether each can be made and written, --out first (a file given as --out is
+        # named as given), and whether another fit holds it, where the advice of --overwrite
+        # would be no help; then what each holds, the folder of the fit's files first, so
+        # that its refusal names the state of the fit there (a cancelled one, say), also
+        # where that is --out's meshes/.
+        passes = [(folder, option, True) for folder, option in self.folders]
+        if not overwrite:
+            passes += [(folder, option, False) for folder, option in reversed(self.folders)]
+        for folder, option, any_content in passes:
             try:
-                session.fileutil.check_output_dir(folder, overwrite, option)
+                if any_content:
+                    session.fileutil.check_not_held(folder, option)
+                session.fileutil.check_output_dir(folder, any_content, option)
             except session.errors.UserError as exc:
                 raise ScriptError(f"{option} {exc}") from None
         for file, option in self.files:
@@ -483,6 +494,8 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
     if selected:
         return selected
     fittable = session.source.FITTABLE_TYPES
+    if active is not None:
+        refuse_missing_library(session, active)
     if active is not None and active.type in fittable and not is_result(active):
         return [active]  # a curve or text too, as the Fit button takes it
     if active is not None and active.type not in fittable:
@@ -510,10 +523,19 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
                           f"'{bpy.context.scene.name}' (another scene, or an excluded "
                           "collection)")
     obj = visible[0]
+    refuse_missing_library(session, obj)
     if obj.type not in session.source.FITTABLE_TYPES:
         raise ScriptError(f"--object {name}: it is {session.source.type_phrase(obj)}, "
                           "which has no surface to fit")
     return obj
+
+
+def refuse_missing_library(session: Session, obj: bpy.types.Object) -> None:
+    """Refuse an object linked from a library file that is gone, as the Fit button does:
+    before its type, since Blender keeps it as an empty the user never made."""
+    missing = session.source.missing_library(obj)
+    if missing:
+        raise ScriptError(missing)
 
 
 def job_folders(session: Session, objects: Sequence[bpy.types.Object],
@@ -821,7 +843,8 @@ def discard_unstarted(session: Session, folder: Path, made: bool) -> None:
     before its worker began; that goes, so the folder is a cancelled fit's or gone."""
     if (folder / "report.json").exists():
         return
-    for name in (session.operators.INPUT_MESH, session.operators.WORKER_LOG):
+    operators = session.operators
+    for name in (operators.INPUT_MESH, operators.WORKER_LOG, operators.SOURCE_RECORD):
         (folder / name).unlink(missing_ok=True)
     if made:
         session.fileutil.remove_if_empty(folder)

@@ -7,6 +7,7 @@ carries that line from wherever the problem is found.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -35,6 +36,7 @@ from ..core.fileutil import (
     mark_ended,
     remove_if_empty,
     remove_temporaries,
+    write_json,
 )
 from ..core.mesh import Mesh
 from ..core.ply import write_ply
@@ -62,10 +64,15 @@ steps_scale_option = STEPS_SCALE
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
 # What a fit's job folder holds before its worker writes anything.
 INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
+# Which object the fit in a folder given to it is for (record_source): what tells two objects
+# apart whose names make one Fits Folder subfolder, when each is fitted by a run of its own
+# (a farm's tasks, each opening the same unsaved .blend), so that neither scene holds the
+# other's results.
+SOURCE_RECORD = "source.json"
 # Everything a job folder of this add-on can hold: what the add-on and the worker write, a
 # Re-extract's mesh and log, and the temporaries of a writer that was killed.
-JOB_FILES = (INPUT_MESH, WORKER_LOG, *FIT_OUTPUTS, "final_*.ply", "extract_*.log", LOCK_NAME,
-             ".*.tmp")
+JOB_FILES = (INPUT_MESH, WORKER_LOG, SOURCE_RECORD, *FIT_OUTPUTS, "final_*.ply",
+             "extract_*.log", LOCK_NAME, ".*.tmp")
 
 
 def output_folder(output_dir: str, option: str = OUTPUT_FOLDER) -> Path | None:
@@ -175,13 +182,44 @@ def job_folder(source_name: str, folder: Path | None = None) -> Path:
     return folder
 
 
+def record_source(folder: Path, source: bpy.types.Object) -> Path:
+    """Write into ``folder`` which object its fit is for (SOURCE_RECORD): its name, and the
+    library file of a linked one (null for a local one). Returns the file's path."""
+    path = folder / SOURCE_RECORD
+    write_json(path, {"object": source.name, "library": results.library_of(source) or None})
+    return path
+
+
+def recorded_source(folder: Path) -> tuple[str, str] | None:
+    """(name, library; "" for a local object) of the object whose fit ``folder`` holds, as
+    :func:`record_source` wrote it; None where there is no record (a folder of an earlier
+    version of the add-on) or it is not one."""
+    try:
+        record = json.loads((folder / SOURCE_RECORD).read_text(encoding="utf-8"))
+        name, library = record["object"], record["library"] or ""
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    return (name, library) if isinstance(name, str) and isinstance(library, str) else None
+
+
+def holds_fit_of(folder: Path, owner: tuple[str, str], option: str) -> UserError:
+    """The refusal of ``folder``, which holds the fit of the source ``owner`` (name, library),
+    not the one being fitted; ``option`` is the setting the folder came from."""
+    name, library = owner[0], owner[1].removeprefix(results.DELETED_PREFIX)
+    # A linked object may have the name of a local one, whose folder name it makes too.
+    whose = f"{name} (linked from {library})" if library else name
+    return UserError(f"{folder}: holds the fit of {whose}; choose another {option}")
+
+
 def check_folder_free(source: bpy.types.Object, folder: Path | None,
                       option: str = OUTPUT_FOLDER) -> None:
     """``folder`` (from the setting ``option``) holds no other source's fit, running or
-    imported.
+    imported, nor, for a Fits Folder's subfolder, one that its record names as another
+    object's (:func:`recorded_source`).
 
     The worker writes into it with --overwrite: another source's model.pt there would be
-    replaced, and that source's Re-extract would then build this one's shape.
+    replaced, and that source's Re-extract would then build this one's shape. The record
+    speaks for fits this scene knows nothing of: another run's, of a .blend it never saved.
     """
     if folder is None:
         return
@@ -190,17 +228,26 @@ def check_folder_free(source: bpy.types.Object, folder: Path | None,
     for job in jobs.running():
         if job.key != key and job.log_path.parent.resolve() == folder:
             raise folder_busy(folder, option)
+    own = False  # whether this source's own results come from there
     for obj in bpy.data.objects:
-        if not results.is_result(obj):
+        if not (results.is_result(obj) and _kept_in(obj, folder)):
             continue
         owner = results.source_of(obj)
-        if owner == ref:
-            continue
-        for path_key in results.PATH_KEYS:
-            path = results.stored_path(obj, path_key)
-            if path is not None and path.parent.resolve() == folder:
-                raise UserError(f"{folder}: holds the fit of {owner[0]}; "
-                                f"choose another {option}")
+        if owner != ref:
+            raise holds_fit_of(folder, owner, option)
+        own = True
+    recorded = recorded_source(folder) if option == FITS_FOLDER else None
+    # With results of its own there, the source is the one that fitted it, renamed since
+    # to a name that makes the same folder name: as above, its results follow it.
+    if recorded not in (None, ref) and not own:
+        raise holds_fit_of(folder, recorded, option)
+
+
+def _kept_in(obj: bpy.types.Object, folder: Path) -> bool:
+    """Whether a file the result ``obj`` keeps the path of (its model, its report) is in
+    ``folder`` (resolved)."""
+    return any(path is not None and path.parent.resolve() == folder
+               for path in (results.stored_path(obj, key) for key in results.PATH_KEYS))
 
 
 def worker_threads(threads: int = -1) -> int:
@@ -343,6 +390,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
     made = plan.folder is not None and not plan.folder.exists()
     folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
+    written: list[Path] = []  # what this fit wrote into the folder before its worker
     with contextlib.ExitStack() as held:
         try:
             # Held from here on: while the input is written, then by the worker it is handed
@@ -358,17 +406,26 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
                 if folder_content(folder) - plan.content:
                     raise folder_busy(folder, plan.option)
             write_ply(mesh_path, plan.mesh.vertices, plan.mesh.faces)
+            written.append(mesh_path)
+            if plan.folder is not None:
+                # Only in a folder given to the fit: one of its own under jobs/ is no other
+                # fit's to take.
+                written.append(record_source(folder, source))
         except BaseException as exc:
-            held.close()  # let go first: Windows removes no folder with its lock file open
             # Nothing of a fit that never started stays: our own job folder goes, a given
-            # one made here if still empty (not one that existed: another fit may have just
-            # made it).
+            # one made here if still empty once what this fit wrote went, while it held the
+            # folder (not one that existed: another fit may have just made it).
+            if made:
+                for path in written:
+                    path.unlink(missing_ok=True)
+            held.close()  # let go first: Windows removes no folder with its lock file open
             if plan.folder is None:
                 shutil.rmtree(folder, ignore_errors=True)
             elif made:
                 remove_if_empty(folder)
             if isinstance(exc, OSError):
-                raise UserError(f"cannot write {mesh_path}: {exc.strerror or exc}") from None
+                raise UserError(f"cannot write {exc.filename or mesh_path}: "
+                                f"{exc.strerror or exc}") from None
             raise
 
         python = deps.training_python()
