@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import json
 import os
 import re
@@ -85,6 +86,35 @@ def _stdin_cancel_flag() -> Callable[[], bool]:
     return flag.is_set
 
 
+def _reader_checked(cancelled: Callable[[], bool]) -> Callable[[], bool]:
+    """``cancelled``, but raising BrokenPipeError where the reader of the events has gone as
+    well: a parent that dies (kill -9) closes our stdin and stdout at once, and its fit has
+    failed, as one whose event finds the pipe broken, rather than been cancelled."""
+    def check() -> bool:
+        if not cancelled():
+            return False
+        if _reader_gone(sys.__stdout__):
+            raise BrokenPipeError(errno.EPIPE, "the reader of the events went away")
+        return True
+
+    return check
+
+
+def _reader_gone(stream: TextIO | None) -> bool:
+    """Whether the pipe ``stream`` writes to has no reader any more, asked without writing
+    (POSIX poll reports it as an error or hang-up); False where that cannot be told."""
+    import select
+
+    if stream is None or not hasattr(select, "poll"):
+        return False
+    poller = select.poll()
+    try:
+        poller.register(stream.fileno(), select.POLLOUT)
+        return any(mask & (select.POLLERR | select.POLLHUP) for _, mask in poller.poll(0))
+    except (OSError, ValueError):
+        return False
+
+
 def _is_pipe(stream: TextIO) -> bool:
     import stat
 
@@ -131,7 +161,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
                                  resolve_device(args.device))
     for warning in filter(None, (short, slow)):
         emit({"event": "warning", "message": warning})
-    cancel = _stdin_cancel_flag() if args.events else None
+    cancel = _reader_checked(_stdin_cancel_flag()) if args.events else None
     finished: dict = {}
     events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                      precision=args.precision, resolution=args.resolution,
@@ -453,11 +483,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {message}", file=sys.stderr)
         return code
 
+    def quiet_stdout() -> None:
+        # Python's own flush at exit must not complain about a reader gone again. (A stream
+        # without a descriptor has no flush of its own to fail.)
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), real_stdout.fileno())
+
     def stopped() -> int:
-        if events:
-            emit({"event": "cancelled"})
-        else:
-            print("cancelled", file=sys.stderr)
+        try:
+            if events:
+                emit({"event": "cancelled"})
+            else:
+                print("cancelled", file=sys.stderr)
+        except BrokenPipeError:  # cancelled, and then its reader went away: no traceback
+            quiet_stdout()
         return EXIT_CANCELLED
 
     try:
@@ -475,11 +514,8 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         return fail("memory", out_of_memory, EXIT_INTERNAL)
     except BrokenPipeError:
-        # Whoever read stdout went away (`presets show paper | head -1`); Python's own
-        # flush at exit must not complain about it again. (A stream without a descriptor
-        # has no flush of its own to fail.)
-        with contextlib.suppress(AttributeError, OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), real_stdout.fileno())
+        # Whoever read stdout went away (`presets show paper | head -1`).
+        quiet_stdout()
         if events:  # a fit's reader gone is a failure, and report.json says so
             return fail("io", "the reader of the events went away (broken pipe)",
                         EXIT_INTERNAL)

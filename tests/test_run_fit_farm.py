@@ -178,8 +178,6 @@ def ended(pid: int, timeout: float) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux's /proc")
-@pytest.mark.xfail(strict=True, reason="needs the change to core/cli.py: a worker whose "
-                   "reader went away with its stdin ends as a failed fit, quietly")
 def test_run_fit_killed_mid_fit_leaves_a_failed_fit_and_a_quiet_log(tmp_path: Path,
                                                                     slow_preset: Path) -> None:
     out = tmp_path / "out"
