@@ -502,10 +502,15 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
     ``release_lock`` lets go of it where no worker started.
     """
 
+    # The report already there is an earlier fit's: one left running by a Blender that
+    # crashed is that fit's to explain, not this worker's to end.
+    earlier_report = _file_stamp(log_path.parent / "report.json")
+
     def on_exit(job: jobs.Job) -> None:
         clear_temporaries(log_path.parent, writes)
         error = run.error or job.error  # the panel's (run.close's) one line
-        if "report.json" in writes:
+        if ("report.json" in writes
+                and _file_stamp(log_path.parent / "report.json") != earlier_report):
             # A worker that ended without recording it (it died, or ignored a cancel until
             # jobs.Job.stop killed it) left its report running: it gets the end the panel
             # shows, in the status the worker writes itself.
@@ -530,6 +535,16 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
         release_lock()
         run.close(str(exc), cancelled=False)
         raise
+
+
+def _file_stamp(path: Path) -> tuple[int, int] | None:
+    """Which file ``path`` is now (a fit replaces its report whole, so a new inode), None where
+    there is none."""
+    try:
+        stat = path.stat()
+    except OSError:
+        return None
+    return stat.st_ino, stat.st_mtime_ns
 
 
 def clear_temporaries(folder: Path, writes: tuple[str, ...]) -> None:

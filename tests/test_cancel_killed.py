@@ -99,3 +99,23 @@ def test_a_cancelled_end_is_marked_only_where_the_report_still_runs(tmp_path):
     fileutil.mark_ended(tmp_path, "cancelled")
     assert read(tmp_path) == {"status": "cancelled", "stages": []}
     fileutil.mark_ended(tmp_path / "gone", "cancelled")  # a folder that went: nothing to mark
+
+
+def test_a_quick_cancel_leaves_an_earlier_fits_report_as_it_was(addon, suzanne, tiny_preset,
+                                                                tmp_path):
+    operators = addon.addon.operators
+    out = tmp_path / "job"
+
+    def fit() -> object:
+        return addon.addon.jobs.start(operators.start_fit(
+            bpy.context, suzanne, preset=str(tiny_preset), output_dir=str(out), device="CPU"))
+
+    fit()
+    tick_until(addon, lambda: not progress("Suzanne").running)
+    report = json.loads((out / "report.json").read_text())
+    report["status"] = "running"  # as a Blender that crashed mid-fit leaves it
+    (out / "report.json").write_text(json.dumps(report))
+    fit().cancel()  # at once: before its worker writes a report of its own
+    tick_until(addon, lambda: not progress("Suzanne").running)
+    assert json.loads((out / "report.json").read_text())["status"] == "running"
+    assert fileutil.fit_status(out) == fileutil.INTERRUPTED
