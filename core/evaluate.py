@@ -112,13 +112,15 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
     entries = [(entry, load_preset(entry))
                for entry in filter(None, (p.strip() for p in presets.split(",")))]
     check_distinct_preset_files(entries)
-    builtins = {folder_key(name) for name in builtin_preset_names()}
+    # The labels the user gave (--variant) are theirs: a number is never one of them.
+    taken = {folder_key(name) for name in builtin_preset_names()} | {
+        folder_key(text.partition("=")[0].strip()) for text in variants}
     for entry, schedule in entries:
         label, n = schedule.name, 1
         # A copy of paper.toml, edited, must not read as the built-in paper in the results,
         # nor two files mine.toml as one variant.
         while schedule.file is not None and folder_key(label) in (
-                builtins | {folder_key(v.label) for v in out}):
+                taken | {folder_key(v.label) for v in out}):
             n += 1
             label = f"{schedule.name}-{n}"
         hint = f" (give it one with --variant LABEL={entry})"

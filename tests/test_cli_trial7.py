@@ -82,6 +82,9 @@ def test_evaluate_labels_a_preset_file_apart_from_the_built_in(edited_paper, tmp
     assert labels == ["paper", "paper-2", "paper-3", "mine", "mine-2"]
     # Alone too: "paper" in the results is always the built-in.
     assert [v.label for v in build_variants(str(edited_paper), [], [], 1.0)] == ["paper-2"]
+    # A number skips the labels the user gave.
+    assert [v.label for v in build_variants(str(edited_paper), ["paper-2=preview"], [], 1.0)
+            ] == ["paper-3", "paper-2"]
     # One file twice would be fitted twice, numbered or not.
     os.link(edited_paper, tmp_path / "hard.toml")
     for twice, message in ((f"{edited_paper},{edited_paper}", "is named twice"),
