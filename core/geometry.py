@@ -8,7 +8,7 @@ what makes the sign right on open, multi-part and self-intersecting meshes, wher
 normal votes fail.
 
 The same hierarchy over boxes tells which boxes hold a point (the shells of a mesh, by their
-bounding boxes).
+bounding boxes), and over points which boxes hold one.
 
 Polygons read from mesh files are split into triangles here too: a fan where it covers the
 polygon, ear clipping in the polygon's plane where it does not (a concave polygon).
@@ -116,12 +116,13 @@ class TriangleTree:
                 self._first, self._count, BLOCK, STACK,
             )
 
-    def winding_number(self, points: np.ndarray, level: float = 0.5) -> np.ndarray:
+    def winding_number(self, points: np.ndarray, level: float | np.ndarray = 0.5
+                       ) -> np.ndarray:
         """Generalized winding number: about 1 inside a closed surface, 0 outside.
 
         Within about 0.02 of the exact value near ``level``, looser (about 0.1) where it is far
         from it: it is made to decide which side of ``level`` a point is on (of 1/2: inside
-        or outside).
+        or outside). ``level`` may be one per point.
         """
         if self._expansion is None:
             self._expansion = _expansions(
@@ -193,17 +194,70 @@ def in_other_boxes(lo: np.ndarray, hi: np.ndarray, points: np.ndarray,
 
     Through a hierarchy of the boxes, as for triangles, and a point stops at the first box
     that holds it: thousands of boxes, overlapping or not, cost milliseconds, not a test of
-    every point against every box.
+    every point against every box. The largest box is tried first, for all points at once:
+    it holds most points of most meshes (the small shells inside a solid), which then need
+    no walk.
     """
     p = _as_points(points)
     lo = np.ascontiguousarray(lo, dtype=np.float64)
     hi = np.ascontiguousarray(hi, dtype=np.float64)
+    owner = np.ascontiguousarray(owner, np.int64)
     if not len(lo) or not len(p):
         return np.zeros(len(p), dtype=bool)
+    largest = int(np.argmax((hi - lo).sum(axis=1)))
+    found = (lo[largest] <= p).all(axis=1) & (p <= hi[largest]).all(axis=1) & (owner != largest)
+    rest = np.flatnonzero(~found)
     order, box, first, count, _ = _build(0.5 * (lo + hi), lo, hi, LEAF_SIZE)
     with numba.parallel_chunksize(1):
-        return _in_other_boxes(p, _spatial_order(p), np.ascontiguousarray(owner, np.int64),
-                               lo, hi, order, box, first, count, BLOCK, STACK)
+        found[rest] = _in_other_boxes(p[rest], _spatial_order(p[rest]), owner[rest], lo, hi,
+                                      order, box, first, count, BLOCK, STACK)
+    return found
+
+
+def rounded_boxes_holding_others(lo: np.ndarray, hi: np.ndarray, radius: np.ndarray,
+                                 points: np.ndarray, owner: np.ndarray) -> np.ndarray:
+    """Whether each box ``lo[k]``..``hi[k]``, rounded off to the ball of ``radius[k]``
+    around its centre, holds (in or on it) some point not its own: ``points[i]`` with
+    ``owner[i]`` other than k (-1 for none).
+
+    As ``in_other_boxes`` the other way round: through a hierarchy of the points, and a
+    box stops at the first it finds.
+    """
+    p = _as_points(points)
+    lo, hi = _as_points(lo), _as_points(hi)
+    radius = np.ascontiguousarray(radius, dtype=np.float64)
+    if not len(p) or not len(lo):
+        return np.zeros(len(lo), dtype=bool)
+    centre = (lo + hi) / 2
+    order, box, first, count, _ = _build(p, p, p, LEAF_SIZE)
+    with numba.parallel_chunksize(1):
+        return _rounded_boxes_holding_others(
+            lo, hi, centre, radius * radius, _spatial_order(centre), p,
+            np.ascontiguousarray(owner, np.int64), order, box, first, count, BLOCK, STACK)
+
+
+def winding_at_corners(corners: np.ndarray, faces: np.ndarray, face_starts: np.ndarray,
+                       corner_starts: np.ndarray) -> np.ndarray:
+    """The exact winding number of each group of faces at each of its own corners where the
+    group is closed (each edge run as often one way as the other, so that its winding number
+    is a whole number off it), NaN at those of a group that is not: group g has the corners
+    ``corners[corner_starts[g]:corner_starts[g + 1]]``, each place once, and the faces
+    ``faces[face_starts[g]:face_starts[g + 1]]``, triples of indices of those corners.
+
+    With no tree, for small groups (up to a thousand faces or so). At a corner that all
+    others lie clearly beyond a plane through (a vertex of a convex shell) it is read off the
+    faces around it: just outside that plane the group's winding number is 0 (nothing of it
+    lies there), so what its other faces add at the corner is what those around it take
+    away as one leaves it. Elsewhere it is summed over all the group's faces, triangle by
+    triangle.
+    """
+    p = _as_points(corners)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    a = p[f[:, 0]]
+    # The columns of the triangle table that _solid_angle reads, as _triangle_table makes them.
+    tri = np.ascontiguousarray(np.concatenate([a, p[f[:, 1]] - a, p[f[:, 2]] - a], axis=1))
+    return _winding_at_corners(p, f, np.asarray(face_starts, dtype=np.int64),
+                               np.asarray(corner_starts, dtype=np.int64), tri)
 
 
 def triangulate(vertices: np.ndarray, corners: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -656,6 +710,126 @@ def _in_other_boxes(points, query_order, owner, lo, hi, order, box, first, count
                     stack[top + 1] = first[node] + 1
                     top += 2
     return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _rounded_boxes_holding_others(lo, hi, centre, radius2, query_order, points, owner, order,
+                                  box, first, count, block, stack_size):
+    n = centre.shape[0]
+    out = np.zeros(n, np.bool_)
+    for b in numba.prange((n + block - 1) // block):
+        stack = np.empty(stack_size, np.int64)
+        for j in range(b * block, min(n, (b + 1) * block)):
+            i = query_order[j]
+            cx, cy, cz = centre[i, 0], centre[i, 1], centre[i, 2]
+            stack[0] = 0
+            top = 1
+            while top > 0 and not out[i]:
+                top -= 1
+                node = stack[top]
+                if _box_d2(box, node, cx, cy, cz) > radius2[i]:
+                    continue
+                if count[node] > 0:
+                    for t in range(first[node], first[node] + count[node]):
+                        k = order[t]
+                        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+                        dx, dy, dz = px - cx, py - cy, pz - cz
+                        if (owner[k] != i and dx * dx + dy * dy + dz * dz <= radius2[i]
+                                and lo[i, 0] <= px and px <= hi[i, 0]
+                                and lo[i, 1] <= py and py <= hi[i, 1]
+                                and lo[i, 2] <= pz and pz <= hi[i, 2]):
+                            out[i] = True
+                            break
+                else:
+                    stack[top] = first[node]
+                    stack[top + 1] = first[node] + 1
+                    top += 2
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _winding_at_corners(corners, faces, face_starts, corner_starts, tri):
+    out = np.empty(corners.shape[0])
+    for g in numba.prange(len(corner_starts) - 1):
+        c0, c1 = corner_starts[g], corner_starts[g + 1]
+        f0, f1 = face_starts[g], face_starts[g + 1]
+        # The faces around each corner, and their corners after and before it: those of
+        # corner c0 + k from first[k] to first[k + 1].
+        first = np.zeros(c1 - c0 + 1, np.int64)
+        for t in range(f0, f1):
+            for j in range(3):
+                first[faces[t, j] - c0 + 1] += 1
+        for k in range(c1 - c0):
+            first[k + 1] += first[k]
+        filled = first[:-1].copy()
+        around = np.empty(3 * (f1 - f0), np.int64)
+        after = np.empty(3 * (f1 - f0), np.int64)
+        before = np.empty(3 * (f1 - f0), np.int64)
+        for t in range(f0, f1):
+            for j in range(3):
+                r = filled[faces[t, j] - c0]
+                around[r], after[r], before[r] = t, faces[t, (j + 1) % 3], faces[t, (j + 2) % 3]
+                filled[faces[t, j] - c0] += 1
+        # Closed: from each corner to each next one as many edges as back. An edge with too
+        # few back shows at the corner it leaves.
+        closed = True
+        for k in range(c1 - c0):
+            for r in range(first[k], first[k + 1]):
+                balance = 0
+                for q in range(first[k], first[k + 1]):
+                    balance += int(after[q] == after[r]) - int(before[q] == after[r])
+                closed = closed and balance == 0
+        for i in range(c0, c1):
+            if not closed:
+                out[i] = np.nan
+                continue
+            px, py, pz = corners[i, 0], corners[i, 1], corners[i, 2]
+            # The way out of the group at p: the normal of the faces around it, by area.
+            dx, dy, dz = 0.0, 0.0, 0.0
+            for r in range(first[i - c0], first[i - c0 + 1]):
+                t = around[r]
+                dx += tri[t, 4] * tri[t, 8] - tri[t, 5] * tri[t, 7]
+                dy += tri[t, 5] * tri[t, 6] - tri[t, 3] * tri[t, 8]
+                dz += tri[t, 3] * tri[t, 7] - tri[t, 4] * tri[t, 6]
+            # Every other corner clearly on one side of the plane square to that through p
+            # (beyond the rounding of its place, and farther than a corner within rounding
+            # of p): then the other side is outside the group's hull.
+            low, high, size = np.inf, -np.inf, 0.0
+            for k in range(c0, c1):
+                if k != i:
+                    ex, ey, ez = corners[k, 0] - px, corners[k, 1] - py, corners[k, 2] - pz
+                    h = ex * dx + ey * dy + ez * dz
+                    low, high = min(low, h), max(high, h)
+                    size = max(size, abs(ex) + abs(ey) + abs(ez))
+            length = math.sqrt(dx * dx + dy * dy + dz * dz)
+            below, above = high < -1e-9 * size * length, low > 1e-9 * size * length
+            w = 0.0
+            if length > 0.0 and (below or above):
+                # From p + e u, u the unit normal on the empty side, as e goes to 0: each face
+                # around p is a wedge seen from its tip, the others as from p.
+                sign = 1.0 if below else -1.0
+                ux, uy, uz = sign * dx / length, sign * dy / length, sign * dz / length
+                for r in range(first[i - c0], first[i - c0 + 1]):
+                    w -= _wedge_angle(corners, after[r], before[r], px, py, pz, ux, uy, uz)
+            else:
+                for t in range(f0, f1):
+                    w += _solid_angle(tri, t, px, py, pz)
+            out[i] = w / (4.0 * math.pi)
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _wedge_angle(corners, b, c, px, py, pz, ux, uy, uz):
+    # The solid angle of the triangle p, corners b, c (in its order), seen from p + e u as e
+    # goes to 0: Van Oosterom and Strackee's formula with -u for p (its length cancels).
+    bx, by, bz = corners[b, 0] - px, corners[b, 1] - py, corners[b, 2] - pz
+    cx, cy, cz = corners[c, 0] - px, corners[c, 1] - py, corners[c, 2] - pz
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    lc = math.sqrt(cx * cx + cy * cy + cz * cz)
+    det = -(ux * (by * cz - bz * cy) + uy * (bz * cx - bx * cz) + uz * (bx * cy - by * cx))
+    den = (lb * lc - (ux * bx + uy * by + uz * bz) * lc - (ux * cx + uy * cy + uz * cz) * lb
+           + (bx * cx + by * cy + bz * cz))
+    return 2.0 * _atan2(det, den)
 
 
 @numba.njit(cache=True, inline="always")

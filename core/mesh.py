@@ -19,8 +19,6 @@ from .fileutil import check_input_file
 if TYPE_CHECKING:
     from trimesh.resolvers import FilePathResolver
 
-    from .geometry import TriangleTree
-
 # Each format by its suffix, as a message names it.
 _FORMATS = {".obj": "an OBJ", ".ply": "a PLY", ".stl": "an STL", ".off": "an OFF",
             ".glb": "a GLB (binary glTF)", ".gltf": "a glTF"}
@@ -45,6 +43,12 @@ _NEGLIGIBLE_VOLUME = 1e-7
 # A shell with more vertices is probed for what surrounds it at this many of them, so that a
 # scan's second wall costs milliseconds, not a query per vertex.
 _CONTAINMENT_PROBES = 4096
+# A closed shell of at most this many faces whose box, rounded off to the ball around it,
+# holds no other shell's probe is measured at its own vertices from its own faces, not in a
+# tree over the whole mesh, where walks among thousands of such shells cost more than the
+# solid around them. All its vertices are probes: even as a triangle soup it has at most
+# three per face, fewer than _CONTAINMENT_PROBES.
+_OWN_FACES = 1024
 # The directions along which a shell's farthest vertices are among those probes.
 _DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
                         [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],
@@ -618,7 +622,7 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     flip = np.full(count, turned)
     against = (volume[judged] < 0) != turned
     if against.any():
-        flip[judged] = _inside_out(mesh, shell, count, judged, against, turned)
+        flip[judged] = _inside_out(mesh, merged, shell, count, judged, against, turned)
     if not flip.any():
         return mesh
     faces = mesh.faces.copy()
@@ -627,10 +631,11 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     return Mesh(vertices=mesh.vertices, faces=faces)
 
 
-def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
-                against: np.ndarray, turned: bool) -> np.ndarray:
+def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
+                judged: np.ndarray, against: np.ndarray, turned: bool) -> np.ndarray:
     """Whether each of the ``judged`` shells is to be turned around; ``against``: which of
-    them face against the mesh as a whole, which is inside out if ``turned``.
+    them face against the mesh as a whole, which is inside out if ``turned``; ``merged``:
+    one index per distinct position.
 
     Described for a mesh facing out (turning the whole mesh around turns every answer
     around): a shell facing in is a cavity where the mesh is solid all around it, a solid
@@ -646,16 +651,17 @@ def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
     the other (a single point beside it would land in whichever one it happened to cross),
     and one facing out stays as it is.
     """
-    from .geometry import TriangleTree, in_other_boxes
+    from .geometry import in_other_boxes
 
     order, starts = _grouped(shell, count)
     ordered = mesh.vertices[order]
     lo = np.minimum.reduceat(ordered, starts[:-1])
     hi = np.maximum.reduceat(ordered, starts[:-1])
-    probes = [_containment_probes(ordered[starts[k]:starts[k + 1]]) for k in judged]
+    probes = [starts[k] + _containment_probes(ordered[starts[k]:starts[k + 1]]) for k in judged]
     sizes = np.array([len(p) for p in probes])
     begins = np.cumsum(sizes) - sizes
-    points = np.concatenate(probes)
+    probe_vertex = order[np.concatenate(probes)]
+    points = mesh.vertices[probe_vertex]
     owner = np.repeat(np.arange(len(judged)), sizes)
     inward = against[owner]
     # A winding number only where every probe lies in the box of another shell that could
@@ -680,7 +686,12 @@ def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
     if not gated.any():
         return against != turned
     agrees = gated.copy()
-    tree = TriangleTree(mesh.vertices, mesh.faces)
+    face_order, face_starts = _grouped(shell[mesh.faces[:, 0]], count)
+    # How far each shell reaches from its box's centre.
+    far = np.maximum.reduceat(((ordered - np.repeat((lo + hi) / 2, np.diff(starts), axis=0))
+                               ** 2).sum(axis=1), starts[:-1])
+    whole = _WholeWinding(mesh, merged, shell, face_order, face_starts, lo, hi, np.sqrt(far),
+                          probe_vertex, gated[owner])
     read = np.zeros(len(judged), dtype=np.int64)
     sign = -1.0 if turned else 1.0
     step = 1
@@ -688,27 +699,26 @@ def _inside_out(mesh: Mesh, shell: np.ndarray, count: int, judged: np.ndarray,
         take = np.minimum(step, sizes[live] - read[live])
         ends = np.cumsum(take)
         index = np.arange(ends[-1]) + np.repeat(begins[live] + read[live] - ends + take, take)
-        winding = tree.winding_number(points[index], level=0.0) * sign
+        winding = whole(index) * sign
         agreeing = np.where(inward[index], winding > 0, winding < 0)
         agrees &= np.bincount(owner[index], ~agreeing, len(judged)) == 0
         read[live] += take
         step *= 2
     retried = np.flatnonzero(gated & against & ~agrees)
     if retried.size:
-        face_order, face_starts = _grouped(shell[mesh.faces[:, 0]], count)
         own_faces = [mesh.faces[face_order[face_starts[j]:face_starts[j + 1]]] for j in judged]
         for k in retried:
             agrees[k] = _cavity_beside_crossing(
-                mesh.vertices, own_faces, tree, against, lo[judged], hi[judged], k,
-                points[begins[k]:begins[k] + sizes[k]], sign)
+                mesh.vertices, own_faces, whole, against, lo[judged], hi[judged], k,
+                np.arange(begins[k], begins[k] + sizes[k]), sign)
     return (agrees != against) != turned
 
 
 def _cavity_beside_crossing(vertices: np.ndarray, own_faces: list[np.ndarray],
-                            tree: TriangleTree, against: np.ndarray, lo: np.ndarray,
-                            hi: np.ndarray, k: int, probes: np.ndarray, sign: float) -> bool:
+                            whole: _WholeWinding, against: np.ndarray, lo: np.ndarray,
+                            hi: np.ndarray, k: int, probed: np.ndarray, sign: float) -> bool:
     """Whether the facing-in shell ``k`` of the judged ones (their faces ``own_faces``, their
-    boxes ``lo``..``hi``; ``tree`` over the whole mesh), whose ``probes`` are not all in
+    boxes ``lo``..``hi``), whose probes (``whole``'s points ``probed``) are not all in
     solid, is still a cavity once the other facing-in shells that cross it are left out
     (``sign`` -1 where the mesh is inside out, and "in" means against the mesh).
 
@@ -725,6 +735,7 @@ def _cavity_beside_crossing(vertices: np.ndarray, own_faces: list[np.ndarray],
     overlap[k] = False
     # Left out by taking their own winding numbers off the whole mesh's: a tree over the
     # small shells only, not another over the whole mesh for each shell retried.
+    probes = whole.points[probed]
     crossing = np.zeros(len(probes))
     crossed = False
     for other in np.flatnonzero(overlap):
@@ -735,20 +746,92 @@ def _cavity_beside_crossing(vertices: np.ndarray, own_faces: list[np.ndarray],
             crossed = True
     if not crossed:
         return False
-    return bool(((tree.winding_number(probes, level=0.0) - crossing) * sign > 0).all())
+    return bool(((whole(probed, level=crossing) - crossing) * sign > 0).all())
+
+
+class _WholeWinding:
+    """The whole mesh's winding number at probes, as a tree over all of it gives it, with the
+    small closed shells that add nothing there left out of the tree.
+
+    A closed shell (each edge run as often one way as the other, equal positions as one)
+    adds a whole number off its surface, and 0 outside its box or a ball around it: a ray
+    away from them never crosses it. So a closed shell whose box, rounded off to that ball,
+    holds no probe of another shell adds its own winding number at its own probes and
+    nothing at any other. One of up to _OWN_FACES faces is measured there from its own faces
+    (geometry.winding_at_corners) and left out of the tree: 5000 small cavities in the
+    bunny had the probes on them walk a tree of seven times the bunny's faces, most of the
+    time among the cavities. Open, large and crowded shells stay in the tree.
+    """
+
+    def __init__(self, mesh: Mesh, merged: np.ndarray, shell: np.ndarray,
+                 face_order: np.ndarray, face_starts: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray, reach: np.ndarray, probe_vertex: np.ndarray,
+                 read: np.ndarray) -> None:
+        """``merged``: one index per distinct position; ``shell``: each vertex's shell, whose
+        faces ``face_order``, ``face_starts`` group (``_grouped``), whose vertices lie in the
+        box ``lo``..``hi``, within ``reach`` of its centre; the probes are the vertices
+        ``probe_vertex``, of which only those ``read`` are ever asked for."""
+        from .geometry import TriangleTree, rounded_boxes_holding_others, winding_at_corners
+
+        self.points = mesh.vertices[probe_vertex]
+        points, probe_shell = self.points, shell[probe_vertex]
+        face_shell = shell[mesh.faces[:, 0]]
+        # The small shells probed whose box, rounded off to their ball (a hair wider than
+        # measured: a probe just outside by rounding would lie on the shell, where it does
+        # add to the winding number), holds no probe of another.
+        apart = np.flatnonzero((np.bincount(probe_shell[read], minlength=len(lo)) > 0)
+                               & (np.diff(face_starts) <= _OWN_FACES))
+        rank = np.full(len(lo), -1)
+        rank[apart] = np.arange(len(apart))
+        apart = apart[~rounded_boxes_holding_others(
+            lo[apart], hi[apart], reach[apart] * (1 + 1e-9), points[read],
+            rank[probe_shell[read]])]
+        tried = np.zeros(len(lo), dtype=bool)
+        tried[apart] = True
+        # Their probes are all their vertices: measured at each distinct place once (an STL
+        # file has six vertices at each), grouped by shell.
+        own = np.flatnonzero(read & tried[probe_shell])
+        places, first, where = np.unique(merged[probe_vertex[own]], return_index=True,
+                                         return_inverse=True)
+        by_shell = np.argsort(probe_shell[own[first]], kind="stable")
+        corner = probe_vertex[own[first[by_shell]]]
+        runs = np.bincount(shell[corner], minlength=len(lo))[apart]
+        slot = np.empty(int(merged.max()) + 1, dtype=np.int64)
+        slot[places[by_shell]] = np.arange(len(corner))
+        at_corner = np.empty(len(corner))
+        at_corner[by_shell] = winding_at_corners(
+            mesh.vertices[corner],
+            slot[merged[mesh.faces[face_order[tried[face_shell[face_order]]]]]],
+            np.concatenate([[0], np.cumsum(np.diff(face_starts)[apart])]),
+            np.concatenate([[0], np.cumsum(runs)]))
+        # Those that are closed are left out of the tree (NaN marks the others' corners).
+        closed = ~np.isnan(at_corner)
+        tried[shell[corner[~closed[by_shell]]]] = False
+        in_tree = ~tried[face_shell]
+        self._tree = TriangleTree(mesh.vertices, mesh.faces[in_tree]) if in_tree.any() else None
+        self._own = np.zeros(len(points))
+        self._own[own] = np.where(closed, at_corner, 0.0)[where]
+
+    def __call__(self, probed: np.ndarray, level: float | np.ndarray = 0.0) -> np.ndarray:
+        """The winding number at ``points[probed]``, made to tell which side of ``level``
+        they are on."""
+        own = self._own[probed]
+        if self._tree is None:
+            return own
+        return self._tree.winding_number(self.points[probed], level=level - own) + own
 
 
 def _containment_probes(points: np.ndarray) -> np.ndarray:
-    """Up to about ``_CONTAINMENT_PROBES`` of a shell's vertices that show whether it lies
-    in a solid: all of them when it has few; else an even spread, with the farthest vertex
-    in each of 13 directions (axes, face and space diagonals), where a part sticking out
-    of the solid would show first."""
+    """Which of a shell's vertices ``points`` (their indices) are the up to about
+    ``_CONTAINMENT_PROBES`` that show whether it lies in a solid: all of them when it has
+    few; else an even spread, with the farthest vertex in each of 13 directions (axes, face
+    and space diagonals), where a part sticking out of the solid would show first."""
     if len(points) <= _CONTAINMENT_PROBES:
-        return points
+        return np.arange(len(points))
     reach = points @ _DIRECTIONS.T
     extremes = np.concatenate([reach.argmin(axis=0), reach.argmax(axis=0)])
     spread = np.linspace(0, len(points) - 1, _CONTAINMENT_PROBES - len(extremes)).astype(int)
-    return points[np.concatenate([extremes, spread])]
+    return np.concatenate([extremes, spread])
 
 
 def _shells(faces: np.ndarray, merged: np.ndarray) -> tuple[np.ndarray, int]:
