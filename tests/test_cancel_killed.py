@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -20,8 +18,8 @@ import pytest
 from core import fileutil
 
 from .addon_helpers import progress, result, tick_until
-from .helpers import ROOT, live_children, temporaries
-from .test_run_fit import SCRIPT, TIMEOUT, worker_of
+from .helpers import live_children, temporaries
+from .test_run_fit import TIMEOUT, demo_at_first_stage, worker_of
 
 bpy = pytest.importorskip("bpy")
 
@@ -63,14 +61,9 @@ def test_run_fit_stopped_while_its_worker_ignores_it_leaves_a_cancelled_report(
     # run_fit fits through the add-on's operator: SIGTERM (a farm's timeout) cancels the
     # job it waits for, whose worker is then killed.
     out = tmp_path / "out"
-    process = subprocess.Popen(
-        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
-    for line in process.stdout:
-        if line.startswith("stage 1/"):
-            os.kill(worker_of(process.pid), signal.SIGSTOP)
-            process.send_signal(signal.SIGTERM)
-            break
+    process = demo_at_first_stage(out, slow_preset)
+    os.kill(worker_of(process.pid), signal.SIGSTOP)
+    process.send_signal(signal.SIGTERM)
     stdout, stderr = process.communicate(timeout=TIMEOUT)
     assert process.returncode == 130, stdout + stderr
     assert stderr.splitlines()[-1] == "cancelled", stderr

@@ -673,19 +673,26 @@ def worker_of(pid: int) -> int:
     raise AssertionError(f"no worker under process {pid}")
 
 
+def demo_at_first_stage(out: Path, preset: Path) -> subprocess.Popen:
+    """``run_fit.py --demo`` into ``out``, read up to its first stage's line: its worker is
+    training the second stage now."""
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", preset, "--out", out], cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    for line in process.stdout:
+        if line.startswith("stage 1/"):
+            return process
+    raise AssertionError(f"run_fit ended before its first stage: {process.communicate()}")
+
+
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux's /proc")
 def test_a_killed_worker_leaves_a_failed_report(workdir: Path, slow_preset: Path) -> None:
     from core.fileutil import fit_status
 
     # kill -9 of the worker, as the out-of-memory killer does it: it writes nothing more.
     out = workdir / "worker-killed"
-    process = subprocess.Popen(
-        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
-    for line in process.stdout:
-        if line.startswith("stage 1/"):
-            os.kill(worker_of(process.pid), signal.SIGKILL)
-            break
+    process = demo_at_first_stage(out, slow_preset)
+    os.kill(worker_of(process.pid), signal.SIGKILL)
     stdout, stderr = process.communicate(timeout=TIMEOUT)
     assert process.returncode == 1, stdout + stderr
     assert stderr.splitlines()[-1].startswith(

@@ -10,9 +10,6 @@ The runs are subprocesses, as many at a time as can be.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,7 +18,15 @@ import pytest
 from core.errors import UserError
 from core.fileutil import check_output_dir, hold_folder
 
-from .test_run_fit import ROOT, SCRIPT, TIMEOUT, assert_ok, run_at_once, worker_of
+from .test_run_fit import (
+    ROOT,
+    SCRIPT,
+    TIMEOUT,
+    assert_ok,
+    demo_at_first_stage,
+    run_at_once,
+    worker_of,
+)
 
 pytest.importorskip("bpy")
 pytestmark = pytest.mark.blender
@@ -181,14 +186,9 @@ def ended(pid: int, timeout: float) -> bool:
 def test_run_fit_killed_mid_fit_leaves_a_failed_fit_and_a_quiet_log(tmp_path: Path,
                                                                     slow_preset: Path) -> None:
     out = tmp_path / "out"
-    process = subprocess.Popen(
-        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
-    for line in process.stdout:
-        if line.startswith("stage 1/"):
-            worker = worker_of(process.pid)
-            process.kill()  # a farm's hard stop of the task: run_fit goes, its worker stays
-            break
+    process = demo_at_first_stage(out, slow_preset)
+    worker = worker_of(process.pid)
+    process.kill()  # a farm's hard stop of the task: run_fit goes, its worker stays
     process.communicate(timeout=TIMEOUT)
     assert ended(worker, TIMEOUT), "the worker outlived its parent"
     log = (out / "meshes" / "worker.log").read_text(encoding="utf-8")
