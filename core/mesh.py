@@ -67,6 +67,8 @@ _NEWLINE = ord("\n")
 # The OFF headers whose vertices begin with x, y and z (colours, normals and texture
 # coordinates follow them); 4OFF and nOFF are other dimensions.
 _OFF_HEADER = re.compile(rb"(ST)?C?N?OFF")
+# A backslash that continues an OBJ statement on the next line (tabs made spaces).
+_OBJ_CONTINUED = re.compile(rb"\\ *\r?\n")
 
 
 @dataclass(frozen=True)
@@ -288,18 +290,56 @@ def _assets(path: Path) -> FilePathResolver:
 
 
 def _obj_text(data: bytes, name: str) -> bytes:
-    """OBJ text ``data`` (of file ``name``) with its indices checked and made absolute, and a
-    byte-order mark left out; ``data`` itself where that changes nothing.
+    """OBJ text ``data`` (of file ``name``) with its indices checked and made absolute, a
+    byte-order mark left out, tabs made spaces, continued statements joined and lines not
+    indented; ``data`` itself where that changes nothing.
 
     trimesh counts an OBJ's negative indices back from the end of the file instead of from
     where they stand, so every part written with them would land on the last part's vertices;
     it reads index 0, which OBJ does not have, as the last vertex; and an editor's byte-order
-    mark hides the first line's keyword from it.
+    mark hides the first line's keyword from it, as indentation or a tab after it (which the
+    format allows) hides any line's: trimesh, like the engine's own reader, finds statements
+    by "v " or "f " after a newline, and would skip the line, the faces then naming the
+    wrong vertices. It joins a statement continued on the next line without a space, which
+    can merge two indices into one, and not where blanks follow the backslash.
     """
     text = data.removeprefix(codecs.BOM_UTF8)
-    if text is data and not _has_unusual_index(data):
-        return data  # the common file is read exactly as it is
+    # Each search is one pass over the bytes (70 ms for 50 MB), the rewrites only for the
+    # files that need them.
+    if b"\t" in text:
+        text = text.replace(b"\t", b" ")
+    if b"\\" in text:
+        text = _joined_statements(text)
+    if text[:1] == b" " or b"\n " in text:
+        text = re.sub(rb"\n +", b"\n", b"\n" + text)[1:]
+    if not _has_unusual_index(text):
+        return text  # the common file is read exactly as it is
     return _absolute_obj_indices(text, name)
+
+
+def _joined_statements(text: bytes) -> bytes:
+    """OBJ text (tabs made spaces) with each statement that a backslash continues on the
+    next line joined to it by a space, as Blender reads it; the lines it takes follow it
+    empty, so that the lines after it keep their numbers. Line by line only from the first
+    such line to the last, as a file has few."""
+    continued = [match.start() for match in _OBJ_CONTINUED.finditer(text)]
+    if not continued:
+        return text
+    start = text.rfind(b"\n", 0, continued[0]) + 1
+    end = text.find(b"\n", text.find(b"\n", continued[-1]) + 1)
+    end = len(text) if end < 0 else end
+    joined: list[bytes] = []
+    pending: list[bytes] = []
+    for line in text[start:end].split(b"\n"):
+        body = line.rstrip(b" \r")
+        if body.endswith(b"\\"):
+            pending.append(body[:-1])
+            continue
+        joined += [b" ".join([*pending, line]), *[b""] * len(pending)]
+        pending = []
+    if pending:  # the file ends in a backslash
+        joined.append(b" ".join(pending))
+    return b"".join([text[:start], b"\n".join(joined), text[end:]])
 
 
 def _has_unusual_index(data: bytes) -> bool:
@@ -307,7 +347,7 @@ def _has_unusual_index(data: bytes) -> bool:
     starting with '0', on an f, l or p line.
 
     Vectorised, as it reads every OBJ (a fifth of trimesh's own time, or less). A match in
-    a comment there, or on an indented line, says yes too: that only costs the rewrite.
+    a comment there says yes too: that only costs the rewrite.
     """
     text = np.frombuffer(data, dtype=np.uint8)
     zero = np.flatnonzero(text == ord("0"))
@@ -323,9 +363,8 @@ def _has_unusual_index(data: bytes) -> bool:
         return False
     start = np.concatenate([[0], np.flatnonzero(text[:-1] == ord("\n")) + 1])
     first, second = text[start], text[np.minimum(start + 1, len(text) - 1)]
-    blank = np.frombuffer(b" \t", dtype=np.uint8)
     keyword = np.frombuffer(b"".join(_OBJ_REFERENCES), dtype=np.uint8)
-    statement = np.isin(first, keyword) & np.isin(second, blank) | np.isin(first, blank)
+    statement = np.isin(first, keyword) & (second == ord(" "))
     # The runs of such lines as byte ranges, beginnings and ends alternating: a mark lies
     # in one when an odd number of these bounds come before it.
     toggles = np.flatnonzero(np.diff(statement, prepend=False, append=False))
@@ -377,7 +416,7 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
 def _first_face_is_polygon(text: bytes) -> bool:
     """Whether the first face statement of OBJ text has more than 3 corners."""
     start = 0
-    while text[start:start + 2] not in (b"f ", b"f\t"):  # another line, or "fo"
+    while text[start:start + 2] != b"f ":  # another line, or "fo"
         start = text.find(b"\nf", start) + 1
         if not start:
             return False
@@ -407,21 +446,16 @@ def _obj_polygons(text: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | No
     polygons: their corners (counting from 0), one face after another, and how many each
     has (a face of fewer than 3, as at the end of a file cut short, carries no surface).
     None where the text has a statement this does not read as trimesh would, or one for
-    trimesh to explain: an indented line, a vertex of fewer than 3 values or with one that
-    is not a number, a reference that is not numbers and slashes or names a vertex the file
-    does not have.
+    trimesh to explain: a vertex of fewer than 3 values or with one that is not a number, a
+    reference that is not numbers and slashes or names a vertex the file does not have.
 
     Vectorised over the bytes, without a Python step per line: a file of a million quads
     is read in less time than trimesh takes.
     """
-    if b"\\" in text:
-        text = re.sub(rb"\\\r?\n", b"", text)  # a statement continued on the next line
     chars = np.frombuffer(text + b"\n", dtype=np.uint8)
     ends = np.flatnonzero(chars == _NEWLINE)
     starts = np.concatenate([[0], ends[:-1] + 1])
     first, spaced = chars[starts], _blanks(chars[np.minimum(starts + 1, ends)])
-    if ((first == ord(" ")) | (first == ord("\t"))).any():
-        return None
     vertex, face = (first == ord("v")) & spaced, (first == ord("f")) & spaced
     if not face.any():
         return None
