@@ -220,8 +220,8 @@ def _format_of(head: bytes, size: int) -> str | None:
 
 
 def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
-    """How ``file`` is cut short, where its format shows it; None where it does not (and
-    for an empty file, which is just that)."""
+    """How ``file`` is cut short (or an OFF damaged), where its format shows it; None where
+    it does not (and for an empty file, which is just that)."""
     if not size:
         return None
     if suffix == ".stl" and _is_ascii_stl(head):
@@ -247,6 +247,36 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
             line = data.count(b"\n") + 1
             return (f"the file seems cut short (it ends in the middle of line {line:,}: "
                     f"{last.decode('utf-8', 'replace')[:40]!r})")
+    elif suffix == ".off":
+        file.seek(0)
+        return _off_damage(file.read())
+    return None
+
+
+def _off_damage(data: bytes) -> str | None:
+    """Where an OFF file that its readers fail on is cut short or damaged, as far as it has
+    a plain OFF header; None where it has not."""
+    sections = _off_sections(data)
+    if not sections:
+        return None
+    counts, body = sections
+    try:
+        vertex_count, face_count = int(counts[0]), int(counts[1])
+    except (IndexError, ValueError):
+        return "the file seems damaged (it has no vertex and face counts after 'OFF')"
+    for number, words in enumerate(body[:vertex_count], 1):
+        if len(words) < 3:
+            cut = "cut short" if number == len(body) else "damaged"
+            return (f"the file seems {cut} (vertex {number:,} of {vertex_count:,} has "
+                    f"{len(words)} values, not 3)")
+    if len(body) < vertex_count:
+        return (f"the file seems cut short (it ends after vertex {len(body):,} of "
+                f"{vertex_count:,})")
+    for number, words in enumerate(body[vertex_count:][:face_count], 1):
+        wrong = [word for word in words if not word.removeprefix(b"-").isdigit()][:1]
+        if wrong:
+            return (f"the file seems damaged (face {number:,} of {face_count:,} has "
+                    f"{wrong[0].decode('utf-8', 'replace')[:20]!r}, not a whole number)")
     return None
 
 
@@ -524,13 +554,14 @@ def _off_polygons(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray, np.nd
     """The vertex positions and the faces of OFF file ``name``, as ``_obj_polygons`` gives
     them; None where the file is not plain OFF (its header, counts and lines as the format
     has them, though a file cut between two faces has the faces before the cut), for trimesh
-    to read or explain. A face naming a vertex the file does not have is a UserError."""
-    lines = [words for line in data.split(b"\n") if (words := line.partition(b"#")[0].split())]
-    if not lines or not _OFF_HEADER.fullmatch(lines[0][0]):
+    to read or explain. A face naming a vertex the file does not have is a UserError; a file
+    of nothing (or comments) has no faces."""
+    sections = _off_sections(data)
+    if sections is None:
         return None
-    # The counts follow the header on its line or on the next.
-    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
-    body = lines[1:] if len(lines[0]) > 1 else lines[2:]
+    if not sections:
+        return np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    counts, body = sections
     try:
         vertex_count, face_count = int(counts[0]), int(counts[1])
         faces = [(words, int(words[0])) for words in body[vertex_count:][:face_count]]
@@ -550,6 +581,20 @@ def _off_polygons(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray, np.nd
                         f"{corners[wrong[0]]}, but the file has {vertex_count:,} (counting "
                         "from 0)")
     return points.reshape(-1, 3), corners, np.array([n for _, n in faces], dtype=np.int64)
+
+
+def _off_sections(data: bytes) -> tuple[list[bytes], list[list[bytes]]] | tuple[()] | None:
+    """An OFF file's counts and the lines after them, as words (comments left out); an
+    empty tuple for a file without words, None for one that does not begin with plain OFF's
+    header."""
+    lines = [words for line in data.split(b"\n") if (words := line.partition(b"#")[0].split())]
+    if not lines:
+        return ()
+    if not _OFF_HEADER.fullmatch(lines[0][0]):
+        return None
+    # The counts follow the header on its line or on the next.
+    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
+    return counts, lines[1:] if len(lines[0]) > 1 else lines[2:]
 
 
 def _vertex_past_the_end(path: Path) -> str | None:

@@ -1,6 +1,7 @@
 """OBJ statements are read whatever whitespace parts their keyword from the line's start and
 from their values, as the format allows: an indented line, or a tab after "v", was skipped,
-so the faces named the wrong vertices (or ones past the end)."""
+so the faces named the wrong vertices (or ones past the end). And an OFF file cut short or
+damaged is refused saying where, not in numpy's words."""
 
 from __future__ import annotations
 
@@ -116,3 +117,31 @@ def test_a_plain_file_is_read_as_it_is() -> None:
     # No copy of a large file where nothing needs changing.
     data = "\n".join([*CUBE, ""]).encode()
     assert _obj_text(data, "cube.obj") is data
+
+
+OFF_HEAD = "OFF\n4 4 0\n0 0 0\n1 0 0\n0 1 0\n"
+
+
+@pytest.mark.parametrize(("text", "reason"), [
+    ("OFF\n4 4 0\n0 0 0\n1 0 0\n", "seems cut short (it ends after vertex 2 of 4)"),
+    ("OFF\n4 4 0\n0 0 0\n1 0 0\n0 1\n", "seems cut short (vertex 3 of 4 has 2 values, not 3)"),
+    ("OFF\n4 4 0\n0 0 0\n1 0\n0 1 0\n0 0 1\n",
+     "seems damaged (vertex 2 of 4 has 2 values, not 3)"),
+    ("OFF\n", "seems damaged (it has no vertex and face counts after 'OFF')"),
+    (OFF_HEAD + "0 0 1\n3 0 2 1\n3 0 1 3.5\n3 0 3 2\n3 1 2 3\n",
+     "seems damaged (face 2 of 4 has '3.5', not a whole number)"),
+])
+def test_an_off_file_cut_short_or_damaged_says_where(tmp_path: Path, text: str,
+                                                      reason: str) -> None:
+    path = tmp_path / "cut.off"
+    path.write_text(text)
+    with pytest.raises(UserError) as refusal:
+        load_mesh(path)
+    assert str(refusal.value) == f"{path}: cannot read mesh: the file {reason}"
+
+
+def test_an_empty_off_file_has_no_faces(tmp_path: Path) -> None:
+    path = tmp_path / "empty.off"
+    path.write_text("# nothing\n")
+    with pytest.raises(UserError, match=r"empty\.off: the mesh has no faces \(it is empty"):
+        load_mesh(path)
