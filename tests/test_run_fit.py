@@ -580,11 +580,16 @@ def test_mesh_files_are_refused_as_the_cli_refuses(case: str, error_runs: dict, 
     assert error_runs[case].stderr.splitlines()[-1] == cli.stderr.splitlines()[-1]
 
 
-def test_job_folders_are_unique_per_object(addon, tmp_path: Path) -> None:
+def test_job_folders_are_unique_per_object(addon, tmp_path: Path, monkeypatch) -> None:
     from types import SimpleNamespace
 
     import run_fit
 
+    # A Session sets the add-on's wording for run_fit; the tests after this one in this
+    # process are the add-on's own, and get theirs back.
+    for module, name in ((addon.addon.deps, "python_option"), (addon.addon.deps, "threads_option"),
+                         (addon.addon.operators, "steps_scale_option")):
+        monkeypatch.setattr(module, name, getattr(module, name))
     session = run_fit.Session(addon.__name__)
     names = ("Cube.001", "Cube:001", "Cube_001", "cube_001", "Cube", "Ünïcødé/slash.dots.v2",
              "ünïcødé/slash.dots.v2", "..", "CON", "aux.1", "é" * 200)
