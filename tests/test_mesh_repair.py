@@ -350,10 +350,11 @@ def test_only_objs_with_negative_or_zero_indices_are_rewritten(tmp_path, monkeyp
     assert not _has_unusual_index(b"v -1 -2 -3\nvn 0 -1 0\nvt -0.5 1\nf 1 2 3\n# -1\n")
     assert not _has_unusual_index(b"")
     assert not _has_unusual_index(b"v 0 0 0\nv 10 0.0 0\nf 10 20 30\nf 1/10/100 2 3\n")
-    for text in (b"f -1 -2 -3", b"v 0 0 0\nf 1 2/-1 3\n", b"v 0 0 0\n\tf 1 -2 3\n",
-                 b"l 1 -1\n", b"v 0 0 0\r\np -1\r\n", b"f 0 1 2", b"f 1 2 0", b"f 1/0 2 3\n",
-                 b"f 1 0\r\n"):
+    for text in (b"f -1 -2 -3", b"v 0 0 0\nf 1 2/-1 3\n", b"l 1 -1\n", b"v 0 0 0\r\np -1\r\n",
+                 b"f 0 1 2", b"f 1 2 0", b"f 1/0 2 3\n", b"f 1 0\r\n"):
         assert _has_unusual_index(text), text
+    # Indentation is gone before it looks (_obj_text): test_mesh_obj_whitespace reads
+    # indented negative indices.
     import trimesh
 
     given = []
