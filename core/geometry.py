@@ -260,6 +260,29 @@ def winding_at_corners(corners: np.ndarray, faces: np.ndarray, face_starts: np.n
                                np.asarray(corner_starts, dtype=np.int64), tri)
 
 
+def edges_in_order(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The edges of the triangles ``ends`` (indices of places, from 0), edge k of face f (from
+    its corner k to the next) as entry 3f + k, in an order in which the entries of each edge,
+    either way round, follow one another; and where each edge's run of them begins.
+
+    A counting sort by each end in turn, linear in the faces: an argsort of edge keys took as
+    long as telling a mesh's shells apart had before.
+    """
+    ends = np.ascontiguousarray(ends, dtype=np.int64)
+    return _edges_in_order(ends, int(ends.max()) + 1)
+
+
+def linked_parts(count: int, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, int]:
+    """The part of each of ``count`` items that the links ``first[i]``-``second[i]`` join,
+    numbered in the order of each part's first item, and how many parts there are.
+
+    Union-find, linear in practice: faster than scipy's graph components, which build a
+    sparse matrix and its transpose first.
+    """
+    return _linked_parts(count, np.ascontiguousarray(first, dtype=np.int64),
+                         np.ascontiguousarray(second, dtype=np.int64))
+
+
 def triangulate(vertices: np.ndarray, corners: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Triangles covering polygons, in the polygons' order: polygon k has ``lengths[k]``
     corners (indices of ``vertices``), which follow one another in ``corners``.
@@ -949,3 +972,74 @@ def _clip_ears(vertices, polygons):
             after[at] = after[after[at]]
             made += 1
     return out
+
+
+@numba.njit(cache=True)
+def _edges_in_order(ends, places):
+    count = ends.shape[0] * 3
+    low = np.empty(count, np.int64)
+    high = np.empty(count, np.int64)
+    for f in range(ends.shape[0]):
+        for k in range(3):
+            a, b = ends[f, k], ends[f, (k + 1) % 3]
+            low[3 * f + k], high[3 * f + k] = min(a, b), max(a, b)
+    # By the lower end (counting), then each place's few edges by the higher one.
+    place = np.zeros(places + 1, np.int64)
+    for e in range(count):
+        place[low[e] + 1] += 1
+    for p in range(places):
+        place[p + 1] += place[p]
+    fill = place[:-1].copy()
+    order = np.empty(count, np.int64)
+    for e in range(count):
+        order[fill[low[e]]] = e
+        fill[low[e]] += 1
+    starts = np.empty(count, np.int64)
+    runs = 0
+    for p in range(places):
+        s, t = place[p], place[p + 1]
+        if t - s > 16:
+            order[s:t] = order[s:t][np.argsort(high[order[s:t]], kind="mergesort")]
+        else:
+            for i in range(s + 1, t):  # insertion: a place has 6 edges or so
+                e = order[i]
+                j = i
+                while j > s and high[order[j - 1]] > high[e]:
+                    order[j] = order[j - 1]
+                    j -= 1
+                order[j] = e
+        for i in range(s, t):
+            if i == s or high[order[i]] != high[order[i - 1]]:
+                starts[runs] = i
+                runs += 1
+    return order, starts[:runs]
+
+
+@numba.njit(cache=True)
+def _root(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]  # path halving
+        x = parent[x]
+    return x
+
+
+@numba.njit(cache=True)
+def _linked_parts(count, first, second):
+    parent = np.arange(count)
+    for i in range(len(first)):
+        a, b = _root(parent, first[i]), _root(parent, second[i])
+        # The lower index is the root: a part's root is its first item.
+        if a < b:
+            parent[b] = a
+        elif b < a:
+            parent[a] = b
+    label = np.empty(count, np.int64)
+    parts = 0
+    for x in range(count):
+        r = _root(parent, x)
+        if r == x:
+            label[x] = parts
+            parts += 1
+        else:
+            label[x] = label[r]
+    return label, parts

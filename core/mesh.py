@@ -53,6 +53,9 @@ _OWN_FACES = 1024
 _DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
                         [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],
                         [-1, 1, 1]], dtype=np.float64)
+# Faces around an edge closer than this (radians) lie at one angle: coincident faces of parts
+# face to face, whose angles differ only by rounding.
+_SAME_ANGLE = 1e-9
 # Faces per batch where a pass over all of them would otherwise copy every triangle at once.
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
@@ -666,7 +669,8 @@ def consistent_winding(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
 
 
 def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
-    """Turn outwards each shell (connected part) that is inside out; keep cavities' walls.
+    """Turn outwards each shell (separate surface, ``_shells``: parts that touch are each one)
+    that is inside out; keep cavities' walls.
 
     Exporters and flipped normals produce inside-out shells: their winding number is -1
     inside, so their volume would count as outside and the fit would lose them. A shell
@@ -675,9 +679,9 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     """
     if merged is None:
         merged = _merge_equal_vertices(mesh.vertices)
-    shell, count = _shells(mesh.faces, merged)
-    face_shell = shell[mesh.faces[:, 0]]
-    tri = mesh.triangles
+    face_shell, count = _shells(mesh, merged)
+    parts, merged, shell, shared = _separated(mesh, merged, face_shell, count)
+    tri = parts.triangles
     corner = tri[:, 0]
     normal = np.cross(tri[:, 1] - corner, tri[:, 2] - corner)  # twice the area, outwards
     # An open shell encloses no volume, but measured from its own centre the "volume" still
@@ -685,7 +689,7 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     # for a bowl it is positive with the bulge facing out. The whole-mesh test has always
     # judged open meshes so, and open shells are judged like closed ones.
     weight = np.maximum(np.bincount(shell, minlength=count), 1)[:, None]
-    centre = np.stack([np.bincount(shell, axis, count) for axis in mesh.vertices.T], 1) / weight
+    centre = np.stack([np.bincount(shell, axis, count) for axis in parts.vertices.T], 1) / weight
     # Each from its own centre: less cancellation.
     signed = np.einsum("ij,ij->i", corner - centre[face_shell], normal)
     volume = np.bincount(face_shell, signed, count) / 6.0
@@ -701,7 +705,8 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     flip = np.full(count, turned)
     against = (volume[judged] < 0) != turned
     if against.any():
-        flip[judged] = _inside_out(mesh, merged, shell, count, judged, against, turned)
+        flip[judged] = _inside_out(parts, merged, shell, shared, count, judged, against,
+                                   turned)
     if not flip.any():
         return mesh
     faces = mesh.faces.copy()
@@ -710,11 +715,12 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     return Mesh(vertices=mesh.vertices, faces=faces)
 
 
-def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
-                judged: np.ndarray, against: np.ndarray, turned: bool) -> np.ndarray:
+def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, shared: np.ndarray,
+                count: int, judged: np.ndarray, against: np.ndarray, turned: bool) -> np.ndarray:
     """Whether each of the ``judged`` shells is to be turned around; ``against``: which of
     them face against the mesh as a whole, which is inside out if ``turned``; ``merged``:
-    one index per distinct position.
+    one index per distinct position, each in one shell (``_separated``); ``shared``: the
+    vertices where another shell touches.
 
     Described for a mesh facing out (turning the whole mesh around turns every answer
     around): a shell facing in is a cavity where the mesh is solid all around it, a solid
@@ -728,7 +734,9 @@ def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
     a shell facing out exactly when an inside-out solid is all around it. A shell that
     crosses another has vertices on both sides: one facing in is then a solid, united with
     the other (a single point beside it would land in whichever one it happened to cross),
-    and one facing out stays as it is.
+    and one facing out stays as it is. Where another shell touches it, a vertex lies on that
+    one's surface, which adds a fraction there too: such vertices tell nothing (at a corner
+    that a cavity fills, the solid's fraction and the cavity's cancel).
     """
     from .geometry import in_other_boxes
 
@@ -743,6 +751,7 @@ def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
     points = mesh.vertices[probe_vertex]
     owner = np.repeat(np.arange(len(judged)), sizes)
     inward = against[owner]
+    telling = ~shared[probe_vertex]
     # A winding number only where every probe lies in the box of another shell that could
     # make a solid around it: for a shell facing in, any other, or the box of all unjudged
     # ones together (an unwelded surface's panels are each flat); for a shell facing out,
@@ -761,7 +770,8 @@ def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
     # probes of each shell still agreeing as the round before: a shell that crosses another
     # mostly shows it within its first few (a big one's farthest vertices come first), so
     # only shells that do lie in a solid cost all their probes, even among thousands.
-    gated = np.logical_and.reduceat(held, begins)
+    # A shell touched at every vertex tells nothing of where it lies: it follows the mesh.
+    gated = np.logical_and.reduceat(held, begins) & np.logical_or.reduceat(telling, begins)
     if not gated.any():
         return against != turned
     agrees = gated.copy()
@@ -779,7 +789,7 @@ def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
         ends = np.cumsum(take)
         index = np.arange(ends[-1]) + np.repeat(begins[live] + read[live] - ends + take, take)
         winding = whole(index) * sign
-        agreeing = np.where(inward[index], winding > 0, winding < 0)
+        agreeing = np.where(inward[index], winding > 0, winding < 0) | ~telling[index]
         agrees &= np.bincount(owner[index], ~agreeing, len(judged)) == 0
         read[live] += take
         step *= 2
@@ -789,7 +799,7 @@ def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, count: int,
         for k in retried:
             agrees[k] = _cavity_beside_crossing(
                 mesh.vertices, own_faces, whole, against, lo[judged], hi[judged], k,
-                np.arange(begins[k], begins[k] + sizes[k]), sign)
+                np.flatnonzero(telling[begins[k]:begins[k] + sizes[k]]) + begins[k], sign)
     return (agrees != against) != turned
 
 
@@ -913,21 +923,112 @@ def _containment_probes(points: np.ndarray) -> np.ndarray:
     return np.concatenate([extremes, spread])
 
 
-def _shells(faces: np.ndarray, merged: np.ndarray) -> tuple[np.ndarray, int]:
-    """The connected part of each vertex (linked through faces, equal positions as one), and
-    how many there are. Shells touching at a single vertex count as one."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+def _shells(mesh: Mesh, merged: np.ndarray) -> tuple[np.ndarray, int]:
+    """The shell of each face, and how many there are: the separate surfaces a user sees,
+    each judged on its own (equal positions as one).
 
-    nodes = int(merged.max()) + 1
-    ends = merged[faces]
-    # Two edges per face link all three corners; weak connectivity needs no symmetric copy.
-    links = coo_matrix(
-        (np.ones(2 * len(faces), dtype=bool), (ends[:, :2].ravel(), ends[:, 1:].ravel())),
-        shape=(nodes, nodes),
-    )
-    count, part = connected_components(links, directed=True, connection="weak")
-    return part[merged], int(count)
+    Faces are linked across each edge that two of them share. Parts touching at a corner
+    share no edge, so they stay apart; at an edge that more faces share (parts touching
+    along it, or face to face) each face is linked to the one beside it around the edge
+    that closes its own part (``_around_crowded_edges``). Linked through their vertices
+    instead, an inside-out part touching another was judged with it, its volume netted out
+    against the other's, and it was never turned outwards.
+    """
+    from .geometry import edges_in_order, linked_parts
+
+    order, begins = edges_in_order(merged[mesh.faces])
+    sizes = np.diff(begins, append=len(order))
+    face = order // 3
+    pair = begins[sizes == 2]
+    first, second = face[pair], face[pair + 1]
+    # An odd number of faces at an edge closes no set of parts there: none is linked.
+    crowded = (sizes > 2) & (sizes % 2 == 0)
+    if crowded.any():
+        around = _around_crowded_edges(mesh, merged, order, begins[crowded], sizes[crowded],
+                                       linked_parts(len(mesh.faces), first, second)[0])
+        first, second = np.concatenate([first, around[0]]), np.concatenate([second, around[1]])
+    return linked_parts(len(mesh.faces), first, second)
+
+
+def _around_crowded_edges(mesh: Mesh, merged: np.ndarray, order: np.ndarray,
+                          begins: np.ndarray, sizes: np.ndarray, label: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of faces to link at the edges that an even number of faces above 2 share: edge
+    g's entries are ``order[begins[g]:begins[g] + sizes[g]]`` (3 × face + which of its edges);
+    ``label``: each face's shell as linked across the other edges.
+
+    Parts touching at an edge have two faces each there, side by side around it and running
+    it in opposite directions, as the faces of any closed surface do. So around the edge
+    each face is paired either with the one after it or with the one before, whichever pairs
+    faces running it in opposite directions; where both do (all parts there facing the same
+    way), pairs facing away from the wedge between them keep solids apart. Coincident faces
+    (parts face to face) lie at one angle: a face closing the wedge before it comes before
+    one opening the wedge after, and of faces facing alike the lower label comes nearest the
+    side they face, at every edge alike, so that a face stays with one part at all its edges.
+    """
+    group = np.repeat(np.arange(len(begins)), sizes)
+    starts = np.cumsum(sizes) - sizes
+    entry = order[np.repeat(begins - starts, sizes) + np.arange(len(group))]
+    face, k = entry // 3, entry % 3
+    corners = mesh.faces[face]
+    a, b = corners[np.arange(len(face)), k], corners[np.arange(len(face)), (k + 1) % 3]
+    c = corners[np.arange(len(face)), (k + 2) % 3]
+    # +1 where the face runs the edge from its lower place to its higher one: its normal
+    # then points the way the angle around the edge grows.
+    run = np.where(merged[a] < merged[b], 1, -1)
+    low = np.where((run > 0)[:, None], mesh.vertices[a], mesh.vertices[b])
+    axis = np.where((run > 0)[:, None], mesh.vertices[b], mesh.vertices[a]) - low
+    axis /= np.linalg.norm(axis, axis=1)[:, None]
+    towards = mesh.vertices[c] - low
+    towards -= np.einsum("ij,ij->i", towards, axis)[:, None] * axis
+    reference = towards[starts][group]
+    reference /= np.linalg.norm(reference, axis=1)[:, None]
+    angle = np.arctan2(np.einsum("ij,ij->i", towards, np.cross(axis, reference)),
+                       np.einsum("ij,ij->i", towards, reference))
+    # From -_SAME_ANGLE on: faces at the reference's angle stay together however it rounds.
+    angle = np.where(angle < -_SAME_ANGLE, angle + 2 * np.pi, angle)
+    swept = np.lexsort((angle, group))
+    apart = np.diff(angle[swept], prepend=-np.inf) > _SAME_ANGLE
+    together = np.cumsum(apart | np.diff(group[swept], prepend=-1).astype(bool))
+    # Faces at one angle: those facing the way the angle grows (closing the wedge before
+    # them) first; of those facing alike, the lower label nearest the side they face.
+    swept = swept[np.lexsort((-run[swept] * label[face[swept]], -run[swept], together))]
+    run, face = run[swept], face[swept]
+    after = np.arange(1, len(face) + 1)  # the next face around the edge, the last's the first
+    after[np.cumsum(sizes) - 1] = starts
+    opposite = run != run[after]
+    # Paired from each edge's first face (1st-2nd, 3rd-4th, ...) or from its second.
+    even = (np.arange(len(face)) - starts[group]) % 2 == 0
+    from_first = np.logical_and.reduceat(opposite | ~even, starts)
+    from_second = np.logical_and.reduceat(opposite | even, starts)
+    first = from_first & (~from_second | (run[starts] < 0))  # both: the pairs holding solids
+    second = from_second & ~first
+    pick = np.where(first[group], even, second[group] & ~even)
+    return face[pick], face[after[pick]]
+
+
+def _separated(mesh: Mesh, merged: np.ndarray, face_shell: np.ndarray, count: int
+               ) -> tuple[Mesh, np.ndarray, np.ndarray, np.ndarray]:
+    """``mesh`` with each vertex and each place (``merged``) in one shell (face f's is
+    ``face_shell[f]``, of ``count``): where shells touch, each gets a vertex of its own. With
+    its ``merged``, each vertex's shell, and which vertices lie where another shell's do
+    (a winding number there, on that shell's surface, tells nothing of what is around)."""
+    untouched = np.zeros(len(mesh.vertices), dtype=bool)
+    if count == 1:  # most meshes: no passes over their faces to find nothing
+        return mesh, merged, np.zeros(len(mesh.vertices), dtype=np.int64), untouched
+    places = int(merged.max()) + 1
+    place_shell = np.full(places, -1)
+    place_shell[merged[mesh.faces]] = face_shell[:, None]
+    shell = place_shell[merged]
+    if (shell >= 0).all() and (shell[mesh.faces] == face_shell[:, None]).all():
+        return mesh, merged, shell, untouched  # no place in two shells, none in no face
+    pairs, faces = np.unique(face_shell[:, None] * len(mesh.vertices) + mesh.faces,
+                             return_inverse=True)
+    vertex, shell = pairs % len(mesh.vertices), pairs // len(mesh.vertices)
+    spots, own_merged = np.unique(shell * places + merged[vertex], return_inverse=True)
+    touched = (np.bincount(spots % places, minlength=places) > 1)[merged[vertex]]
+    return (Mesh(vertices=mesh.vertices[vertex], faces=faces.reshape(-1, 3)), own_merged,
+            shell, touched)
 
 
 def _grouped(labels: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -1031,15 +1132,17 @@ def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> tuple[list[floa
     of a scan, are too small to matter either way. A thin part joined to a thick one, or
     curved (a bowl), is not found: this is the thinnest extent of each part as a whole.
     """
-    shell, count = _shells(mesh.faces, _merge_equal_vertices(mesh.vertices))
+    merged = _merge_equal_vertices(mesh.vertices)
+    face_shell, count = _shells(mesh, merged)
     area = np.zeros(count)
     for start in range(0, len(mesh.faces), _CHUNK_FACES):  # bounded memory on huge scans
         tri = mesh.vertices[mesh.faces[start:start + _CHUNK_FACES]]
         sizes = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        area += np.bincount(shell[mesh.faces[start:start + _CHUNK_FACES, 0]], weights=sizes,
+        area += np.bincount(face_shell[start:start + _CHUNK_FACES], weights=sizes,
                             minlength=count)
+    parts, _, shell, _ = _separated(mesh, merged, face_shell, count)
     order, starts = _grouped(shell, count)
-    extents = [_thinnest_extent(mesh.vertices[order[starts[k]:starts[k + 1]]])
+    extents = [_thinnest_extent(parts.vertices[order[starts[k]:starts[k + 1]]])
                for k in np.flatnonzero(area >= share * area.sum())]
     return sorted(e for e in extents if e < width), len(extents)
 

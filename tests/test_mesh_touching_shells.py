@@ -1,0 +1,124 @@
+"""Parts that touch (at a corner, along an edge, face to face) are each judged on their own
+when loading turns inside-out parts outwards: one inside out is turned, a cavity touching the
+solid around it stays a cavity."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.geometry import signed_distance
+from core.mesh import load_mesh
+
+from .helpers import box, write_obj
+
+Part = tuple[np.ndarray, np.ndarray]
+
+
+def flipped(part: Part) -> Part:
+    return part[0], part[1][:, ::-1]
+
+
+def other_diagonal(part: Part) -> Part:
+    """The same box with each side cut into triangles along its other diagonal."""
+    vertices, faces = part
+    quads = faces.reshape(-1, 2, 3)
+    a, b, c, d = quads[:, 0, 0], quads[:, 0, 1], quads[:, 0, 2], quads[:, 1, 2]
+    return vertices, np.stack([np.stack([a, b, d], 1), np.stack([b, c, d], 1)], 1).reshape(-1, 3)
+
+
+def combine(parts: list[Part]) -> Part:
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return (np.concatenate([v for v, _ in parts]),
+            np.concatenate([f + k for (_, f), k in zip(parts, offsets, strict=True)]))
+
+
+def welded(part: Part) -> Part:
+    """Equal positions made one vertex, as an editor's merge by distance leaves them."""
+    vertices, index = np.unique(part[0], axis=0, return_inverse=True)
+    return vertices, index.reshape(-1)[part[1]]
+
+
+def soup(part: Part) -> Part:
+    """The same triangles with no shared vertices, as STL files store them."""
+    vertices, faces = part
+    return vertices[faces].reshape(-1, 3), np.arange(faces.size).reshape(-1, 3)
+
+
+def solid_at(part: Part, points: list[tuple[float, float, float]], tmp_path: Path
+             ) -> list[bool]:
+    mesh = load_mesh(write_obj(tmp_path / "parts.obj", *part))
+    return list(signed_distance(mesh.vertices, mesh.faces, np.array(points)) < 0)
+
+
+CUBE = box((0, 0, 0), (1, 1, 1))
+# A second box touching the unit cube, and points inside it (one beside where it touches).
+TOUCHING = {
+    "at a corner": (box((1, 1, 1), (1.5, 1.5, 1.5)), [(1.25, 1.25, 1.25), (1.05, 1.05, 1.05)]),
+    "along an edge": (box((1, 1, 0), (1.5, 1.5, 1)), [(1.25, 1.25, 0.5), (1.05, 1.05, 0.5)]),
+    "face to face": (box((1, 0, 0), (2, 1, 1)), [(1.5, 0.5, 0.5), (1.03, 0.5, 0.5)]),
+}
+# In the cube (beside where the other touches), and outside both.
+CUBE_POINTS = [(0.5, 0.5, 0.5), (0.97, 0.97, 0.97), (0.97, 0.5, 0.5)]
+OUTSIDE = [(1.25, -0.5, 0.5), (-0.5, 0.5, 0.5), (2.5, 2.5, 2.5)]
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, welded, soup],
+                         ids=["separate vertices", "welded", "soup"])
+@pytest.mark.parametrize("inverted", ["the touching box", "the cube"])
+@pytest.mark.parametrize("touch", list(TOUCHING))
+def test_an_inside_out_box_touching_another_is_turned_outwards(tmp_path, touch, inverted,
+                                                               layout):
+    # Judged with the other as one shell, its volume netted out against the other's: it
+    # stayed inside out and vanished, or turned the other inside out with it.
+    other, inside = TOUCHING[touch]
+    parts = [CUBE, flipped(other)] if inverted == "the touching box" else [flipped(CUBE), other]
+    assert solid_at(layout(combine(parts)), CUBE_POINTS + inside + OUTSIDE, tmp_path) == [
+        True] * (len(CUBE_POINTS) + len(inside)) + [False] * len(OUTSIDE)
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, welded], ids=["separate vertices", "welded"])
+def test_boxes_face_to_face_with_their_sides_cut_along_other_diagonals(tmp_path, layout):
+    # The faces where they touch overlap without being the same triangles.
+    other, inside = TOUCHING["face to face"]
+    parts = [CUBE, flipped(other_diagonal(other))]
+    assert solid_at(layout(combine(parts)), CUBE_POINTS + inside + OUTSIDE, tmp_path) == [
+        True] * (len(CUBE_POINTS) + len(inside)) + [False] * len(OUTSIDE)
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, welded, soup],
+                         ids=["separate vertices", "welded", "soup"])
+def test_a_box_doubled_by_a_copy_of_itself_inside_out_is_a_solid(tmp_path, layout):
+    # Every vertex of each lies on the other, where a winding number tells nothing of what
+    # is around: the copy follows the mesh as a whole. Judged with the box as one shell, the
+    # two cancelled out and nothing was left.
+    assert solid_at(layout(combine([CUBE, flipped(CUBE)])), [(0.5, 0.5, 0.5), (0.97, 0.5, 0.5),
+                                                             (1.5, 0.5, 0.5)], tmp_path) == [
+        True, True, False]
+
+
+def block(size: int) -> Part:
+    """The surface of a cube ``size`` wide cut into unit squares, welded: the sides of its
+    unit cells that no other cell shares."""
+    cells = [box(c, tuple(np.add(c, 1))) for c in itertools.product(range(size), repeat=3)]
+    triangles = np.concatenate([v[f] for v, f in cells])
+    _, first, count = np.unique(triangles.sum(axis=1).round(6), axis=0, return_index=True,
+                                return_counts=True)
+    outer = triangles[np.sort(first[count == 1])]
+    return welded((outer.reshape(-1, 3), np.arange(outer.size // 3).reshape(-1, 3)))
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, soup], ids=["welded", "soup"])
+@pytest.mark.parametrize("turn", [lambda p: p, flipped], ids=["facing out", "inside out"])
+@pytest.mark.parametrize("corner", [(2, 0, 0), (2, 2, 0), (0, 0, 0)])
+def test_a_cavity_filling_a_corner_of_the_solid_around_it_stays_a_cavity(tmp_path, corner,
+                                                                       turn, layout):
+    # At the corner they share, the solid's winding number and the cavity's cancel: read
+    # there, the cavity did not lie in solid and was turned into a solid itself.
+    cavity = flipped(box(corner, tuple(np.add(corner, 1))))
+    part = layout(turn(combine([block(3), cavity])))
+    assert solid_at(part, [tuple(np.add(corner, 0.5)), (1.5, 1.5, 1.5), (4, 4, 4)],
+                    tmp_path) == [False, True, False]
