@@ -187,14 +187,16 @@ def _read_by_trimesh(path: Path, suffix: str, file: BinaryIO, head: bytes, size:
                                   force="mesh", process=False)
     except Exception as exc:  # trimesh raises many types for corrupt files
         where = _vertex_past_the_end(path) if isinstance(exc, IndexError) else None
-        damage = _damage(suffix, file, head, size)
+        damage = _damage(suffix, source or file, head, size)
         raise UserError(where or f"{path}: cannot read mesh"
                         + (f": {damage}" if damage else f" ({_read_error(exc)[:200]})")
                         ) from None
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
-    if not faces.size:  # readers find no faces in a file cut short, and stop there
-        damage = _damage(suffix, file, head, size)
+    # Readers find no faces in a file cut short, and stop there; trimesh reads an OBJ with a
+    # vertex of 2 values as 2-D points.
+    if not faces.size or vertices.shape[1:] != (3,):
+        damage = _damage(suffix, source or file, head, size)
         if damage:
             raise UserError(f"{path}: cannot read mesh: {damage}")
     return vertices, faces
@@ -223,8 +225,9 @@ def _format_of(head: bytes, size: int) -> str | None:
 
 
 def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
-    """How ``file`` is cut short (or an OFF damaged), where its format shows it; None where
-    it does not (and for an empty file, which is just that)."""
+    """How ``file`` is cut short or damaged (an OBJ's text made plain, as ``_obj_text`` has
+    it), where its format shows it; None where it does not (and for an empty file, which is
+    just that)."""
     if not size:
         return None
     if suffix == ".stl" and _is_ascii_stl(head):
@@ -238,6 +241,12 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
         if size < 84 + 50 * count:
             return (f"the file seems cut short (its header says {count:,} triangles, "
                     f"{84 + 50 * count:,} bytes; it has {size:,})")
+        # Refused as a file cut short is: the size is the only test of a binary STL, so
+        # Blender reads it as ASCII and finds nothing, as trimesh does, and which count to
+        # believe is a guess (the header's drops faces, the size's trusts a wrong header).
+        if size > 84 + 50 * count:
+            return (f"its header's triangle count disagrees with its size (it says {count:,} "
+                    f"triangles, {84 + 50 * count:,} bytes; the file has {size:,})")
     elif suffix == ".glb" and head.startswith(b"glTF") and len(head) >= 12:
         length = int.from_bytes(head[8:12], "little")
         if size < length:
@@ -250,6 +259,7 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
             line = data.count(b"\n") + 1
             return (f"the file seems cut short (it ends in the middle of line {line:,}: "
                     f"{last.decode('utf-8', 'replace')[:40]!r})")
+        return _obj_vertex_damage(data)
     elif suffix == ".off":
         file.seek(0)
         return _off_damage(file.read())
@@ -280,6 +290,28 @@ def _off_damage(data: bytes) -> str | None:
         if wrong:
             return (f"the file seems damaged (face {number:,} of {face_count:,} has "
                     f"{wrong[0].decode('utf-8', 'replace')[:20]!r}, not a whole number)")
+    return None
+
+
+def _obj_vertex_damage(text: bytes) -> str | None:
+    """The first vertex statement of OBJ text with fewer than 3 values or a value that is not
+    a number, as a reason with its line; None where there is none. A line-by-line pass, as it
+    is only asked of a file that failed."""
+    for number, line in enumerate(text.split(b"\n"), 1):
+        words = line.partition(b"#")[0].split()
+        if words[:1] != [b"v"]:
+            continue
+        shown = line.strip().decode("utf-8", "replace")[:40]
+        if len(words) < 4:
+            values = f"{len(words) - 1} value" + ("" if len(words) == 2 else "s")
+            return (f"the file seems damaged (line {number:,} is a vertex of {values}, not 3: "
+                    f"{shown!r})")
+        for word in words[1:]:
+            try:
+                float(word)
+            except ValueError:
+                return (f"the file seems damaged (line {number:,} has a vertex value "
+                        f"{word.decode('utf-8', 'replace')[:20]!r}, not a number)")
     return None
 
 
