@@ -609,8 +609,9 @@ class Session:
         """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
         ``options`` are the operator's own overrides (preset, resolution, steps scale, seed,
-        device, threads, overwrite); ``option`` is the one ``output_dir`` came from, named
-        in messages where the add-on says Output Folder.
+        device, threads, overwrite; ``overrides``, the --set texts, a tuple that the operator
+        takes one a line); ``option`` is the one ``output_dir`` came from, named in messages
+        where the add-on says Output Folder.
         """
         import bpy
 
@@ -629,8 +630,9 @@ class Session:
         with (watching_events(self.results, show),
               INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):
             try:
-                result = bpy.ops.object.curriculum_sdf_fit(output_dir=str(output_dir or ""),
-                                                           **options)
+                result = bpy.ops.object.curriculum_sdf_fit(
+                    output_dir=str(output_dir or ""),
+                    **{**options, "overrides": "\n".join(options["overrides"])})
             except RuntimeError as exc:
                 message = _one_line(exc).replace(self.operators.OUTPUT_FOLDER, option)
                 if not message.startswith(f"{name}:"):
@@ -751,10 +753,7 @@ def run(argv: list[str]) -> int:
     session = Session(extension_package())
     try:
         outputs.check_existing(session, args.overwrite)
-        # Gone with the run: the worker reads a preset written there when it starts, and
-        # report.json and model.pt keep the schedule that ran.
-        with tempfile.TemporaryDirectory(prefix="run-fit-") as workspace:
-            return fit_and_write(session, args, outputs, Path(workspace))
+        return fit_and_write(session, args, outputs)
     except session.errors.UserError as exc:
         outputs.remove_empty_new_folders(session)
         raise ScriptError(str(exc)) from None
@@ -777,50 +776,34 @@ def check_options(session: Session, args: argparse.Namespace) -> None:
         session.operators.check_threads(args.threads)
 
 
-def preset_options(session: Session, args: argparse.Namespace, workspace: Path
-                   ) -> dict[str, object]:
-    """The operator's ``preset`` and ``steps_scale`` for this run.
+def schedule_overrides(args: argparse.Namespace) -> list[str]:
+    """--set, then --stage-resolution and --precision as the settings they change: after
+    it, so that they win over a --set of the same setting, as `python -m core fit`'s do."""
+    overrides = list(args.overrides)
+    if args.stage_resolution is not None:
+        overrides.append(f"extraction.resolution={args.stage_resolution}")
+    if args.precision:
+        overrides.append(f"training.precision={args.precision}")
+    return overrides
 
-    Without --set, --stage-resolution and --precision: --preset's file (by its absolute
-    path: the worker runs in the extension's folder) or the scene's preset, and --scale-steps
-    or the scene's Steps ×, which the operator applies. With them: the schedule `python -m
-    core fit` runs for the same options, already scaled, as a preset file in ``workspace``
-    named as the preset, so that report.json names it so too.
+
+def preset_options(session: Session, args: argparse.Namespace) -> dict[str, object]:
+    """The operator's ``preset``, ``steps_scale`` and ``overrides`` for this run.
+
+    --preset's file (by its absolute path: the worker runs in the extension's folder) or
+    the scene's preset, and --scale-steps or the scene's Steps ×, which the operator
+    applies, as it hands the overrides to its worker (``--set``): report.json names the
+    preset and its file as given, and its ``schedule`` holds what ran.
     """
     import bpy
 
-    changed = args.overrides or args.stage_resolution is not None or args.precision
-    if not changed:
-        return {"preset": str(Path(session.presets.load(args.preset).source).absolute())
-                if args.preset else "",
-                # 0 is the operator's "the scene's"; a 0 the user typed was refused before.
-                "steps_scale": args.scale_steps if args.scale_steps is not None else 0.0}
-    schedule_module, settings = session.schedule, bpy.context.scene.curriculum_sdf
-    schedule = session.presets.load(args.preset or settings.preset)
-    if not args.preset:
-        # The operator takes the scene's preset with the scene's resolutions, not its own.
-        schedule = schedule_module.replace_settings(
-            schedule, "extraction", resolution=settings.stage_resolution,
-            final_resolution=settings.resolution)
-    scale = (args.scale_steps if args.scale_steps is not None
-             else session.properties.as_typed(settings.steps_scale))
-    # Said here: the worker runs the steps scaled already (--scale-steps=1), which cuts none.
-    schedule, short = schedule_module.scaled_schedule(
-        schedule, args.overrides, scale,
-        "--scale-steps" if args.scale_steps is not None else "Steps ×")
-    if short:
-        print(f"warning: {short}", file=sys.stderr, flush=True)
-    # As the command line's options, these win over --set.
-    if args.stage_resolution is not None:
-        schedule = schedule_module.replace_settings(schedule, "extraction",
-                                                    resolution=args.stage_resolution)
-    if args.precision:
-        schedule = schedule_module.replace_settings(schedule, "training",
-                                                    precision=args.precision)
-    path = workspace / f"{schedule.name}.toml"
-    path.write_text(session.presets.to_toml(schedule_module.schedule_to_dict(schedule)),
-                    encoding="utf-8")
-    return {"preset": str(path), "steps_scale": 1.0}
+    preset = str(Path(session.presets.load(args.preset).source).absolute()) if args.preset else ""
+    # 0 is the operator's "the scene's"; a 0 the user typed was refused before.
+    steps_scale = args.scale_steps if args.scale_steps is not None else 0.0
+    overrides = schedule_overrides(args)
+    # A preset that is not found, or a --set it refuses, fails before anything is imported.
+    session.operators.fit_schedule(bpy.context, preset, steps_scale, overrides)
+    return {"preset": preset, "steps_scale": steps_scale, "overrides": tuple(overrides)}
 
 
 def check_device(session: Session, args: argparse.Namespace) -> None:
@@ -850,10 +833,8 @@ def discard_unstarted(session: Session, folder: Path, made: bool) -> None:
         session.fileutil.remove_if_empty(folder)
 
 
-def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs,
-                  workspace: Path) -> int:
-    """Fit every target and write the outputs; ``workspace`` is a folder for the run's own
-    files, gone with it."""
+def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) -> int:
+    """Fit every target and write the outputs."""
     import bpy
 
     check_options(session, args)
@@ -871,8 +852,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs,
     if not status.ok:
         raise ScriptError(status.problem)
     options = {
-        # A bad preset fails before anything is imported.
-        **preset_options(session, args, workspace),
+        **preset_options(session, args),
         "resolution": args.resolution or 0,
         "seed": -1 if args.seed is None else args.seed,
         "device": args.device.upper() if args.device else "SETTINGS",

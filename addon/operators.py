@@ -282,11 +282,11 @@ def _ensure_idle(key: str, name: str) -> None:
 class FitPlan:
     """A fit's settings resolved against the scene's, the checked mesh to fit and the
     output folder (None: a new job folder), from the setting ``option``. The worker trains
-    the preset file ``preset`` with its steps times ``steps_scale``."""
+    the preset file ``preset`` with ``overrides``, its steps times ``steps_scale``."""
 
     preset: str
     steps_scale: float
-    schedule: Schedule  # the preset's, its steps times steps_scale
+    schedule: Schedule  # the preset's with the overrides, its steps times steps_scale
     stage_resolution: int
     resolution: int
     device: str
@@ -302,19 +302,49 @@ class FitPlan:
     # The warning of the stages steps_scale leaves too short to train (None: none), naming
     # the setting or option it came from.
     short_steps: str | None = None
+    # Settings of the preset changed for this fit (`--set` texts), handed to the worker as
+    # its --set: report.json then names the preset file itself (null for a built-in).
+    overrides: tuple[str, ...] = ()
+
+
+def fit_schedule(context: bpy.types.Context, preset: str = "", steps_scale: float = 0.0,
+                 overrides: Sequence[str] = ()) -> tuple[Schedule, Schedule, float, str | None]:
+    """The schedule a fit trains: ``preset`` (else the scene's, with the scene's preview and
+    final resolutions) with ``overrides`` (``section.key=value``, as ``python -m core fit
+    --set``), then every stage's steps times ``steps_scale`` (0: the scene's Steps ×).
+
+    Returns the preset as loaded, that schedule, the factor, and the warning of the stages
+    it leaves too short to train (None: none). UserError for a preset that is not found or
+    an override it refuses: run_fit.py asks this before it imports or makes anything.
+    """
+    settings = context.scene.curriculum_sdf
+    loaded = presets.load(preset or settings.preset)
+    scaled_by = steps_scale_option if steps_scale else STEPS_SCALE
+    steps_scale = properties.as_typed(steps_scale or settings.steps_scale)
+    check_scale_steps(STEPS_SCALE, steps_scale)
+    # The scene's resolutions go with the scene's preset; an override of them wins.
+    base = loaded if preset else replace_settings(
+        loaded, "extraction", resolution=settings.stage_resolution,
+        final_resolution=settings.resolution)
+    # Scaled here, and the worker given the steps scaled (schedule_argv): a stage scaled
+    # past the step limit is refused before anything is made.
+    schedule, short_steps = scaled_schedule(base, list(overrides), steps_scale, scaled_by)
+    return loaded, schedule, steps_scale, short_steps
 
 
 def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
               preset: str = "", resolution: int = 0, device: str = "SETTINGS",
               seed: int = -1, steps_scale: float = 0.0, output_dir: str = "",
-              overwrite: bool = False, threads: int = -1) -> FitPlan:
+              overwrite: bool = False, threads: int = -1,
+              overrides: Sequence[str] = ()) -> FitPlan:
     """Everything that can refuse a fit of ``source``, checked before anything is made.
 
     Empty/zero/"SETTINGS"/-1 arguments mean "the scene's settings" (for ``output_dir``,
     :func:`fit_folder`; for ``threads``, the preference's: :func:`worker_threads`); a
-    ``preset`` given here also brings its own preview and final resolutions; ``overwrite``
-    allows an output folder holding files that are not an earlier fit's. run_fit.py calls
-    this for every object before it fits the first one.
+    ``preset`` given here also brings its own preview and final resolutions; ``overrides``
+    change settings of the preset (:func:`fit_schedule`); ``overwrite`` allows an output
+    folder holding files that are not an earlier fit's. run_fit.py calls this for every
+    object before it fits the first one.
     """
     settings = context.scene.curriculum_sdf
     problem = refusal(source)
@@ -331,18 +361,10 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
     status = deps.status(wait=True)  # a script's call does not wait for a redraw
     if not status.ok:
         raise UserError(status.problem)
-    loaded = presets.load(preset or settings.preset)
-    scaled_by = steps_scale_option if steps_scale else STEPS_SCALE
-    steps_scale = properties.as_typed(steps_scale or settings.steps_scale)
-    check_scale_steps(STEPS_SCALE, steps_scale)
-    # Scaled here, and the worker given the steps scaled (scaled_steps_argv): a stage scaled
-    # past the step limit is refused before anything is made.
-    schedule, short_steps = scaled_schedule(loaded, [], steps_scale, scaled_by)
-    if preset:
-        stage_resolution = schedule.extraction.resolution
-        resolution = resolution or schedule.extraction.final_resolution
-    else:
-        stage_resolution, resolution = settings.stage_resolution, resolution or settings.resolution
+    loaded, schedule, steps_scale, short_steps = fit_schedule(context, preset, steps_scale,
+                                                              overrides)
+    stage_resolution = schedule.extraction.resolution
+    resolution = resolution or schedule.extraction.final_resolution
     check_resolution("final resolution", resolution)
     check_resolution("preview resolution", stage_resolution)
     threads = worker_threads(threads)
@@ -358,18 +380,20 @@ def check_fit(context: bpy.types.Context, source: bpy.types.Object | None, *,
                         "device; set Device to CPU or Auto")
     return FitPlan(loaded.source, steps_scale, schedule, stage_resolution, resolution, device,
                    settings.seed if seed < 0 else seed, mesh, folder, content, overwrite,
-                   option, threads, short_steps)
+                   option, threads, short_steps, tuple(overrides))
 
 
-def scaled_steps_argv(plan: FitPlan) -> list[str]:
-    """The worker's options that give it ``plan``'s steps, scaled already.
+def schedule_argv(plan: FitPlan) -> list[str]:
+    """The worker's --set options: ``plan``'s overrides, then its steps, scaled already.
 
-    As --set rather than its --scale-steps, which would warn of stages scaled too short in
-    the command line's words: Fit says that itself, naming the setting (FitPlan.short_steps).
+    The steps as --set rather than its --scale-steps, which would warn of stages scaled too
+    short in the command line's words: Fit says that itself, naming the setting
+    (FitPlan.short_steps). After the overrides, as the steps they set scaled.
     """
+    overrides = [f"--set={text}" for text in plan.overrides]
     if plan.steps_scale == 1.0:
-        return []
-    return [*(f"--set=stages.{k}.steps={stage.steps}"
+        return overrides
+    return [*overrides, *(f"--set=stages.{k}.steps={stage.steps}"
               for k, stage in enumerate(plan.schedule.stages, 1)),
             f"--set=training.lr_decay_every={plan.schedule.training.lr_decay_every}"]
 
@@ -382,11 +406,11 @@ def fit_device(context: bpy.types.Context, device: str) -> str:
 def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, preset: str = "",
               output_dir: str = "", resolution: int = 0, device: str = "SETTINGS",
               seed: int = -1, steps_scale: float = 0.0, overwrite: bool = False,
-              threads: int = -1) -> jobs.Job:
+              threads: int = -1, overrides: Sequence[str] = ()) -> jobs.Job:
     """Check the fit (:func:`check_fit`), start its worker and return the job (not yet pumped)."""
     plan = check_fit(context, source, preset=preset, resolution=resolution, device=device,
                      seed=seed, steps_scale=steps_scale, output_dir=output_dir,
-                     overwrite=overwrite, threads=threads)
+                     overwrite=overwrite, threads=threads, overrides=overrides)
     made = plan.folder is not None and not plan.folder.exists()
     folder = job_folder(source.name, plan.folder)
     mesh_path = folder / INPUT_MESH
@@ -436,7 +460,7 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             # (and anything else check_output_folder let through).
             python.executable, "-m", "core", "fit", str(mesh_path), f"--out={folder}",
             "--events", "--overwrite", f"--mesh-name={source.name}",
-            f"--preset={plan.preset}", *scaled_steps_argv(plan),
+            f"--preset={plan.preset}", *schedule_argv(plan),
             f"--device={plan.device.lower()}",
             f"--seed={plan.seed}", f"--resolution={plan.resolution}",
             f"--stage-resolution={plan.stage_resolution}", *threads_argv(plan.threads),
@@ -685,6 +709,11 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
                                description="Multiplies every stage's steps (0 = settings)")
     threads: IntProperty(name="Threads", default=-1, soft_min=-1,
                          description=THREADS_DESCRIPTION)
+    # SKIP_SAVE: a script's overrides must not come back in a later press of the panel's Fit.
+    overrides: StringProperty(
+        name="Overrides", options={"SKIP_SAVE"},
+        description="Settings of the preset changed for this fit, one SECTION.KEY=VALUE a "
+                    "line, as python -m core fit --set (e.g. network.width=128)")
     overwrite: BoolProperty(
         name="Overwrite", default=False,
         description="Let the fit write into an Output Folder that holds other files, "
@@ -763,6 +792,8 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
                 context, source, preset=self.preset, output_dir=self.output_dir,
                 resolution=self.resolution, device=self.device, seed=self.seed,
                 steps_scale=self.steps_scale, overwrite=self.overwrite, threads=self.threads,
+                # Blank lines skipped: a script's triple-quoted text has them at its ends.
+                overrides=[line for line in self.overrides.splitlines() if line.strip()],
             )
         except UserError as exc:
             self.report({"ERROR"}, str(exc))

@@ -58,6 +58,8 @@ bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
 """
 SETS = ["network.width=16", "stages.2.lambda=0.25", "training.lr_decay_every=40",
         "extraction.resolution=20", "extraction.final_resolution=20"]
+BUILTIN_SETS = ["--set=network.width=32", "--set=stages.steps=30", "--set=training.lr=0.002",
+                "--set=training.batch=2048", "--set=sampling.points=20000"]
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +85,10 @@ def runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
         "scene": blender_style(workdir / "scene.blend", "--object", "Ball", "--object", "Box",
                                "--set", "network.width=16", "--precision", "fp32",
                                "--out", workdir / "scene"),
+        # A built-in preset made as small as the micro one.
+        "builtin": [SCRIPT, "--demo", "--preset", "preview", *BUILTIN_SETS,
+                    "--stage-resolution", "16", "--resolution", "16",
+                    "--export-dir", workdir / "builtin"],
     }
     # From the folder that holds it, so that even the path starts with "-" (run_fit hands it
     # to the engine's reading); the object is named "-dash".
@@ -112,11 +118,12 @@ def test_set_runs_the_schedule_the_command_line_runs(runs: dict, workdir: Path) 
     shown = python("-m", "core", "presets", "show", workdir / "micro.toml",
                    *[f"--set={text}" for text in SETS], "--scale-steps", "0.5", "--json")
     assert shown.returncode == 0, shown.stderr
-    # Its warning of stages scaled too short, word for word: before, none, as the worker is
-    # handed the steps scaled already.
+    # Its warning of stages scaled too short, word for word, as Fit gives it (the worker is
+    # handed the steps scaled already, and gives none).
     [warning] = [line for line in shown.stderr.splitlines() if line.startswith("warning: ")]
     assert "--scale-steps 0.5 leaves 1 of 3 stages" in warning
-    assert warning in runs["preset"].stderr.splitlines()
+    said = (runs["preset"].stdout + runs["preset"].stderr).splitlines()
+    assert said.count(warning) == 1
     expected = json.loads(shown.stdout)
     # What `python -m core fit` records for --stage-resolution, --resolution, --precision.
     expected["extraction"] = {"resolution": 12, "final_resolution": 16}
@@ -125,8 +132,10 @@ def test_set_runs_the_schedule_the_command_line_runs(runs: dict, workdir: Path) 
     # --scale-steps 0.5 keeps the decay period --set gave: only above 1 does it stretch it.
     assert (expected["network"]["width"], expected["stages"][1]["lambda"],
             expected["training"]["lr_decay_every"]) == (16, 0.25, 40)
-    # Named as the preset, as the command line names it; what ran is what the model holds.
+    # Named as the preset, as the command line names it, with its own file (before, a
+    # temporary copy that run_fit had deleted); what ran is what the model holds.
     assert report["preset"] == "micro" and report["precision"] == "fp32"
+    assert report["preset_file"] == str((workdir / "micro.toml").resolve())
     assert report["threads"] == {"torch": 1, "numba": 1}  # --threads 1 reached the worker
     assert [row["resolution"] for row in report["stages"]] == [12] * len(expected["stages"])
     assert report["final"]["resolution"] == 16
@@ -149,8 +158,24 @@ def test_set_keeps_the_scenes_settings_it_does_not_change(runs: dict, workdir: P
         assert [s["steps"] for s in schedule["stages"]] == [
             max(1, round(s["steps"] * 0.5)) for s in micro["stages"]]
         assert report["preset"] == "micro"
-    # The scene's Steps × leaves its last stage 2 of 5 steps: said once, in the panel's name.
-    assert result.stderr.count("warning: Steps × 0.5 leaves 1 of 3 stages") == 1
+        assert report["preset_file"] == str((workdir / "micro.toml").resolve())
+    # The scene's Steps × leaves its last stage 2 of 5 steps: said for each fit, as without
+    # --set, in the panel's name.
+    said = result.stdout + result.stderr
+    assert said.count("warning: Steps × 0.5 leaves 1 of 3 stages") == 2
+
+
+def test_set_on_a_built_in_preset_records_no_preset_file(runs: dict, workdir: Path) -> None:
+    result = runs["builtin"]
+    assert_ok(result)
+    report = report_of(workdir / "builtin")
+    # The built-in itself ran, changed by --set (before, a temporary copy of it, which
+    # report.json named as its preset_file and run_fit deleted).
+    assert report["preset"] == "preview" and report["preset_file"] is None
+    schedule = report["schedule"]
+    assert schedule["network"]["width"] == 32 and schedule["training"]["batch"] == 2048
+    assert [stage["steps"] for stage in schedule["stages"]] == [30, 30, 30, 30]
+    assert schedule["extraction"] == {"resolution": 16, "final_resolution": 16}
 
 
 def test_several_objects_end_with_each_ones_folder(runs: dict, workdir: Path) -> None:
@@ -172,6 +197,25 @@ def test_an_object_named_like_an_option_is_fitted(runs: dict, workdir: Path) -> 
     assert result.stdout.splitlines()[0] == "-dash: fitting with preset micro"
     assert report_of(workdir / "dash")["status"] == "complete"
     assert (workdir / "dash" / "final.ply").is_file()
+
+
+def test_fit_takes_overrides_one_a_line_for_its_worker(addon, suzanne, tiny_preset: Path,
+                                                        tmp_path: Path) -> None:
+    import bpy
+
+    # What run_fit hands the operator: checked as `python -m core fit --set` checks it, blank
+    # lines skipped (a script's triple-quoted text), nothing made for a refused one.
+    with pytest.raises(RuntimeError, match=r"tiny.toml \(\+ overrides\): \[training\] batch: "):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), output_dir=str(tmp_path),
+                                          overrides="\nnetwork.width=16\ntraining.batch=0\n")
+    assert not list(tmp_path.iterdir())
+    operators = addon.addon.operators
+    plan = operators.check_fit(bpy.context, suzanne, preset=str(tiny_preset), steps_scale=2.0,
+                               overrides=["network.width=16", "stages.2.steps=30"])
+    # The worker is given the overrides, then the steps they leave, scaled.
+    assert operators.schedule_argv(plan) == [
+        "--set=network.width=16", "--set=stages.2.steps=30", "--set=stages.1.steps=80",
+        "--set=stages.2.steps=60", "--set=training.lr_decay_every=1000"]
 
 
 # name: (run_fit's option, its value); each refused as `python -m core fit` refuses it.
