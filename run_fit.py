@@ -23,6 +23,7 @@ import importlib.util
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,6 +38,8 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # bpy is imported lazily: `run_fit.py --help` must not need it
     import bpy
+
+    from addon.results import FitRun
 
 ROOT = Path(__file__).resolve().parent
 # The name Blender gives an add-on installed from a folder (an extension gets bl_ext.<repo>.…).
@@ -222,7 +225,8 @@ class Outputs:
                     session.fileutil.check_not_held(folder, option)
                 session.fileutil.check_output_dir(folder, any_content, option)
             except session.errors.UserError as exc:
-                raise ScriptError(f"{option} {exc}") from None
+                refusal = str(exc) if any_content else subfolder_fits(session, folder, exc)
+                raise ScriptError(f"{option} {refusal}") from None
         for file, option in self.files:
             if file.exists() and not overwrite:
                 raise ScriptError(f"{option} {file}: already exists; "
@@ -255,6 +259,34 @@ class Outputs:
             if file.is_dir():
                 raise ScriptError(f"{option} {file}: is a folder")
         return outputs
+
+
+# How the engine words the refusal of a folder for what it holds: the state of the fit there.
+_HOLDS_FILES = re.compile(r": already holds files \((?P<what>.*)\); ")
+
+
+def subfolder_fits(session: Session, folder: Path, refusal: Exception) -> str:
+    """The engine's ``refusal`` of the non-empty ``folder``, naming the state of the fits in
+    its subfolders where it holds none of its own: one per object of a run that fitted
+    several (``already holds files (Ball: a cancelled fit; Box: a complete fit)``), which
+    the engine, looking at ``folder`` alone, can only call "an earlier fit?"."""
+    fileutil, message = session.fileutil, str(refusal)
+    said = _HOLDS_FILES.search(message)
+    if said is None or fileutil.fit_status(folder) is not None:
+        return message
+    states = []
+    for subfolder in sorted(p for p in folder.iterdir() if p.is_dir()):
+        if fileutil.fit_status(subfolder) is None:
+            continue
+        try:
+            fileutil.check_output_dir(subfolder)
+        except session.errors.UserError as exc:
+            state = _HOLDS_FILES.search(str(exc))
+            if state is not None:
+                states.append(f"{subfolder.name}: {state['what']}")
+    if not states:
+        return message
+    return f"{message[:said.start('what')]}{'; '.join(states)}{message[said.end('what'):]}"
 
 
 class _RepoFinder(importlib.abc.MetaPathFinder):
@@ -668,6 +700,20 @@ class Session:
               f"{' + final' if final else ''} in collection "
               f"'{collection.name if collection else ''}'; job folder {where}"
               f"{f'; {replaced}' if replaced else ''}", flush=True)
+        for note in refit_notes(run, item.warning):
+            print(f"{name}: {note}", flush=True)
+
+
+def refit_notes(run: FitRun, warning: str) -> list[str]:
+    """What the finished fit ``run`` says of the earlier results it left as the user's own
+    (in Edit Mode, or renamed), one note for each kind, in the add-on's words. ``warning`` is
+    its progress entry's line: the worker's warnings (``run.notes``, printed as they came),
+    then these notes, all joined by "; "."""
+    rest = warning.removeprefix("; ".join(run.notes)).removeprefix("; ")
+    if run.kept and run.renamed and rest:  # the renamed ones' note comes last
+        cut = rest.rindex(f"; {', '.join(run.renamed)} ")
+        return [rest[:cut], rest[cut + 2:]]
+    return [rest] if rest else []
 
 
 def save_blend(path: Path) -> None:
@@ -712,10 +758,12 @@ def _reads_back(blend: Path) -> bool:
 def render_sheet(session: Session, targets: Sequence[bpy.types.Object], path: Path
                  ) -> tuple[int, int]:
     """The contact sheet of the fitted ``targets``; one that cannot be rendered or written
-    fails the run (exit 1, as --save)."""
+    fails the run (exit 1, as --save). A stop meanwhile (Ctrl+C, a farm's SIGTERM) writes
+    none: nothing is rendered or saved after it, as after one during a fit."""
     try:
-        with INTERRUPT.deferred():  # a render runs Python callbacks too: seconds at most
-            return session.contact_sheet.render(targets, path)
+        # A render runs Python callbacks too: the stop waits for it (seconds at most).
+        with INTERRUPT.deferred():
+            return session.contact_sheet.render(targets, path, lambda: INTERRUPT.requested)
     except (RuntimeError, OSError, session.errors.UserError) as exc:
         raise FitFailed(f"--render {path}: cannot write it ({_one_line(exc)})") from None
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,10 +120,14 @@ def _extent(obj: bpy.types.Object, right: Vector, up: Vector) -> tuple[Vector, f
     return centre, max(xs) - min(xs), max(ys) - min(ys)
 
 
-def render(sources: Sequence[bpy.types.Object | str], path: str | Path) -> tuple[int, int]:
+def render(sources: Sequence[bpy.types.Object | str], path: str | Path,
+           stopped: Callable[[], bool] = lambda: False) -> tuple[int, int]:
     """Render the contact sheet of ``sources`` (one row each) to PNG ``path``.
 
     Returns the image size. The file is written atomically; the user's data is untouched.
+    ``stopped`` is asked once the image is written, before it replaces ``path``: a stop
+    asked for meanwhile (which a caller defers while Blender runs Python of its own) raises
+    KeyboardInterrupt there, and leaves ``path`` as it was.
     """
     rows = [panels_of(source) for source in sources]
     columns = max(len(row) for row in rows)
@@ -149,6 +153,8 @@ def render(sources: Sequence[bpy.types.Object | str], path: str | Path) -> tuple
                 png.seek(max(0, os.path.getsize(tmp) - len(_PNG_END)))
                 if png.read() != _PNG_END:
                     raise UserError("the image came out cut short; is the disk full?")
+            if stopped():  # the temporary file goes, not in its place
+                raise KeyboardInterrupt
     finally:
         _remove(scene, made)
     return width, height
