@@ -1,7 +1,9 @@
-"""Presets as the add-on sees them: built-ins from the engine, user ones in the user folder.
+"""Presets as the add-on sees them: the engine's, and the add-on's own folder after them.
 
-Loading and validation are the engine's (core.schedule, torch-free); this module adds the
-user folder, writing a schedule back to TOML, and the enum items the panel shows.
+Loading, validation and where a name is looked up are the engine's (core.schedule,
+torch-free: built-ins, then the folder CURRICULUM_SDF_USER_PRESETS names, then the folder
+given, here the add-on's own); this module adds that folder, writing a schedule back to
+TOML, and the enum items the panel shows.
 """
 
 from __future__ import annotations
@@ -32,13 +34,13 @@ def user_dir() -> Path:
 
 
 def _listed_dir() -> Path | None:
-    """Where the user's presets are read from, made or not: a user folder that cannot be
-    made holds none, and must not keep the built-ins from loading."""
+    """The add-on's own presets folder, made or not, which the engine searches last: a user
+    folder that cannot be made holds none, and must not keep the built-ins from loading."""
     return user_path("presets")
 
 
 def available() -> list[dict[str, Any]]:
-    """Built-ins then user presets: name, path, description, builtin."""
+    """Every preset, as core.schedule.list_presets lists them for the add-on's folder."""
     return core_schedule.list_presets(_listed_dir())
 
 
@@ -51,12 +53,12 @@ def load(name_or_path: str) -> core_schedule.Schedule:
     text = str(name_or_path).strip()
     if not text:
         raise UserError("no preset chosen: pick one in the panel")
-    if not core_schedule.is_preset_path(text):
-        # Two file tests, not a listing of every preset: the panel loads it on each redraw.
-        try:
-            core_schedule.resolve_preset_path(text, _listed_dir())
-        except UserError:
-            raise UserError(f"preset {text!r} not found") from None
+    # A file test per folder, not the engine's listing of every preset in its message: the
+    # panel loads the scene's preset on each redraw.
+    if (not core_schedule.is_preset_path(text)
+            and core_schedule.find_preset(text, _listed_dir()) is None):
+        raise UserError(f"preset {text!r} not found: "
+                        f"{core_schedule.where_looked(text, _listed_dir())}")
     return core_schedule.load_preset(text, _listed_dir())
 
 
@@ -66,18 +68,18 @@ def find(name: str) -> dict[str, Any] | None:
 
 def hidden_copy(name: str) -> Path | None:
     """The user's preset file that the built-in ``name`` hides (a copy of paper.toml put in
-    the user folder to edit, say), or None: the name means the built-in wherever it goes
+    a user folder to edit, say), or None: the name means the built-in wherever it goes
     (the scene, the worker's --preset, report.json), so that file is never loaded.
 
-    Two file tests, not a listing: the panel asks on each redraw.
+    A file test per folder, not a listing: the panel asks on each redraw.
     """
-    folder = _listed_dir()
-    if not name or folder is None or core_schedule.is_preset_path(name):
+    if not name or core_schedule.is_preset_path(name):
         return None
-    path = folder / f"{name}.toml"
-    if (core_schedule.BUILTIN_DIR / path.name).is_file() and path.is_file():
-        return path
-    return None
+    builtin, *users = core_schedule.preset_folders(_listed_dir())
+    if not (builtin / f"{name}.toml").is_file():
+        return None
+    return next((path for folder in users if (path := folder / f"{name}.toml").is_file()),
+                None)
 
 
 # Characters some file system refuses in a name (Windows' reserved ones, both separators);
@@ -125,6 +127,10 @@ def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
     checked before the file is written, and the file is loaded before it replaces one.
     """
     name = check_name(name)
+    try:
+        folder = user_dir()
+    except UserError as exc:
+        raise UserError(f"cannot save preset {name}: {exc}") from None
     # Ignoring case: on a case-insensitive disk (macOS, Windows) "Paper.toml" is found for
     # "paper", and a built-in's name always means the built-in, so the file would never
     # load; and "MINE.toml" would silently overwrite the user's "mine.toml".
@@ -133,14 +139,16 @@ def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
             continue
         if preset["builtin"]:
             raise UserError(f"{name!r} is a built-in preset; choose another name")
+        if not Path(preset["path"]).parent.samefile(folder):
+            # In the folder CURRICULUM_SDF_USER_PRESETS names, looked in before this one:
+            # the file saved here would never load.
+            raise UserError(f"{name!r} is your preset {preset['path']} "
+                            f"({core_schedule.USER_PRESETS_VARIABLE}), which is found first; "
+                            "choose another name")
         if preset["name"] != name:
             raise UserError(f"preset name {name!r}: your preset {preset['name']!r} differs "
                             "only in case, which some disks do not tell apart; save as "
                             f"{preset['name']!r} to replace it, or choose another name")
-    try:
-        folder = user_dir()
-    except UserError as exc:
-        raise UserError(f"cannot save preset {name}: {exc}") from None
     data = core_schedule.schedule_to_dict(schedule)
     data["name"] = name
     path = folder / f"{name}.toml"
@@ -187,8 +195,8 @@ def _value(value: Any) -> str:
 # The menu's entry for a chosen preset that is not there (its file deleted, say); "<" is
 # not allowed in a preset name.
 MISSING = "<missing>"
-# Before the name of a user file that a built-in of that name hides: an identifier of its
-# own, since two entries of one identifier are one entry to Blender.
+# Before the path of a user file that a preset of its name in an earlier folder hides: an
+# identifier of its own, since two entries of one identifier are one entry to Blender.
 HIDDEN = "<hidden>"
 # Blender keeps only pointers to enum item strings: the list must outlive the callback.
 _enum_items: list[tuple[str, str, str]] = []
@@ -202,7 +210,7 @@ def _menu(current: str) -> list[tuple[str, str, str]]:
     items = [
         (p["name"], p["name"] if p["builtin"] else f"{p['name']} (user)", p["description"])
         if p["usable"] else
-        (f"{HIDDEN}{p['name']}", f"{p['name']} (user, hidden by the built-in)",
+        (f"{HIDDEN}{p['path']}", f"{p['name']} (user, hidden by {_hider(p['hidden_by'])})",
          p["description"])
         for p in presets
     ]
@@ -212,6 +220,10 @@ def _menu(current: str) -> list[tuple[str, str, str]]:
     return items
 
 
+def _hider(path: str) -> str:
+    return "the built-in" if Path(path).parent == core_schedule.BUILTIN_DIR else path
+
+
 def menu_names(current: str) -> list[str]:
     """The identifiers of :func:`enum_items`, in order (for the menu's get and set)."""
     return [item[0] for item in _menu(current)]
@@ -219,8 +231,11 @@ def menu_names(current: str) -> list[str]:
 
 def chosen(identifier: str) -> str:
     """The preset name that choosing the menu entry ``identifier`` sets: a hidden user
-    file's is its built-in's, which the panel then says hides it (:func:`hidden_copy`)."""
-    return identifier.removeprefix(HIDDEN)
+    file's is its name, which means the file that hides it (the panel says so of a
+    built-in: :func:`hidden_copy`)."""
+    if identifier.startswith(HIDDEN):
+        return Path(identifier.removeprefix(HIDDEN)).stem
+    return identifier
 
 
 def enum_items(current: str = "") -> list[tuple[str, str, str]]:

@@ -109,9 +109,12 @@ _STAGE_KEYS = {"steps": "steps", "layers": "layers", "fade_in": "fade_in", "epsi
                "lambda": "lam"}
 
 
+USER_PRESETS_VARIABLE = "CURRICULUM_SDF_USER_PRESETS"
+
+
 def user_preset_dir() -> Path | None:
-    """Where user presets live when set by the caller (the add-on sets it); None otherwise."""
-    value = os.environ.get("CURRICULUM_SDF_USER_PRESETS")
+    """The folder CURRICULUM_SDF_USER_PRESETS names, made or not; None where it is not set."""
+    value = os.environ.get(USER_PRESETS_VARIABLE)
     return Path(value) if value else None
 
 
@@ -119,33 +122,84 @@ def builtin_preset_names() -> set[str]:
     return {path.stem for path in BUILTIN_DIR.glob("*.toml") if path.is_file()}
 
 
+def preset_folders(user_dir: str | os.PathLike | None = None) -> list[Path]:
+    """Where a preset name is looked up, in order; the first folder with NAME.toml wins.
+
+    The built-ins first, so a user file named like one cannot change what `paper` means;
+    then the folder CURRICULUM_SDF_USER_PRESETS names, the one a user sets for this run
+    (a render farm's, a studio's); then ``user_dir``, the caller's own (the add-on's, where
+    Save Preset writes). The command line, the add-on and run_fit all look up through here.
+    Absolute, as the add-on's worker, handed the file found, runs in another folder.
+    """
+    folders = [BUILTIN_DIR]
+    for folder in (user_preset_dir(), user_dir or None):
+        # One folder named twice (the variable set to the add-on's) is listed once.
+        if folder is not None and not any(_same_folder(folder, f) for f in folders):
+            folders.append(Path(os.path.abspath(folder)))
+    return folders
+
+
+def _same_folder(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
+
+
 def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, Any]]:
-    """Built-in presets, then user presets: name, path, description, builtin, usable (False
-    for a user file that a built-in of the same name hides), valid (False for a file that
-    does not load; its description says why)."""
+    """Every preset file of :func:`preset_folders`, in their order: name, path, description,
+    builtin, usable (False for a file that one of the same name in an earlier folder
+    hides), hidden_by (that file, else None), valid (False for a file that does not load;
+    its description says why)."""
     found = []
-    user = Path(user_dir) if user_dir else user_preset_dir()
-    builtin_names = builtin_preset_names()
-    for folder, builtin in ((BUILTIN_DIR, True), (user, False)):
-        if folder is None or not folder.is_dir():
+    first: dict[str, Path] = {}  # each name's file, as a lookup finds it
+    for folder in preset_folders(user_dir):
+        if not folder.is_dir():
             continue
+        builtin = folder == BUILTIN_DIR
         for path in sorted(p for p in folder.glob("*.toml") if p.is_file()):
             valid = True
             try:
                 description = load_preset(path).description
             except UserError as exc:
                 description, valid = f"(invalid: {exc})", False
-            usable = builtin or path.stem not in builtin_names
+            winner = first.setdefault(path.stem, path)
+            usable = winner == path
             if not usable:
-                description = f"(ignored: a built-in preset has this name; rename {path.name})"
+                by = ("a built-in preset" if winner.parent == BUILTIN_DIR
+                      else f"{winner}, found first,")
+                description = f"(ignored: {by} has this name; rename {path.name})"
             found.append({"name": path.stem, "path": str(path), "description": description,
-                          "builtin": builtin, "usable": usable, "valid": valid})
+                          "builtin": builtin, "usable": usable,
+                          "hidden_by": None if usable else str(winner), "valid": valid})
     return found
 
 
 def is_preset_path(text: str) -> bool:
     """Whether ``text`` names a preset file rather than a preset by name."""
     return text.lower().endswith(".toml") or "/" in text or os.sep in text
+
+
+def find_preset(name: str, user_dir: str | os.PathLike | None = None) -> Path | None:
+    """The file the preset ``name`` is, or None: a file test per folder, no listing (the
+    add-on's panel asks on each redraw)."""
+    for folder in preset_folders(user_dir):
+        if (folder / f"{name}.toml").is_file():
+            return folder / f"{name}.toml"
+    return None
+
+
+def where_looked(name: str, user_dir: str | os.PathLike | None = None) -> str:
+    """Where :func:`find_preset` looked for ``name``, for a "not found" message: every
+    folder in order, what it is, and how to add one where the variable is not set."""
+    where = []
+    for folder in preset_folders(user_dir):
+        marks = ["built-in"] if folder == BUILTIN_DIR else []
+        if user_preset_dir() is not None and _same_folder(folder, user_preset_dir()):
+            marks.append(USER_PRESETS_VARIABLE)
+        if not folder.is_dir():
+            marks.append("not a folder")
+        where.append(f"{folder} ({', '.join(marks)})" if marks else str(folder))
+    listed = where[0] if len(where) == 1 else f"{', '.join(where[:-1])} or {where[-1]}"
+    unset = f"; {USER_PRESETS_VARIABLE} is not set" if user_preset_dir() is None else ""
+    return f"no {name}.toml in {listed}{unset}"
 
 
 def resolve_preset_path(name_or_path: str | os.PathLike,
@@ -155,18 +209,17 @@ def resolve_preset_path(name_or_path: str | os.PathLike,
     if is_preset_path(text):
         # Absolute, because the worker that reads it again runs in another folder.
         return check_input_file(candidate, "preset file").resolve()
-    user = Path(user_dir) if user_dir else user_preset_dir()
-    # Built-ins first: a user file named like one cannot change what `paper` means.
-    for folder in (BUILTIN_DIR, user):
-        if folder is not None and (folder / f"{text}.toml").is_file():
-            return folder / f"{text}.toml"
+    found = find_preset(text, user_dir)
+    if found is not None:
+        return found
     listed = [p for p in list_presets(user_dir) if p["usable"]]
     names = ", ".join(p["name"] for p in listed if p["valid"])
     # Marked as `presets` lists them: a file that does not load is no choice, but it is
     # there, and may be the one meant.
     invalid = ", ".join(p["name"] for p in listed if not p["valid"])
     also = f"; invalid: {invalid} (python -m core presets says why)" if invalid else ""
-    raise UserError(f"unknown preset {text!r} (available: {names}{also})")
+    raise UserError(f"unknown preset {text!r} ({where_looked(text, user_dir)}; "
+                    f"available: {names}{also})")
 
 
 def load_preset(name_or_path: str | os.PathLike,
