@@ -30,7 +30,7 @@ def test_preset_is_kept_by_name_and_a_missing_one_is_named(addon, suzanne):
     with pytest.raises(RuntimeError, match="preset 'beta' not found"):
         bpy.ops.object.curriculum_sdf_fit()
     assert settings.preset_menu == addon.addon.presets.MISSING
-    assert "preset 'beta' not found" in draw_panel(addon)
+    assert any(t.startswith("preset 'beta' not found: no beta.toml in ") for t in draw_panel(addon))
 
     # A typed ".toml" is not part of the name: the preset saved loads, and saves again.
     settings.preset = "preview"
