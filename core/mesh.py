@@ -72,6 +72,8 @@ _NEWLINE = ord("\n")
 _OFF_HEADER = re.compile(rb"(ST)?C?N?OFF")
 # A backslash that continues an OBJ statement on the next line (tabs made spaces).
 _OBJ_CONTINUED = re.compile(rb"\\ *\r?\n")
+# A vertex statement of no values after a line of OBJ text (tabs made spaces).
+_OBJ_BARE_VERTEX = re.compile(rb"\nv(?! *[^ \r\n])")
 
 
 @dataclass(frozen=True)
@@ -157,17 +159,26 @@ def _read_obj(path: Path, file: BinaryIO, data: bytes, head: bytes, size: int
               ) -> tuple[np.ndarray, np.ndarray]:
     """The vertices and faces of OBJ ``file`` (``path``), whose bytes are ``data``."""
     text = _obj_text(data, str(path))
-    # The first face says whether the file is of polygons (quads, say): then trimesh is not
-    # worth its time. A file of triangles with polygons further on is found by trimesh
-    # making more triangles than the file has faces.
-    polygons = _first_face_is_polygon(text)
-    read = _triangulated(_obj_polygons(text)) if polygons else None
+    # The engine's own reader takes what trimesh does not: a comment after a statement, which
+    # trimesh reads as one of its values, and polygons (quads, say), for which trimesh is not
+    # worth its time, as the first face shows. A file of triangles with polygons further on
+    # is found by trimesh making more triangles than the file has faces.
+    commented = _has_trailing_comment(text)
+    own = commented or _first_face_is_polygon(text)
+    read = _triangulated(_obj_polygons(text, str(path))) if own else None
     if read:
         return read
+    if commented:
+        # What it does not read goes to trimesh without the comments; a damaged vertex is
+        # refused first, so that the refusal shows its line as the file has it.
+        damage = _obj_vertex_damage(text)
+        if damage:
+            raise UserError(f"{path}: cannot read mesh: {damage}")
+        text = re.sub(rb"#[^\n]*", b"", text)
     source = None if text is data else io.BytesIO(text)
     vertices, faces = _read_by_trimesh(path, ".obj", file, head, size, source)
-    if not polygons and len(faces) != _face_statements(text):
-        read = _triangulated(_obj_polygons(text))
+    if not own and len(faces) != _face_statements(text):
+        read = _triangulated(_obj_polygons(text, str(path)))
     return read or (vertices, faces)
 
 
@@ -366,7 +377,9 @@ def _obj_text(data: bytes, name: str) -> bytes:
     format allows) hides any line's: trimesh, like the engine's own reader, finds statements
     by "v " or "f " after a newline, and would skip the line, the faces then naming the
     wrong vertices. It joins a statement continued on the next line without a space, which
-    can merge two indices into one, and not where blanks follow the backslash.
+    can merge two indices into one, and not where blanks follow the backslash. A vertex
+    statement of no values at all is refused: trimesh skips it, and Blender too unless a
+    blank or a carriage return follows the "v", when it reads the origin.
     """
     text = data.removeprefix(codecs.BOM_UTF8)
     # Each search is one pass over the bytes (70 ms for 50 MB), the rewrites only for the
@@ -377,6 +390,8 @@ def _obj_text(data: bytes, name: str) -> bytes:
         text = _joined_statements(text)
     if text[:1] == b" " or b"\n " in text:
         text = re.sub(rb"\n +", b"\n", b"\n" + text)[1:]
+    if _has_bare_vertex(text):
+        raise UserError(f"{name}: cannot read mesh: {_obj_vertex_damage(text)}")
     if not _has_unusual_index(text):
         return text  # the common file is read exactly as it is
     return _absolute_obj_indices(text, name)
@@ -451,8 +466,11 @@ def _absolute_obj_indices(data: bytes, name: str) -> bytes:
         if keyword and keyword[0] in count:
             count[keyword[0]] += 1
         elif keyword and keyword[0] in _OBJ_REFERENCES and (b"-" in line or b"0" in line):
-            words = line.partition(b"#")[0].split()  # a trailing comment is dropped
-            refs = [_absolute_reference(ref, count, f"{name}: line {number}") for ref in words[1:]]
+            statement, comment, _ = line.partition(b"#")
+            if comment and keyword[0] == b"f" and not statement[-1:].isspace():
+                continue  # a comment touching a corner: refused showing the line as written
+            refs = [_absolute_reference(ref, count, f"{name}: line {number}")
+                    for ref in statement.split()[1:]]  # a trailing comment is dropped
             lines[number - 1] = b" ".join([keyword[0], *refs])
     return b"\n".join(lines)
 
@@ -476,6 +494,26 @@ def _absolute_reference(ref: bytes, count: dict[bytes, int], where: str) -> byte
                             f"({count[kind]} so far)")
         parts[slot] = b"%d" % index
     return b"/".join(parts)
+
+
+def _has_trailing_comment(text: bytes) -> bool:
+    """Whether OBJ text (its lines not indented) has a comment after a statement on its
+    line. One step per comment line up to the first such comment: a file's comments are
+    mostly a few lines at its head."""
+    at = text.find(b"#")
+    while at >= 0:
+        if at > text.rfind(b"\n", 0, at) + 1:
+            return True
+        end = text.find(b"\n", at)
+        at = text.find(b"#", end) if end >= 0 else -1
+    return False
+
+
+def _has_bare_vertex(text: bytes) -> bool:
+    """Whether OBJ text (its lines not indented, tabs made spaces) has a vertex statement of
+    no values at all: one search of the bytes, as every OBJ is asked, and of its first line."""
+    first = text.find(b"\n") + 1 or len(text)
+    return bool(_OBJ_BARE_VERTEX.search(text) or _OBJ_BARE_VERTEX.match(b"\n" + text[:first]))
 
 
 def _first_face_is_polygon(text: bytes) -> bool:
@@ -506,13 +544,15 @@ def _triangulated(polygons: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     return vertices, triangulate(vertices, corners, lengths)
 
 
-def _obj_polygons(text: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """The vertex positions and the faces of OBJ text with absolute indices, the faces as
-    polygons: their corners (counting from 0), one face after another, and how many each
-    has (a face of fewer than 3, as at the end of a file cut short, carries no surface).
-    None where the text has a statement this does not read as trimesh would, or one for
-    trimesh to explain: a vertex of fewer than 3 values or with one that is not a number, a
-    reference that is not numbers and slashes or names a vertex the file does not have.
+def _obj_polygons(text: bytes, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The vertex positions and the faces of OBJ text (of file ``name``) with absolute
+    indices, the faces as polygons: their corners (counting from 0), one face after another,
+    and how many each has (a face of fewer than 3, as at the end of a file cut short, carries
+    no surface). None where the text has a statement this does not read as trimesh would, or
+    one for trimesh to explain: a vertex of fewer than 3 values or with one that is not a
+    number, a reference that is not numbers and slashes or names a vertex the file does not
+    have. A comment touching a face corner ("f 1 2 3#") is a UserError: Blender leaves that
+    corner out, or where it has a slash ("3/1#") reads on past the '#', as if no comment.
 
     Vectorised over the bytes, without a Python step per line: a file of a million quads
     is read in less time than trimesh takes.
@@ -529,6 +569,13 @@ def _obj_polygons(text: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | No
     if b"#" in text:  # a comment runs from its '#' to the end of its line
         hashes = np.flatnonzero(chars == ord("#"))
         line, first_hash = np.unique(np.searchsorted(ends, hashes), return_index=True)
+        touching = line[face[line] & ~_blanks(chars[hashes[first_hash] - 1])]
+        if len(touching):
+            shown = text[starts[touching[0]]:ends[touching[0]]].strip().decode("utf-8", "replace")
+            raise UserError(f"{name}: cannot read mesh: the file seems damaged (line "
+                            f"{touching[0] + 1:,} has a comment touching a face corner, which "
+                            "Blender leaves out, or after a slash reads past the '#': "
+                            f"{shown[:40]!r}); put a space before the '#'")
         toggles = np.zeros(len(chars) + 1, dtype=np.int8)
         toggles[hashes[first_hash]] = 1
         toggles[ends[line]] = -1
