@@ -107,11 +107,13 @@ def limit_threads(threads: int) -> None:
     for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[name] = str(threads)
     # A caller in this process may have loaded them already; their pools are made by now.
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(threads)
+    # numba first: its first set_num_threads starts its pool, which under its OpenMP
+    # threading layer sets the OpenMP count torch runs on to numba's whole pool.
     if "numba" in sys.modules:
         numba = sys.modules["numba"]
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
 
 
 def thread_counts() -> dict[str, int]:
