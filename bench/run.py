@@ -125,7 +125,8 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], li
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
+    parser.add_argument("--only", default=",".join(SECTIONS),
+                        help=f"comma-separated sections of {', '.join(SECTIONS)} (default: all)")
     parser.add_argument("--skip-paper", action="store_true", help="leave out the paper fit")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                         help="where training, extraction and the fits run")
@@ -198,6 +199,10 @@ def _plan(args: argparse.Namespace) -> Plan:
 
     chosen = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = set(chosen) - set(SECTIONS)
+    if not chosen:
+        # Else the run would measure nothing and pass for a benchmark.
+        raise UserError(f"--only {args.only!r} names no section "
+                        f"(choose from {', '.join(SECTIONS)})")
     if unknown:
         raise UserError(f"--only: unknown section {sorted(unknown)[0]!r} "
                         f"(choose from {', '.join(SECTIONS)})")

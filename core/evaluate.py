@@ -5,6 +5,10 @@ Each fit is an ordinary fit folder under ``OUT/fits/<mesh>/<variant>/seed-<n>``;
 whose report says ``complete`` is reused, so an interrupted evaluation resumes where it was.
 ``OUT/evaluation.json`` marks OUT as an evaluation's: a folder of other files is refused
 unless ``--overwrite``, since its results.md would be replaced.
+
+A fit whose field has no surface is a result, not a failure of the evaluation: the terminal
+says so per fit, its mesh drops out of that variant's means, and the command exits 0 once
+the results are written (``fit`` exits 1 there, since it has no mesh to give).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import UserError
+from .errors import UserError, no_surface
 from .fileutil import (
     atomic_path,
     check_not_held,
@@ -297,10 +301,11 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
         for variant in variants:  # once every mistake has had its say
             if variant.warning:
                 log(f"warning: variant {variant.label}: {variant.warning}")
-        fits = []
+        fits, without_surface = [], 0
         for n, (label, seed, variant, folder, key, report) in enumerate(plan, 1):
             step = f"[{n}/{len(plan)}] {label} · {variant.label} · seed {seed}"
-            if report is None:
+            reused = report is not None
+            if not reused:
                 # Our own folder: an unfinished fit, or one made with other settings. Labels
                 # are checked, but a symbolic link below fits/ could still lead elsewhere:
                 # never remove anything that is not inside OUT/fits.
@@ -316,7 +321,12 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                         log(f"{step}: warning: {event['message']}")
                 write_json(folder / FIT_KEY, key)
                 report = _reusable_report(folder, key)
-            else:
+            if report["final"]["mesh"] is None:
+                without_surface += 1
+                log(f"{step}: {'done earlier; ' if reused else ''}"
+                    f"{no_surface(report['final']['resolution'])}; {label} drops out of "
+                    f"{variant.label}'s means")
+            elif reused:
                 log(f"{step}: done earlier")
             fits.append({"mesh": label, "variant": variant.label, "seed": seed,
                          "folder": str(folder), "final": report["final"],
@@ -325,6 +335,7 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                 for done in [k for k in samples if k[0] == label]:
                     del samples[done]
         results = summarize(fits, [v.label for v in variants], list(meshes), seeds, baseline)
+        results["floor"] = {label: noise_floor(mesh, seeds) for label, mesh in meshes.items()}
         results["schedules"] = {v.label: schedule_to_dict(v.schedule) for v in variants}
         # A label is a name: which file each came from (null: a built-in) says what it is.
         results["preset_files"] = {v.label: v.schedule.file for v in variants}
@@ -332,7 +343,35 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
         with atomic_path(out_dir / "results.md") as tmp:
             Path(tmp).write_text(markdown_table(results), encoding="utf-8")
         plot_results(results, out_dir)
+        if without_surface:
+            log(f"{without_surface} of {len(plan)} fits gave no surface: results.md counts, per "
+                "variant, the meshes with a surface in every seed")
         return results
+
+
+def noise_floor(mesh: Mesh, seeds: int) -> dict[str, float]:
+    """The metrics of a perfect fit: ``mesh`` against itself, its second side sampled
+    independently of the first, as a reconstruction's is; the mean over ``seeds`` draws.
+
+    Chamfer and EMD compare finite samples, so even the input scores above zero; a fit
+    near these figures is as close as the metrics can tell.
+    """
+    from .geometry import normalization_for
+    from .mesh import Mesh
+    from .metrics import CHAMFER_POINTS, EMD_POINTS, chamfer, emd, sample_surface
+
+    unit = Mesh(normalization_for(mesh.vertices).to_unit(mesh.vertices), mesh.faces)
+
+    def pair(n: int, seed: int, metric: int) -> tuple[np.ndarray, np.ndarray]:
+        # The first side is the draw the fits' metrics compare against (core.metrics).
+        return (sample_surface(unit, n, np.random.default_rng([seed, metric])),
+                sample_surface(unit, n, np.random.default_rng([seed, metric, 1])))
+
+    return {"chamfer_x1e3": statistics.fmean(chamfer(*pair(CHAMFER_POINTS, s, 0)) * 1e3
+                                             for s in range(seeds)),
+            "emd": statistics.fmean(emd(*pair(EMD_POINTS, s, 2)) for s in range(seeds)),
+            # Points drawn on the input lie on it: distance 0 up to rounding.
+            "mesh_accuracy": 0.0}
 
 
 def _mean(values: list[float]) -> float | None:
@@ -344,8 +383,10 @@ def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: i
               baseline: str | None) -> dict:
     """Per mesh: each metric as mean and spread over seeds; per variant: over meshes.
 
-    A ``baseline`` that is not one of the ``variants`` (the default deepsdf, not evaluated)
-    is None in the results: there is nothing to compare against.
+    A mesh counts for a variant only where every seed gave a surface: a mean over the seeds
+    that did would favour a variant that fails on the hard seeds. A spread needs two values
+    (None otherwise). A ``baseline`` that is not one of the ``variants`` (the default
+    deepsdf, not evaluated) is None in the results: there is nothing to compare against.
     """
     if baseline not in variants:
         baseline = None
@@ -358,30 +399,35 @@ def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: i
             for metric in METRICS:
                 values = [r["final"][metric] for r in runs if r["final"][metric] is not None]
                 entry[metric] = _mean(values)
-                entry[f"{metric}_spread"] = statistics.pstdev(values) if len(values) > 1 else 0.0
+                entry[f"{metric}_spread"] = statistics.pstdev(values) if len(values) > 1 else None
             entry["no_surface"] = sum(r["final"]["mesh"] is None for r in runs)
             per_mesh[mesh][variant] = entry
+
+    def counted(variant: str) -> list[str]:
+        return [m for m in meshes if per_mesh[m][variant]["no_surface"] == 0
+                and per_mesh[m][variant]["chamfer_x1e3"] is not None]
+
     per_variant = {}
     for variant in variants:
-        chamfers = [per_mesh[m][variant]["chamfer_x1e3"] for m in meshes]
-        chamfers = [c for c in chamfers if c is not None]
+        kept = counted(variant)
+        chamfers = [per_mesh[m][variant]["chamfer_x1e3"] for m in kept]
         per_variant[variant] = {
-            # A mesh where every seed had no surface drops out of this variant's means;
-            # the count says so, since the rest may be the easy meshes.
-            "meshes_with_surface": len(chamfers),
+            # The others drop out of this variant's means; the count says so, since the
+            # rest may be the easy meshes.
+            "meshes_with_surface": len(kept),
+            "fits_without_surface": sum(per_mesh[m][variant]["no_surface"] for m in meshes),
             "chamfer_mean": _mean(chamfers),
             "chamfer_median": statistics.median(chamfers) if chamfers else None,
-            "emd_mean": _mean([per_mesh[m][variant]["emd"] for m in meshes]),
-            "mesh_accuracy_mean": _mean([per_mesh[m][variant]["mesh_accuracy"] for m in meshes]),
+            "emd_mean": _mean([per_mesh[m][variant]["emd"] for m in kept]),
+            "mesh_accuracy_mean": _mean([per_mesh[m][variant]["mesh_accuracy"] for m in kept]),
         }
     if baseline is not None:
         for variant, stats in per_variant.items():
-            # Paired: only over the meshes both this variant and the baseline have a Chamfer
-            # for, so a variant that fails on the hard meshes does not look better for it.
-            pairs = [(per_mesh[m][variant]["chamfer_x1e3"],
-                      per_mesh[m][baseline]["chamfer_x1e3"])
-                     for m in meshes if baseline in per_mesh[m]]
-            pairs = [(v, b) for v, b in pairs if v is not None and b is not None]
+            # Paired: only over the meshes both this variant and the baseline count, so a
+            # variant that fails on the hard meshes does not look better for it.
+            both = set(counted(baseline))
+            pairs = [(per_mesh[m][variant]["chamfer_x1e3"], per_mesh[m][baseline]["chamfer_x1e3"])
+                     for m in counted(variant) if m in both]
             mean, base = _mean([v for v, _ in pairs]), _mean([b for _, b in pairs])
             stats["reduction_meshes"] = len(pairs)
             stats["reduction_vs_baseline"] = (None if not base or mean is None
@@ -409,6 +455,12 @@ def _fmt(value: float | None, scale: float = 1.0, digits: int = 3) -> str:
     return "—" if value is None else f"{value * scale:.{digits}f}"
 
 
+# The per-mesh columns: metric, scale and digits. The floor's label is no variant's: a label
+# cannot hold a "*".
+_CELLS = (("chamfer_x1e3", 1, 3), ("emd", 1, 4), ("mesh_accuracy", 10, 3))
+FLOOR = "*noise floor*"
+
+
 def markdown_table(results: dict) -> str:
     base = results["baseline"]
     n_meshes = len(results["meshes"])
@@ -431,19 +483,35 @@ def markdown_table(results: dict) -> str:
                 relative += f" on {s['reduction_meshes']}/{n_meshes}"
             row += f" {relative} |"
         lines.append(row)
+    floor = results.get("floor", {})
+    if floor:
+        chamfers = [f["chamfer_x1e3"] for f in floor.values()]
+        lines.append(f"| {FLOOR} | {n_meshes}/{n_meshes} | {_fmt(_mean(chamfers))} | "
+                     f"{_fmt(statistics.median(chamfers))} | "
+                     f"{_fmt(_mean([f['emd'] for f in floor.values()]), 1, 4)} | "
+                     f"{_fmt(_mean([f['mesh_accuracy'] for f in floor.values()]), 10)} |"
+                     + (" |" if base else ""))
     if any(s["meshes_with_surface"] < n_meshes for s in results["per_variant"].values()):
-        lines += ["", "Meshes column: how many gave the variant a surface; its means cover only "
-                      "those." + (f" CD vs {base} compares only the meshes both have "
-                                  "(\"on k/n\")." if base else "")]
+        lines += ["", "Meshes column: how many gave the variant a surface in every seed; its "
+                      "means cover only those." + (f" CD vs {base} compares only the meshes "
+                                                   "both have (\"on k/n\")." if base else "")]
+    if floor:
+        lines += ["", f"{FLOOR}: each input against itself, sampled twice at the metrics' point "
+                      "counts; what a perfect fit would score, the mean over the seeds' draws."]
     several = results["seeds"] > 1
     lines += ["", "Per mesh" + (" (mean ± spread over seeds):" if several else ":"), "",
               "| Mesh | Variant | CD | EMD | Accuracy |", "|---|---|---:|---:|---:|"]
     for mesh, by_variant in results["per_mesh"].items():
+        if mesh in floor:
+            lines.append(f"| {mesh} | {FLOOR} | "
+                         + " | ".join(_fmt(floor[mesh][m], k, d) for m, k, d in _CELLS) + " |")
         for variant, e in by_variant.items():
-            cells = [_fmt(e[m], k, d) + (f" ± {_fmt(e[m + '_spread'], k, d)}" if several else "")
-                     for m, k, d in (("chamfer_x1e3", 1, 3), ("emd", 1, 4),
-                                     ("mesh_accuracy", 10, 3))]
-            missing = f" ({e['no_surface']} without surface)" if e["no_surface"] else ""
+            # A spread of one value (the other seeds had no surface) is no spread: none shown.
+            cells = [_fmt(e[m], k, d) + ("" if e[f"{m}_spread"] is None else
+                                         f" ± {_fmt(e[f'{m}_spread'], k, d)}")
+                     for m, k, d in _CELLS]
+            missing = ("" if not e["no_surface"] else " (without surface)" if not several
+                       else f" ({e['no_surface']} of {results['seeds']} without surface)")
             lines.append(f"| {mesh} | {variant}{missing} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -526,14 +594,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("evaluate", help="compare presets on meshes (paper-style table)")
     p.add_argument("meshes", nargs="+", help="mesh files or builtin:NAME")
-    p.add_argument("--presets", default=DEFAULT_PRESETS, help="comma-separated names or files")
+    p.add_argument("--presets", default=DEFAULT_PRESETS,
+                   help=f"comma-separated preset names or files (default: {DEFAULT_PRESETS})")
     p.add_argument("--variant", action="append", default=[], metavar="LABEL=PRESET[:k=v...]",
                    help="an extra variant, e.g. 'lam0.2=sur:stages.lambda=0.2' (repeatable)")
-    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="fit each mesh with each variant for seeds 0 to N-1, on the same "
+                        "samples per seed (default: 1)")
     p.add_argument("--baseline", help="variant the reduction is against (default: deepsdf, "
                                       "where it is one of them)")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--out", default="out/evaluation")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda (default: auto)")
+    p.add_argument("--out", default="out/evaluation", metavar="FOLDER",
+                   help="where the fits and results go; a rerun into it resumes "
+                        "(default: out/evaluation)")
     p.add_argument("--overwrite", action="store_true",
                    help="use an --out that holds other files than an earlier evaluation's "
                         "(results.* and the plots there are replaced)")
