@@ -53,11 +53,12 @@ def test_a_fit_records_the_threads_its_variables_and_option_give(tmp_path, varia
     assert json.loads((tmp_path / "fit" / "report.json").read_text())["threads"] == threads
 
 
-# torch used first, as a program that imports core would; sample_sdf's kernels are numba's
-# first parallel ones, which start its threads; then a whole fit in the same process.
+# torch and numba loaded before core and torch used first, as a program of the user's might;
+# sample_sdf's kernels are numba's first parallel ones, which start its threads; then a whole
+# fit in the same process.
 AFTER_SAMPLING = """
 import json, sys
-import torch
+import numba, torch
 from core.cli import main
 from core.device import thread_counts
 from core.samples import sample_sdf
