@@ -16,10 +16,20 @@ import stat
 import sys
 from collections.abc import Mapping
 
-# numba's OpenMP threads (sampling) and torch's (training) each busy-wait for work by
-# default and steal the cores from each other: training ran up to 50x slower on two cores.
-# OpenMP reads this when it loads, at the first torch or numba import, which comes later.
+# OpenMP threads (torch's, and numba's where a user picks its omp layer) busy-wait for work
+# by default and stole the cores from each other: training ran up to 50x slower on two
+# cores. OpenMP reads this when it loads, at the first torch or numba import, which comes
+# later.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+# numba's OpenMP threading layer, when it starts its threads (at sampling), sets the OpenMP
+# count torch shares with it to NUMBA_NUM_THREADS: torch then ignored OMP_NUM_THREADS.
+# numba's own work queue shares nothing with torch. A numba loaded before core has read the
+# variable already, but takes its setting until its threads start.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    os.environ["NUMBA_THREADING_LAYER"] = "workqueue"
+    if "numba" in sys.modules:
+        sys.modules["numba"].config.THREADING_LAYER = "workqueue"
 
 
 def _writable(folder: str) -> bool:
