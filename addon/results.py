@@ -60,9 +60,9 @@ STAGE_KEY = "curriculum_sdf_stage"
 FINAL_KEY = "curriculum_sdf_final"
 MODEL_KEY = "curriculum_sdf_model"
 REPORT_KEY = "curriculum_sdf_report"
-# On every object a fit creates: which run made it. A refit removes the source's results
-# that carry another run's id, found anew for every object it adds: undo brings back
-# objects (and kills the references to them) at any moment.
+# On every object a fit creates, and on a collection it made: which run made it. A refit
+# removes the source's results that carry another run's id, found anew for every object it
+# adds: undo brings back objects (and kills the references to them) at any moment.
 RUN_KEY = "curriculum_sdf_run"
 # The name the add-on gave a result object or collection (Blender's, after its ".001"). One
 # that no longer has it was renamed by the user: a refit keeps such an object as the user's
@@ -70,7 +70,9 @@ RUN_KEY = "curriculum_sdf_run"
 NAME_KEY = "curriculum_sdf_name"
 # On the scene, while a fit runs: {run id: the objects it has made, by _delivery}. An undo
 # loads a state with its own record: what the fit made after that state is put back, and
-# what the state had and lacks now the user deleted (FitRun.restore).
+# what the state had and lacks now the user deleted (FitRun.restore). The entry goes before
+# the fit's own undo step is made, so a state holding the entry of a fit that has ended
+# predates that step, and its objects there go (_after_undo).
 DELIVERED_KEY = "curriculum_sdf_delivered"
 # Keys holding file paths: relative to the .blend in a saved file (see _paths_for_save).
 PATH_KEYS = (MODEL_KEY, REPORT_KEY)
@@ -533,7 +535,8 @@ class FitRun:
     produced something leaves no stale stage of the old one, also after an undo brought
     them back. Earlier results the user renamed or is editing stay, as the user's own.
 
-    The whole fit is one undo step, pushed when it ends (see close and restore).
+    The whole fit is one undo step, pushed when it ends, or where the user is back in the
+    undo history then, once a redo reaches its top (see close and restore).
     """
 
     def __init__(self, source: bpy.types.Object, scene: bpy.types.Scene, layout: str,
@@ -567,9 +570,17 @@ class FitRun:
         self.notes: list[str] = []  # the worker's warnings (parts too thin for the grid)
         self.finished = False
         self.cancelled = False
+        # Whether the state an undo or redo loaded lacks the source: what this run makes
+        # waits for a state that has it (restore), kept out of a scene taken back to before
+        # the source (or to its deletion).
+        self.absent = False
         self.outcome: Outcome | None = None  # once it has ended (close)
+        self.failure = ""  # once it has ended: the one line it failed with
         _runs[self.key] = self
         _ended.pop(self.key, None)
+        # An earlier fit of this source still waiting for its step would put back its
+        # objects, which this one replaces, at every undo: it is over.
+        _unstepped.pop(self.key, None)
         item = properties.progress(self.key, create=True)
         item.label = source.name
         item.kind, item.running, item.error, item.status = "fit", True, "", "Starting…"
@@ -636,7 +647,7 @@ class FitRun:
                 self._import(None, event["final_mesh"], info, extra)
         elif kind == "warning":  # shown while it trains: the fit may be worth stopping
             self.notes.append(event["message"])
-            item.warning = "; ".join(self.notes)
+            self._show_running(item)
         elif kind == "cancelled":  # the worker was stopped by a signal of its own (Ctrl+C)
             self.cancelled = True
         elif kind == "error":
@@ -645,15 +656,21 @@ class FitRun:
     def _import(self, stage: int | None, ply: str, info: dict[str, Any],
                 extra: dict[str, Any]) -> None:
         self.imported.append((stage, ply, info, extra))
-        self._add_object(stage, ply, info, extra)
+        if not self.absent:
+            self._add_object(stage, ply, info, extra)
 
     def close(self, error: str, cancelled: bool) -> None:
         """The worker has exited: leave a one-line outcome in the progress entry, make what
-        the fit did one undo step, and remove its own job folder if nothing came of it."""
+        the fit did one undo step, and remove its own job folder if nothing came of it.
+
+        Where the user is back in the undo history, a step now would delete their redo
+        steps (and with them, maybe, the source): the fit waits for its step in _unstepped,
+        its objects put back at every undo and redo as while it ran, until a redo reaches
+        the top (_after_undo) or a step of the user's takes them (_before_undo).
+        """
         _runs.pop(self.key, None)
         _ended[self.key] = self
-        item = properties.progress(self.key, create=True)
-        item.running = False
+        self._record(None)
         if cancelled or self.cancelled:
             self.outcome = Outcome.CANCELLED
         elif self.error or error:
@@ -662,8 +679,21 @@ class FitRun:
             self.outcome = Outcome.NO_SURFACE
         else:
             self.outcome = Outcome.FINISHED if self.finished else Outcome.STOPPED
+        self.failure = self.error or error
+        if redo_available() and (self.changed or self.imported):
+            _unstepped[self.key] = self
+        elif self.changed and not self.absent:
+            push_undo(f"fit of {self.ref[0]}")
+        self._show_end()
+        if self.job_folder is not None and not (self.imported or self.finished):
+            discard_job_folder(self.job_folder)
+
+    def _show_end(self) -> None:
+        """The progress entry of the ended run: its outcome and what happened on the way."""
+        item = properties.progress(self.key, create=True)
+        item.running = False
         item.status = self.outcome.value
-        item.error = (self.error or error) if self.outcome is Outcome.FAILED else ""
+        item.error = self.failure if self.outcome is Outcome.FAILED else ""
         item.warning = self.warning if self.outcome is Outcome.NO_SURFACE else ""
         if self.replaced:
             item.status += f"; {self.replaced_note()}"
@@ -674,13 +704,22 @@ class FitRun:
         if self.renamed:
             notes.append(f"{', '.join(self.renamed)} stayed as your own (renamed by you, so "
                          "not replaced), no longer a result")
+        notes.extend(self._absent_note())
         if notes and not item.error:
             item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
-        self._record(None)
-        if self.changed:
-            push_undo(f"fit of {self.ref[0]}")
-        if self.job_folder is not None and not (self.imported or self.finished):
-            discard_job_folder(self.job_folder)
+
+    def _show_running(self, item: properties.CurriculumSDFJobProgress) -> None:
+        """The warnings of the running fit's progress entry ``item``."""
+        item.warning = "; ".join([*self.notes, *self._absent_note()])
+
+    def _absent_note(self) -> list[str]:
+        """What the panel says of results held back from a state without the source."""
+        if not (self.absent and self.imported):
+            return []
+        waits = _runs.get(self.key) is self or _unstepped.get(self.key) is self
+        fate = "wait for a redo that brings it back" if waits else "were not added"
+        return [f"{self.ref[0]} is gone with an undo, so its results {fate} (their meshes are "
+                f"in {Path(self.imported[0][1]).parent})"]
 
     def replaced_note(self) -> str:
         """How many earlier results this run replaced, as its status says it; "" for none."""
@@ -688,16 +727,30 @@ class FitRun:
         return f"replaced {count} earlier result{'s' if count > 1 else ''}" if count else ""
 
     def restore(self) -> None:
-        """After an undo or redo while the worker runs: the objects of this fit that the
-        state Blender loaded predates are made again (from their files), which removes the
-        earlier results it brought back. So Ctrl+Z meanwhile undoes the user's own last step,
-        not a stage, and loses none. An object the loaded state had received (DELIVERED_KEY)
-        and lacks, the user deleted: it stays deleted."""
+        """After an undo or redo while the worker runs, or before this ended fit has its
+        step: the objects of this fit that the state Blender loaded predates are made again
+        (from their files), which removes the earlier results it brought back. So Ctrl+Z
+        meanwhile undoes the user's own last step, not a stage, and loses none. An object
+        the loaded state had received (DELIVERED_KEY) and lacks, the user deleted: it stays
+        deleted. A state without the source gets none: they wait for one with it."""
         delivered = set(self._record(()))
-        for stage, ply, info, extra in self.imported:
-            if _delivery(stage) not in delivered:
-                with suppress(OSError):  # its file deleted meanwhile: nothing to make it from
-                    self._add_object(stage, ply, info, extra)
+        absent = find_by_uid(self.uid, self.ref) is None
+        if not absent:
+            for stage, ply, info, extra in self.imported:
+                if _delivery(stage) not in delivered:
+                    # Its file deleted meanwhile: nothing to make it from.
+                    with suppress(OSError):
+                        self._add_object(stage, ply, info, extra)
+        if _unstepped.get(self.key) is self:
+            # Ended: a step of the user's that takes these objects must not hold the record,
+            # or an undo to that step would take them away (_after_undo).
+            self._record(None)
+        if absent != self.absent:
+            self.absent = absent
+            if _runs.get(self.key) is self:
+                self._show_running(properties.progress(self.key, create=True))
+            else:
+                self._show_end()
 
     def _record(self, delivered: tuple[int, ...] | None) -> list[int]:
         """This run's entry of the scene's DELIVERED_KEY before ``delivered`` is added to it;
@@ -755,11 +808,15 @@ class FitRun:
             # An unmarked one of that name: made by an add-on version before the marker.
             name = collection_name(self.ref[0])
             found = bpy.data.collections.get(name)
-            collection = (found if found is not None and found.library is None
-                          and SOURCE_KEY not in found else bpy.data.collections.new(name))
-        # An earlier version's collection has no NAME_KEY: given the name of the source
-        # it records.
-        given = collection.get(NAME_KEY, collection_name(collection.get(SOURCE_KEY, "")))
+            if found is None or found.library is not None or SOURCE_KEY in found:
+                found = bpy.data.collections.new(name)
+                found[RUN_KEY] = self.run_id  # an undo past this run's step takes it
+            collection = found
+            given = collection.name  # the source's, as Blender made it unique
+        else:
+            # An earlier version's collection has no NAME_KEY: given the name of the source
+            # it records.
+            given = collection.get(NAME_KEY, collection_name(collection.get(SOURCE_KEY, "")))
         if _unnumbered(collection.name) == _unnumbered(given):
             if _unnumbered(collection.name) != collection_name(self.ref[0]):
                 collection.name = collection_name(self.ref[0])
@@ -848,6 +905,9 @@ def no_surface_message(name: str, finished: dict[str, Any], option: str = "Final
 _runs: dict[str, FitRun | ExtractRun] = {}
 # The run of each job key that ended last, until the next one starts.
 _ended: dict[str, FitRun | ExtractRun] = {}
+# The fits that ended while the user was back in the undo history, by job key, in the order
+# they ended: their objects have no undo step yet (see FitRun.close).
+_unstepped: dict[str, FitRun] = {}
 
 
 class Outcome(enum.Enum):
@@ -876,6 +936,12 @@ def push_undo(what: str) -> None:
     """
     if bpy.ops.ed.undo_push.poll():  # no undo stack in some background sessions
         bpy.ops.ed.undo_push(message=f"Curriculum SDF: {what}")
+
+
+def redo_available() -> bool:
+    """Whether the user has undone steps that Redo would bring back: a step pushed now
+    would delete them, as a step of the user's own does."""
+    return bpy.ops.ed.redo.poll()
 
 
 def unmark(obj: bpy.types.Object) -> None:
@@ -1067,28 +1133,94 @@ def _marks_after_load(*_args: object) -> None:
     """load_post: the opened file's markers, up to date (_update_marks); no record of a fit
     that ran when it was saved (no fit outlives a load)."""
     _update_marks(for_saving=False)
+    _unstepped.clear()  # a file opened has no undo history to redo
     for scene in bpy.data.scenes:
         if scene.library is None:
             scene.pop(DELIVERED_KEY, None)
 
 
 @bpy.app.handlers.persistent
+def _before_undo(*_args: object) -> None:
+    """undo_pre: at the top of the history, where fits that ended with redo steps to keep
+    still wait for their step (_unstepped), the user has made a step since, which took the
+    fits' objects: theirs now, they are no longer put back."""
+    if _unstepped and not redo_available():
+        _end_unstepped()
+
+
+@bpy.app.handlers.persistent
 def _after_undo(*_args: object) -> None:
-    """undo_post and redo_post: Blender loaded another state, with data of its own; the
-    running fits put back what it predates (FitRun.restore). Its record of fits that have
-    ended since goes, as their close removed it: a saved file would keep it."""
-    _forget_marks()
-    fits = [run for run in _runs.values() if isinstance(run, FitRun)]
+    """undo_post and redo_post: Blender loaded another state, with data of its own.
+
+    Fits that have ended since it was made: their record goes, as their close removed it
+    (a saved file would keep it), and so do their objects in it, which predate their step
+    (DELIVERED_KEY): Ctrl+Z past a fit's step takes all of its objects, also those that
+    arrived before the step of another fit or of the user. The running fits, and those that
+    ended while the user was back in the history, put back what the state predates
+    (FitRun.restore); at the top, the latter get their step.
+
+    The markers are brought up to date first (_update_marks): Blender keeps in memory only
+    the data it sees unchanged since the state was made, and reads the rest as it was then,
+    with the source's name recorded then (a save's, or an older one).
+    """
+    _update_marks(for_saving=False)
+    fits = [*(run for run in _runs.values() if isinstance(run, FitRun)), *_unstepped.values()]
     live = {run.run_id for run in fits}
+    ended: set[str] = set()
     for scene in bpy.data.scenes:
         record = scene.get(DELIVERED_KEY) if scene.library is None else None
         if record is not None:
             for run_id in set(record.keys()) - live:
                 del record[run_id]
+                ended.add(run_id)
             if not record:
                 del scene[DELIVERED_KEY]
+    if ended:
+        _remove_made_by(ended)
     for run in fits:
         run.restore()
+    if _unstepped and not redo_available():
+        _step_unstepped()
+
+
+def _remove_made_by(run_ids: set[str]) -> None:
+    """Remove the objects these runs made, and the collections they made that are left
+    empty; not one the user renamed or is editing (see FitRun._add_object), their own."""
+    def made(data: bpy.types.ID) -> bool:
+        run_id = data.get(RUN_KEY)
+        return data.library is None and isinstance(run_id, str) and run_id in run_ids
+
+    for obj in [o for o in bpy.data.objects if made(o)]:
+        if obj.mode != "EDIT" and not _renamed(obj):
+            remove_object(obj)
+    for collection in [c for c in bpy.data.collections if made(c)]:
+        if not collection.all_objects and not collection.children:
+            _forget_marks()
+            bpy.data.collections.remove(collection)
+
+
+def _end_unstepped() -> list[FitRun]:
+    """Empty _unstepped and return what it held; the panel says that the results held back
+    from a state without their source (FitRun.absent) no longer wait."""
+    fits = list(_unstepped.values())
+    _unstepped.clear()
+    for run in fits:
+        if run.absent:
+            run._show_end()
+    return fits
+
+
+def _step_unstepped() -> None:
+    """The fits that ended while the user was back in the undo history get their steps, in
+    the order they ended, now that the history's top is reached. Each step holds the record
+    of the fits whose steps follow, so that an undo to it takes their objects (_after_undo).
+    """
+    fits = [run for run in _end_unstepped() if run.changed and not run.absent]
+    for run in fits[1:]:
+        run._record(tuple(_delivery(stage) for stage, *_ in run.imported))
+    for run in fits:
+        run._record(None)
+        push_undo(f"fit of {run.ref[0]}")
 
 
 @bpy.app.handlers.persistent
@@ -1123,6 +1255,7 @@ _HANDLERS = ((bpy.app.handlers.save_pre, _paths_for_save),
              (bpy.app.handlers.save_post_fail, _paths_after_save),
              (bpy.app.handlers.save_post_fail, _pointers_after_save),
              (bpy.app.handlers.load_post, _marks_after_load),
+             (bpy.app.handlers.undo_pre, _before_undo),
              (bpy.app.handlers.undo_post, _after_undo),
              (bpy.app.handlers.redo_post, _after_undo),
              (bpy.app.handlers.depsgraph_update_post, _marks_changed))
@@ -1138,6 +1271,7 @@ def unregister() -> None:
     for handlers, handler in _HANDLERS:
         if handler in handlers:
             handlers.remove(handler)
+    _unstepped.clear()
 
 
 class ExtractRun:
