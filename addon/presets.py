@@ -199,25 +199,37 @@ MISSING = "<missing>"
 # identifier of its own, since two entries of one identifier are one entry to Blender.
 HIDDEN = "<hidden>"
 # Blender keeps only pointers to enum item strings: the list must outlive the callback.
-_enum_items: list[tuple[str, str, str]] = []
+_enum_items: list[tuple[str, str, str, str, int]] = []
 
 
-def _menu(current: str) -> list[tuple[str, str, str]]:
+def _menu(current: str) -> list[tuple[str, str, str, str, int]]:
     try:
         presets = available()
     except (OSError, UserError):
         presets = []
-    items = [
-        (p["name"], p["name"] if p["builtin"] else f"{p['name']} (user)", p["description"])
-        if p["usable"] else
-        (f"{HIDDEN}{p['path']}", f"{p['name']} (user, hidden by {_hider(p['hidden_by'])})",
-         p["description"])
-        for p in presets
-    ]
+    items = [_item(p) for p in presets]
     if current not in [item[0] for item in items]:
         items.insert(0, (MISSING, f"{current or '(none)'} (not found)",
-                         "The chosen preset's file is gone; pick another"))
-    return items
+                         "The chosen preset's file is gone; pick another", "ERROR"))
+    # An item with an icon needs its number too: its place, which the menu's get returns.
+    return [(*item, k) for k, item in enumerate(items)]
+
+
+def _item(preset: dict[str, Any]) -> tuple[str, str, str, str]:
+    """A preset's menu entry: identifier, label, tooltip (its description, or why it is
+    hidden or does not load) and icon.
+
+    One that does not load stays choosable, as a menu entry cannot be disabled: chosen, the
+    panel shows why under the menu and Fit refuses with it, and once its file is fixed it
+    is the preset chosen.
+    """
+    name, tooltip = preset["name"], preset["description"]
+    if not preset["usable"]:
+        return (f"{HIDDEN}{preset['path']}",
+                f"{name} (user, hidden by {_hider(preset['hidden_by'])})", tooltip, "NONE")
+    marks = ([] if preset["builtin"] else ["user"]) + ([] if preset["valid"] else ["invalid"])
+    label = f"{name} ({', '.join(marks)})" if marks else name
+    return name, label, tooltip, "NONE" if preset["valid"] else "ERROR"
 
 
 def _hider(path: str) -> str:
@@ -238,8 +250,9 @@ def chosen(identifier: str) -> str:
     return identifier
 
 
-def enum_items(current: str = "") -> list[tuple[str, str, str]]:
-    """The panel's preset menu: every preset, plus ``current`` marked missing if absent."""
+def enum_items(current: str = "") -> list[tuple[str, str, str, str, int]]:
+    """The panel's preset menu: every preset (one that does not load marked invalid), plus
+    ``current`` marked missing if absent."""
     # Only the items callback may replace the list: Blender may still point at its strings.
     _enum_items[:] = _menu(current)
     return _enum_items

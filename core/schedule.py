@@ -13,6 +13,7 @@ import math
 import os
 import tomllib
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -155,11 +156,7 @@ def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, An
             continue
         builtin = folder == BUILTIN_DIR
         for path in sorted(p for p in folder.glob("*.toml") if p.is_file()):
-            valid = True
-            try:
-                description = load_preset(path).description
-            except UserError as exc:
-                description, valid = f"(invalid: {exc})", False
+            description, valid = _described(path)
             winner = first.setdefault(path.stem, path)
             usable = winner == path
             if not usable:
@@ -170,6 +167,32 @@ def list_presets(user_dir: str | os.PathLike | None = None) -> list[dict[str, An
                           "builtin": builtin, "usable": usable,
                           "hidden_by": None if usable else str(winner), "valid": valid})
     return found
+
+
+# Each listed file's description and whether it loads, by its path, with the stat they were
+# read at: the add-on's menu lists every preset on each redraw, and parsing fifty files took
+# about 0.15 s there each time.
+_descriptions: dict[Path, tuple[tuple[int, ...], str, bool]] = {}
+
+
+def _described(path: Path) -> tuple[str, bool]:
+    """The description of the preset file ``path`` and whether it loads (else why not),
+    read again only when its size, times or inode changed (an edit, a save replacing it)."""
+    try:
+        st = path.stat()
+        stamp = (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
+    except OSError:  # gone since it was listed: loading it says so
+        stamp = ()
+    cached = _descriptions.get(path)
+    if cached is not None and stamp and cached[0] == stamp:
+        return cached[1], cached[2]
+    try:
+        described = load_preset(path).description, True
+    except UserError as exc:
+        described = f"(invalid: {exc})", False
+    if stamp:
+        _descriptions[path] = (stamp, *described)
+    return described
 
 
 def is_preset_path(text: str) -> bool:
@@ -234,10 +257,12 @@ def load_preset(name_or_path: str | os.PathLike,
         raise UserError(f"{path}: not valid TOML ({exc})") from None
     # Named by its file, as it is found and listed: a copy of paper.toml that still says
     # name = "paper" inside must not report itself as the built-in. One in another folder
-    # is "paper" by its file name alone, so its file goes with it.
+    # is "paper" by its file name alone, so its file goes with it. Its name key is checked
+    # all the same: Save Preset writes one, and a file is one format wherever it is read.
     builtin = path.parent.samefile(BUILTIN_DIR)
-    return schedule_from_dict({**data, "name": path.stem}, source=str(path),
-                              file=None if builtin else str(path.resolve()))
+    schedule = schedule_from_dict(data, source=str(path),
+                                  file=None if builtin else str(path.resolve()))
+    return dataclasses.replace(schedule, name=path.stem)
 
 
 def schedule_from_dict(data: dict[str, Any], source: str = "preset",
@@ -247,10 +272,10 @@ def schedule_from_dict(data: dict[str, Any], source: str = "preset",
     where = source
     allowed = {"name", "description", "stages", *_SECTIONS}
     _reject_unknown(data, allowed, where)
-    name = data.get("name", "custom")
-    description = data.get("description", "")
-    if not isinstance(name, str) or not isinstance(description, str):
-        raise UserError(f"{where}: name and description must be strings")
+    for key in ("name", "description"):
+        if not isinstance(data.get(key, ""), str):
+            raise UserError(f"{where}: {key}: must be a string (got {data[key]!r})")
+    name, description = data.get("name", "custom"), data.get("description", "")
     sections = {key: _section(data.get(key, {}), cls, f"{where}: [{key}]")
                 for key, cls in _SECTIONS.items()}
     raw_stages = data.get("stages")
@@ -307,11 +332,14 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
 
 def scaled_schedule(schedule: Schedule, overrides: list[str], scale_steps: float,
                     option: str, label: str | None = None) -> tuple[Schedule, str | None]:
-    """``apply_overrides`` and the warning ``short_stages_warning`` gives for it (``option``
+    """``apply_overrides`` and what to warn of, in one line or None: the result's
+    ``growth_warnings`` and the warning ``short_stages_warning`` gives for it (``option``
     names the scaling), judged against the overridden steps before scaling: those need not
     be a valid schedule's (15M steps at 0.5 trains 7.5M), only the scaled ones must."""
     scaled, unscaled_steps = _overridden(schedule, overrides, scale_steps, label)
-    return scaled, _short_stages(unscaled_steps, scaled, option, scale_steps)
+    warnings = [*growth_warnings(scaled), _short_stages(unscaled_steps, scaled, option,
+                                                        scale_steps)]
+    return scaled, "; ".join(filter(None, warnings)) or None
 
 
 def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
@@ -355,6 +383,18 @@ def _is_number(value: object) -> bool:
     """Whether scaling may multiply ``value``: what is no number is left for validation to
     refuse by its setting's name, not to fail as an internal error."""
     return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def growth_warnings(schedule: Schedule) -> list[str]:
+    """One line per stage that adds more than one layer: a fade-in blends in one, so the
+    others start at full strength from their random weights, which can undo what the
+    network had learned (Chamfer 17.8 → 85.6 in a user's trial; a torus at preview's size
+    came out no worse)."""
+    return [f"stage {k} adds {after.layers - before.layers} layers at once ({before.layers} → "
+            f"{after.layers}), which start at full strength from random weights; to grow "
+            "gently, add one layer a stage with fade_in = true"
+            for k, (before, after) in enumerate(pairwise(schedule.stages), 2)
+            if after.layers > before.layers + 1]
 
 
 def short_stages_warning(unscaled: Schedule, scaled: Schedule, label: str,
@@ -491,9 +531,9 @@ def _validate(s: Schedule, where: str) -> None:
     _check(8 <= net.width <= 4096, f"{where}: [network] width",
            f"must be 8..4096 (got {net.width})")
     _check(1 <= net.depth <= 32, f"{where}: [network] depth", f"must be 1..32 (got {net.depth})")
-    _check(0 <= net.skip_layer < net.depth,
-           f"{where}: [network] skip_layer",
-           f"must be 0 (off) or below depth {net.depth} (got {net.skip_layer})")
+    below = f" or 1..{net.depth - 1}, below depth {net.depth}" if net.depth > 1 else " at depth 1"
+    _check(0 <= net.skip_layer < net.depth, f"{where}: [network] skip_layer",
+           f"must be 0 (off){below} (got {net.skip_layer})")
     _check(net.width > 3 + net.latent_size, f"{where}: [network] width",
            "must be larger than 3 + latent_size (the skip layer concatenates the input)")
     _check(0.0 <= net.dropout < 1.0, f"{where}: [network] dropout",
@@ -528,6 +568,9 @@ def _validate(s: Schedule, where: str) -> None:
         at = f"{where}: stage {k}"
         _check(1 <= stage.steps <= MAX_STEPS, f"{at}: steps",
                f"must be 1..{MAX_STEPS} (got {stage.steps})")
+        # Below depth is fine: layers no stage reaches are never trained nor evaluated
+        # (model.pt keeps the count the last stage used), and `--set stages.N.layers` may
+        # grow a stage into them without a --set of depth too.
         _check(1 <= stage.layers <= net.depth, f"{at}: layers",
                f"must be 1..{net.depth} ([network] depth) (got {stage.layers})")
         if net.skip_layer:
