@@ -61,6 +61,8 @@ STEPS_SCALE = "Steps ×"
 # What names a factor the caller gives Fit (its steps_scale) in the warning of stages scaled
 # too short: the operator's own name, the panel's; run_fit.py puts its option there.
 steps_scale_option = STEPS_SCALE
+# What the operators' threads of -1 and 0 mean (their description, and a refusal's advice).
+THREADS_MEANING = "-1: the preference's Training Threads, 0: not limited"
 _OVERRIDE_DEVICE = [("SETTINGS", "Settings", "Use the panel's device"), *properties.DEVICES]
 # What a fit's job folder holds before its worker writes anything.
 INPUT_MESH, WORKER_LOG = "input.ply", "worker.log"
@@ -254,8 +256,8 @@ def worker_threads(threads: int = -1) -> int:
     """The CPU threads a worker is given (its --threads): ``threads``, or for -1 the
     preference's Training Threads; 0 leaves them unlimited (every CPU, unless the
     environment's OMP_NUM_THREADS says otherwise)."""
+    check_threads(threads, "threads", -1, f"; {THREADS_MEANING}")
     if threads != -1:
-        check_threads(threads, "threads", 0)
         return threads
     prefs = deps.preferences()
     preferred = prefs.threads if prefs is not None else 0
@@ -460,6 +462,8 @@ def start_fit(context: bpy.types.Context, source: bpy.types.Object | None, *, pr
             # (and anything else check_output_folder let through).
             python.executable, "-m", "core", "fit", str(mesh_path), f"--out={folder}",
             "--events", "--overwrite", f"--mesh-name={source.name}",
+            # Its advice to train longer names what this fit's caller scales the steps by.
+            f"--scale-steps-name={steps_scale_option}",
             f"--preset={plan.preset}", *schedule_argv(plan),
             f"--device={plan.device.lower()}",
             f"--seed={plan.seed}", f"--resolution={plan.resolution}",
@@ -614,10 +618,11 @@ class _JobOperator:
         if item.error:
             self.report({"ERROR"}, item.error)
             return {"CANCELLED"}
+        # Both: the status carries notes of its own ("Finished; replaced 3 earlier results").
+        # Blender's status bar shows the last report, the Info editor every one.
+        self.report({"INFO"}, f"{item.label}: {item.status}")
         if item.warning:
             self.report({"WARNING"}, item.warning)
-        else:
-            self.report({"INFO"}, f"{item.label}: {item.status}")
         run = results.ended_run(key)
         cancelled = run is not None and run.outcome is results.Outcome.CANCELLED
         return {"CANCELLED"} if cancelled else {"FINISHED"}
@@ -679,8 +684,7 @@ def awaited_check(context: bpy.types.Context, device: str) -> str:
 
 
 # The operators' override of the preference's Training Threads.
-THREADS_DESCRIPTION = ("CPU threads the worker may use (-1 = the preference's Training "
-                       "Threads, 0 = not limited)")
+THREADS_DESCRIPTION = f"CPU threads the worker may use ({THREADS_MEANING})"
 
 
 def waiting_line(awaited: str) -> str:

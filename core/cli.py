@@ -35,6 +35,31 @@ EXIT_CANCELLED = 130  # 128 + SIGINT, what shells report for Ctrl+C
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a tool killed by a closed pipe reports
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
 OUT_OF_MEMORY_SAMPLE = "out of memory: try fewer --points"
+READER_GONE = "the reader of the events went away (broken pipe)"
+
+
+def failure(exc: BaseException, out_of_memory: str = OUT_OF_MEMORY) -> tuple[str, str]:
+    """The kind ("user", "memory", "io" or "internal") and the one-line message of the
+    failure ``exc``: what the command line prints and a fit's report.json records as its
+    ``error``. ``out_of_memory`` is the advice for running out of memory. (The command line
+    adds to an internal error's line the log of its traceback, which it writes only then.)
+    """
+    if isinstance(exc, UserError):
+        return "user", one_line(exc)
+    if isinstance(exc, MemoryError):
+        return "memory", out_of_memory
+    if isinstance(exc, BrokenPipeError):
+        # Under --events, where a fit has a reader: a parent gone, or one that stopped reading.
+        return "io", READER_GONE
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        return "io", f"{where}{exc.strerror or one_line(exc)}"
+    if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
+        return "memory", f"out of memory on the device: {one_line(exc)[:200]}"
+    if isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc):
+        # torch's CPU allocator fails with a plain RuntimeError, not MemoryError.
+        return "memory", out_of_memory
+    return "internal", f"internal error: {one_line(exc)[:300]}"
 
 
 def load_input(spec: str) -> Mesh:
@@ -94,7 +119,7 @@ def _reader_checked(cancelled: Callable[[], bool]) -> Callable[[], bool]:
         if not cancelled():
             return False
         if _reader_gone(sys.__stdout__):
-            raise BrokenPipeError(errno.EPIPE, "the reader of the events went away")
+            raise BrokenPipeError(errno.EPIPE, READER_GONE)
         return True
 
     return check
@@ -134,7 +159,7 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     # user's mistake comes back at once, and before any folder is made.
     check_seed("--seed", args.seed)
     check_device_name(args.device)
-    schedule, short = resolve_schedule(args.preset, args)
+    schedule, short = resolve_schedule(args.preset, args, args.scale_steps_name)
     for label, value in (("--resolution", args.resolution),
                          ("--stage-resolution", args.stage_resolution)):
         if value is not None:
@@ -166,7 +191,8 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
                      precision=args.precision, resolution=args.resolution,
                      stage_resolution=args.stage_resolution, cancel=cancel,
-                     overwrite=args.overwrite, mesh_name=args.mesh_name or args.mesh)
+                     overwrite=args.overwrite, mesh_name=args.mesh_name or args.mesh,
+                     scale_option=args.scale_steps_name)
     for event in events:
         try:
             emit(event)
@@ -189,12 +215,14 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     return EXIT_OK
 
 
-def resolve_schedule(name: str, args: argparse.Namespace) -> tuple[Schedule, str | None]:
+def resolve_schedule(name: str, args: argparse.Namespace, option: str = "--scale-steps"
+                     ) -> tuple[Schedule, str | None]:
     """The preset ``name`` with ``--set`` and ``--scale-steps`` applied, as a fit trains it,
-    and a warning when the scaling leaves a stage too few steps to train."""
+    and a warning when the scaling leaves a stage too few steps to train (``option`` names
+    the scaling there)."""
     from .schedule import load_preset, scaled_schedule
 
-    return scaled_schedule(load_preset(name), args.overrides, args.scale_steps, "--scale-steps")
+    return scaled_schedule(load_preset(name), args.overrides, args.scale_steps, option)
 
 
 def _extract_command(model: Path, resolution: int) -> str:
@@ -376,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--mesh-name", help="what errors call the mesh (default: its path; the "
                                          "add-on gives its object's name; one that starts "
                                          "with - as --mesh-name=-NAME)")
+    fit.add_argument("--scale-steps-name", default="--scale-steps", metavar="NAME",
+                     help="what warnings call --scale-steps when they advise it (the add-on "
+                          "gives its Steps ×)")
     add_threads_option(fit)
     fit.set_defaults(run=cmd_fit)
 
@@ -507,35 +538,25 @@ def main(argv: list[str] | None = None) -> int:
 
             limit_threads(args.threads)
         return args.run(args, emit)
-    except UserError as exc:
-        return fail("user", one_line(exc), EXIT_USER)
     except (Cancelled, KeyboardInterrupt):
         return stopped()
-    except MemoryError:
-        return fail("memory", out_of_memory, EXIT_INTERNAL)
-    except BrokenPipeError:
+    except BrokenPipeError as exc:
         # Whoever read stdout went away (`presets show paper | head -1`).
         quiet_stdout()
         if events:  # a fit's reader gone is a failure, and report.json says so
-            return fail("io", "the reader of the events went away (broken pipe)",
-                        EXIT_INTERNAL)
+            return fail(*failure(exc), EXIT_INTERNAL)
         return EXIT_BROKEN_PIPE
-    except OSError as exc:
-        where = f"{exc.filename}: " if exc.filename else ""
-        return fail("io", f"{where}{exc.strerror or one_line(exc)}", EXIT_INTERNAL)
     except Exception as exc:
-        if is_stop(exc):
+        kind, message = failure(exc, out_of_memory)
+        if kind == "internal" and is_stop(exc):  # Ctrl+C inside a numba kernel
             return stopped()
-        if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
-            return fail("memory", f"out of memory on the device: {one_line(exc)[:200]}",
-                        EXIT_INTERNAL)
-        if isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc):
-            # torch's CPU allocator fails with a plain RuntimeError, not MemoryError.
-            return fail("memory", out_of_memory, EXIT_INTERNAL)
-        fd, log = tempfile.mkstemp(prefix="curriculum-sdf-error-", suffix=".log")
-        with os.fdopen(fd, "w") as f:
-            traceback.print_exc(file=f)
-        return fail("internal", f"internal error: {one_line(exc)[:300]} (details: {log})",
-                    EXIT_INTERNAL)
+        if kind == "user":
+            return fail(kind, message, EXIT_USER)
+        if kind == "internal":
+            fd, log = tempfile.mkstemp(prefix="curriculum-sdf-error-", suffix=".log")
+            with os.fdopen(fd, "w") as f:
+                traceback.print_exc(file=f)
+            message += f" (details: {log})"
+        return fail(kind, message, EXIT_INTERNAL)
     finally:
         sys.stdout = real_stdout

@@ -8,12 +8,15 @@ import fnmatch
 import json
 import os
 import re
+import signal
 import stat
 import tempfile
+import threading
 import unicodedata
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager, suppress
 from pathlib import Path
+from typing import Literal
 
 from .errors import UserError
 
@@ -259,7 +262,12 @@ def fit_status(folder: Path) -> str | None:
     return INTERRUPTED if status == "running" and not held else status
 
 
-def mark_ended(folder: Path, status: str, error: str | None = None) -> None:
+# The ends that a caller who saw a fit's process end may record for it (mark_ended).
+EndStatus = Literal["failed", "cancelled"]
+ENDS: tuple[EndStatus, ...] = ("failed", "cancelled")
+
+
+def mark_ended(folder: Path, status: EndStatus, error: str | None = None) -> None:
     """Record in ``folder``'s report.json that its fit ended with ``status``, as the fit
     itself would have: "failed" with ``error``, or "cancelled"; where the report still says
     running. For the caller that saw the fit's process end without writing its end (kill -9,
@@ -269,19 +277,77 @@ def mark_ended(folder: Path, status: str, error: str | None = None) -> None:
     Only while holding the folder, and only over a report still running: a fit that took
     the folder meanwhile writes there now, and a report the fit ended itself is its own word.
     """
+    if status not in ENDS:  # "complete" is the fit's own word, and only it can tell
+        raise ValueError(f"mark_ended: status must be one of {', '.join(ENDS)} (got {status!r})")
     end = {"status": status} if error is None else {"status": status, "error": error}
     try:
         with hold_folder(folder):
             report = read_report(folder)
             if report is not None and report.get("status") == "running":
-                write_json(folder / "report.json", report | end)
+                write_report_end(folder, report | end)
     except (UserError, OSError):
         pass  # held by another fit, or gone: not the caller's to mark
 
 
-def mark_failed(folder: Path, error: str) -> None:
-    """:func:`mark_ended` for a fit that failed with ``error``."""
-    mark_ended(folder, "failed", error)
+# How write_json begins a fit's report, its status first, while the fit runs: the bytes
+# write_report_end overwrites where the disk has no room for a new copy.
+_RUNNING_START = b'{\n  "status": "running",'
+
+
+def write_report_end(folder: Path, report: dict) -> None:
+    """Write ``report``, whose status says how its fit ended, as ``folder``'s report.json.
+
+    A full disk refuses the new copy that an atomic write makes; then the status alone goes
+    over the "running" of the report there, in its own bytes, which needs no room: the rest
+    stays as the fit last wrote it, but nobody waits for a fit that has ended. The copy's
+    OSError is raised where that cannot be done either.
+    """
+    path = folder / "report.json"
+    try:
+        write_json(path, report)
+    except OSError:
+        if not _end_in_place(path, report["status"]):
+            raise
+
+
+def _end_in_place(path: Path, status: str) -> bool:
+    """Overwrite the start of the running report ``path`` with ``status``, in as many bytes
+    (its first line and status line in one); whether it was done."""
+    end = f'{{"status": {json.dumps(status)},'.encode().ljust(len(_RUNNING_START))
+    try:
+        with open(path, "r+b") as file:
+            if len(end) != len(_RUNNING_START) or file.read(len(end)) != _RUNNING_START:
+                return False
+            file.seek(0)
+            file.write(end)
+    except OSError:
+        return False
+    return True
+
+
+@contextmanager
+def stops_held() -> Iterator[None]:
+    """Hold Ctrl+C and SIGTERM off while the block runs, then let the first that came take
+    effect: for writes that must all be done or none, a mesh and the report that lists it.
+
+    Signals reach only the main thread's handlers; elsewhere the block runs as it is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    held: dict[int, object] = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        # None: a handler set outside Python (an embedding program's), not ours to swap.
+        if signal.getsignal(signum) is not None:
+            held[signum] = signal.signal(signum, lambda number, _frame: came.append(number))
+    try:
+        yield
+    finally:
+        for signum, handler in held.items():
+            signal.signal(signum, handler)
+        if came:
+            signal.raise_signal(came[0])  # to the handler it was meant for, now
 
 
 def check_extract_target(out: Path, model: Path) -> None:

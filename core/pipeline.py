@@ -10,10 +10,12 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from .cli import failure
 from .device import resolve_device, thread_counts
 from .errors import is_stop
 from .extraction import Surface, extract_surface
@@ -30,7 +32,9 @@ from .fileutil import (
     named_like_fit_mesh,
     read_report,
     remove_temporaries,
+    stops_held,
     write_json,
+    write_report_end,
 )
 from .geometry import normalization_for
 from .mesh import FLAT_RATIO, Mesh, thin_parts
@@ -46,9 +50,14 @@ LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small fo
 # Parts thinner than this many cells of the final grid are warned about before training:
 # between one and two cells marching cubes still closes a surface, below it often cannot.
 THIN_CELLS = 1.0
-OPEN_AT_BOUNDS = ("the final mesh is open where it reaches the edge of the grid: the field is "
-                  "inside there, far from the shape (a fit too short to settle?); train longer "
-                  "(a larger --scale-steps, Steps × in Blender, or another preset)")
+
+
+def open_at_bounds_warning(scale_option: str) -> str:
+    """The warning of a final mesh open at the grid's edge; ``scale_option`` is what the user
+    multiplies the steps with where the warning is read (the add-on's Steps ×)."""
+    return ("the final mesh is open where it reaches the edge of the grid: the field is inside "
+            "there, far from the shape (a fit too short to settle?); train longer (a larger "
+            f"{scale_option}, or another preset)")
 
 
 def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str = "auto",
@@ -56,14 +65,15 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             stage_resolution: int | None = None,
             cancel: Callable[[], bool] | None = None,
             samples: SampleSet | None = None, overwrite: bool = False,
-            mesh_name: str = "mesh") -> Iterator[dict]:
+            mesh_name: str = "mesh", scale_option: str = "--scale-steps") -> Iterator[dict]:
     """Yield the event stream of one fit (see the README's protocol section).
 
     ``samples`` lets a caller reuse one sample set across fits (evaluations compare presets
     on the same data); by default the mesh is sampled with the preset's settings.
     ``overwrite`` allows a folder that holds files already (an earlier fit's).
-    ``mesh_name`` (its file, say) names the mesh in errors. A caller that stops iterating
-    leaves a report marked cancelled; to mark it failed, it throws its error in.
+    ``mesh_name`` (its file, say) names the mesh in errors, ``scale_option`` the setting
+    that multiplies the steps in advice. A caller that stops iterating leaves a report
+    marked cancelled; to mark it failed, it throws its error in.
     """
     started = time.perf_counter()
     out_dir = Path(out_dir).resolve()
@@ -115,6 +125,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         remove_temporaries(out_dir, FIT_OUTPUTS)  # left by a killed earlier writer
         earlier = _earlier_meshes(out_dir)
         report["earlier_meshes"] = sorted(earlier)
+        reported = False  # whether report.json is this fit's yet
         try:
             norm = samples.normalization
             reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
@@ -122,6 +133,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             report["precision"] = trainer.precision
             report["threads"] = thread_counts()
             write_json(out_dir / "report.json", report)
+            reported = True
 
             for event in trainer.run(cancel):
                 if event["event"] != "stage_trained":
@@ -134,32 +146,41 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        "loss": event["loss"], "train_seconds": event["train_seconds"],
                        "points_per_second": event["points_per_second"],
                        "loss_curve": _downsample(event["losses"], LOSS_CURVE_POINTS)}
-                row |= _extract(trainer, stage_res, reference, norm, out_dir / f"stage_{k}.ply",
-                                seed)
-                report["stages"].append(row)
-                if row["mesh"] is not None:
-                    # An earlier fit's model matched its meshes; from this fit's first mesh
-                    # on it does not, and extracting it would look like this fit's result.
-                    # (This fit writes its own only at the end.)
-                    (out_dir / "model.pt").unlink(missing_ok=True)
-                earlier.discard(row["mesh"])
-                report["earlier_meshes"] = sorted(earlier)
-                write_json(out_dir / "report.json", report)
+                measured, surface = _extract(trainer, stage_res, reference, f"stage_{k}.ply",
+                                             seed)
+                row |= measured
+                with _recorded() as written:
+                    if surface is not None:
+                        written.append(_write_mesh(out_dir / row["mesh"], surface, norm))
+                        # An earlier fit's model matched its meshes; from this fit's first
+                        # mesh on it does not, and extracting it would look like this fit's
+                        # result. (This fit writes its own only at the end.)
+                        (out_dir / "model.pt").unlink(missing_ok=True)
+                    changes = {"stages": [*report["stages"], row],
+                               "earlier_meshes": sorted(earlier - {row["mesh"]})}
+                    write_json(out_dir / "report.json", report | changes)
+                    report |= changes
+                    earlier.discard(row["mesh"])
                 yield {"event": "stage_finished", "stage": k, "stages": len(schedule.stages),
                        "no_surface": row["mesh"] is None,
                        **row, "mesh": _abs(out_dir, row["mesh"])}
 
-            final = _extract(trainer, final_res, reference, norm, out_dir / FINAL_MESH, seed)
+            final, surface = _extract(trainer, final_res, reference, FINAL_MESH, seed)
             if final["open_at_grid_bounds"]:
-                yield {"event": "warning", "message": OPEN_AT_BOUNDS}
-            save_model(out_dir / "model.pt", trainer.net, schedule, norm,
-                       trainer.active_layers, trainer.precision)
-            written = {row["mesh"] for row in [*report["stages"], final]}
-            for name in earlier - written:
-                (out_dir / name).unlink(missing_ok=True)
-            report |= {"final": final, "status": "complete", "earlier_meshes": [],
-                       "total_seconds": time.perf_counter() - started}
-            write_json(out_dir / "report.json", report)
+                yield {"event": "warning", "message": open_at_bounds_warning(scale_option)}
+            with _recorded() as written:
+                if surface is not None:
+                    written.append(_write_mesh(out_dir / FINAL_MESH, surface, norm))
+                save_model(out_dir / "model.pt", trainer.net, schedule, norm,
+                           trainer.active_layers, trainer.precision)
+                written.append(out_dir / "model.pt")
+                kept = {row["mesh"] for row in [*report["stages"], final]}
+                for name in earlier - kept:
+                    (out_dir / name).unlink(missing_ok=True)
+                changes = {"final": final, "status": "complete", "earlier_meshes": [],
+                           "total_seconds": time.perf_counter() - started}
+                write_json(out_dir / "report.json", report | changes)
+                report |= changes
             yield {"event": "finished", "out_dir": str(out_dir),
                    "report": str(out_dir / "report.json"), "model": str(out_dir / "model.pt"),
                    "final_mesh": _abs(out_dir, final["mesh"]),
@@ -170,12 +191,38 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             # landed while it handled an event). A caller whose own failure should count
             # as the fit's throws it in instead, as the command line does.
             stopped = is_stop(exc) or isinstance(exc, GeneratorExit)
-            report["status"] = "cancelled" if stopped else "failed"
-            report["total_seconds"] = time.perf_counter() - started
+            # A failure says why, in the command line's words; a cancel needs no reason.
+            report |= {"status": "cancelled"} if stopped else {"status": "failed",
+                                                                 "error": failure(exc)[1]}
+            report |= {"total_seconds": time.perf_counter() - started,
+                       # Less those gone meanwhile: deleted once this fit completed, or
+                       # replaced by a mesh of its own that went again with a failed write.
+                       "earlier_meshes": [name for name in report["earlier_meshes"]
+                                          if (out_dir / name).exists()]}
             try:
-                write_json(out_dir / "report.json", report)
+                if reported:
+                    write_report_end(out_dir, report)
+                else:  # the report there, if any, is an earlier fit's: this one's replaces it
+                    write_json(out_dir / "report.json", report)
             except OSError:
                 pass  # the folder itself may be what failed; the original error matters more
+            raise
+
+
+@contextmanager
+def _recorded() -> Iterator[list[Path]]:
+    """Write files of the fit, then the report that lists them, as one step: a stop (Ctrl+C,
+    SIGTERM) that comes meanwhile takes effect once the report is written, and where the
+    block fails (a full disk) the files it wrote go again, so that report.json neither leaves
+    out a mesh of this fit's beside it nor lists one that is not there. The block adds each
+    file it has written to the list it is given."""
+    written: list[Path] = []
+    with stops_held():
+        try:
+            yield written
+        except BaseException:
+            for path in written:
+                path.unlink(missing_ok=True)
             raise
 
 
@@ -225,18 +272,25 @@ def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
             f"{advice}")
 
 
-def _extract(trainer: Trainer, resolution: int, reference: Mesh, norm: Normalization,
-             path: Path, seed: int) -> dict:
-    """Mesh the current field, write it in the input's coordinates, and measure it."""
+def _extract(trainer: Trainer, resolution: int, reference: Mesh, name: str, seed: int
+             ) -> tuple[dict, Surface | None]:
+    """Mesh the current field and measure it against ``reference`` (in the unit frame):
+    the report's row of the file ``name``, and the surface (None: no zero level), which
+    :func:`_write_mesh` writes. Measured before anything is written: a fit stopped
+    meanwhile leaves no mesh that its report does not list."""
     t0 = time.perf_counter()
     surface = extract_surface(trainer.field(), resolution, device=trainer.device)
-    row = mesh_row(surface, resolution, time.perf_counter() - t0, path.name)
-    if surface is None:
-        return row
+    row = mesh_row(surface, resolution, time.perf_counter() - t0, name)
+    if surface is not None:
+        metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
+        row |= {key: float(value) for key, value in metrics.items()}
+    return row, surface
+
+
+def _write_mesh(path: Path, surface: Surface, norm: Normalization) -> Path:
+    """Write ``surface`` to ``path`` in the input's coordinates; returns ``path``."""
     write_ply(path, norm.from_unit(surface.vertices), surface.faces)
-    metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
-    row |= {key: float(value) for key, value in metrics.items()}
-    return row
+    return path
 
 
 def mesh_row(surface: Surface | None, resolution: int, seconds: float, name: str) -> dict:

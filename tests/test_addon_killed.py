@@ -58,17 +58,17 @@ def test_a_report_is_marked_only_where_it_still_runs_and_the_folder_is_free(addo
     # A fit that ended itself said how: that stays its word.
     for status in ("complete", "cancelled", "failed"):
         before = report(status)
-        fileutil.mark_failed(tmp_path, "the worker was killed (signal 9)")
+        fileutil.mark_ended(tmp_path, "failed", "the worker was killed (signal 9)")
         assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == before
     # A fit holding the folder (a retry that took it meanwhile) writes there now.
     before = report("running")
     with fileutil.hold_folder(tmp_path):
-        fileutil.mark_failed(tmp_path, "the worker was killed (signal 9)")
+        fileutil.mark_ended(tmp_path, "failed", "the worker was killed (signal 9)")
     assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == before
-    fileutil.mark_failed(tmp_path, "the worker was killed (signal 9)")
+    fileutil.mark_ended(tmp_path, "failed", "the worker was killed (signal 9)")
     assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8")) == {
         "status": "failed", "stages": [], "error": "the worker was killed (signal 9)"}
-    fileutil.mark_failed(tmp_path / "gone", "x")  # a folder that went: nothing to mark
+    fileutil.mark_ended(tmp_path / "gone", "failed", "x")  # a folder that went: nothing to mark
 
 
 @pytest.fixture
