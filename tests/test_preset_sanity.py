@@ -36,12 +36,13 @@ def test_the_menu_marks_a_preset_that_does_not_load_and_fit_refuses_it_with_why(
     presets = addon.addon.presets
     settings = bpy.context.scene.curriculum_sdf
     items = {item[0]: item for item in presets.enum_items(settings.preset)}
+    bad, broken = items["bad"], items["broken"]
+    assert bad[1] == "bad (user, invalid)" and broken[1] == "broken (user, invalid)"
+    assert bad[2].startswith("(invalid: ") and "stage 1: steps: must be 1..10000000" in bad[2]
+    assert "not valid TOML" in broken[2]
+    assert bad[3] == broken[3] == "ERROR"
     assert items["mine"][1:4] == ("mine (user)", "tests: 2 stages on a 4x32 network", "NONE")
     assert items["preview"][1] == "preview" and items["preview"][3] == "NONE"
-    bad, broken = items["bad"], items["broken"]
-    assert (bad[1], bad[3]) == ("bad (user, invalid)", "ERROR")
-    assert bad[2].startswith("(invalid: ") and "stage 1: steps: must be 1..10000000" in bad[2]
-    assert broken[1] == "broken (user, invalid)" and "not valid TOML" in broken[2]
     # Blender's number for each entry is its place, which the menu's get returns.
     assert [item[4] for item in presets.enum_items(settings.preset)] == list(range(len(items)))
 
