@@ -118,15 +118,14 @@ def check_name(typed: str) -> str:
     return name
 
 
-def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
-    """Write ``schedule`` as user preset ``name``, checked by loading it back; returns its
-    path and whether it replaced a preset of that name (as Blender's presets do).
+def check_save_name(typed: str) -> tuple[str, Path]:
+    """The name :func:`save` would save a preset as, made canonical (:func:`check_name`),
+    and the folder it goes to; UserError for everything that could refuse the name.
 
-    A ".toml" the user typed is dropped: the name must load as a name, and a name ending
-    in .toml would be read as a file path. Everything that could refuse the name is
-    checked before the file is written, and the file is loaded before it replaces one.
+    Asked before the schedule to save is: a chosen preset that does not load must not hide
+    what is wrong with the name typed.
     """
-    name = check_name(name)
+    name = check_name(typed)
     try:
         folder = user_dir()
     except UserError as exc:
@@ -149,6 +148,19 @@ def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
             raise UserError(f"preset name {name!r}: your preset {preset['name']!r} differs "
                             "only in case, which some disks do not tell apart; save as "
                             f"{preset['name']!r} to replace it, or choose another name")
+    return name, folder
+
+
+def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
+    """Write ``schedule`` as user preset ``name``, checked by loading it back; returns its
+    path and whether it replaced a preset of that name (as Blender's presets do).
+
+    A ".toml" the user typed is dropped: the name must load as a name, and a name ending
+    in .toml would be read as a file path. Everything that could refuse the name is
+    checked before the file is written (:func:`check_save_name`), and the file is loaded
+    before it replaces one.
+    """
+    name, folder = check_save_name(name)
     data = core_schedule.schedule_to_dict(schedule)
     data["name"] = name
     path = folder / f"{name}.toml"
