@@ -67,7 +67,7 @@ def test_threads_above_the_cpus_are_refused_when_fit_is_pressed(addon, suzanne, 
                                                                 tmp_path, monkeypatch):
     out = tmp_path / "job"
     for threads in (CPUS + 1, -2):
-        with pytest.raises(RuntimeError, match=rf"threads must be 0\.\.{CPUS}, the CPUs this "
+        with pytest.raises(RuntimeError, match=rf"threads must be -1\.\.{CPUS}, the CPUs this "
                                                rf"process may use \(got {threads}\)"):
             bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), output_dir=str(out),
                                               threads=threads)

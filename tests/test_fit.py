@@ -209,6 +209,6 @@ def test_a_final_mesh_open_at_the_grid_bounds_is_warned_about(torus_fit, tmp_pat
     events = list(run_fit(builtin_mesh("builtin:sphere"), load_preset(TINY), tmp_path / "o",
                           device="cpu"))
     warnings = [e["message"] for e in events if e["event"] == "warning"]
-    assert warnings == [core.pipeline.OPEN_AT_BOUNDS]
+    assert warnings == [core.pipeline.open_at_bounds_warning("--scale-steps")]
     assert [e["event"] for e in events][-2:] == ["warning", "finished"]
     assert events[-1]["final"]["open_at_grid_bounds"] is True
