@@ -6,9 +6,11 @@
 Both take the same options and behave the same. Fits every --object (default: the selected
 mesh objects, else the active one), every mesh of --mesh FILE, or Suzanne (--demo), through
 ``object.curriculum_sdf_fit``: the objects, names and custom properties are the add-on's.
-One line per stage goes to stdout, a step progress bar too when it is a terminal.
-User errors print one line ``error: ...`` and exit 2, before any folder is made or any
-training starts; a fit that fails exits 1; Ctrl+C prints ``cancelled`` and exits 130.
+One line per stage goes to stdout, a step progress bar too when it is a terminal; warnings
+and errors go to stderr. User errors print one line ``error: ...`` and exit 2, before any
+folder is made or any training starts; a fit that fails, or a result that cannot be written
+where asked, exits 1; Ctrl+C or SIGTERM prints ``cancelled`` and exits 130; a reader of
+stdout that goes away (``| head``) stops the run as a cancel, exit 141.
 """
 
 from __future__ import annotations
@@ -21,9 +23,11 @@ import importlib.abc
 import importlib.machinery
 import importlib.util
 import io
+import itertools
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -46,6 +50,7 @@ ROOT = Path(__file__).resolve().parent
 PACKAGE = "curriculum_sdf"
 EXIT_OK, EXIT_FAILED, EXIT_USER = 0, 1, 2
 EXIT_CANCELLED = 130  # 128 + SIGINT, as `python -m core fit` and shells report Ctrl+C
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, as `python -m core` and a tool killed by the pipe
 
 # Blender's own importers, by file extension: (operator module, operator name).
 IMPORTERS = {
@@ -103,6 +108,50 @@ class FitCancelled(Exception):
     """The user stopped the run (Ctrl+C) and the worker with it (exit 130)."""
 
 
+class StdoutClosed(FitCancelled):
+    """Whoever read stdout went away (``run_fit.py … | head -2``, a farm's log collector
+    that died): the run stops as a cancel, as a tool killed by SIGPIPE would (exit 141)."""
+
+
+class Log:
+    """The run's lines on stdout, which may lose its reader at any write.
+
+    A write that finds the pipe closed points stdout at the null device, so that no later
+    write, nor Python's flush at exit, fails again, and the run stops (StdoutClosed).
+    """
+
+    def __init__(self) -> None:
+        self.closed = False
+
+    def say(self, text: str) -> None:
+        """One line on stdout; StdoutClosed where nobody reads it any more."""
+        if not self.closed:
+            try:
+                print(text, flush=True)
+                return
+            except BrokenPipeError:
+                self.lost()
+        raise StdoutClosed
+
+    def tell(self, text: str) -> None:
+        """One line on stdout, or where that has no reader, on stderr: for what must reach
+        someone whatever happened (a cancelled fit's folder)."""
+        try:
+            self.say(text)
+        except StdoutClosed:
+            with contextlib.suppress(OSError):
+                print(text, file=sys.stderr, flush=True)
+
+    def lost(self) -> None:
+        """stdout's reader went away: from now on it writes to the null device."""
+        self.closed = True
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+LOG = Log()
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not the usage block
         raise ScriptError(message)
@@ -112,13 +161,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="run_fit.py",
         description="Fit a neural SDF to mesh objects with Curriculum DeepSDF (headless).",
-        epilog="In Blender: blender -b [FILE.blend] --python run_fit.py -- [options]",
+        epilog="In Blender: blender -b [FILE.blend] --python run_fit.py -- [options]. "
+               "Exit status: 0 all done; 1 a fit failed, or a result could not be written "
+               "where asked; 2 a mistake, found before anything was made; 130 cancelled "
+               "(Ctrl+C, SIGTERM); 141 stdout was closed (| head), a cancel too.",
     )
     parser.add_argument("blend", nargs="?", help=".blend file to open first")
     parser.add_argument("--object", action="append", default=[], metavar="NAME",
                         help="object to fit: a mesh, or a curve, surface, text or metaball "
                              "(repeatable; default: the selected meshes, else the active "
-                             "object)")
+                             "object); a linked one also as 'NAME [LIBRARY]', Blender's full "
+                             "name, e.g. 'Rock [lib.blend]', where a local one has its name")
     parser.add_argument("--mesh", action="append", default=[], metavar="PATH",
                         help="import OBJ, PLY, STL or GLB/glTF and fit its meshes (repeatable; "
                              "an empty scene when no .blend is open)")
@@ -153,7 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "for this run; default: the preference, else this Python)")
     parser.add_argument("--layout", choices=("overlay", "side-by-side"),
                         help="where stage objects go (default: the scene's setting)")
-    parser.add_argument("--save", metavar="OUT.blend", help="save the scene when all fits succeed")
+    parser.add_argument("--save", metavar="OUT.blend",
+                        help="save the scene when all fits succeed; where another run wrote "
+                             "the file meanwhile, beside it instead (OUT.OBJECT.blend, exit 1)")
     parser.add_argument("--export-dir", metavar="DIR",
                         help="the worker's job folder: stage PLYs, final.ply, model.pt, "
                              "report.json (one subfolder per object when fitting several)")
@@ -174,6 +229,20 @@ def script_args(argv: Sequence[str], inside_blender: bool) -> list[str]:
     return [] if inside_blender else list(argv[1:])
 
 
+FileStamp = tuple[int, int, int, int]
+
+
+def file_stamp(path: Path) -> FileStamp | None:
+    """What tells one version of the file ``path`` from another (device, inode, size,
+    modification time); None where there is none. Blender, and run_fit's --save, write a new
+    file over the old one by renaming it, which makes a new inode each time."""
+    try:
+        found = path.stat()
+    except OSError:  # none there, or a path the system refuses: nothing to compare
+        return None
+    return found.st_dev, found.st_ino, found.st_size, found.st_mtime_ns
+
+
 @dataclass(frozen=True)
 class Outputs:
     save: Path | None
@@ -182,6 +251,9 @@ class Outputs:
     new_folders: tuple[Path, ...] = ()  # output folders this run would create
     out: Path | None = None
     folder_option: str = "--out"  # the option export_dir comes from, for messages
+    # The --save file as this run found it before it opened anything (file_stamp; None:
+    # none there): a file that differs when the scene is saved was written by another run.
+    save_found: FileStamp | None = None
 
     def remove_empty_new_folders(self, session: Session) -> None:
         """After a failed run: no empty folder of ours is left behind."""
@@ -225,7 +297,7 @@ class Outputs:
                     session.fileutil.check_not_held(folder, option)
                 session.fileutil.check_output_dir(folder, any_content, option)
             except session.errors.UserError as exc:
-                refusal = str(exc) if any_content else subfolder_fits(session, folder, exc)
+                refusal = str(exc) if any_content else held_fits(session, folder, exc)
                 raise ScriptError(f"{option} {refusal}") from None
         for file, option in self.files:
             if file.exists() and not overwrite:
@@ -247,9 +319,10 @@ class Outputs:
 
         export_dir = pick(args.export_dir, "meshes")
         new_folders = tuple(f for f in (export_dir, out) if f is not None and not f.exists())
-        outputs = cls(pick(args.save, "scene.blend"), export_dir,
-                      pick(args.render, "contact_sheet.png"), new_folders, out,
-                      "--export-dir" if args.export_dir else "--out")
+        save = pick(args.save, "scene.blend")
+        outputs = cls(save, export_dir, pick(args.render, "contact_sheet.png"), new_folders,
+                      out, "--export-dir" if args.export_dir else "--out",
+                      file_stamp(save) if save is not None else None)
         if outputs.save is not None and outputs.save.suffix.lower() != ".blend":
             raise ScriptError(f"--save {outputs.save}: the file name must end in .blend")
         if outputs.render is not None and outputs.render.suffix.lower() != ".png":
@@ -265,15 +338,24 @@ class Outputs:
 _HOLDS_FILES = re.compile(r": already holds files \((?P<what>.*)\); ")
 
 
-def subfolder_fits(session: Session, folder: Path, refusal: Exception) -> str:
-    """The engine's ``refusal`` of the non-empty ``folder``, naming the state of the fits in
-    its subfolders where it holds none of its own: one per object of a run that fitted
-    several (``already holds files (Ball: a cancelled fit; Box: a complete fit)``), which
-    the engine, looking at ``folder`` alone, can only call "an earlier fit?"."""
+def held_fits(session: Session, folder: Path, refusal: Exception) -> str:
+    """The engine's ``refusal`` of the non-empty ``folder``, naming the object whose fit it
+    holds where its ``source.json`` says (``already holds files (a complete fit of Box)``),
+    or where it holds none of its own, the state of the fits in its subfolders: one per
+    object of a run that fitted several (``(Ball: a cancelled fit; Box: a complete fit)``),
+    which the engine, looking at ``folder`` alone, can only call "an earlier fit?"."""
     fileutil, message = session.fileutil, str(refusal)
     said = _HOLDS_FILES.search(message)
-    if said is None or fileutil.fit_status(folder) is not None:
+    if said is None:
         return message
+    if fileutil.fit_status(folder) is not None:
+        owner = session.operators.recorded_source(folder)
+        if owner is None:
+            return message
+        # "a complete fit of Box", "a fit of Box that was interrupted: …"
+        whose = f"fit of {owner_phrase(owner)}"
+        what = re.sub(r"\bfit\b", lambda _: whose, said["what"], count=1)
+        return f"{message[:said.start('what')]}{what}{message[said.end('what'):]}"
     states = []
     for subfolder in sorted(p for p in folder.iterdir() if p.is_dir()):
         if fileutil.fit_status(subfolder) is None:
@@ -287,6 +369,13 @@ def subfolder_fits(session: Session, folder: Path, refusal: Exception) -> str:
     if not states:
         return message
     return f"{message[:said.start('what')]}{'; '.join(states)}{message[said.end('what'):]}"
+
+
+def owner_phrase(owner: tuple[str, str]) -> str:
+    """The object a job folder's ``source.json`` names, (name, library), as the add-on's
+    refusal of a folder holding another object's fit names it."""
+    name, library = owner
+    return f"{name} (linked from {library})" if library else name
 
 
 class _RepoFinder(importlib.abc.MetaPathFinder):
@@ -364,8 +453,8 @@ def check_precision(path: str, moved: float, size: float, far: float) -> None:
         return
     cause = (f"--mesh {path}: it lies far from the origin for its size (coordinates up to "
              f"{far:.3g}, {size:.3g} across), and Blender keeps vertices in single precision:")
-    way_out = (f"fit the file with `python -m core fit {path}` (double precision) or move "
-               "the mesh near the origin")
+    way_out = (f"fit the file with `python -m core fit {shlex.quote(path)}` (double precision) "
+               "or move the mesh near the origin")
     if share > FLOAT32_REFUSE:
         raise ScriptError(f"{cause} it would move them by up to {moved:.2g} "
                           f"({100 * share:.2g}% of its size); {way_out}")
@@ -503,8 +592,9 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
 
     view_layer = bpy.context.view_layer
     in_view_layer = {o.session_uid for o in view_layer.objects}
-    targets = [named_object(session, name, in_view_layer)
-               for name in dict.fromkeys(args.object)]  # each once, in the order given
+    named = [named_object(session, name, in_view_layer) for name in args.object]
+    # Each once, in the order given, also where two names lead to it (Rock, Rock [lib.blend]).
+    targets = list({obj.session_uid: obj for obj in named}.values())
     check_mesh_files(session, args.mesh)
     for path in args.mesh:
         targets += [bpy.data.objects[name] for name in import_meshes(path)]
@@ -539,16 +629,25 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
 
 
 def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.types.Object:
-    """--object NAME: the one object of that name the scene's view layer can fit."""
+    """--object NAME: the one object of that name the scene's view layer can fit.
+
+    NAME is matched as Blender's full name first (``name_full``: a linked object is ``Rock
+    [lib.blend]``, its library's name in brackets; a local one its name), so that a local
+    and a linked object of one name are each named apart, the plain name being the local
+    one's, as ``bpy.data.objects["Rock"]`` is. A linked object is found by its name alone
+    too, where only one of that name is in the view layer.
+    """
     import bpy
 
-    found = [o for o in bpy.data.objects if o.name == name]
+    found = [o for o in bpy.data.objects if name in (o.name, o.name_full)]
     if not found:
         raise ScriptError(f"--object {name}: no such object")
     visible = [o for o in found if o.session_uid in in_view_layer]
+    visible = [o for o in visible if o.name_full == name] or visible
     if len(visible) > 1:
-        raise ScriptError(f"--object {name}: a local and a linked object have this name; "
-                          "select the one to fit and leave out --object")
+        choices = " or ".join(f"--object {shlex.quote(o.name_full)}" for o in visible)
+        raise ScriptError(f"--object {name}: objects linked from {len(visible)} library "
+                          f"files have this name; pass {choices}")
     if not visible:
         layer = bpy.context.view_layer
         raise ScriptError(f"--object {name}: not in view layer '{layer.name}' of scene "
@@ -557,9 +656,37 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
     obj = visible[0]
     refuse_missing_library(session, obj)
     if obj.type not in session.source.FITTABLE_TYPES:
+        if obj.is_instancer and obj.instance_collection:  # the add-on says what to fit
+            raise ScriptError(in_command_words(session, session.source.refusal(obj), obj))
         raise ScriptError(f"--object {name}: it is {session.source.type_phrase(obj)}, "
                           "which has no surface to fit")
     return obj
+
+
+def object_option(obj: bpy.types.Object) -> str:
+    """The --object that names ``obj``, quoted for a shell where it must be."""
+    return f"--object {shlex.quote(obj.name_full)}"
+
+
+def in_command_words(session: Session, message: str, obj: bpy.types.Object,
+                     option: str = "") -> str:
+    """The add-on's one-line ``message`` about fitting ``obj`` in this command line's words:
+    ``option`` (the one the fit's folder came from) where it says Output Folder, and an
+    option where it tells what to do in Blender's interface (select an object)."""
+    operators, results = session.operators, session.results
+    if option:
+        message = message.replace(operators.OUTPUT_FOLDER, option)
+    source = results.find_source(*results.source_of(obj)) if results.is_result(obj) else None
+    select = f"; select {source.name} to fit it again" if source is not None else None
+    if select is not None and message.endswith(select):
+        message = f"{message.removesuffix(select)}; pass {object_option(source)} to fit it again"
+    instanced = obj.instance_collection if obj.is_instancer else None
+    members = [object_option(o) for o in (instanced.all_objects if instanced else ())
+               if o.type in session.source.FITTABLE_TYPES][:3]
+    if members:  # "Instancer instances collection 'Rocks'; fit one of its objects, or …"
+        message = message.replace("; fit one of its objects,",
+                                  f"; fit one of its objects ({', '.join(members)}),")
+    return message
 
 
 def refuse_missing_library(session: Session, obj: bpy.types.Object) -> None:
@@ -635,29 +762,48 @@ class Session:
         # --scale-steps; the scene's Steps × keeps the panel's name.
         self.operators.steps_scale_option = "--scale-steps"
         self.contact_sheet = module("addon.contact_sheet")
+        self.job_folder: Path | None = None  # of the fit running, or that ran last
 
     def fit(self, obj: bpy.types.Object, options: dict[str, object],
-            output_dir: Path | None, option: str = "--out") -> None:
+            output_dir: Path | None, option: str = "--out", replacing: str = "") -> None:
         """Fit ``obj`` with the add-on's operator, as the Fit button does.
 
         ``options`` are the operator's own overrides (preset, resolution, steps scale, seed,
         device, threads, overwrite; ``overrides``, the --set texts, a tuple that the operator
         takes one a line); ``option`` is the one ``output_dir`` came from, named in messages
-        where the add-on says Output Folder.
+        where the add-on says Output Folder; ``replacing`` names the other object whose fit
+        ``output_dir`` holds (--overwrite), for the summary line.
         """
         import bpy
 
-        name, key = obj.name, self.results.source_key(obj)
+        name, label, key = obj.name, obj.name_full, self.results.source_key(obj)
         bpy.context.view_layer.objects.active = obj
         bar = self.progress.ProgressBar(sys.stdout)
-        schedule = self.presets.load(options["preset"] or bpy.context.scene.curriculum_sdf.preset)
-        print(f"{name}: fitting with preset {schedule.name}", flush=True)
+        settings = bpy.context.scene.curriculum_sdf
+        schedule = self.presets.load(options["preset"] or settings.preset)
+        LOG.say(f"{label}: fitting with preset {schedule.name}{steps_note(self, options)}")
         finished: dict = {}
+        self.job_folder = output_dir
 
         def show(event: dict) -> None:
-            bar.show(event)
-            if event.get("event") == "finished":
+            kind = event.get("event")
+            if kind == "started":
+                self.job_folder = Path(event["out_dir"])
+            elif kind == "finished":
                 finished.update(event)
+            if LOG.closed:
+                return
+            try:
+                if kind == "warning":  # on stderr, as `python -m core fit` gives it
+                    if bar.live:  # off the line of the progress bar, on the same terminal
+                        sys.stdout.write("\r\033[K")
+                        sys.stdout.flush()
+                    print(f"warning: {event['message']}", file=sys.stderr, flush=True)
+                else:
+                    bar.show(event)
+            except BrokenPipeError:  # in the operator: stopped as Ctrl+C stops it
+                LOG.lost()
+                self.jobs.request_stop()
 
         with (watching_events(self.results, show),
               INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):
@@ -666,7 +812,7 @@ class Session:
                     output_dir=str(output_dir or ""),
                     **{**options, "overrides": "\n".join(options["overrides"])})
             except RuntimeError as exc:
-                message = _one_line(exc).replace(self.operators.OUTPUT_FOLDER, option)
+                message = in_command_words(self, _one_line(exc), obj, option)
                 if not message.startswith(f"{name}:"):
                     message = f"{name}: {message}"
                 # No progress entry: the operator refused the input before any worker ran.
@@ -676,6 +822,8 @@ class Session:
                 # A worker that died mid-fit has its report.json marked failed by the
                 # operator (core.fileutil.mark_ended), for a farm reading the file.
                 raise FitFailed(message) from None
+        if LOG.closed:  # also where the fit ended before the stop reached it
+            raise StdoutClosed
         if result == {"CANCELLED"}:  # and no error report: the user stopped it (Ctrl+C)
             # A worker that had to be killed for it has its report.json marked cancelled by
             # the operator too.
@@ -695,13 +843,38 @@ class Session:
         collection = self.results.result_collection(*ref)
         report = self.results.stored_path(final, self.results.REPORT_KEY) if final else None
         where = report.parent if report else output_dir
-        replaced = run.replaced_note()
-        print(f"{name}: {len(stages)} stage objects"
-              f"{' + final' if final else ''} in collection "
-              f"'{collection.name if collection else ''}'; job folder {where}"
-              f"{f'; {replaced}' if replaced else ''}", flush=True)
+        notes = [run.replaced_note(),
+                 f"replaced the fit of {replacing} that the folder held" if replacing else ""]
+        LOG.say(f"{label}: {len(stages)} stage object{'' if len(stages) == 1 else 's'}"
+                f"{' + final' if final else ''} in collection "
+                f"'{collection.name if collection else ''}'; job folder {where}"
+                f"{''.join(f'; {note}' for note in notes if note)}")
         for note in refit_notes(run, item.warning):
-            print(f"{name}: {note}", flush=True)
+            LOG.say(f"{label}: {note}")
+
+    def cancelled_note(self, label: str) -> str:
+        """What the job folder of the fit of ``label`` just cancelled keeps, for the log;
+        "" where it keeps nothing (stopped before its worker began training)."""
+        report = self.fileutil.read_report(self.job_folder) if self.job_folder else None
+        if report is None or report.get("status") != "cancelled":
+            return ""  # none, or the last fit's, which ended before this one began
+        done = len(report.get("stages") or ())
+        total = len((report.get("schedule") or {}).get("stages") or ())
+        kept = "their meshes and report.json" if done else "report.json"
+        return (f"{label}: cancelled with {done} of {total} stages done; job folder "
+                f"{self.job_folder} keeps {kept}")
+
+
+def steps_note(session: Session, options: dict[str, object]) -> str:
+    """How the fit's steps are scaled, where they are (the scene's Steps × applies also to
+    a --preset given), for its first line: `` (Steps × 0.5 from the scene)``."""
+    import bpy
+
+    given = options["steps_scale"]
+    scale = session.properties.as_typed(given or bpy.context.scene.curriculum_sdf.steps_scale)
+    if scale == 1.0:
+        return ""
+    return f" (--scale-steps {scale:g})" if given else f" (Steps × {scale:g} from the scene)"
 
 
 def refit_notes(run: FitRun, warning: str) -> list[str]:
@@ -716,8 +889,35 @@ def refit_notes(run: FitRun, warning: str) -> list[str]:
     return [rest] if rest else []
 
 
-def save_blend(path: Path) -> None:
-    """Save to a temporary file beside ``path``, then replace it: never a half-written file."""
+def save_blend(session: Session, path: Path, found: FileStamp | None,
+               targets: Sequence[bpy.types.Object]) -> None:
+    """Save the scene as ``path``, which this run found as ``found`` (file_stamp) before it
+    opened anything; where another run has written it since (a farm's task for another
+    object, saving the same .blend), save it beside it instead, and fail (exit 1).
+
+    Another run's file is never replaced: the scene this run opened lacks what that run
+    fitted. Its own scene still holds all it fitted, hence the file beside, named for the
+    first of ``targets`` (``scene.Box.blend``). Both under the lock of ``path``, so that two
+    runs never both find it unchanged, nor take one name beside it.
+    """
+    with save_lock(path):
+        if file_stamp(path) == found:
+            write_blend(path, path)
+            return
+        stem = f"{path.stem}.{session.fileutil.folder_name(targets[0].name)}"
+        beside = next(p for k in itertools.count(1)
+                      if not (p := path.with_name(f"{stem}{f'.{k}' if k > 1 else ''}.blend"))
+                      .exists())
+        write_blend(beside, path)
+    raise FitFailed(f"--save {path}: another run wrote it while this one ran, so it is not "
+                    f"replaced and what that run saved stays; this run's scene is saved as "
+                    f"{beside} instead; give each task its own --save, or fit the objects in "
+                    "one run")
+
+
+def write_blend(path: Path, given: Path) -> None:
+    """Save to a temporary file beside ``path``, then replace it: never a half-written file.
+    ``given`` is the --save the user gave, for messages."""
     import bpy
 
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.blend")
@@ -728,15 +928,64 @@ def save_blend(path: Path) -> None:
             bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False)
             readable = _reads_back(tmp)
         if not readable:
-            raise FitFailed(f"--save {path}: cannot write it (the file came out cut short; "
+            raise FitFailed(f"--save {given}: cannot write it (the file came out cut short; "
                             "is the disk full?)")
         os.replace(tmp, path)
     except (RuntimeError, OSError) as exc:
         # After the fits (a disk that filled up meanwhile): a failed run, not a mistake.
-        raise FitFailed(f"--save {path}: cannot write it ({_one_line(exc)})") from None
+        raise FitFailed(f"--save {given}: cannot write it ({_one_line(exc)})") from None
     finally:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def save_lock(path: Path) -> Iterator[None]:
+    """Hold the lock of the file ``path`` for the block, waiting while another run holds it
+    (it saves for seconds at most): a lock file beside it, ``.NAME.lock``.
+
+    Not ``path`` itself, which each save replaces by another file. The lock file goes when
+    the block ends; a run that found it gone or replaced once it had the lock tries again,
+    so two runs never hold two files of one name. On Windows, which cannot remove a file
+    open elsewhere, the file stays.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = path.with_name(f".{path.name}.lock")
+    if os.name == "nt":
+        import msvcrt
+
+        with open(lock, "a+b") as handle:
+            while True:
+                try:  # LK_LOCK itself gives up after 10 s
+                    msvcrt.locking(handle.fileno(), msvcrt.LK_LOCK, 1)
+                    break
+                except OSError:
+                    continue
+            try:
+                yield
+            finally:
+                handle.seek(0)
+                msvcrt.locking(handle.fileno(), msvcrt.LK_UNLCK, 1)
+        return
+    import fcntl
+
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                break
+        except FileNotFoundError:  # removed by the run that held it
+            pass
+        except BaseException:
+            os.close(fd)
+            raise
+        os.close(fd)
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)  # before letting go: a waiting run then tries anew
+        os.close(fd)
 
 
 def _reads_back(blend: Path) -> bool:
@@ -778,7 +1027,9 @@ def open_scene(args: argparse.Namespace) -> None:
         blend = Path(args.blend)
         if blend.suffix.lower() in IMPORTERS:
             raise ScriptError(f"{args.blend}: a mesh file, not a .blend; "
-                              f"fit it with --mesh {args.blend}")
+                              f"fit it with --mesh {shlex.quote(args.blend)}")
+        if blend.is_dir():
+            raise ScriptError(f"{args.blend}: is a folder, not a .blend file")
         if not blend.is_file():
             raise ScriptError(f"{args.blend}: no such file")
         try:
@@ -927,37 +1178,50 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
             session.operators.check_fit(bpy.context, obj, output_dir=str(folder or ""),
                                         **options)
         except session.errors.UserError as exc:  # in this run's words, not the panel's
-            raise ScriptError(_one_line(exc).replace(session.operators.OUTPUT_FOLDER,
-                                                     outputs.folder_option)) from None
+            raise ScriptError(in_command_words(session, _one_line(exc), obj,
+                                               outputs.folder_option)) from None
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
     for obj, folder in zip(targets, folders, strict=True):
         made = folder is not None and not folder.exists()
         try:
-            session.fit(obj, options, folder, outputs.folder_option)
-        except (KeyboardInterrupt, FitCancelled):
+            session.fit(obj, options, folder, outputs.folder_option,
+                        other_fit(session, obj, folder))
+        except (KeyboardInterrupt, FitCancelled) as exc:
             if folder is not None:
                 discard_unstarted(session, folder, made)
-            raise FitCancelled from None
+            note = session.cancelled_note(obj.name_full)
+            if note:
+                LOG.tell(note)
+            raise (exc if isinstance(exc, FitCancelled) else FitCancelled()) from None
     # Fitting makes each source active in turn; the user's choice comes back.
     view_layer.objects.active = active
     if outputs.render is not None:
         width, height = render_sheet(session, targets, outputs.render)
-        print(f"contact sheet ({width}x{height}): {outputs.render}", flush=True)
+        LOG.say(f"contact sheet ({width}x{height}): {outputs.render}")
     if outputs.save is not None:
-        save_blend(outputs.save)
-        print(f"scene: {outputs.save}", flush=True)
+        save_blend(session, outputs.save, outputs.save_found, targets)
+        LOG.say(f"scene: {outputs.save}")
     if outputs.export_dir is not None and len(targets) == 1:
-        print(f"meshes and report.json: {outputs.export_dir}", flush=True)
+        LOG.say(f"meshes and report.json: {outputs.export_dir}")
     elif outputs.export_dir is not None:
         for obj, folder in zip(targets, folders, strict=True):
-            print(f"meshes and report.json of {obj.name}: {folder}", flush=True)
+            LOG.say(f"meshes and report.json of {obj.name_full}: {folder}")
     if not (outputs.files or outputs.folders):
         # The add-on's user folder is no place anyone looks for a run's results.
         folders = "job folder" if len(targets) == 1 else "job folders"
-        print(f"no --out: the scene is not saved, and the meshes are only in the {folders} "
-              "above; pass --out DIR for scene.blend, meshes/ and contact_sheet.png", flush=True)
+        LOG.say(f"no --out: the scene is not saved, and the meshes are only in the {folders} "
+                "above; pass --out DIR for scene.blend, meshes/ and contact_sheet.png")
     return EXIT_OK
+
+
+def other_fit(session: Session, obj: bpy.types.Object, folder: Path | None) -> str:
+    """The object whose fit ``folder`` holds (its ``source.json``), named, where that is not
+    ``obj``: --overwrite lets this run replace it; "" where there is none."""
+    owner = session.operators.recorded_source(folder) if folder is not None else None
+    if owner is None or owner == (obj.name, session.results.library_of(obj)):
+        return ""
+    return owner_phrase(owner)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -966,6 +1230,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     INTERRUPT.install()
     try:
         return run(argv)
+    except (StdoutClosed, BrokenPipeError):
+        LOG.lost()
+        print("cancelled: stdout was closed (broken pipe)", file=sys.stderr, flush=True)
+        return EXIT_BROKEN_PIPE
     except (KeyboardInterrupt, FitCancelled):
         print("cancelled", file=sys.stderr, flush=True)
         return EXIT_CANCELLED
