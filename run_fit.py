@@ -672,7 +672,8 @@ def in_command_words(session: Session, message: str, obj: bpy.types.Object,
                      option: str = "") -> str:
     """The add-on's one-line ``message`` about fitting ``obj`` in this command line's words:
     ``option`` (the one the fit's folder came from) where it says Output Folder, and an
-    option where it tells what to do in Blender's interface (select an object)."""
+    option where it tells what to do in Blender's interface (select an object, choose
+    another Fits Folder)."""
     operators, results = session.operators, session.results
     if option:
         message = message.replace(operators.OUTPUT_FOLDER, option)
@@ -686,6 +687,9 @@ def in_command_words(session: Session, message: str, obj: bpy.types.Object,
     if members:  # "Instancer instances collection 'Rocks'; fit one of its objects, or …"
         message = message.replace("; fit one of its objects,",
                                   f"; fit one of its objects ({', '.join(members)}),")
+    if message.endswith(f"choose another {operators.FITS_FOLDER}"):
+        # The scene's setting, which a run can leave alone.
+        message += " (the scene's setting), or pass --export-dir DIR or --out DIR"
     return message
 
 

@@ -143,6 +143,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory, slow_preset: Path) -> tuple[d
         "result": [blend, "--object", "Box · final"],
         "instancer": [blend, "--object", "Instancer"],
         "two libraries": [blend, "--object", "Stone"],
+        "fits folder": [blend, "--object", "a_b"],
         "owned": [blend, "--object", "Ball", "--export-dir", folder / "owned"],
         "folder as .blend": [folder / "space dir"],
         "mesh as .blend": [folder / "space dir" / "a b.obj"],
@@ -246,6 +247,8 @@ REFUSALS = {
     "two libraries": "error: --object Stone: objects linked from 2 library files have this "
                      "name; pass --object 'Stone [lib_a.blend]' or --object 'Stone "
                      "[lib_b.blend]'",
+    "fits folder": "error: {dir}/fits/a_b: holds the fit of a b; choose another Fits Folder "
+                   "(the scene's setting), or pass --export-dir DIR or --out DIR",
     "owned": "error: --export-dir {dir}/owned: already holds files (a complete fit of Box); "
              "choose another --export-dir or pass --overwrite",
     "folder as .blend": "error: {dir}/space dir: is a folder, not a .blend file",
