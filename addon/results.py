@@ -1275,7 +1275,8 @@ def unregister() -> None:
 
 
 class ExtractRun:
-    """Re-extract: when the worker succeeds, the final object's mesh is swapped in place."""
+    """Re-extract: when the worker succeeds, the final object's mesh is swapped in place, as
+    one undo step; not where that step would delete the user's redo steps (see close)."""
 
     def __init__(self, final: bpy.types.Object, out: Path, resolution: int) -> None:
         self.object_name = final.name
@@ -1311,14 +1312,24 @@ class ExtractRun:
         item.running = False
         obj = find_by_uid(self.uid, self.seen)
         self.outcome = Outcome.FAILED
-        if not (cancelled or self.error or error) and obj is not None and obj.mode == "EDIT":
+        ready = not (cancelled or self.error or error) and obj is not None
+        if ready and obj.mode == "EDIT":
             # It entered Edit Mode while the worker ran: leaving it would write the old mesh
             # back over the new one, under the new resolution's label.
             self.error = (f"{obj.name} is in Edit Mode, so its mesh is unchanged; the "
                           f"{self.resolution}³ mesh is in {self.out} (leave Edit Mode and "
                           "Re-extract again to use it)")
             item.status, item.error = "Not applied", self.error
-        elif not (cancelled or self.error or error) and obj is not None and self.out.is_file():
+        elif ready and self.out.is_file() and redo_available():
+            # The user is back in the undo history: the swap's step would delete their redo
+            # steps, and a swap without one would vanish at the next undo or redo. A fit's
+            # objects wait for their step (FitRun.close), as training is long to redo;
+            # meshing again is not.
+            self.error = (f"{obj.name}'s mesh is unchanged, so that your redo steps stay (you "
+                          f"are back in the undo history); the {self.resolution}³ mesh is in "
+                          f"{self.out} (Re-extract again to use it)")
+            item.status, item.error = "Not applied", self.error
+        elif ready and self.out.is_file():
             replace_mesh(obj, self.out, self.resolution)
             push_undo(f"{obj.name} at {self.resolution}³")
             self.outcome = Outcome.FINISHED
