@@ -887,6 +887,7 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
         settings = context.scene.curriculum_sdf
         scale = properties.as_typed(settings.steps_scale)
         try:
+            presets.check_save_name(self.name)  # before a chosen preset that does not load
             # The steps as a fit would train them: choosing the preset gives what ran.
             schedule = apply_overrides(presets.load(settings.preset), [], scale)
             schedule = replace_settings(

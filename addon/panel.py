@@ -7,7 +7,7 @@ import textwrap
 import bpy
 
 from ..core.errors import UserError
-from ..core.schedule import apply_overrides, short_stages_warning
+from ..core.schedule import scaled_schedule
 from . import deps, jobs, operators, presets, properties, results
 
 # Average width of a character of Blender's interface font, in pixels at UI scale 1.
@@ -101,13 +101,12 @@ def _draw_schedule(layout: bpy.types.UILayout,
     scale = properties.as_typed(settings.steps_scale)
     try:
         preset = presets.load(settings.preset)
-        schedule = apply_overrides(preset, [], scale)
+        schedule, warning = scaled_schedule(preset, [], scale, "Steps ×")
     except UserError as exc:
         _paragraph(layout, str(exc), icon="ERROR")
         return
-    short = short_stages_warning(preset, schedule, "Steps ×", scale)
-    if short:
-        _paragraph(layout, short, icon="ERROR")
+    if warning:  # as the worker gives it
+        _paragraph(layout, warning, icon="ERROR")
     net = schedule.network
     scaled = f" (preset × {settings.steps_scale:g})" if settings.steps_scale != 1.0 else ""
     layout.label(text=f"{net.depth}×{net.width} network, {schedule.total_steps} steps{scaled}")

@@ -333,7 +333,7 @@ def apply_overrides(schedule: Schedule, overrides: list[str], scale_steps: float
 def scaled_schedule(schedule: Schedule, overrides: list[str], scale_steps: float,
                     option: str, label: str | None = None) -> tuple[Schedule, str | None]:
     """``apply_overrides`` and what to warn of, in one line or None: the result's
-    ``growth_warnings`` and the warning ``short_stages_warning`` gives for it (``option``
+    ``growth_warnings`` and the warning ``_short_stages`` gives for it (``option``
     names the scaling), judged against the overridden steps before scaling: those need not
     be a valid schedule's (15M steps at 0.5 trains 7.5M), only the scaled ones must."""
     scaled, unscaled_steps = _overridden(schedule, overrides, scale_steps, label)
@@ -397,16 +397,11 @@ def growth_warnings(schedule: Schedule) -> list[str]:
             if after.layers > before.layers + 1]
 
 
-def short_stages_warning(unscaled: Schedule, scaled: Schedule, label: str,
-                         scale_steps: float) -> str | None:
-    """What to say when scaling by ``scale_steps`` (the option ``label``) cut a stage of
-    ``unscaled`` to under FEW_STEPS steps in ``scaled``, or None when it cut none."""
-    return _short_stages([stage.steps for stage in unscaled.stages], scaled, label, scale_steps)
-
-
 def _short_stages(unscaled_steps: list[float], scaled: Schedule, label: str,
                   scale_steps: float) -> str | None:
-    """``short_stages_warning`` with the steps of each stage before scaling."""
+    """What to say when scaling by ``scale_steps`` (the option ``label``) cut a stage to
+    under FEW_STEPS steps in ``scaled`` (its steps before scaling ``unscaled_steps``), or None
+    when it cut none."""
     short = [(k, before, after.steps) for k, (before, after)
              in enumerate(zip(unscaled_steps, scaled.stages, strict=True), 1)
              if after.steps < min(FEW_STEPS, before)]

@@ -166,3 +166,40 @@ def test_a_listed_preset_is_read_again_when_its_file_changes(tmp_path, monkeypat
     path.unlink()
     path.write_text(BROKEN, encoding="utf-8")
     assert "not valid TOML" in listed()["description"]
+
+
+
+
+@pytest.mark.blender
+def test_save_preset_checks_the_name_before_the_chosen_preset_that_does_not_load(
+        addon, user_presets):
+    import bpy
+
+    from .addon_helpers import save_preset
+
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = "broken"
+    for name, message in (("CON", "Windows keeps this name for a device"),
+                          ("a:b", "':' cannot be in a file name"),
+                          ("paper", "'paper' is a built-in preset")):
+        assert message in save_preset(name)
+    # A name that would do: then why the chosen preset cannot be saved.
+    assert "broken.toml: not valid TOML" in save_preset("fine")
+    assert not (user_presets / "fine.toml").exists()
+
+
+
+
+def test_the_panel_warns_of_a_stage_adding_two_layers(addon, blank_scene):
+    import bpy
+
+    from .addon_helpers import draw_panel
+
+    path = addon.addon.presets.user_dir() / "jump.toml"
+    path.write_text(STAGES, encoding="utf-8")
+    try:
+        bpy.context.scene.curriculum_sdf.preset = "jump"
+        assert any(t.startswith("stage 2 adds 2 layers at once (5 → 7)")
+                   for t in draw_panel(addon))
+    finally:
+        path.unlink()

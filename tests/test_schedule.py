@@ -10,7 +10,6 @@ from core.schedule import (
     load_preset,
     scaled_schedule,
     schedule_to_dict,
-    short_stages_warning,
 )
 
 TABLE_1 = [  # steps, layers, fade-in (residual), epsilon, lambda
@@ -198,8 +197,7 @@ def test_a_scaling_that_cuts_a_stage_under_ten_steps_is_warned_of():
     preview = load_preset("preview")  # 100, 130, 170, 200 steps
 
     def warning(scale, schedule=preview):
-        return short_stages_warning(schedule, apply_overrides(schedule, [], scale),
-                                    "--scale-steps", scale)
+        return scaled_schedule(schedule, [], scale, "--scale-steps")[1]
 
     assert warning(1e-9) == (
         "--scale-steps 1e-09 leaves 4 of 4 stages with under 10 steps (stage 1: 1 of 100, "
