@@ -39,6 +39,8 @@ BATCH_POINTS = 2**18
 LIPSCHITZ = 1.5
 # Cells per axis of the first, densely evaluated lattice.
 COARSE_CELLS = 16
+# Grid values nearer zero than this fraction of a spacing are moved out to it (see _march).
+OFF_ZERO = 1e-3
 
 
 @dataclass(frozen=True)
@@ -335,10 +337,24 @@ def _march(values: torch.Tensor, spacing: float, mask: torch.Tensor | None = Non
     volume = values.cpu().numpy()
     if not (volume.min() <= 0.0 < volume.max()):
         return None
+    # A vertex splits its edge in the ratio of the values at its ends, so a grid value of
+    # zero, or one 10⁵ times smaller than its neighbours' (a few per mesh of a trained
+    # network), puts the vertices of all the point's crossing edges on the point or within a
+    # rounding error of it: faces of no area, which any weld of equal positions (a float32
+    # file, trimesh, Blender) pinches into edges of four faces and loose slivers.
+    # scikit-image's own removal of such faces merges only exactly equal float32 positions,
+    # which depend on where the marched box starts, so sparse and dense meshes differed too.
+    # Values keep their sign (zero is inside, as marching cubes counts it) but are at least
+    # OFF_ZERO of a spacing: a vertex on an edge where the field is L-Lipschitz is then
+    # OFF_ZERO / (OFF_ZERO + L) of the edge from either end, where the field's interpolation
+    # is within OFF_ZERO of a spacing of zero.
+    magnitude = np.maximum(np.abs(volume), OFF_ZERO * spacing)
+    volume = np.where(volume > 0, magnitude, -magnitude)
     # "ascent": the field grows outwards (negative inside), so faces wind counter-clockwise
-    # seen from outside and their normals point out.
+    # seen from outside and their normals point out. With vertices apart there are no
+    # degenerate faces to remove.
     vertices, faces, _, _ = marching_cubes(volume, level=0.0, gradient_direction="descent",
-                                           allow_degenerate=False,
+                                           allow_degenerate=True,
                                            mask=None if mask is None else mask.cpu().numpy())
     if len(faces) == 0:
         return None
