@@ -119,7 +119,8 @@ def test_tasks_for_objects_that_share_a_fits_folder_subfolder_are_refused(farm) 
     # Before, it replaced the fit of a/b and exited 0.
     assert result.returncode == 2, result.stdout + result.stderr
     assert result.stderr.splitlines()[-1] == (f"error: {fits / 'a_b'}: holds the fit of a/b; "
-                                              "choose another Fits Folder")
+                                              "choose another Fits Folder (the scene's "
+                                              "setting), or pass --export-dir DIR or --out DIR")
     record = json.loads((fits / "a_b" / "source.json").read_text(encoding="utf-8"))
     assert record == {"object": "a/b", "library": None}
     report = json.loads((fits / "a_b" / "report.json").read_text(encoding="utf-8"))
