@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import codecs
 import io
+import itertools
 import os
 import re
 import warnings
@@ -56,6 +57,9 @@ _DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], 
 # Faces around an edge closer than this (radians) lie at one angle: coincident faces of parts
 # face to face, whose angles differ only by rounding.
 _SAME_ANGLE = 1e-9
+# Triangles of two shells on the same places whose centres lie this share of the mesh's
+# diagonal from the other's faces, or nearer, are one surface cut two ways: only rounding.
+_SAME_PLACE = 1e-9
 # Faces per batch where a pass over all of them would otherwise copy every triangle at once.
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
@@ -754,12 +758,13 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     Exporters and flipped normals produce inside-out shells: their winding number is -1
     inside, so their volume would count as outside and the fit would lose them. A shell
     facing in (negative enclosed volume) is a cavity only where the rest of the mesh is solid
-    all around it. ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
+    all around it; one back to back with a copy of itself (``_back_to_back``) cancels with
+    it. ``merged`` is ``_merge_equal_vertices(mesh.vertices)`` if known.
     """
     if merged is None:
         merged = _merge_equal_vertices(mesh.vertices)
     face_shell, count = _shells(mesh, merged)
-    parts, merged, shell, shared = _separated(mesh, merged, face_shell, count)
+    parts, own, shell, shared = _separated(mesh, merged, face_shell, count)
     tri = parts.triangles
     corner = tri[:, 0]
     normal = np.cross(tri[:, 1] - corner, tri[:, 2] - corner)  # twice the area, outwards
@@ -779,19 +784,71 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     del tri, corner, normal, signed
     size = float(np.linalg.norm(hi - lo))
     judged = np.flatnonzero(np.abs(volume) > _NEGLIGIBLE_VOLUME * size**3)
+    # A shell touched at every vertex may be a copy of another, back to back with it: the
+    # two follow the mesh as a whole, so that they go on cancelling out.
+    covered = judged[np.bincount(shell[~shared], minlength=count)[judged] == 0]
+    if covered.size > 1:
+        judged = np.setdiff1d(judged, _back_to_back(mesh, merged, face_shell, covered,
+                                                    volume[covered] > 0, size))
     # Shells too small to judge follow the mesh as a whole, as all shells did once; with no
     # judged shell facing against it there is no cavity to tell from a solid, nothing to test.
     flip = np.full(count, turned)
     against = (volume[judged] < 0) != turned
     if against.any():
-        flip[judged] = _inside_out(parts, merged, shell, shared, count, judged, against,
-                                   turned)
+        flip[judged] = _inside_out(parts, own, shell, shared, count, judged, against, turned)
     if not flip.any():
         return mesh
     faces = mesh.faces.copy()
     turn = flip[face_shell]
     faces[turn] = faces[turn][:, ::-1]
     return Mesh(vertices=mesh.vertices, faces=faces)
+
+
+def _back_to_back(mesh: Mesh, merged: np.ndarray, face_shell: np.ndarray, shells: np.ndarray,
+                  outward: np.ndarray, size: float) -> np.ndarray:
+    """Those of ``shells`` (each touched by others at every vertex; ``outward``: which of them
+    enclose a positive volume) that lie back to back with another of them facing the other
+    way: on the same places (``merged``), the same surface, face for face or cut into other
+    triangles. ``size``: the mesh's diagonal.
+
+    A surface doubled so has a winding number of 0 everywhere, the sheet of no thickness it
+    is, which sampling refuses as enclosing nothing. Judged on its own, the inside-out copy
+    lay on the other, at vertices that tell nothing of where it is, and was turned with the
+    mesh, making the sheet a solid.
+    """
+    rank = np.full(int(face_shell.max()) + 1, -1)
+    rank[shells] = np.arange(len(shells))
+    faces = np.flatnonzero(rank[face_shell] >= 0)
+    order, starts = _grouped(rank[face_shell[faces]], len(shells))
+    own = [mesh.faces[faces[order[starts[k]:starts[k + 1]]]] for k in range(len(shells))]
+    alike: dict[bytes, list[int]] = {}
+    for k, corners in enumerate(own):
+        alike.setdefault(np.unique(merged[corners]).tobytes(), []).append(k)
+    cancel = np.zeros(len(shells), dtype=bool)
+    for group in alike.values():
+        for a, b in itertools.combinations(group, 2):
+            if outward[a] != outward[b] and _same_surface(mesh.vertices, merged, own[a],
+                                                          own[b], size):
+                cancel[a] = cancel[b] = True
+    return shells[cancel]
+
+
+def _same_surface(vertices: np.ndarray, merged: np.ndarray, first: np.ndarray,
+                  second: np.ndarray, size: float) -> bool:
+    """Whether the triangles ``first`` and ``second``, on the same places (``merged``), are
+    one surface: the same triangles, or each one's centres on the other's faces (within a
+    ``_SAME_PLACE`` share of ``size``)."""
+    from .geometry import TriangleTree
+
+    keys = []
+    for corners in (first, second):
+        ends = np.sort(merged[corners], axis=1)
+        keys.append(ends[np.lexsort(ends.T[::-1])])
+    if keys[0].shape == keys[1].shape and (keys[0] == keys[1]).all():
+        return True  # the common case, without a tree over each (seconds on a big scan)
+    near = (_SAME_PLACE * size) ** 2
+    return all(float(TriangleTree(vertices, on).closest(vertices[corners].mean(axis=1))[0].max())
+               <= near for corners, on in ((first, second), (second, first)))
 
 
 def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, shared: np.ndarray,

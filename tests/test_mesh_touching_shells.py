@@ -1,6 +1,6 @@
 """Parts that touch (at a corner, along an edge, face to face) are each judged on their own
 when loading turns inside-out parts outwards: one inside out is turned, a cavity touching the
-solid around it stays a cavity."""
+solid around it stays a cavity, and a copy of a part back to back with it cancels it out."""
 
 from __future__ import annotations
 
@@ -10,8 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.geometry import signed_distance
+from core.errors import UserError
+from core.geometry import signed_distance, winding_number
 from core.mesh import load_mesh
+from core.samples import check_encloses_volume, sample_sdf
+from core.schedule import SamplingSettings
 
 from .helpers import box, write_obj
 
@@ -91,13 +94,37 @@ def test_boxes_face_to_face_with_their_sides_cut_along_other_diagonals(tmp_path,
 
 @pytest.mark.parametrize("layout", [lambda p: p, welded, soup],
                          ids=["separate vertices", "welded", "soup"])
-def test_a_box_doubled_by_a_copy_of_itself_inside_out_is_a_solid(tmp_path, layout):
-    # Every vertex of each lies on the other, where a winding number tells nothing of what
-    # is around: the copy follows the mesh as a whole. Judged with the box as one shell, the
-    # two cancelled out and nothing was left.
-    assert solid_at(layout(combine([CUBE, flipped(CUBE)])), [(0.5, 0.5, 0.5), (0.97, 0.5, 0.5),
-                                                             (1.5, 0.5, 0.5)], tmp_path) == [
-        True, True, False]
+@pytest.mark.parametrize("copy", [flipped, lambda p: flipped(other_diagonal(p))],
+                         ids=["face for face", "cut along other diagonals"])
+@pytest.mark.parametrize("first", ["the box", "the copy"])
+def test_a_box_doubled_by_a_copy_of_itself_inside_out_encloses_nothing(tmp_path, first, copy,
+                                                                       layout):
+    # Back to back, their winding numbers cancel: a sheet of no thickness, which sampling
+    # refuses. Every vertex of the copy lies on the box, where a winding number tells nothing
+    # of what is around, so the copy was turned with the mesh, making the sheet a solid.
+    parts = [CUBE, copy(CUBE)] if first == "the box" else [copy(CUBE), CUBE]
+    mesh = load_mesh(write_obj(tmp_path / "doubled.obj", *layout(combine(parts))))
+    inside = np.array([(0.5, 0.5, 0.5), (0.97, 0.5, 0.5), (0.03, 0.97, 0.5)])
+    assert np.abs(winding_number(mesh.vertices, mesh.faces, inside)).max() < 1e-6
+    samples = sample_sdf(mesh, SamplingSettings(points=2000), seed=0)
+    with pytest.raises(UserError, match=r"encloses no volume: none of its 2,000 samples is "
+                                        r"inside \(are its faces doubled, back to back\?\)"):
+        check_encloses_volume(samples, "doubled.obj")
+
+
+@pytest.mark.parametrize("layout", [lambda p: p, welded], ids=["separate vertices", "welded"])
+def test_a_box_doubled_back_to_back_beside_a_solid_one_leaves_the_solid_alone(tmp_path, layout):
+    # The doubled box cancels out; the other, solid, is neither lost nor turned inside out.
+    far = box((2, 0, 0), (3, 1, 1))
+    assert solid_at(layout(combine([CUBE, flipped(CUBE), far])),
+                    [(2.5, 0.5, 0.5), (2.97, 0.5, 0.5), (0.5, 0.5, 0.5), (1.5, 0.5, 0.5)],
+                    tmp_path) == [True, True, False, False]
+
+
+def test_a_box_tripled_with_one_copy_inside_out_is_a_solid(tmp_path):
+    # Two of the three cancel, one is left: a solid, as its winding number says.
+    assert solid_at(combine([CUBE, flipped(CUBE), CUBE]), [(0.5, 0.5, 0.5), (1.5, 0.5, 0.5)],
+                    tmp_path) == [True, False]
 
 
 def block(size: int) -> Part:
