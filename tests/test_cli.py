@@ -149,7 +149,9 @@ def test_extract_onto_a_fits_final_mesh_updates_its_report(fitted, tmp_path, cap
     report = json.loads((out / "report.json").read_text())
     vertices, faces = read_ply(out / "final.ply")
     final = report["final"]
-    assert final["resolution"] == 24 and final["re_extracted"] and final["precision"] == "fp32"
+    # In the fit's number format: what `auto` resolved to on this CPU (bf16 where AMX is).
+    assert final["resolution"] == 24 and final["re_extracted"]
+    assert final["precision"] == report["precision"] in ("fp32", "bf16")
     assert (final["vertices"], final["faces"]) == (len(vertices), len(faces))
     assert final["mesh"] == "final.ply" and final["open_at_grid_bounds"] is False
     # Not measured: the folder has no input mesh. What the fit measured stays beside it.
