@@ -19,7 +19,7 @@ import sys
 import tempfile
 import threading
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, TextIO
 
@@ -71,14 +71,36 @@ def load_input(spec: str) -> Mesh:
 
 
 def _default_out(spec: str) -> Path:
-    """A fresh folder per fit, so nothing earlier is overwritten."""
+    """Where a fit of ``spec`` without --out goes: this, or the first free ``-N`` of it."""
     stem = spec.removeprefix("builtin:") if spec.startswith("builtin:") else Path(spec).stem
-    base = Path("out") / f"fit-{stem}"
-    candidate, n = base, 1
-    while candidate.exists():
-        n += 1
-        candidate = base.with_name(f"{base.name}-{n}")
-    return candidate
+    return Path("out") / f"fit-{stem}"
+
+
+@contextlib.contextmanager
+def _new_folder(base: Path) -> Iterator[Path]:
+    """Make and hold a new folder for one fit, ``base`` or the first ``base-N`` that is not
+    there, passing the lock on to the fit (``hold_folder``). Taken by making it (mkdir
+    refuses one that exists), so two fits started together never share one. Removed again,
+    with its parent where this made that, if the fit leaves nothing in it (refused after
+    sampling, cancelled): no folder of a fit that never wrote anything stays."""
+    from .fileutil import hold_folder, remove_if_empty
+
+    parent_made = not base.parent.exists()
+    folder, n = base, 1
+    while True:
+        try:
+            folder.mkdir(parents=True)
+            break
+        except FileExistsError:
+            n += 1
+            folder = base.with_name(f"{base.name}-{n}")
+    try:
+        with hold_folder(folder, pass_on=True):
+            yield folder
+    finally:  # once let go: Windows removes no folder with its lock file open
+        remove_if_empty(folder)
+        if parent_made:
+            remove_if_empty(base.parent)
 
 
 def _stdin_cancel_flag() -> Callable[[], bool]:
@@ -148,7 +170,7 @@ def _is_pipe(stream: TextIO) -> bool:
 
 def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .device import check_device_name
-    from .fileutil import check_not_held, check_output_dir, is_fit_output
+    from .fileutil import check_output_dir, check_writable, hold_folder, is_fit_output
     from .schedule import (
         MAX_RESOLUTION,
         check_resolution,
@@ -164,43 +186,56 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
                          ("--stage-resolution", args.stage_resolution)):
         if value is not None:
             check_resolution(label, value)
-    out_dir = Path(args.out) if args.out else _default_out(args.mesh)
-    check_not_held(out_dir)
-    check_output_dir(out_dir, args.overwrite)
-    source = Path(args.mesh)
-    # Compared as files, not as path strings: a linked --out, or a disk that ignores case
-    # (FINAL.PLY), leads to the same file all the same. A linked input is checked where it
-    # points too: the fit's final.ply replaces the file the link names.
-    for named in {source, source.resolve()}:
-        if (named.is_file() and out_dir.is_dir() and os.path.samefile(named.parent, out_dir)
-                and is_fit_output(named.name.lower())):
-            raise UserError(f"{source}: is the input mesh, and the fit writes a file of that "
-                            "name in --out; choose another --out")
-    mesh = load_input(args.mesh)
+    with contextlib.ExitStack() as held:
+        if args.out:
+            out_dir = Path(args.out)
+            if out_dir.is_dir():
+                # Held from here, through loading the mesh and torch, and passed on to the
+                # fit: a second fit meanwhile is told this one is writing there, not what
+                # the folder held before (and never takes it between its checks and ours).
+                held.enter_context(hold_folder(out_dir, pass_on=True))
+            check_output_dir(out_dir, args.overwrite)
+        else:
+            out_dir = _default_out(args.mesh)
+            check_writable(out_dir, out_dir.parent)  # the folder itself is made last
+        source = Path(args.mesh)
+        # Compared as files, not as path strings: a linked --out, or a disk that ignores case
+        # (FINAL.PLY), leads to the same file all the same. A linked input is checked where
+        # it points too: the fit's final.ply replaces the file the link names.
+        for named in {source, source.resolve()}:
+            if (named.is_file() and out_dir.is_dir()
+                    and os.path.samefile(named.parent, out_dir)
+                    and is_fit_output(named.name.lower())):
+                raise UserError(f"{source}: is the input mesh, and the fit writes a file of "
+                                "that name in --out; choose another --out")
+        mesh = load_input(args.mesh)
 
-    from .device import emulated_bf16_warning, resolve_device
-    from .pipeline import run_fit  # which checks the device before it makes the folder
+        from .device import emulated_bf16_warning, resolve_device
+        from .pipeline import run_fit  # which checks the device before it makes the folder
 
-    # An event, so that the add-on shows it too (where a preset of the user's asks for bf16).
-    slow = emulated_bf16_warning(args.precision or schedule.training.precision,
-                                 resolve_device(args.device))
-    for warning in filter(None, (short, slow)):
-        emit({"event": "warning", "message": warning})
-    cancel = _reader_checked(_stdin_cancel_flag()) if args.events else None
-    finished: dict = {}
-    events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
-                     precision=args.precision, resolution=args.resolution,
-                     stage_resolution=args.stage_resolution, cancel=cancel,
-                     overwrite=args.overwrite, mesh_name=args.mesh_name or args.mesh,
-                     scale_option=args.scale_steps_name)
-    for event in events:
-        try:
-            emit(event)
-        except BaseException as exc:
-            # Into the fit, which records its end by what happened (a Ctrl+C here is a
-            # cancel, a broken pipe a failure) and raises it on.
-            events.throw(exc)
-        finished = event
+        # An event, so that the add-on shows it too (where a user's preset asks for bf16).
+        slow = emulated_bf16_warning(args.precision or schedule.training.precision,
+                                     resolve_device(args.device))
+        for warning in filter(None, (short, slow)):
+            emit({"event": "warning", "message": warning})
+        if not args.out:
+            # Made once the checks before sampling have passed, and held before sampling.
+            out_dir = held.enter_context(_new_folder(out_dir))
+        cancel = _reader_checked(_stdin_cancel_flag()) if args.events else None
+        finished: dict = {}
+        events = run_fit(mesh, schedule, out_dir, device=args.device, seed=args.seed,
+                         precision=args.precision, resolution=args.resolution,
+                         stage_resolution=args.stage_resolution, cancel=cancel,
+                         overwrite=args.overwrite, mesh_name=args.mesh_name or args.mesh,
+                         scale_option=args.scale_steps_name)
+        for event in events:
+            try:
+                emit(event)
+            except BaseException as exc:
+                # Into the fit, which records its end by what happened (a Ctrl+C here is a
+                # cancel, a broken pipe a failure) and raises it on.
+                events.throw(exc)
+            finished = event
     if finished.get("no_surface") and not args.events:
         # The event stream says it in `finished`; a script reading only the exit status
         # must not take a folder without final.ply for a result.
@@ -464,7 +499,8 @@ def add_schedule_options(parser: argparse.ArgumentParser, what: str) -> None:
                         help=f"override a setting of {what}, e.g. training.batch=4096 or "
                              "stages.lambda=0.2 for every stage (repeatable)")
     parser.add_argument("--scale-steps", type=float, default=1.0,
-                        help="multiply every stage's steps (keeps the schedule's shape)")
+                        help="multiply every stage's steps (keeps the schedule's shape; "
+                             "default: 1)")
 
 
 def _stop_on_sigterm() -> None:

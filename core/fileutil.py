@@ -70,7 +70,8 @@ def remove_temporaries(folder: str | os.PathLike, names: tuple[str, ...] = ("*",
 
 
 @contextmanager
-def hold_folder(folder: Path, option: str = "folder") -> Iterator[int | None]:
+def hold_folder(folder: Path, option: str = "folder", pass_on: bool = False
+                ) -> Iterator[int | None]:
     """Keep ``folder`` to this process while the block runs: a second writer is refused
     (``option`` names where the user chooses another, as for :func:`folder_busy`).
 
@@ -79,7 +80,15 @@ def hold_folder(folder: Path, option: str = "folder") -> Iterator[int | None]:
     POSIX the block gets the locked descriptor, which a parent can hand to the child that
     writes there next (``handed_lock_env``), so that no other fit takes the folder between
     the two; elsewhere None.
+
+    ``pass_on``: the next ``hold_folder`` of ``folder`` in this process, within the block,
+    goes on under this lock instead of being refused: a command holds its folder from its
+    first check, and the fit it then starts takes the folder over without letting it go.
     """
+    passed = _passed_identity(folder)
+    if passed is not None:
+        yield _passed.pop(passed)  # taken once; the holder's block lets it go
+        return
     handed = _handed_lock(folder)
     if handed is not None:
         del os.environ[LOCK_FD_VARIABLE]  # taken once: it closes with this block
@@ -91,7 +100,22 @@ def hold_folder(folder: Path, option: str = "folder") -> Iterator[int | None]:
         identity = _identity(folder)
         _held_here.add(identity)
         held.callback(_held_here.discard, identity)
+        if pass_on:
+            _passed[identity] = fd
+            held.callback(_passed.pop, identity, None)
         yield fd
+
+
+def _passed_identity(folder: Path) -> tuple[int, int] | None:
+    """``folder``'s identity where a holder in this process passes its lock on to the next
+    hold of it (``hold_folder``'s pass_on); else None."""
+    if not _passed:
+        return None
+    try:
+        identity = _identity(folder)
+    except OSError:
+        return None  # a missing folder: its own hold says so
+    return identity if identity in _passed else None
 
 
 @contextmanager
@@ -171,6 +195,9 @@ LOCK_FD_VARIABLE = "CURRICULUM_SDF_LOCK_FD"
 # The folders this process holds (hold_folder), by _identity: its own locks are no other
 # fit's, though a trial lock would find them taken.
 _held_here: set[tuple[int, int]] = set()
+# The folders whose holder in this process passes its lock on to their next hold_folder
+# (pass_on), by _identity, with the locked descriptor (None on Windows).
+_passed: dict[tuple[int, int], int | None] = {}
 
 
 def _identity(folder: Path | int) -> tuple[int, int]:
@@ -224,9 +251,13 @@ def _held_elsewhere(folder: Path) -> bool:
 
 
 def folder_busy(folder: Path, option: str = "folder") -> UserError:
-    """The refusal of a folder that another fit is writing to; ``option`` names where the
-    user chooses another (the add-on's Output Folder)."""
-    return UserError(f"{folder}: another fit is writing to this folder; wait for it or "
+    """The refusal of a folder that another process is writing to; ``option`` names where
+    the user chooses another (the add-on's Output Folder). The lock does not say whose it
+    is, the folder does: an evaluation's has its mark, any other is a fit's."""
+    from .evaluate import is_evaluation_folder  # here: evaluate imports this module
+
+    holder = "evaluation" if is_evaluation_folder(folder) else "fit"
+    return UserError(f"{folder}: another {holder} is writing to this folder; wait for it or "
                      f"choose another {option}")
 
 
@@ -456,11 +487,13 @@ def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--ou
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
     if not overwrite and folder_content(out_dir):  # listed only when it matters
+        from .evaluate import is_evaluation_folder
+
         status = fit_status(out_dir)
         what = ("a fit that was interrupted: its report.json says running, but no process "
                 "is writing there" if status == INTERRUPTED else
                 f"a {status} fit" if status in ("complete", "cancelled", "failed") else
-                "an earlier fit?")
+                "an evaluation" if is_evaluation_folder(out_dir) else "an earlier fit?")
         raise UserError(f"{out_dir}: already holds files ({what}); "
                         f"choose another {option} or pass --overwrite")
     check_writable(out_dir)
