@@ -104,7 +104,12 @@ def limit_threads(threads: int) -> None:
     is the more explicit wish.
     """
     check_threads(threads)
-    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    # A numba loaded already has sized its pool by the variable: changed now, its next
+    # compile's config reload would see a pool size other than the one it launched, and
+    # refuse to compile (once the variable is put back, say). set_num_threads below does it.
+    names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS") + (
+        () if "numba" in sys.modules else ("NUMBA_NUM_THREADS",))
+    for name in names:
         os.environ[name] = str(threads)
     # A caller in this process may have loaded them already; their pools are made by now.
     # numba first: its first set_num_threads starts its pool, which under its OpenMP

@@ -456,7 +456,10 @@ def test_threads_in_a_process_that_loaded_torch_and_numba_already(monkeypatch):
     try:
         limit_threads(1)
         assert (torch.get_num_threads(), numba.get_num_threads()) == (1, 1)
-        assert os.environ["OMP_NUM_THREADS"] == os.environ["NUMBA_NUM_THREADS"] == "1"
+        assert os.environ["OMP_NUM_THREADS"] == "1"
+        # Left alone for a numba loaded already: its next compile would refuse a pool size
+        # other than the one it launched (and fresh kernels compile in a new clone).
+        assert "NUMBA_NUM_THREADS" not in os.environ
     finally:
         torch.set_num_threads(before[0])
         numba.set_num_threads(before[1])
