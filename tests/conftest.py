@@ -132,6 +132,9 @@ def blank_scene(addon: ModuleType) -> Iterator[object]:
         for name in settings.bl_rna.properties.keys():
             if name != "rna_type":
                 settings.property_unset(name)
+        # A step of its own ends an earlier test's redo steps: a fit or Re-extract that ends
+        # while Redo is available keeps them, as it would for a user back in the history.
+        bpy.ops.ed.undo_push(message="blank scene")
 
     clear()
     yield bpy.context.scene
