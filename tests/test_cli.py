@@ -452,7 +452,12 @@ def test_threads_in_a_process_that_loaded_torch_and_numba_already(monkeypatch):
 
     before = torch.get_num_threads(), numba.get_num_threads()
     for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        monkeypatch.delenv(name, raising=False)  # put back as they were afterwards
+        # Put back as they were afterwards, unset too: delenv alone records nothing for an
+        # unset variable, and what limit_threads sets stayed for every later test here (its
+        # children on one thread, and numba refusing to compile another kernel, its pool
+        # made with another count).
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     try:
         limit_threads(1)
         assert (torch.get_num_threads(), numba.get_num_threads()) == (1, 1)
