@@ -26,6 +26,27 @@ def run_cli(*args: object, cwd: Path | None = None, stdin: str | None = None,
                           preexec_fn=with_limits(limits) if limits else None)
 
 
+def run_here(*args: object) -> subprocess.CompletedProcess:
+    """``python -m core ARGS`` run by this process, its stdout and stderr captured.
+
+    What the command line does is ``sys.exit(main())``, so this is the same run, without the
+    2-4 s a new process spends importing torch: for checks that are not about the process
+    (its signals, limits, environment or exit by a crash). No ``--threads``: it would change
+    this process's thread counts for the tests after it.
+    """
+    from contextlib import redirect_stderr, redirect_stdout
+    from io import StringIO
+
+    from core import cli
+
+    argv = [str(a) for a in args]
+    assert "--threads" not in argv
+    out, err = StringIO(), StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        status = cli.main(argv)
+    return subprocess.CompletedProcess(argv, status, out.getvalue(), err.getvalue())
+
+
 def start_fit(out: Path, preset: object) -> subprocess.Popen:
     """``python -m core fit builtin:sphere --events`` running on: its events on stdout."""
     return subprocess.Popen(

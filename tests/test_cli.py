@@ -15,7 +15,7 @@ from core.device import limit_threads, usable_cpus
 from core.fileutil import hold_folder
 from core.ply import read_ply
 
-from .helpers import ROOT, TINY, cli_argv, cli_env, run_cli
+from .helpers import ROOT, TINY, cli_argv, cli_env, run_cli, run_here
 
 
 def one_line_error(result, status=2):
@@ -88,9 +88,13 @@ def test_fit_refuses_to_overwrite(fitted):
 def test_fit_changes_a_preset_for_one_run_with_set_and_scale_steps(tmp_path):
     tiny = json.loads(run_cli("presets", "show", TINY, "--json").stdout)
     out = tmp_path / "fit"
-    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu",
-                     "--set", "sampling.points=20000", "--set", "stages.lambda=0.1",
-                     "--scale-steps", "0.5", "--resolution", "40", "--stage-resolution", "24")
+    out.mkdir()
+    # A file manager's litter in the folder (the user looked at it in Finder) is no content:
+    # the fit goes ahead without --overwrite.
+    (out / ".DS_Store").write_bytes(b"\0")
+    result = run_here("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu",
+                      "--set", "sampling.points=20000", "--set", "stages.lambda=0.1",
+                      "--scale-steps", "0.5", "--resolution", "40", "--stage-resolution", "24")
     assert result.returncode == 0, result.stderr
     report = json.loads((out / "report.json").read_text())
     # The resolutions asked for are in the schedule that ran (and a re-extract's default).
@@ -100,18 +104,10 @@ def test_fit_changes_a_preset_for_one_run_with_set_and_scale_steps(tmp_path):
     assert [s["lambda"] for s in report["schedule"]["stages"]] == [0.1] * len(tiny["stages"])
     assert [s["steps"] for s in report["stages"]] == [
         max(1, round(s["steps"] * 0.5)) for s in tiny["stages"]]
-
-
-def test_a_file_managers_litter_is_no_content(tmp_path):
-    out = tmp_path / "fit"
-    out.mkdir()
-    (out / ".DS_Store").write_bytes(b"\0")  # the user looked at the empty folder in Finder
-    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu")
-    assert result.returncode == 0, result.stderr
     assert (out / "final.ply").is_file()
 
 
-def test_extract_again_at_another_resolution(fitted, tmp_path):
+def test_extract_again_at_another_resolution(fitted, tmp_path, capsys):
     out, _ = fitted
     target = tmp_path / "again.ply"
     result = run_cli("extract", out / "model.pt", "--resolution", "24", "--out", target)
@@ -121,11 +117,13 @@ def test_extract_again_at_another_resolution(fitted, tmp_path):
     assert len(faces) > 50
     # Same shape in the same (input) coordinates, just coarser.
     assert np.allclose(vertices.mean(0), final_vertices.mean(0), atol=0.05)
-    # An existing file (the fit's own final.ply, say) is replaced only when asked to.
-    finer = ("extract", out / "model.pt", "--resolution", "32", "--out", target)
-    assert "already exists" in one_line_error(run_cli(*finer))
+    # An existing file (the fit's own final.ply, say) is replaced only when asked to. (In
+    # this process: the command line's own run is the one above.)
+    finer = (out / "model.pt", "--resolution", 32, "--out", target)
+    assert extract(*finer) == 2
+    assert "already exists" in capsys.readouterr().err
     assert len(read_ply(target)[1]) == len(faces)
-    assert run_cli(*finer, "--overwrite").returncode == 0
+    assert extract(*finer, "--overwrite") == 0
     assert len(read_ply(target)[1]) > len(faces)
 
 
@@ -354,8 +352,8 @@ def test_overwrite_replaces_the_earlier_fit_and_nothing_else(tmp_path):
     for name in mine:
         (target / name).write_text("from before")
     (tmp_path / "notes.txt").write_text("the user's own file")
-    result = run_cli("fit", "builtin:capsule", "--preset", TINY, "--out", target,
-                     "--overwrite", "--device", "cpu")
+    result = run_here("fit", "builtin:capsule", "--preset", TINY, "--out", target,
+                      "--overwrite", "--device", "cpu")
     assert result.returncode == 0, result.stderr
     names = sorted(p.name for p in target.iterdir())
     # Gone: the mesh the earlier report lists and a temporary of a file a fit writes. Kept:
@@ -396,8 +394,8 @@ def test_a_reader_that_goes_away_ends_the_output_quietly():
 def test_bf16_where_it_is_only_emulated_says_so(tmp_path):
     from core.device import cpu_has_fast_bf16
 
-    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
-                     "--device", "cpu", "--out", tmp_path / "fit")
+    result = run_here("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
+                      "--device", "cpu", "--out", tmp_path / "fit")
     assert result.returncode == 0, result.stderr
     warned = "warning: this CPU has no AMX or AVX512-BF16" in result.stderr
     assert warned != cpu_has_fast_bf16(), result.stderr
@@ -405,9 +403,11 @@ def test_bf16_where_it_is_only_emulated_says_so(tmp_path):
     report = json.loads((tmp_path / "fit" / "report.json").read_text())
     assert report["precision"] == report["schedule"]["training"]["precision"] == "bf16"
     assert report["version"] == run_cli("--version").stdout.split()[-1]
-    # An event too, which the add-on shows (its worker's stderr only goes to a log).
+    # An event too, which the add-on shows (its worker's stderr only goes to a log). It comes
+    # before the fit starts, so this fit is cancelled at once.
     events = run_cli("fit", "builtin:sphere", "--preset", TINY, "--precision", "bf16",
-                     "--device", "cpu", "--out", tmp_path / "again", "--events")
+                     "--device", "cpu", "--out", tmp_path / "again", "--events",
+                     stdin="cancel\n")
     said = [json.loads(line) for line in events.stdout.splitlines()]
     warnings = [e["message"] for e in said if e["event"] == "warning"]
     assert bool(warnings) != cpu_has_fast_bf16(), events.stdout
@@ -437,7 +437,11 @@ def test_a_scaling_that_leaves_stages_too_short_says_so(tmp_path):
     assert shown.stderr == ("warning: --scale-steps 1e-09 leaves 3 of 3 stages with under 10 "
                             "steps (stage 1: 1 of 30, stage 2: 1 of 60, stage 3: 1 of 120), too "
                             "few to train; --scale-steps 0.33 or more avoids it\n")
-    fit = run_cli("fit", "builtin:sphere", "--preset", TINY, "--scale-steps", "1e-9",
+    # The fit says what presets show says, at a scaling that still trains it a little: the
+    # field of a fit of 1-step stages meshes as a speck, whose measuring takes seconds.
+    shown = run_cli("presets", "show", TINY, "--scale-steps", "0.3")
+    assert "(stage 1: 9 of 30)" in shown.stderr
+    fit = run_cli("fit", "builtin:sphere", "--preset", TINY, "--scale-steps", "0.3",
                   "--device", "cpu", "--out", tmp_path / "fit", "--events", "--threads", "1")
     assert fit.returncode == 0, fit.stderr
     events = [json.loads(line) for line in fit.stdout.splitlines()]

@@ -22,7 +22,7 @@ from core.evaluate import (
 from core.fileutil import hold_folder
 from core.schedule import apply_overrides, load_preset
 
-from .helpers import TINY, run_cli
+from .helpers import TINY, run_cli, run_here
 
 TETRAHEDRON = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
 
@@ -48,11 +48,12 @@ def evaluation(tmp_path_factory):
             "--variant", f"flat={TINY}:stages.epsilon=0:stages.lambda=0", "--baseline", "flat",
             "--seeds", "1", "--out", out, "--device", "cpu"]
     first = run_cli(*args)
-    second = run_cli(*args)
+    # The same command again, in this process (the run above is the command line's own).
+    second = run_here(*args)
     # One variant's settings change: only its fit is redone, not reused.
     changed = [a.replace(":stages.lambda=0", ":stages.lambda=0.05") if isinstance(a, str) else a
                for a in args]
-    third = run_cli(*changed)
+    third = run_here(*changed)
     return out, first, second, third, victim
 
 
@@ -271,7 +272,7 @@ def test_a_folder_of_the_users_is_no_evaluation_to_resume(tmp_path):
         "choose another --out or pass --overwrite"]
     assert [p.name for p in out.iterdir()] == ["results.md"]
     assert (out / "results.md").read_text() == "notes"
-    overwritten = run_cli(*args, "--overwrite")
+    overwritten = run_here(*args, "--overwrite")
     assert overwritten.returncode == 0, overwritten.stderr
     assert "| tiny |" in (out / "results.md").read_text()
     # Now an evaluation's folder: resumed without --overwrite, and so is one an evaluation
@@ -280,7 +281,7 @@ def test_a_folder_of_the_users_is_no_evaluation_to_resume(tmp_path):
         if not mark:
             (out / EVALUATION_MARK).unlink()
             assert (out / "fits" / "sphere" / "tiny" / "seed-0" / FIT_KEY).is_file()
-        resumed = run_cli(*args)
+        resumed = run_here(*args)
         assert resumed.returncode == 0, resumed.stderr
         assert "tiny · seed 0: done earlier" in resumed.stderr
 
@@ -319,8 +320,8 @@ def test_evaluate_passes_on_a_fits_warning(tmp_path):
     from .helpers import box, write_obj
 
     plate = write_obj(tmp_path / "plate.obj", *box((-1, -1, -0.01), (1, 1, 0.01)))
-    result = run_cli("evaluate", plate, "--presets", TINY, "--scale-steps", "0.05",
-                     "--out", tmp_path / "ev", "--device", "cpu")
+    result = run_here("evaluate", plate, "--presets", TINY, "--scale-steps", "0.05",
+                      "--out", tmp_path / "ev", "--device", "cpu")
     assert result.returncode == 0, result.stderr
     assert "seed 0: warning: a part of the mesh is only 0.02 thick" in result.stderr
     # Its stages cut to 2, 3 and 6 steps, before any fit.

@@ -43,6 +43,7 @@ from .helpers import (
     live_children,
     plant_malicious_pickle,
     run_cli,
+    run_here,
     start_fit,
     temporaries,
     write_obj,
@@ -535,8 +536,8 @@ def test_a_damaged_model_file_is_named_damaged(tmp_path, awkward_fit, damage, me
     payload = torch.load(awkward_fit[0] / "model.pt", weights_only=True)
     damage(payload)
     torch.save(payload, tmp_path / "model.pt")
-    line = one_line_error(run_cli("extract", tmp_path / "model.pt", "--resolution", "16",
-                                  "--out", tmp_path / "x.ply"))
+    line = one_line_error(run_here("extract", tmp_path / "model.pt", "--resolution", "16",
+                                   "--out", tmp_path / "x.ply"))
     assert "damaged Curriculum SDF model" in line and message in line
     assert not (tmp_path / "x.ply").exists()
 

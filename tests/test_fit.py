@@ -15,7 +15,7 @@ from core.ply import read_ply
 from core.schedule import load_preset, replace_settings
 from core.shapes import builtin_mesh
 
-from .helpers import TINY, run_cli
+from .helpers import TINY, run_here
 
 
 @pytest.fixture(scope="module")
@@ -185,8 +185,8 @@ def test_bf16_training_with_dropout_keeps_the_fp32_quality(tmp_path):
     # gives the fit's own final mesh, not an fp32 one a few faces off.
     out = tmp_path / "bf16"
     resolution = events[-1]["final"]["resolution"]
-    again = run_cli("extract", out / "model.pt", "--resolution", resolution, "--device", "cpu",
-                    "--out", tmp_path / "again.ply")
+    again = run_here("extract", out / "model.pt", "--resolution", resolution, "--device", "cpu",
+                     "--out", tmp_path / "again.ply")
     assert again.returncode == 0, again.stderr
     for fitted, extracted in zip(read_ply(out / "final.ply"), read_ply(tmp_path / "again.ply"),
                                  strict=True):
