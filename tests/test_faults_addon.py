@@ -156,7 +156,8 @@ def test_ctrl_c_reaching_the_worker_is_a_cancel_not_a_failure(addon, suzanne, sl
     job = start(addon, suzanne, slow_preset, out)
     tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
     job.process.send_signal(signal.SIGINT)
-    tick_until(addon, lambda: not progress("Suzanne").running, timeout=10)
+    # A cancel unwinds (report, temporaries): on two loaded cores that took over 10 s.
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
     assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
     assert result("Suzanne · stage 1") is not None and result("Suzanne · final") is None
     assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
