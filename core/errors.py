@@ -30,3 +30,31 @@ def no_surface(resolution: int | str) -> str:
     likely causes; each caller adds what its user can do about it."""
     return (f"the fitted field has no surface at {resolution}³ (a part thinner than a grid "
             "cell, or tiny beside the whole mesh, or a fit too short to form one?)")
+
+
+OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
+READER_GONE = "the reader of the events went away (broken pipe)"
+
+
+def failure(exc: BaseException, out_of_memory: str = OUT_OF_MEMORY) -> tuple[str, str]:
+    """The kind ("user", "memory", "io" or "internal") and the one-line message of the
+    failure ``exc``: what the command line prints and a fit's report.json records as its
+    ``error``. ``out_of_memory`` is the advice for running out of memory. (The command line
+    adds to an internal error's line the log of its traceback, which it writes only then.)
+    """
+    if isinstance(exc, UserError):
+        return "user", one_line(exc)
+    if isinstance(exc, MemoryError):
+        return "memory", out_of_memory
+    if isinstance(exc, BrokenPipeError):
+        # Under --events, where a fit has a reader: a parent gone, or one that stopped reading.
+        return "io", READER_GONE
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        return "io", f"{where}{exc.strerror or one_line(exc)}"
+    if type(exc).__name__ == "OutOfMemoryError":  # torch.OutOfMemoryError, without torch
+        return "memory", f"out of memory on the device: {one_line(exc)[:200]}"
+    if isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc):
+        # torch's CPU allocator fails with a plain RuntimeError, not MemoryError.
+        return "memory", out_of_memory
+    return "internal", f"internal error: {one_line(exc)[:300]}"

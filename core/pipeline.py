@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import failure
 from .device import resolve_device, thread_counts
-from .errors import is_stop
+from .errors import failure, is_stop
 from .extraction import Surface, extract_surface
 from .fileutil import (
     FINAL_MESH,
