@@ -43,8 +43,6 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # bpy is imported lazily: `run_fit.py --help` must not need it
     import bpy
 
-    from addon.results import FitRun
-
 ROOT = Path(__file__).resolve().parent
 # The name Blender gives an add-on installed from a folder (an extension gets bl_ext.<repo>.…).
 PACKAGE = "curriculum_sdf"
@@ -334,10 +332,6 @@ class Outputs:
         return outputs
 
 
-# How the engine words the refusal of a folder for what it holds: the state of the fit there.
-_HOLDS_FILES = re.compile(r": already holds files \((?P<what>.*)\); ")
-
-
 def held_fits(session: Session, folder: Path, refusal: Exception) -> str:
     """The engine's ``refusal`` of the non-empty ``folder``, naming the object whose fit it
     holds where its ``source.json`` says (``already holds files (a complete fit of Box)``),
@@ -345,8 +339,8 @@ def held_fits(session: Session, folder: Path, refusal: Exception) -> str:
     object of a run that fitted several (``(Ball: a cancelled fit; Box: a complete fit)``),
     which the engine, looking at ``folder`` alone, can only call "an earlier fit?"."""
     fileutil, message = session.fileutil, str(refusal)
-    said = _HOLDS_FILES.search(message)
-    if said is None:
+    said = f"({fileutil.folder_holds(folder)})"
+    if said not in message:  # refused for something else: not a folder, not writable
         return message
     if fileutil.fit_status(folder) is not None:
         owner = session.operators.recorded_source(folder)
@@ -354,21 +348,15 @@ def held_fits(session: Session, folder: Path, refusal: Exception) -> str:
             return message
         # "a complete fit of Box", "a fit of Box that was interrupted: …"
         whose = f"fit of {owner_phrase(owner)}"
-        what = re.sub(r"\bfit\b", lambda _: whose, said["what"], count=1)
-        return f"{message[:said.start('what')]}{what}{message[said.end('what'):]}"
-    states = []
-    for subfolder in sorted(p for p in folder.iterdir() if p.is_dir()):
-        if fileutil.fit_status(subfolder) is None:
-            continue
-        try:
-            fileutil.check_output_dir(subfolder)
-        except session.errors.UserError as exc:
-            state = _HOLDS_FILES.search(str(exc))
-            if state is not None:
-                states.append(f"{subfolder.name}: {state['what']}")
-    if not states:
-        return message
-    return f"{message[:said.start('what')]}{'; '.join(states)}{message[said.end('what'):]}"
+        better = re.sub(r"\bfit\b", lambda _: whose, said, count=1)
+    else:
+        states = [f"{sub.name}: {fileutil.folder_holds(sub)}"
+                  for sub in sorted(p for p in folder.iterdir() if p.is_dir())
+                  if fileutil.fit_status(sub) is not None]
+        if not states:
+            return message
+        better = f"({'; '.join(states)})"
+    return message.replace(said, better, 1)
 
 
 def owner_phrase(owner: tuple[str, str]) -> str:
@@ -853,7 +841,7 @@ class Session:
                 f"{' + final' if final else ''} in collection "
                 f"'{collection.name if collection else ''}'; job folder {where}"
                 f"{''.join(f'; {note}' for note in notes if note)}")
-        for note in refit_notes(run, item.warning):
+        for note in run.kept_notes():
             LOG.say(f"{label}: {note}")
 
     def cancelled_note(self, label: str) -> str:
@@ -879,18 +867,6 @@ def steps_note(session: Session, options: dict[str, object]) -> str:
     if scale == 1.0:
         return ""
     return f" (--scale-steps {scale:g})" if given else f" (Steps × {scale:g} from the scene)"
-
-
-def refit_notes(run: FitRun, warning: str) -> list[str]:
-    """What the finished fit ``run`` says of the earlier results it left as the user's own
-    (in Edit Mode, or renamed), one note for each kind, in the add-on's words. ``warning`` is
-    its progress entry's line: the worker's warnings (``run.notes``, printed as they came),
-    then these notes, all joined by "; "."""
-    rest = warning.removeprefix("; ".join(run.notes)).removeprefix("; ")
-    if run.kept and run.renamed and rest:  # the renamed ones' note comes last
-        cut = rest.rindex(f"; {', '.join(run.renamed)} ")
-        return [rest[:cut], rest[cut + 2:]]
-    return [rest] if rest else []
 
 
 def save_blend(session: Session, path: Path, found: FileStamp | None,

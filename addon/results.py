@@ -697,16 +697,21 @@ class FitRun:
         item.warning = self.warning if self.outcome is Outcome.NO_SURFACE else ""
         if self.replaced:
             item.status += f"; {self.replaced_note()}"
-        notes = list(self.notes)
+        notes = [*self.notes, *self.kept_notes(), *self._absent_note()]
+        if notes and not item.error:
+            item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
+
+    def kept_notes(self) -> list[str]:
+        """What this run says of the earlier results it left as the user's own, one note
+        for each kind (in Edit Mode, renamed)."""
+        notes = []
         if self.kept:
             notes.append(f"{', '.join(self.kept)} stayed as your own (in Edit Mode when this "
                          "fit's results arrived), no longer a result")
         if self.renamed:
             notes.append(f"{', '.join(self.renamed)} stayed as your own (renamed by you, so "
                          "not replaced), no longer a result")
-        notes.extend(self._absent_note())
-        if notes and not item.error:
-            item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
+        return notes
 
     def _show_running(self, item: properties.CurriculumSDFJobProgress) -> None:
         """The warnings of the running fit's progress entry ``item``."""

@@ -487,16 +487,21 @@ def check_output_dir(out_dir: Path, overwrite: bool = False, option: str = "--ou
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a folder")
     if not overwrite and folder_content(out_dir):  # listed only when it matters
-        from .evaluate import is_evaluation_folder
-
-        status = fit_status(out_dir)
-        what = ("a fit that was interrupted: its report.json says running, but no process "
-                "is writing there" if status == INTERRUPTED else
-                f"a {status} fit" if status in ("complete", "cancelled", "failed") else
-                "an evaluation" if is_evaluation_folder(out_dir) else "an earlier fit?")
-        raise UserError(f"{out_dir}: already holds files ({what}); "
+        raise UserError(f"{out_dir}: already holds files ({folder_holds(out_dir)}); "
                         f"choose another {option} or pass --overwrite")
     check_writable(out_dir)
+
+
+def folder_holds(folder: Path) -> str:
+    """What the folder ``folder``, which holds files, holds, as its refusal says it: the
+    state of the fit there (``a complete fit``), an evaluation, or ``an earlier fit?``."""
+    from .evaluate import is_evaluation_folder  # here: evaluate imports this module
+
+    status = fit_status(folder)
+    return ("a fit that was interrupted: its report.json says running, but no process is "
+            "writing there" if status == INTERRUPTED else
+            f"a {status} fit" if status in ("complete", "cancelled", "failed") else
+            "an evaluation" if is_evaluation_folder(folder) else "an earlier fit?")
 
 
 def check_writable(path: Path, folder: Path | None = None) -> None:
