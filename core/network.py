@@ -15,6 +15,7 @@ from torch import nn
 from torch.nn.utils.parametrizations import weight_norm
 
 from .device import autocast
+from .dropout import relu_dropout
 from .schedule import NetworkSettings
 
 
@@ -71,41 +72,6 @@ class SDFNetwork(nn.Module):
         # voxel at 256³; this 3-input layer costs nothing in fp32 and keeps them exact.
         with torch.autocast(x.device.type, enabled=False):
             return self.hidden[0](x.float())
-
-
-def relu_dropout(y: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
-    """``dropout(relu(y), p)`` in one pass, with the same distribution.
-
-    On a CPU, torch's dropout spends longer drawing its Bernoulli mask than the layer's
-    matmul takes (0.13 s against 0.09 s at 16384×512 on two cores). Sixteen random bits per
-    element from one 64-bit draw give the mask about 6× faster, and one scaled mask kept
-    for backward serves both the ReLU and the dropout. Without autograd and dropout the
-    ReLU works in place, so ``y`` must be a fresh result nothing else reads (a layer's output).
-    """
-    if not training or p == 0.0:
-        # In place when no graph keeps y: one pass less over memory, 5% of an extraction.
-        return torch.relu(y) if torch.is_grad_enabled() else y.relu_()
-    return _ReluDropout.apply(y, p)
-
-
-class _ReluDropout(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, y: torch.Tensor, p: float) -> torch.Tensor:
-        # The bounds matter: random_() without them never sets the top bit of an int64.
-        bits = torch.empty((y.numel() + 3) // 4, dtype=torch.int64, device=y.device)
-        bits.random_(-2**63, 2**63 - 1)
-        threshold = round(p * 65536) - 32768  # P(int16 < threshold) = p, to 1.5e-5
-        keep = bits.view(torch.int16)[:y.numel()].view(y.shape) >= threshold
-        keep &= y > 0
-        # In y's dtype: multiplying by a boolean mask would convert it on every use.
-        mask = keep.to(y.dtype).mul_(1.0 / (1.0 - p))
-        ctx.save_for_backward(mask)
-        return y * mask
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        (mask,) = ctx.saved_tensors
-        return grad * mask, None
 
 
 def sdf_field(net: SDFNetwork, layers: int, device: torch.device,

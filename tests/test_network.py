@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from core.network import SDFNetwork, relu_dropout
+from core.network import SDFNetwork
 from core.schedule import NetworkSettings
 
 
@@ -43,37 +43,3 @@ def test_output_range_and_latent():
     y = net(torch.rand(7, 3) * 4 - 2)
     assert y.shape == (7,) and (y.abs() < 1).all()
     assert net.latent is not None and net.latent.shape == (4,)
-
-
-@pytest.mark.parametrize("p", [0.2, 0.5])
-def test_relu_dropout_is_dropout_of_relu(p):
-    torch.manual_seed(0)
-    y = torch.randn(1000, 1000, requires_grad=True)
-    out = relu_dropout(y, p)
-    kept = out != 0
-    # Where kept, exactly relu(y) / (1 - p); about a fraction 1 - p of the positives kept.
-    assert torch.allclose(out[kept], (y[kept] / (1 - p)).detach(), rtol=1e-6, atol=0)
-    assert (y[kept] > 0).all()
-    assert abs(kept.sum().item() / (y > 0).sum().item() - (1 - p)) < 0.005
-    out.backward(torch.full_like(out, 3.0))
-    assert torch.allclose(y.grad, torch.where(kept, 3.0 / (1 - p), 0.0), rtol=1e-6, atol=0)
-
-
-def test_relu_dropout_mask_is_unbiased_per_element():
-    # The mask takes 16 random bits per element from 64-bit draws, so each of the four
-    # positions within a draw must keep the same fraction.
-    torch.manual_seed(1)
-    kept = relu_dropout(torch.ones(400_000, 4), 0.2) != 0
-    assert torch.allclose(kept.float().mean(0), torch.full((4,), 0.8), atol=0.005)
-
-
-def test_relu_dropout_off_is_relu_and_seeded_is_repeatable():
-    y = torch.randn(50, 30)
-    assert torch.equal(relu_dropout(y, 0.2, training=False), torch.relu(y))
-    assert torch.equal(relu_dropout(y, 0.0), torch.relu(y))
-    torch.manual_seed(3)
-    a = relu_dropout(y, 0.2)
-    torch.manual_seed(3)
-    assert torch.equal(a, relu_dropout(y, 0.2))
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        assert relu_dropout(y.bfloat16(), 0.2).dtype == torch.bfloat16
