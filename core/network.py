@@ -55,7 +55,9 @@ class SDFNetwork(nn.Module):
         skip = self.settings.skip_layer
         for i in range(active):
             if skip and i == skip:
-                x = torch.cat([x, inputs], dim=1)
+                # In x's dtype: a bf16 x and fp32 inputs would make an fp32 copy of the
+                # batch that autocast then converts back, and the layer rounds them anyway.
+                x = torch.cat([x, inputs.to(x.dtype)], dim=1)
             y = self._first_layer(x) if i == 0 else self.hidden[i](x)
             if i == active - 1 and alpha < 1.0:
                 # x is already a ReLU output, so at alpha = 0 this layer is the identity and
