@@ -129,6 +129,7 @@ def bench_training(device_name: str = "auto", repeats: int = 5) -> dict:
     precision = resolve_precision("auto", device)
     paper = load_preset("paper")
     batch = paper.training.batch
+    # The reference first: the trainer's keep_freed_memory lasts for the whole process.
     ref = reference_step_seconds(device, batch, repeats)
     ours = trainer_step_seconds(device, "auto", repeats)
     gflops = matmul_gflops(device, precision, batch)

@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterator
 
 import torch
 
-from .device import autocast, resolve_device, resolve_precision
+from .device import autocast, keep_freed_memory, resolve_device, resolve_precision
 from .errors import Cancelled
 from .loss import curriculum_loss
 from .network import SDFNetwork, sdf_field
@@ -29,6 +29,8 @@ class Trainer:
                  seed: int = 0, precision: str | None = None) -> None:
         self.schedule = schedule
         self.device = resolve_device(device)
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.precision = resolve_precision(precision or schedule.training.precision, self.device)
         torch.manual_seed(seed)
         self.net = self.network_class(schedule.network).to(self.device)
