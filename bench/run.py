@@ -84,14 +84,18 @@ def table(rows: list[dict]) -> str:
 
 def timed_subprocess(argv: list[str]) -> dict:
     """Wall time, exit status and peak resident memory of one child process."""
-    t0 = time.perf_counter()
-    process = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE, env=child_env())
-    _, status, usage = os.wait4(process.pid, 0)
-    seconds = time.perf_counter() - t0
-    stderr = process.stderr.read().decode(errors="replace").strip().splitlines()
-    return {"seconds": seconds, "status": os.waitstatus_to_exitcode(status),
-            "peak_rss_mb": usage.ru_maxrss / 1024, "last_line": stderr[-1] if stderr else ""}
+    with tempfile.TemporaryDirectory() as tmp:
+        peak = Path(tmp, "peak")
+        t0 = time.perf_counter()
+        # Through bench/peak.py: a child's peak taken here would start at this process's.
+        process = subprocess.run([sys.executable, str(ROOT / "bench" / "peak.py"), str(peak),
+                                  *argv], cwd=ROOT, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, env=child_env())
+        seconds = time.perf_counter() - t0
+        peak_mb = float(peak.read_text()) if peak.is_file() else None
+    stderr = process.stderr.decode(errors="replace").strip().splitlines()
+    return {"seconds": seconds, "status": process.returncode, "peak_rss_mb": peak_mb,
+            "last_line": stderr[-1] if stderr else ""}
 
 
 def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], list[dict]]:

@@ -89,3 +89,17 @@ def test_a_trained_network_is_timed_in_the_number_format_it_was_meshed_in(
     bf16 = sdf_field(net, 3, torch.device("cpu"), "bf16")(points)
     assert torch.equal(timed[0](points), bf16)
     assert not torch.equal(bf16, sdf_field(net, 3, torch.device("cpu"))(points))
+
+
+def test_a_fit_s_peak_memory_is_its_own_not_the_benchmark_s():
+    # The benchmark holds gigabytes by the time its fits run; a child started straight from
+    # it reported that as its own peak.
+    from bench.run import timed_subprocess
+
+    held = np.ones(400 * 2**20 // 8)  # 400 MB in this process, touched
+    small = timed_subprocess([sys.executable, "-c", "pass"])
+    big = timed_subprocess([sys.executable, "-c", "import numpy; a = numpy.ones(2**25)"])
+    assert held.sum() > 0
+    assert small["status"] == 0 and small["peak_rss_mb"] < 150
+    assert 250 < big["peak_rss_mb"] < 400  # 256 MB of its own
+    assert timed_subprocess([sys.executable, "-c", "raise SystemExit(3)"])["status"] == 3
