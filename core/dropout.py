@@ -4,7 +4,7 @@ On a CPU torch's dropout spends longer drawing its Bernoulli mask than the layer
 takes (0.13 s against 0.09 s at 16384×512 on two cores), and ReLU then dropout then the
 mask's conversion to ``y``'s dtype are five more passes over memory. Here one numba kernel
 reads ``y`` and writes the scaled mask (``1/(1-p)`` where kept, else 0) in ``y``'s dtype, and
-the layer's output is ``y * mask``: with bf16 autocast the step went from 0.40 to 0.27 s
+the layer's output is ``y * mask``: with bf16 autocast the step went from 0.40 to 0.32 s
 (8×512, batch 16384, two AMX cores; ``./dev bench --only training``). One mask kept for
 backward serves both the ReLU and the dropout. Elsewhere (CUDA, other dtypes) torch makes
 the same mask from 16 random bits per element of 64-bit draws, still cheaper than its own
