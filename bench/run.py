@@ -109,22 +109,35 @@ def bench_fits(skip_paper: bool, mesh: str, device: str) -> tuple[list[dict], li
         if importlib.util.find_spec("bpy"):
             preview = timed_subprocess([sys.executable, "run_fit.py", "--demo", "--preset",
                                         "preview", "--device", device, "--out", f"{tmp}/demo"])
-            rows.append({"fit": "preview on Suzanne (run_fit.py --demo)", **preview})
+            rows.append({"fit": "preview on Suzanne (run_fit.py --demo)", **preview,
+                         **final_chamfer(Path(tmp, "demo"))})
         else:
             # Suzanne comes from Blender; a GPU machine's Python may have no bpy (3.11 only).
             preview = timed_subprocess([sys.executable, "-m", "core", "fit", "builtin:torus",
                                         "--preset", "preview", "--device", device,
                                         "--out", f"{tmp}/preview"])
-            rows.append({"fit": "preview on builtin:torus (no bpy in this Python)", **preview})
+            rows.append({"fit": "preview on builtin:torus (no bpy in this Python)", **preview,
+                         **final_chamfer(Path(tmp, "preview"))})
         if not skip_paper:
             paper = timed_subprocess([sys.executable, "-m", "core", "fit", mesh, "--preset",
                                       "paper", "--device", device, "--out", f"{tmp}/paper"])
-            rows.append({"fit": f"paper on {Path(mesh).name}", **paper})
+            rows.append({"fit": f"paper on {Path(mesh).name}", **paper,
+                         **final_chamfer(Path(tmp, "paper"))})
             if paper["status"] == 0:
                 resolved = resolve_device(device)
                 extraction = bench_trained(load_model(f"{tmp}/paper/model.pt", resolved),
                                            resolved)
     return rows, extraction
+
+
+def final_chamfer(out: Path) -> dict:
+    """The final mesh's Chamfer ×10³ from the report.json under the fit folder ``out``
+    (None when the fit wrote none): the quality the fit's wall time bought."""
+    from core.fileutil import read_report
+
+    reports = sorted(out.rglob("report.json"))
+    final = ((read_report(reports[0].parent) or {}).get("final") or {}) if reports else {}
+    return {"final_chamfer_x1e3": final.get("chamfer_x1e3")}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -103,3 +103,13 @@ def test_a_fit_s_peak_memory_is_its_own_not_the_benchmark_s():
     assert small["status"] == 0 and small["peak_rss_mb"] < 150
     assert 250 < big["peak_rss_mb"] < 400  # 256 MB of its own
     assert timed_subprocess([sys.executable, "-c", "raise SystemExit(3)"])["status"] == 3
+
+
+def test_a_fit_row_carries_its_final_chamfer_from_the_report(tmp_path):
+    from bench.run import final_chamfer
+    from core.fileutil import write_json
+
+    assert final_chamfer(tmp_path) == {"final_chamfer_x1e3": None}
+    (tmp_path / "Suzanne").mkdir()
+    write_json(tmp_path / "Suzanne" / "report.json", {"final": {"chamfer_x1e3": 0.43}})
+    assert final_chamfer(tmp_path) == {"final_chamfer_x1e3": 0.43}
