@@ -156,8 +156,15 @@ def test_ctrl_c_reaching_the_worker_is_a_cancel_not_a_failure(addon, suzanne, sl
     job = start(addon, suzanne, slow_preset, out)
     tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
     job.process.send_signal(signal.SIGINT)
-    # A cancel unwinds (report, temporaries): on two loaded cores that took over 10 s.
-    tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
+    # A cancel unwinds (report, temporaries) in 2-4 s, loaded or not. Once, in a clean
+    # clone's suite, it had not ended after 30 s, not seen again in 30 tries: say what the
+    # worker was doing when that happens.
+    try:
+        tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
+    except AssertionError:
+        log = Path(job.log_path).read_text(encoding="utf-8", errors="replace")
+        raise AssertionError(f"the cancel had not ended after 30 s; worker exit status "
+                             f"{job.process.poll()}; its log ends:\n{log[-2000:]}") from None
     assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
     assert result("Suzanne · stage 1") is not None and result("Suzanne · final") is None
     assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
