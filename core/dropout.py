@@ -58,7 +58,7 @@ def dropout_mask(y: torch.Tensor, p: float) -> torch.Tensor:
     if y.device.type == "cpu" and y.dtype in (torch.float32, torch.bfloat16):
         # The seed comes from torch's generator, so manual_seed governs this draw too.
         seed = np.uint64(torch.empty((), dtype=torch.int64).random_().item())
-        source = y.contiguous()
+        source = y.detach().contiguous()  # numpy() refuses a tensor autograd tracks
         mask = torch.empty_like(source)
         if y.dtype == torch.bfloat16:  # numba has no bf16: its bit patterns as int16
             _mask_kernel(source.view(torch.int16).numpy().reshape(-1), seed, threshold,

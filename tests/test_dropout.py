@@ -63,6 +63,12 @@ def test_kernel_mask_is_the_same_on_any_number_of_threads():
     assert torch.equal(*masks)
 
 
+def test_mask_of_a_tensor_autograd_tracks():
+    y = torch.randn(40, 50, requires_grad=True)
+    mask = dropout_mask(y, 0.2)
+    assert not mask.requires_grad and ((mask == 0) | (y > 0)).all()
+
+
 def test_kernel_takes_a_non_contiguous_input():
     y = torch.randn(64, 80).t()
     torch.manual_seed(2)
