@@ -151,20 +151,20 @@ def test_worker_killed_after_a_stage_keeps_that_stage(addon, suzanne, slow_prese
 
 def test_ctrl_c_reaching_the_worker_is_a_cancel_not_a_failure(addon, suzanne, slow_preset,
                                                                tmp_path):
-    # Ctrl+C at a terminal signals the whole process group, so the worker gets it too.
+    # Ctrl+C at a terminal signals the whole process group, so the worker gets it too. The
+    # worker starts as it would from a terminal: a suite run in the background of a script
+    # (`./dev test &`) ignores SIGINT, as POSIX asks of background commands, and a worker
+    # started from it would ignore this one and train on.
     out = tmp_path / "job"
-    job = start(addon, suzanne, slow_preset, out)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        job = start(addon, suzanne, slow_preset, out)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     tick_until(addon, lambda: result("Suzanne · stage 1") is not None)
     job.process.send_signal(signal.SIGINT)
-    # A cancel unwinds (report, temporaries) in 2-4 s, loaded or not. Once, in a clean
-    # clone's suite, it had not ended after 30 s, not seen again in 30 tries: say what the
-    # worker was doing when that happens.
-    try:
-        tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
-    except AssertionError:
-        log = Path(job.log_path).read_text(encoding="utf-8", errors="replace")
-        raise AssertionError(f"the cancel had not ended after 30 s; worker exit status "
-                             f"{job.process.poll()}; its log ends:\n{log[-2000:]}") from None
+    # A cancel unwinds (report, temporaries) in 2-4 s, loaded or not.
+    tick_until(addon, lambda: not progress("Suzanne").running, timeout=30)
     assert progress("Suzanne").status == "Cancelled" and not progress("Suzanne").error
     assert result("Suzanne · stage 1") is not None and result("Suzanne · final") is None
     assert json.loads((out / "report.json").read_text())["status"] == "cancelled"
