@@ -60,13 +60,12 @@ def dropout_mask(y: torch.Tensor, p: float) -> torch.Tensor:
         seed = np.uint64(torch.empty((), dtype=torch.int64).random_().item())
         source = y.detach().contiguous()  # numpy() refuses a tensor autograd tracks
         mask = torch.empty_like(source)
+        values, written, top = source, mask, np.inf
         if y.dtype == torch.bfloat16:  # numba has no bf16: its bit patterns as int16
-            _mask_kernel(source.view(torch.int16).numpy().reshape(-1), seed, threshold,
-                         _BF16_POSITIVE_TOP, scale.view(torch.int16).item(),
-                         mask.view(torch.int16).numpy().reshape(-1))
-        else:
-            _mask_kernel(source.numpy().reshape(-1), seed, threshold, np.inf, scale.item(),
-                         mask.numpy().reshape(-1))
+            values, written, scale = (t.view(torch.int16) for t in (source, mask, scale))
+            top = _BF16_POSITIVE_TOP
+        _mask_kernel(values.numpy().reshape(-1), seed, threshold, top, scale.item(),
+                     written.numpy().reshape(-1))
         return mask
     # The bounds matter: random_() without them never sets the top bit of an int64.
     bits = torch.empty((y.numel() + 3) // 4, dtype=torch.int64, device=y.device)
