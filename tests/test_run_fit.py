@@ -750,8 +750,11 @@ def test_outputs_that_cannot_be_written_after_the_fit_fail_the_run(workdir: Path
         # The checks before the fit passed: a failed run (1), not a mistake (2).
         assert process.returncode == 1, stdout + stderr
         path, what = outputs[option]
-        assert stderr.splitlines()[-1] == (f"error: --{option} {path}: cannot write it (the "
-                                           f"{what} came out cut short; is the disk full?)")
+        # Mostly Blender reports success for the file cut short, and the read-back catches
+        # it; now and then its last write fails outright and Blender says so itself.
+        assert stderr.splitlines()[-1] in (
+            f"error: --{option} {path}: cannot write it (the {what} came out cut short; is "
+            "the disk full?)", f"error: --{option} {path}: cannot write it (File too large)")
         assert "Traceback" not in stdout + stderr
         assert (out / option / "final.ply").is_file()  # the fit itself is kept
     assert sorted(p.name for p in out.iterdir()) == ["render", "save"]  # nothing cut short
