@@ -78,6 +78,8 @@ _OFF_HEADER = re.compile(rb"(ST)?C?N?OFF")
 _OBJ_CONTINUED = re.compile(rb"\\ *\r?\n")
 # A vertex statement of no values after a line of OBJ text (tabs made spaces).
 _OBJ_BARE_VERTEX = re.compile(rb"\nv(?! *[^ \r\n])")
+# One corner of an OBJ face ("v", "v/vt", "v//vn", "v/vt/vn"), its indices counting back too.
+_OBJ_CORNER = re.compile(rb"-?\d+(/-?\d*){0,2}")
 
 
 @dataclass(frozen=True)
@@ -172,18 +174,27 @@ def _read_obj(path: Path, file: BinaryIO, data: bytes, head: bytes, size: int
     read = _triangulated(_obj_polygons(text, str(path))) if own else None
     if read:
         return read
+    if own:
+        # What it does not read goes to trimesh (without the comments); a damaged statement
+        # is refused first, so that the refusal shows its line as the file has it.
+        _refuse_obj_damage(path, text)
     if commented:
-        # What it does not read goes to trimesh without the comments; a damaged vertex is
-        # refused first, so that the refusal shows its line as the file has it.
-        damage = _obj_vertex_damage(text)
-        if damage:
-            raise UserError(f"{path}: cannot read mesh: {damage}")
         text = re.sub(rb"#[^\n]*", b"", text)
     source = None if text is data else io.BytesIO(text)
     vertices, faces = _read_by_trimesh(path, ".obj", file, head, size, source)
     if not own and len(faces) != _face_statements(text):
         read = _triangulated(_obj_polygons(text, str(path)))
+        if not read:
+            # trimesh stops at a face corner that is not a number (numpy 1), keeping the
+            # faces before it: a mesh cut short without a word.
+            _refuse_obj_damage(path, text)
     return read or (vertices, faces)
+
+
+def _refuse_obj_damage(path: Path, text: bytes) -> None:
+    damage = _obj_damage(text)
+    if damage:
+        raise UserError(f"{path}: cannot read mesh: {damage}")
 
 
 def _read_by_trimesh(path: Path, suffix: str, file: BinaryIO, head: bytes, size: int,
@@ -274,7 +285,7 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
             line = data.count(b"\n") + 1
             return (f"the file seems cut short (it ends in the middle of line {line:,}: "
                     f"{last.decode('utf-8', 'replace')[:40]!r})")
-        return _obj_vertex_damage(data)
+        return _obj_damage(data)
     elif suffix == ".off":
         file.seek(0)
         return _off_damage(file.read())
@@ -308,12 +319,19 @@ def _off_damage(data: bytes) -> str | None:
     return None
 
 
-def _obj_vertex_damage(text: bytes) -> str | None:
+def _obj_damage(text: bytes) -> str | None:
     """The first vertex statement of OBJ text with fewer than 3 values or a value that is not
-    a number, as a reason with its line; None where there is none. A line-by-line pass, as it
-    is only asked of a file that failed."""
+    a number, or face statement with a corner that is not indices, as a reason with its line;
+    None where there is none. A line-by-line pass, as it is only asked of a file that failed
+    or that the engine's own reader leaves to trimesh."""
     for number, line in enumerate(text.split(b"\n"), 1):
         words = line.partition(b"#")[0].split()
+        if words[:1] == [b"f"]:
+            corner = next((w for w in words[1:] if not _OBJ_CORNER.fullmatch(w)), None)
+            if corner is not None:
+                return (f"the file seems damaged (line {number:,} has a face corner "
+                        f"{corner.decode('utf-8', 'replace')[:20]!r}, not a vertex index)")
+            continue
         if words[:1] != [b"v"]:
             continue
         shown = line.strip().decode("utf-8", "replace")[:40]
@@ -342,7 +360,7 @@ def _cut_obj_line(last: bytes) -> bool:
     if len(words) <= _OBJ_VALUES[words[0]]:
         return True
     if words[0] in _OBJ_REFERENCES:
-        return not re.fullmatch(rb"-?\d+(/-?\d*){0,2}", words[-1])
+        return not _OBJ_CORNER.fullmatch(words[-1])
     try:
         float(words[-1])
     except ValueError:
@@ -395,7 +413,7 @@ def _obj_text(data: bytes, name: str) -> bytes:
     if text[:1] == b" " or b"\n " in text:
         text = re.sub(rb"\n +", b"\n", b"\n" + text)[1:]
     if _has_bare_vertex(text):
-        raise UserError(f"{name}: cannot read mesh: {_obj_vertex_damage(text)}")
+        raise UserError(f"{name}: cannot read mesh: {_obj_damage(text)}")
     if not _has_unusual_index(text):
         return text  # the common file is read exactly as it is
     return _absolute_obj_indices(text, name)

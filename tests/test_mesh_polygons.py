@@ -104,6 +104,11 @@ def inside_outline(points: np.ndarray, outline: Outline) -> np.ndarray:
     return (straddle & (x < cross_x)).sum(axis=1) % 2 == 1
 
 
+def cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The z of the cross product of 2-D vectors (numpy 2 deprecates np.cross of them)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def split_outline(outline: Outline) -> np.ndarray:
     """The triangles ``triangulate`` makes of the outline as one polygon in a tilted plane,
     after checking that they cover it exactly: each faces the polygon's way and lies in it,
@@ -112,10 +117,10 @@ def split_outline(outline: Outline) -> np.ndarray:
     assert faces.shape == (len(outline) - 2, 3)
     corners = np.array(outline, dtype=np.float64)
     flat = corners[faces]  # the triangles in the outline's own plane
-    turns = np.cross(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
+    turns = cross2(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
     assert (turns > 0).all()
     assert inside_outline(flat.mean(axis=1), outline).all()
-    shoelace = np.cross(corners, np.roll(corners, -1, axis=0)).sum()
+    shoelace = cross2(corners, np.roll(corners, -1, axis=0)).sum()
     assert turns.sum() == pytest.approx(shoelace, rel=1e-12)
     return faces
 
@@ -187,7 +192,7 @@ def test_corners_on_a_straight_side_and_convex_polygons_keep_a_fan():
     dotted = [(2, 0), (2, 1), (1.5, 1), (1, 1), (1, 2), (0, 2), (0, 1), (0, 0), (1, 0)]
     faces = triangulate(plane_points(dotted), np.arange(9), [9])
     flat = np.array(dotted, dtype=np.float64)[faces]
-    turns = np.cross(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
+    turns = cross2(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
     assert (turns > -1e-12).all() and turns.sum() == pytest.approx(6.0)
     # A convex polygon and a star-shaped one seen from its first corner keep the fan every
     # reader makes: what other tools load is what is fitted.

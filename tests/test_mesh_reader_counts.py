@@ -1,6 +1,6 @@
 """Files whose counts disagree with what they hold: a binary STL with more triangles than its
-header says, an OBJ vertex of too few values, OFF and PLY files with fewer faces than their
-headers say. Each refusal says what is wrong, in one line."""
+header says, an OBJ vertex of too few values or face corner that is not an index, OFF and PLY
+files with fewer faces than their headers say. Each refusal says what is wrong, in one line."""
 
 from __future__ import annotations
 
@@ -80,12 +80,41 @@ def test_an_obj_vertex_of_too_few_values_is_refused_with_its_line(tmp_path, text
                              f"{reason})")
 
 
+QUAD_PYRAMID = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0.5 0.5 1\n"
+
+
+@pytest.mark.parametrize("text, line, corner", [
+    # Triangles go to trimesh, which (under numpy 1) kept the faces before the bad corner and
+    # dropped the rest without a word, and (numpy 2) failed in numpy's words.
+    (TETRA + "f 1 2 3\nf 1 2 4\nf 1 3 4K\nf 2 3 4\n", 7, "4K"),
+    (TETRA + "f 1 2 3\nf 1/1 x/2 4/3\nf 1 3 4\nf 2 3 4\n", 6, "x/2"),
+    # Polygons and a trailing comment: the engine's own reader, which leaves them to trimesh.
+    (QUAD_PYRAMID + "f 1 2 3 4\nf 1 2 5\nf 2 3 5\nf 3 4 5\nf 4 1 5.0\n", 10, "5.0"),
+    (TETRA + "f 1 2 3 # a comment\nf 1 2 4\nf 1 3 4\nf 2 3 ?\n", 8, "?"),
+], ids=["letter after an index", "not an index", "polygons", "a comment"])
+def test_an_obj_face_corner_that_is_not_an_index_is_refused_with_its_line(
+        tmp_path, text, line, corner):
+    path = tmp_path / "bad.obj"
+    path.write_text(text)
+    assert refusal(path) == (f"{path}: cannot read mesh: the file seems damaged (line {line} "
+                             f"has a face corner {corner!r}, not a vertex index)")
+
+
+def test_obj_face_corners_with_texture_and_normal_indices_still_read(tmp_path):
+    path = tmp_path / "good.obj"
+    path.write_text(TETRA + "vt 0 0\nvn 0 0 1\nf 1/1/1 2//1 3/1\nf 1 2 4\nf 1/1 3/1 4/1\n"
+                    "f 2//1 3//1 4//1\n")
+    assert len(load_mesh(path).faces) == 4
+
+
 @pytest.mark.parametrize("name, make, message", [
     ("cube.stl", lambda p: binary_stl(p, 10), "its header's triangle count disagrees with its "
      "size (it says 10 triangles, 584 bytes; the file has 684)"),
     ("bad.obj", lambda p: p.write_text(TETRA + "v 1 2\n" + TETRA_FACES),
      "the file seems damaged (line 5 is a vertex of 2 values, not 3: 'v 1 2')"),
-], ids=["stl", "obj"])
+    ("corner.obj", lambda p: p.write_text(TETRA + "f 1 2 3\nf 1 2 4\nf 1 3 4K\nf 2 3 4\n"),
+     "the file seems damaged (line 7 has a face corner '4K', not a vertex index)"),
+], ids=["stl", "obj", "obj face"])
 def test_the_command_line_refuses_them_in_one_line(tmp_path, name, make, message):
     make(tmp_path / name)
     line = one_line_error(run_cli("sample", tmp_path / name, "--points", "100",
