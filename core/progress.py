@@ -46,7 +46,9 @@ class ProgressBar:
             at = f"at {event['resolution']}^3"
             quality = (f"no surface {at}" if event["chamfer_x1e3"] is None
                        else f"chamfer x1e3 {event['chamfer_x1e3']:.4f} {at}")
-            self._line(f"stage {event['stage']}/{event['stages']}: {event['layers']} layers, "
+            layers = f"{event['layers']} layers" + (" (last fading in)" if event["fade_in"] else "")
+            self._line(f"stage {event['stage']}/{event['stages']}: {event['steps']:,} steps, "
+                       f"{layers}, "
                        f"eps {event['epsilon']:g}, lambda {event['lambda']:g}, "
                        f"loss {event['loss']:.5f}, {quality} "
                        f"({event['train_seconds']:.1f}s train, "

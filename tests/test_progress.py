@@ -16,10 +16,10 @@ def mesh_row(resolution: int, chamfer: float | None) -> dict:
             "mesh": "final.ply" if found else None}
 
 
-def shown(final: dict) -> list[str]:
+def shown(final: dict, fade_in: bool = False) -> list[str]:
     stream = io.StringIO()
     bar = ProgressBar(stream)
-    bar.show({"event": "stage_finished", "stage": 2, "stages": 2, "layers": 4, "fade_in": False,
+    bar.show({"event": "stage_finished", "stage": 2, "stages": 2, "layers": 4, "fade_in": fade_in,
               "epsilon": 0.0, "lambda": 0.1, "loss": 0.01, "train_seconds": 1.0,
               "points_per_second": 5000.0, "index": 2, "steps": 40, "no_surface": False,
               **mesh_row(128, 0.930)})
@@ -31,10 +31,16 @@ def shown(final: dict) -> list[str]:
 
 def test_the_final_mesh_gets_its_own_line_with_its_own_metrics():
     stage, final, done = shown(mesh_row(256, 0.951))
+    assert stage.startswith("stage 2/2: 40 steps, 4 layers, eps 0, lambda 0.1,")
     assert "chamfer x1e3 0.9300 at 128^3" in stage
     assert final == ("final mesh at 256^3: 1,200 faces, chamfer x1e3 0.9510, "
                      "mesh accuracy 0.01230, emd 0.04560")
     assert done == "done in 1m02s: out/fit"
+
+
+def test_a_stage_that_grows_the_network_says_so():
+    stage, _, _ = shown(mesh_row(256, 0.951), fade_in=True)
+    assert stage.startswith("stage 2/2: 40 steps, 4 layers (last fading in), eps 0,")
 
 
 def test_a_final_field_without_surface_says_so_on_the_final_line():
