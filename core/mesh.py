@@ -182,13 +182,27 @@ def _read_obj(path: Path, file: BinaryIO, data: bytes, head: bytes, size: int
         text = re.sub(rb"#[^\n]*", b"", text)
     source = None if text is data else io.BytesIO(text)
     vertices, faces = _read_by_trimesh(path, ".obj", file, head, size, source)
-    if not own and len(faces) != _face_statements(text):
+    if not own and (len(faces) != _face_statements(text) or not _plain_faces(text)):
         read = _triangulated(_obj_polygons(text, str(path)))
         if not read:
-            # trimesh stops at a face corner that is not a number (numpy 1), keeping the
-            # faces before it: a mesh cut short without a word.
+            # trimesh reads a stray byte in a face corner as some index, or (numpy 1) stops
+            # at it and keeps the faces before it: a mesh made wrong without a word.
             _refuse_obj_damage(path, text)
     return read or (vertices, faces)
+
+
+def _plain_faces(text: bytes) -> bool:
+    """Whether the face statements of OBJ text without trailing comments (and its negative
+    indices made absolute) hold only digits, slashes and blanks after their keyword. One
+    vectorised pass, as every OBJ of triangles is asked."""
+    chars = np.frombuffer(text + b"\n", dtype=np.uint8)
+    ends = np.flatnonzero(chars == _NEWLINE)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    face = (chars[starts] == ord("f")) & _blanks(chars[np.minimum(starts + 1, ends)])
+    body = np.repeat(face, ends - starts + 1)
+    body[starts[face]] = False  # the keyword
+    corners = chars[body]
+    return bool((_blanks(corners) | (corners - ord("0") < 10) | (corners == ord("/"))).all())
 
 
 def _refuse_obj_damage(path: Path, text: bytes) -> None:

@@ -442,8 +442,10 @@ def test_fuzz_corrupt_presets_and_meshes(tmp_path, tiny_preset):
     bases = {".obj": write_obj(tmp_path / "torus.obj", *torus(12, 8)).read_bytes(),
              ".ply": ply.read_bytes()}
     fitted = None
-    # 12: the first 8 of this seed are all refused now (one was read cut short, silently).
-    for n in range(12):
+    # At least 8, then on to the first that is still a mesh: most corruptions are refused.
+    for n in range(40):
+        if fitted and n >= 8:
+            break
         suffix = rng.choice(sorted(bases))
         mesh = tmp_path / f"fuzz{n}{suffix}"
         mesh.write_bytes(corrupt(rng, bases[suffix], text=suffix == ".obj"))

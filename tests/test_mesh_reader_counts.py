@@ -13,7 +13,7 @@ import pytest
 from core.errors import UserError
 from core.mesh import load_mesh
 
-from .helpers import box, run_cli
+from .helpers import box, run_cli, write_obj
 from .test_cli import one_line_error
 
 CUBE = box((0, 0, 0), (1, 1, 1))
@@ -152,3 +152,15 @@ def test_a_binary_ply_cut_between_faces_is_refused_saying_where_it_ends(tmp_path
                      + b"".join(struct.pack("<B3i", 3, *f) for f in FACES))
     assert refusal(path) == (f"{path}: cannot read mesh: the file seems cut short (it ends in "
                              "face 5 of 6)")
+
+
+def test_a_stray_byte_in_a_face_corner_of_many_is_refused_not_read_as_another_index(tmp_path):
+    # Seen in the fuzz test: trimesh read "\xf29" (it was 49) as vertex 9, every face kept.
+    from .test_faults import torus
+
+    path = write_obj(tmp_path / "torus.obj", *torus(12, 8))
+    text = path.read_bytes()
+    assert text.count(b"\nf 41 49 50\n") == 1
+    path.write_bytes(text.replace(b"\nf 41 49 50\n", b"\nf 41 \xf29 50\n"))
+    assert refusal(path) == (f"{path}: cannot read mesh: the file seems damaged (line 137 has "
+                             "a face corner '\ufffd9', not a vertex index)")
