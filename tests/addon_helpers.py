@@ -11,13 +11,13 @@ import time
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
 
-import bmesh
 import numpy as np
 import pytest
 
 from .conftest import ADDON_MODULE
 
 bpy = pytest.importorskip("bpy")
+bmesh = pytest.importorskip("bmesh")  # bpy makes it
 
 
 class StubLayout:

@@ -1,11 +1,13 @@
-"""Shared fixtures. The Blender ones import bpy lazily, so engine-only tests never pay for it.
+"""Shared fixtures.
 
 bpy reads its user folders once, at import: ``pytest_configure`` points them at a temporary
-folder first, so no test writes into the real ~/.config/blender.
+folder first, so no test writes into the real ~/.config/blender, then imports bpy where
+this Python has it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import sys
@@ -28,6 +30,11 @@ def pytest_configure(config: pytest.Config) -> None:
     if "BLENDER_USER_RESOURCES" not in os.environ or "PYTEST_XDIST_WORKER" in os.environ:
         _user_resources = tempfile.mkdtemp(prefix="curriculum-sdf-blender-user-")
         os.environ["BLENDER_USER_RESOURCES"] = _user_resources
+    # Now, with its folders set: the Blender test modules import bmesh and mathutils, which
+    # exist once bpy is imported. Without bpy (a GPU machine's Python) the engine's tests
+    # run and the Blender ones skip.
+    with contextlib.suppress(ImportError):
+        import bpy  # noqa: F401
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:

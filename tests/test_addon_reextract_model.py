@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mathutils import Matrix
 
 from .addon_helpers import activate, cube
 
@@ -68,6 +67,8 @@ def test_reextract_refuses_a_model_a_later_fit_into_its_folder_replaced(addon, f
 
     # Three times as tall, fitted again into the same subfolder of the Fits Folder.
     box = bpy.data.objects["Box"]
+    from mathutils import Matrix  # exists once bpy is imported, which the helpers do
+
     box.data.transform(Matrix.Diagonal((1.0, 1.0, 3.0, 1.0)))
     bpy.ops.ed.undo_push(message="taller")
     activate(box)

@@ -14,7 +14,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import bmesh
 import numpy as np
 import pytest
 
@@ -186,6 +185,8 @@ def thin_box(name: str) -> bpy.types.Object:
     """A 2 x 2 x 0.004 box: thinner than a grid cell of a coarse final resolution."""
     obj = monkey(name)
     mesh = bpy.data.meshes.new(name)
+    import bmesh  # exists once bpy is imported, which the helpers do (or skip)
+
     bm = bmesh.new()
     bmesh.ops.create_cube(bm, size=2.0)
     bmesh.ops.scale(bm, vec=(1.0, 1.0, 0.002), verts=bm.verts)  # the fit is in local space

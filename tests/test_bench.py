@@ -113,3 +113,16 @@ def test_a_fit_row_carries_its_final_chamfer_from_the_report(tmp_path):
     (tmp_path / "Suzanne").mkdir()
     write_json(tmp_path / "Suzanne" / "report.json", {"final": {"chamfer_x1e3": 0.43}})
     assert final_chamfer(tmp_path) == {"final_chamfer_x1e3": 0.43}
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_the_gpu_script_refuses_a_python_without_cuda_before_it_makes_anything(tmp_path):
+    out = tmp_path / "gpu"
+    result = subprocess.run(["bash", str(ROOT / "bench" / "gpu.sh"), str(out)],
+                            env={"PATH": "/usr/bin:/bin", "PYTHON": sys.executable},
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.splitlines() == [
+        f"error: {sys.executable} has no torch that sees a CUDA device (set PYTHON to one "
+        "that has)"]
+    assert not out.exists()
