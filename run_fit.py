@@ -347,7 +347,7 @@ def held_fits(session: Session, folder: Path, refusal: Exception) -> str:
         if owner is None:
             return message
         # "a complete fit of Box", "a fit of Box that was interrupted: …"
-        whose = f"fit of {owner_phrase(owner)}"
+        whose = f"fit of {session.operators.owner_name(owner)}"
         better = re.sub(r"\bfit\b", lambda _: whose, said, count=1)
     else:
         states = [f"{sub.name}: {fileutil.folder_holds(sub)}"
@@ -357,13 +357,6 @@ def held_fits(session: Session, folder: Path, refusal: Exception) -> str:
             return message
         better = f"({'; '.join(states)})"
     return message.replace(said, better, 1)
-
-
-def owner_phrase(owner: tuple[str, str]) -> str:
-    """The object a job folder's ``source.json`` names, (name, library), as the add-on's
-    refusal of a folder holding another object's fit names it."""
-    name, library = owner
-    return f"{name} (linked from {library})" if library else name
 
 
 class _RepoFinder(importlib.abc.MetaPathFinder):
@@ -1201,7 +1194,7 @@ def other_fit(session: Session, obj: bpy.types.Object, folder: Path | None) -> s
     owner = session.operators.recorded_source(folder) if folder is not None else None
     if owner is None or owner == (obj.name, session.results.library_of(obj)):
         return ""
-    return owner_phrase(owner)
+    return session.operators.owner_name(owner)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -204,13 +204,17 @@ def recorded_source(folder: Path) -> tuple[str, str] | None:
     return (name, library) if isinstance(name, str) and isinstance(library, str) else None
 
 
+def owner_name(owner: tuple[str, str]) -> str:
+    """The source ``owner`` (name, library) as refusals name it: a linked object may have the
+    name of a local one, whose folder name it makes too."""
+    name, library = owner[0], owner[1].removeprefix(results.DELETED_PREFIX)
+    return f"{name} (linked from {library})" if library else name
+
+
 def holds_fit_of(folder: Path, owner: tuple[str, str], option: str) -> UserError:
     """The refusal of ``folder``, which holds the fit of the source ``owner`` (name, library),
     not the one being fitted; ``option`` is the setting the folder came from."""
-    name, library = owner[0], owner[1].removeprefix(results.DELETED_PREFIX)
-    # A linked object may have the name of a local one, whose folder name it makes too.
-    whose = f"{name} (linked from {library})" if library else name
-    return UserError(f"{folder}: holds the fit of {whose}; choose another {option}")
+    return UserError(f"{folder}: holds the fit of {owner_name(owner)}; choose another {option}")
 
 
 def check_folder_free(source: bpy.types.Object, folder: Path | None,
