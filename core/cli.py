@@ -267,6 +267,8 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         raise UserError(f"--points must be 100..{MAX_SAMPLES} (got {args.points})")
     check_output_file(Path(args.out), ".npz", Path(args.mesh), overwrite=args.overwrite)
     mesh = load_input(args.mesh)
+    for note in mesh.notes:
+        emit({"event": "warning", "message": note})
     settings = dataclasses.replace(SamplingSettings(), points=args.points)
     t0 = time.perf_counter()
     samples = sample_sdf(mesh, settings, args.seed)

@@ -8,7 +8,7 @@ import itertools
 import os
 import re
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
@@ -86,6 +86,9 @@ _OBJ_CORNER = re.compile(rb"-?\d+(/-?\d*){0,2}")
 class Mesh:
     vertices: np.ndarray  # (V, 3) float64
     faces: np.ndarray  # (F, 3) int64
+    # What reading it found that changes the fit and that the user should hear: a fit says
+    # each as a warning.
+    notes: tuple[str, ...] = ()
 
     @property
     def triangles(self) -> np.ndarray:
@@ -819,9 +822,11 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     # A shell touched at every vertex may be a copy of another, back to back with it: the
     # two follow the mesh as a whole, so that they go on cancelling out.
     covered = judged[np.bincount(shell[~shared], minlength=count)[judged] == 0]
+    notes = mesh.notes
     if covered.size > 1:
-        judged = np.setdiff1d(judged, _back_to_back(mesh, merged, face_shell, covered,
-                                                    volume[covered] > 0, size))
+        cancelled = _back_to_back(mesh, merged, face_shell, covered, volume[covered] > 0, size)
+        judged = np.setdiff1d(judged, cancelled)
+        notes += _cancelled_note(np.isin(face_shell, cancelled), len(cancelled))
     # Shells too small to judge follow the mesh as a whole, as all shells did once; with no
     # judged shell facing against it there is no cavity to tell from a solid, nothing to test.
     flip = np.full(count, turned)
@@ -829,11 +834,23 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     if against.any():
         flip[judged] = _inside_out(parts, own, shell, shared, count, judged, against, turned)
     if not flip.any():
-        return mesh
+        return replace(mesh, notes=notes)
     faces = mesh.faces.copy()
     turn = flip[face_shell]
     faces[turn] = faces[turn][:, ::-1]
-    return Mesh(vertices=mesh.vertices, faces=faces)
+    return Mesh(vertices=mesh.vertices, faces=faces, notes=notes)
+
+
+def _cancelled_note(cancelled: np.ndarray, parts: int) -> tuple[str, ...]:
+    """What to tell of the faces ``cancelled`` (a mask), the ``parts`` shells that lie back to
+    back in pairs; nothing where there are none, or where they are the whole mesh, which
+    sampling refuses as enclosing nothing."""
+    count = int(cancelled.sum())
+    if not count or cancelled.all():
+        return ()
+    return (f"{count:,} of the mesh's {len(cancelled):,} faces ({parts} parts) are doubled: "
+            "each part lies back to back with a copy of itself facing the other way, and the "
+            "two enclose nothing, so they are left out of the fit; delete one copy to fit it",)
 
 
 def _back_to_back(mesh: Mesh, merged: np.ndarray, face_shell: np.ndarray, shells: np.ndarray,

@@ -103,9 +103,9 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     # it samples (its input was read already: a caller that writes it there, as the add-on
     # does, holds the folder for it and hands the lock over); a new one once it is made.
     with hold_folder_when_made(out_dir) as make_and_hold:
-        warning = _thin_part_warning(mesh, final_res)
-        if warning:
-            yield {"event": "warning", "message": warning}
+        for warning in (*mesh.notes, _thin_part_warning(mesh, final_res)):
+            if warning:
+                yield {"event": "warning", "message": warning}
         # A new folder is made only after sampling, so a mesh that turns out to enclose
         # nothing leaves no folder behind, as the other input errors do.
         t0 = time.perf_counter()

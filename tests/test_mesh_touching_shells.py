@@ -5,6 +5,7 @@ solid around it stays a cavity, and a copy of a part back to back with it cancel
 from __future__ import annotations
 
 import itertools
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from core.mesh import load_mesh
 from core.samples import check_encloses_volume, sample_sdf
 from core.schedule import SamplingSettings
 
-from .helpers import box, write_obj
+from .helpers import TINY, box, run_cli, write_obj
 
 Part = tuple[np.ndarray, np.ndarray]
 
@@ -119,6 +120,26 @@ def test_a_box_doubled_back_to_back_beside_a_solid_one_leaves_the_solid_alone(tm
     assert solid_at(layout(combine([CUBE, flipped(CUBE), far])),
                     [(2.5, 0.5, 0.5), (2.97, 0.5, 0.5), (0.5, 0.5, 0.5), (1.5, 0.5, 0.5)],
                     tmp_path) == [True, True, False, False]
+
+
+def test_a_doubled_part_left_out_is_said_by_the_mesh_and_by_a_fit(tmp_path):
+    far = box((2, 0, 0), (3, 1, 1))
+    path = write_obj(tmp_path / "doubled.obj", *combine([CUBE, flipped(CUBE), far]))
+    note = ("24 of the mesh's 36 faces (2 parts) are doubled: each part lies back to back with "
+            "a copy of itself facing the other way, and the two enclose nothing, so they are "
+            "left out of the fit; delete one copy to fit it")
+    assert load_mesh(path).notes == (note,)
+    result = run_cli("sample", path, "--points", "2000", "--out", tmp_path / "s.npz")
+    assert result.returncode == 0 and result.stderr.splitlines()[0] == f"warning: {note}"
+    events = [json.loads(line) for line in run_cli(
+        "fit", path, "--preset", TINY, "--scale-steps", "0.25", "--resolution", "32",
+        "--stage-resolution", "16", "--out", tmp_path / "fit", "--events").stdout.splitlines()]
+    assert {"event": "warning", "message": note} in events
+    assert events[-1]["event"] == "finished"
+
+
+def test_a_mesh_doubled_as_a_whole_gets_no_note_only_the_refusal(tmp_path):
+    assert load_mesh(write_obj(tmp_path / "d.obj", *combine([CUBE, flipped(CUBE)]))).notes == ()
 
 
 def test_a_box_tripled_with_one_copy_inside_out_is_a_solid(tmp_path):
