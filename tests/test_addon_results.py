@@ -20,6 +20,7 @@ import pytest
 from .addon_helpers import (
     UserErrorType,
     activate,
+    cube,
     draw_panel,
     fake_final,
     feed,
@@ -214,6 +215,28 @@ def test_a_fit_without_a_final_surface_is_a_warning_that_says_what_to_do(
     shown = draw_panel(addon)
     assert "Finished without a final surface" in shown
     assert "no surface at 8³" in " ".join(shown)
+
+
+def test_a_part_doubled_back_to_back_is_a_warning_of_the_fit(addon, blank_scene, tiny_preset,
+                                                             tmp_path):
+    import bmesh
+    from mathutils import Matrix
+
+    source = cube("Doubled")
+    bm = bmesh.new()
+    bm.from_mesh(source.data)
+    copy = bmesh.ops.duplicate(bm, geom=[*bm.verts, *bm.edges, *bm.faces])["geom"]
+    bmesh.ops.reverse_faces(bm, faces=[g for g in copy if isinstance(g, bmesh.types.BMFace)])
+    bmesh.ops.create_cube(bm, size=2.0, matrix=Matrix.Translation((4.0, 0.0, 0.0)))
+    bm.to_mesh(source.data)
+    bm.free()
+    activate(source)
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), resolution=16,
+                                             output_dir=str(tmp_path / "job"),
+                                             device="CPU") == {"FINISHED"}
+    item = progress("Doubled")
+    assert "24 of the mesh's 36 faces (2 parts) are doubled" in item.warning, item.warning
+    assert len(source.data.polygons) == 18  # the source as it was
 
 
 def test_a_refit_into_the_same_folder_without_any_surface_leaves_no_stale_model(
