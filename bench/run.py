@@ -180,7 +180,10 @@ def main(argv: list[str] | None = None) -> int:
         results["training"] = [bench_training(args.device)]
         print("\n## Training (8x512, batch 16384): trainer vs plain fp32 step\n"
               + table(results["training"]), flush=True)
-        results["training_quality"] = [quality_check(device_name=args.device)]
+        # preview has no dropout: the second row has the official 0.2, so that the
+        # trainer's own dropout is measured against torch's too.
+        results["training_quality"] = [quality_check(device_name=args.device, dropout=dropout)
+                                       for dropout in (None, 0.2)]
         print("\n## Fast path quality (same schedule, final Chamfer x1e3)\n"
               + table(results["training_quality"]), flush=True)
     if "extraction" in plan.sections:

@@ -27,7 +27,7 @@ from core.mesh import Mesh
 from core.metrics import surface_metrics
 from core.network import SDFNetwork
 from core.samples import Normalization, SampleSet
-from core.schedule import NetworkSettings, Schedule, Stage, load_preset
+from core.schedule import NetworkSettings, Schedule, Stage, load_preset, replace_settings
 from core.trainer import Trainer
 
 
@@ -143,12 +143,14 @@ def bench_training(device_name: str = "auto", repeats: int = 5) -> dict:
 
 
 def quality_check(mesh_spec: str = "builtin:torus", preset: str = "preview",
-                  device_name: str = "auto", seeds: int = 6) -> dict:
+                  device_name: str = "auto", seeds: int = 6,
+                  dropout: float | None = None) -> dict:
     """Mean final Chamfer of the trainer against the plain fp32 reference.
 
     Same schedule, samples and seeds on both sides. One fit's Chamfer moves by 20-30%
     from seed to seed (measured on the torus with ``preview``), so it takes several seeds
-    on each side, and the spread is printed with the means.
+    on each side, and the spread is printed with the means. ``dropout`` replaces the
+    preset's (``preview`` has none), so that the trainer's own dropout takes part.
     """
     from core.cli import load_input
     from core.samples import sample_sdf
@@ -156,6 +158,8 @@ def quality_check(mesh_spec: str = "builtin:torus", preset: str = "preview",
     device = resolve_device(device_name)
     fast = resolve_precision("auto", device)
     schedule = load_preset(preset)
+    if dropout is not None:
+        schedule = replace_settings(schedule, "network", dropout=dropout)
     mesh = load_input(mesh_spec)
     samples = sample_sdf(mesh, schedule.sampling, 0)
     reference = Mesh(samples.normalization.to_unit(mesh.vertices), mesh.faces)
@@ -175,7 +179,8 @@ def quality_check(mesh_spec: str = "builtin:torus", preset: str = "preview",
 
     plain = chamfers(PlainTrainer, "fp32")
     ours = chamfers(Trainer, fast)
-    return {"mesh": mesh_spec, "preset": preset, "seeds": seeds, "precision": fast,
+    return {"mesh": mesh_spec, "preset": preset, "dropout": schedule.network.dropout,
+            "seeds": seeds, "precision": fast,
             "chamfer_reference_fp32": statistics.mean(plain),
             "reference_stdev": statistics.stdev(plain),
             "chamfer_trainer": statistics.mean(ours), "trainer_stdev": statistics.stdev(ours),
