@@ -54,18 +54,23 @@ def dropout_mask(y: torch.Tensor, p: float) -> torch.Tensor:
     """``1/(1-p)`` where ``y > 0`` and the draw keeps the element, else 0, in ``y``'s dtype
     and shape (the scale rounded to that dtype, as torch's own multiply would)."""
     threshold = round(p * 65536)
+    if threshold > 0xFFFF:  # p within 2**-17 of 1: no 16 bits reach it
+        return torch.zeros_like(y)
     scale = torch.tensor(1.0 / (1.0 - p), dtype=y.dtype)
     if y.device.type == "cpu" and y.dtype in (torch.float32, torch.bfloat16):
         # The seed comes from torch's generator, so manual_seed governs this draw too.
         seed = np.uint64(torch.empty((), dtype=torch.int64).random_().item())
         source = y.detach().contiguous()  # numpy() refuses a tensor autograd tracks
         mask = torch.empty_like(source)
-        values, written, top = source, mask, np.inf
+        values, written, top = source, mask, np.float32(np.inf)
         if y.dtype == torch.bfloat16:  # numba has no bf16: its bit patterns as int16
             values, written, scale = (t.view(torch.int16) for t in (source, mask, scale))
-            top = _BF16_POSITIVE_TOP
-        _mask_kernel(values.numpy().reshape(-1), seed, threshold, top, scale.item(),
-                     written.numpy().reshape(-1))
+            top = np.int16(_BF16_POSITIVE_TOP)
+        values, written = values.numpy().reshape(-1), written.numpy().reshape(-1)
+        # Scalars of the arrays' own types: mixed with Python's, numba widens every element,
+        # and the kernel ran 4-5× slower.
+        _mask_kernel(values, seed, np.uint16(threshold), top, written.dtype.type(scale.item()),
+                     written)
         return mask
     # The bounds matter: random_() without them never sets the top bit of an int64.
     bits = torch.empty((y.numel() + 3) // 4, dtype=torch.int64, device=y.device)
@@ -96,6 +101,8 @@ def _mask_kernel(y, seed, threshold, top, scale, mask):
         words = draws.view(np.uint64)
         for d in range((count + 3) // 4):
             words[d] = _splitmix64(seed + np.uint64(start // 4 + d))
+        # On the block's own slices: indexed from the whole arrays the loop did not vectorize.
+        values, kept = y[start:start + count], mask[start:start + count]
         for k in range(count):
-            v = y[start + k]
-            mask[start + k] = scale * ((v > 0) & (v <= top) & (draws[k] >= threshold))
+            v = values[k]
+            kept[k] = scale * ((v > 0) & (v <= top) & (draws[k] >= threshold))

@@ -89,3 +89,13 @@ def test_relu_dropout_off_is_relu_and_seeded_is_repeatable():
         assert torch.equal(a, relu_dropout(y.to(dtype), 0.2))
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert relu_dropout(y.bfloat16(), 0.2).dtype == torch.bfloat16
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64],
+                         ids=["kernel fp32", "kernel bf16", "torch path"])
+def test_a_rate_within_2_to_the_minus_17_of_1_drops_everything(dtype):
+    # Its threshold, 65536, is past every 16-bit draw (and would wrap to 0 as 16 bits).
+    y = torch.rand(2_000_000, dtype=dtype) + 0.5
+    assert not dropout_mask(y, 1 - 2**-18).any()
+    # Threshold 65535: one draw in 65536 is kept, about 30 of these.
+    assert 5 < dropout_mask(y, 1 - 2**-16).count_nonzero() < 80
