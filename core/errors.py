@@ -1,3 +1,6 @@
+import sys
+
+
 class UserError(Exception):
     """A problem with what the user gave us (a file, a preset, an option).
 
@@ -33,17 +36,26 @@ def no_surface(resolution: int | str) -> str:
 
 
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
+# The modules the engine imports whose package has another name.
+_PACKAGES = {"igl": "libigl", "skimage": "scikit-image"}
 READER_GONE = "the reader of the events went away (broken pipe)"
 
 
 def failure(exc: BaseException, out_of_memory: str = OUT_OF_MEMORY) -> tuple[str, str]:
-    """The kind ("user", "memory", "io" or "internal") and the one-line message of the
+    """The kind ("user", "memory", "io", "setup" or "internal") and the one-line message of the
     failure ``exc``: what the command line prints and a fit's report.json records as its
     ``error``. ``out_of_memory`` is the advice for running out of memory. (The command line
     adds to an internal error's line the log of its traceback, which it writes only then.)
     """
     if isinstance(exc, UserError):
         return "user", one_line(exc)
+    if isinstance(exc, ModuleNotFoundError) and exc.name:
+        # A Python of the user's own (the command line's, the add-on's Python for training)
+        # without one of the dependencies: no bug, and no traceback to read.
+        module = exc.name.partition(".")[0]
+        return "setup", (f"this Python ({sys.executable}) has no module {module!r}: install "
+                         f"{_PACKAGES.get(module, module)} into it (requirements.txt has the "
+                         "versions)")
     if isinstance(exc, MemoryError):
         return "memory", out_of_memory
     if isinstance(exc, BrokenPipeError):

@@ -255,6 +255,9 @@ def _reusable_report(folder: Path, key: dict) -> dict | None:
 def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, out_dir: Path, *,
                    device: str = "auto", baseline: str = "deepsdf", overwrite: bool = False,
                    log: Callable[[str], None] = print) -> dict:
+    # The plots come last: a Python without matplotlib is told so before hours of fitting.
+    import matplotlib  # noqa: F401
+
     from .cli import load_input
 
     # The user's mistakes (a mesh, OUT, the device) are reported before any folder is made.

@@ -609,3 +609,25 @@ def test_read_ply_reads_any_ply_and_says_where_a_damaged_one_fails(tmp_path):
         read_ply(cut)
     assert str(err.value) == (f"{cut}: cannot read mesh: the file seems cut short (it ends in "
                               "face 11 of 12)")
+
+
+@pytest.mark.parametrize("module, package, command", [
+    ("igl", "libigl", ["fit", "{mesh}", "--preset", "{tiny}", "--out", "{out}"]),
+    ("matplotlib", "matplotlib", ["evaluate", "builtin:sphere", "--presets", "{tiny}",
+                                  "--scale-steps", "0.3", "--out", "{out}"]),
+], ids=["fit without libigl", "evaluate without matplotlib"])
+def test_a_python_without_a_dependency_says_which_in_one_line(tmp_path, tiny_preset, module,
+                                                              package, command):
+    # Python's own way to make an import fail: the module's entry set to None.
+    mesh = write_obj(tmp_path / "torus.obj", *torus(12, 8))
+    args = [a.format(mesh=mesh, tiny=tiny_preset, out=tmp_path / "out") for a in command]
+    code = (f"import sys; sys.modules[{module!r}] = None; from core import cli; "
+            f"sys.exit(cli.main({args!r}))")
+    result = subprocess.run([sys.executable, "-c", code], env=cli_env(), cwd=ROOT,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1
+    lines = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert lines == [f"error: this Python ({sys.executable}) has no module {module!r}: install "
+                     f"{package} into it (requirements.txt has the versions)"], result.stderr
+    assert "details:" not in result.stderr
+    assert not (tmp_path / "out").exists()  # said before anything was fitted
