@@ -22,6 +22,7 @@ from typing import TypeVar
 
 import bpy
 
+from ..core.dependencies import MODULES
 from ..core.errors import UserError
 
 T = TypeVar("T")
@@ -31,16 +32,6 @@ T = TypeVar("T")
 EXTENSION_PACKAGE = __package__.rpartition(".")[0]
 EXTENSION_ROOT = Path(__file__).resolve().parent.parent
 
-# import name → distribution name in requirements.txt; the worker imports all of these.
-MODULES = {
-    "torch": "torch",
-    "scipy": "scipy",
-    "skimage": "scikit-image",
-    "trimesh": "trimesh",
-    "igl": "libigl",
-    "numba": "numba",
-    "numpy": "numpy",
-}
 # numpy comes from whichever Python runs the worker and is never installed by us: upgrading
 # or shadowing Blender's numpy breaks Blender itself.
 INSTALLABLE = tuple(dist for dist in MODULES.values() if dist != "numpy")

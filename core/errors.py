@@ -36,8 +36,6 @@ def no_surface(resolution: int | str) -> str:
 
 
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
-# The modules the engine imports whose package has another name.
-_PACKAGES = {"igl": "libigl", "skimage": "scikit-image"}
 READER_GONE = "the reader of the events went away (broken pipe)"
 
 
@@ -52,9 +50,11 @@ def failure(exc: BaseException, out_of_memory: str = OUT_OF_MEMORY) -> tuple[str
     if isinstance(exc, ModuleNotFoundError) and exc.name:
         # A Python of the user's own (the command line's, the add-on's Python for training)
         # without one of the dependencies: no bug, and no traceback to read.
+        from .dependencies import MODULES
+
         module = exc.name.partition(".")[0]
         return "setup", (f"this Python ({sys.executable}) has no module {module!r}: install "
-                         f"{_PACKAGES.get(module, module)} into it (requirements.txt has the "
+                         f"{MODULES.get(module, module)} into it (requirements.txt has the "
                          "versions)")
     if isinstance(exc, MemoryError):
         return "memory", out_of_memory
