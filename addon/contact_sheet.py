@@ -15,7 +15,10 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable, Sequence
+import sys
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +32,10 @@ from .source import evaluated_face_count, evaluated_mesh
 
 # Nothing to register: run_fit.py calls render() directly.
 CLASSES: list[type] = []
+
+# What Blender prints on stderr while Workbench renders on a machine without a display,
+# the sheet rendered all the same: a first run's only output that looked like a failure.
+_HARMLESS_NOISE = b"EGL Error (0x3009): EGL_BAD_MATCH"
 
 WIDTH = 1600  # pixels for up to MAX_COLUMNS panels; more panels get MIN_PANEL_WIDTH each
 MAX_COLUMNS = 8
@@ -140,7 +147,8 @@ def render(sources: Sequence[bpy.types.Object | str], path: str | Path,
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            bpy.ops.render.render(scene=scene.name)
+            with _without_lines(_HARMLESS_NOISE):
+                bpy.ops.render.render(scene=scene.name)
         except RuntimeError as exc:
             raise UserError(f"contact sheet: Blender could not render: "
                             f"{str(exc).strip().splitlines()[-1]}") from None
@@ -239,6 +247,38 @@ def _label(scene: bpy.types.Scene, text: str, top: Vector, view: Matrix, size: f
     # Facing the camera: the text's plane is the camera's image plane.
     label.matrix_world = Matrix.Translation(top) @ view.to_4x4()
     scene.collection.objects.link(label)
+
+
+@contextmanager
+def _without_lines(prefix: bytes) -> Iterator[None]:
+    """Pass on what this process writes to its stderr (fd 2, which Blender's C code writes
+    to) during the block, less the lines that start with ``prefix``."""
+    sys.stderr.flush()
+    try:
+        stderr = os.dup(2)
+    except OSError:  # no stderr at all: nothing to filter
+        yield
+        return
+    read, write = os.pipe()
+    os.dup2(write, 2)
+    os.close(write)
+
+    def pass_on() -> None:
+        with open(read, "rb") as lines:
+            for line in lines:
+                if not line.startswith(prefix):
+                    os.write(stderr, line)
+
+    # A daemon: should a child of the render hold the pipe open, this process still ends.
+    passer = threading.Thread(target=pass_on, daemon=True)
+    passer.start()
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(stderr, 2)  # the pipe's last writer closed: pass_on reads to its end
+        passer.join(timeout=5)
+        os.close(stderr)
 
 
 def _setup_render(scene: bpy.types.Scene, width: int, height: int,

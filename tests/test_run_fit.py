@@ -164,6 +164,8 @@ def test_demo_writes_scene_meshes_and_sheet(demo: tuple) -> None:
     assert len(stage_lines(result.stdout)) == STAGES
     for path in ("scene.blend", "meshes", "contact_sheet.png"):
         assert str(out / path) in result.stdout
+    # Blender's own harmless EGL complaints while it renders headless are not passed on.
+    assert "EGL Error (0x3009)" not in result.stderr
 
 
 def test_demo_scene_has_the_addon_objects(demo: tuple) -> None:
