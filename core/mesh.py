@@ -5,6 +5,7 @@ from __future__ import annotations
 import codecs
 import io
 import itertools
+import logging
 import os
 import re
 import warnings
@@ -220,9 +221,13 @@ def _read_by_trimesh(path: Path, suffix: str, file: BinaryIO, head: bytes, size:
     stands for it (an OBJ's text made plain), or a UserError saying why it cannot."""
     import trimesh
 
+    # A damaged file (NaN face indices, a number cut in the middle) makes numpy warn inside
+    # trimesh, and trimesh log the traceback of what it works around (normals it cannot
+    # read, under numpy 2); the checks of what it read say what is wrong, in one line.
+    trimesh_log = logging.getLogger("trimesh")  # its modules' loggers are below it
+    level = trimesh_log.level
+    trimesh_log.setLevel(logging.CRITICAL + 1)
     try:
-        # A damaged file (NaN face indices, a number cut in the middle) makes numpy warn
-        # inside trimesh; the checks of what it read say what is wrong, in one line.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -234,6 +239,8 @@ def _read_by_trimesh(path: Path, suffix: str, file: BinaryIO, head: bytes, size:
         raise UserError(where or f"{path}: cannot read mesh"
                         + (f": {damage}" if damage else f" ({_read_error(exc)[:200]})")
                         ) from None
+    finally:
+        trimesh_log.setLevel(level)
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
     # Readers find no faces in a file cut short, and stop there; trimesh reads an OBJ with a

@@ -631,3 +631,19 @@ def test_a_python_without_a_dependency_says_which_in_one_line(tmp_path, tiny_pre
                      f"{package} into it (requirements.txt has the versions)"], result.stderr
     assert "details:" not in result.stderr
     assert not (tmp_path / "out").exists()  # said before anything was fitted
+
+
+def test_a_damaged_normal_in_an_ascii_stl_is_read_without_trimesh_s_traceback(tmp_path):
+    # Normals are not read from a file (each face's comes from its corners); under numpy 2
+    # trimesh logged the traceback of its failed parse of them on stderr, a good run's.
+    facets = [((0, 0, 0), (0, 1, 0), (1, 0, 0)), ((0, 0, 0), (1, 0, 0), (0, 0, 1)),
+              ((0, 0, 0), (0, 0, 1), (0, 1, 0)), ((1, 0, 0), (0, 1, 0), (0, 0, 1))]
+    lines = ["solid tetra"]
+    for n, corners in enumerate(facets):
+        lines += [f"facet normal 0 0 {'x' if n == 2 else 1}", "outer loop",
+                  *(f"vertex {x} {y} {z}" for x, y, z in corners), "endloop", "endfacet"]
+    path = tmp_path / "tetra.stl"
+    path.write_text("\n".join([*lines, "endsolid tetra"]) + "\n")
+    result = run_cli("sample", path, "--points", "200", "--out", tmp_path / "s.npz")
+    assert result.returncode == 0
+    assert len(result.stderr.splitlines()) == 1 and "200 samples" in result.stderr, result.stderr
