@@ -647,3 +647,41 @@ def test_a_damaged_normal_in_an_ascii_stl_is_read_without_trimesh_s_traceback(tm
     result = run_cli("sample", path, "--points", "200", "--out", tmp_path / "s.npz")
     assert result.returncode == 0
     assert len(result.stderr.splitlines()) == 1 and "200 samples" in result.stderr, result.stderr
+
+
+def test_fuzz_corrupt_meshes_of_every_format_are_read_or_refused_in_one_line(tmp_path, capfd,
+                                                                            caplog):
+    # In this process, many corruptions of each format: each file is a mesh or one line
+    # saying why not, and nothing else is printed (trimesh's log, which pytest catches
+    # before it would reach stderr, numpy's warnings).
+    import trimesh
+
+    vertices, faces = torus(12, 8)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    exported = {kind: mesh.export(file_type=kind) for kind in ("stl_ascii", "stl", "off", "glb")}
+    bases = {name: data.encode() if isinstance(data, str) else data for name, data in (
+        ("ascii.stl", exported["stl_ascii"]), ("binary.stl", exported["stl"]),
+        ("off", exported["off"]), ("glb", exported["glb"]),
+        ("ascii.ply", trimesh.exchange.ply.export_ply(mesh, encoding="ascii")),
+        ("binary.ply", trimesh.exchange.ply.export_ply(mesh)),
+        ("obj", write_obj(tmp_path / "t.obj", vertices, faces).read_bytes()))}
+    text = {"ascii.stl", "off", "ascii.ply", "obj"}
+    rng = random.Random(20261214)
+    outcomes = {"read": 0, "refused": 0}
+    for n in range(700):
+        kind = sorted(bases)[n % len(bases)]
+        path = tmp_path / f"fuzz{n}.{kind.rpartition('.')[2]}"
+        path.write_bytes(corrupt(rng, bases[kind], text=kind in text))
+        try:
+            read = load_mesh(path)
+        except UserError as refusal:
+            assert "\n" not in str(refusal) and str(refusal).startswith(str(path)), refusal
+            outcomes["refused"] += 1
+            continue
+        assert np.isfinite(read.vertices).all() and len(read.faces)
+        assert read.faces.min() >= 0 and read.faces.max() < len(read.vertices)
+        outcomes["read"] += 1
+    assert min(outcomes.values()) > 20, outcomes  # both kinds of outcome, many times
+    printed = capfd.readouterr()
+    assert printed.out == printed.err == "", printed.err[-2000:]
+    assert not caplog.records, caplog.text[-2000:]
