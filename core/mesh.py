@@ -199,10 +199,7 @@ def _plain_faces(text: bytes) -> bool:
     """Whether the face statements of OBJ text without trailing comments (and its negative
     indices made absolute) hold only digits, slashes and blanks after their keyword. One
     vectorised pass, as every OBJ of triangles is asked."""
-    chars = np.frombuffer(text + b"\n", dtype=np.uint8)
-    ends = np.flatnonzero(chars == _NEWLINE)
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    face = (chars[starts] == ord("f")) & _blanks(chars[np.minimum(starts + 1, ends)])
+    chars, starts, ends, _, face = _obj_lines(text)
     body = np.repeat(face, ends - starts + 1)
     body[starts[face]] = False  # the keyword
     corners = chars[body]
@@ -603,11 +600,7 @@ def _obj_polygons(text: bytes, name: str) -> tuple[np.ndarray, np.ndarray, np.nd
     Vectorised over the bytes, without a Python step per line: a file of a million quads
     is read in less time than trimesh takes.
     """
-    chars = np.frombuffer(text + b"\n", dtype=np.uint8)
-    ends = np.flatnonzero(chars == _NEWLINE)
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    first, spaced = chars[starts], _blanks(chars[np.minimum(starts + 1, ends)])
-    vertex, face = (first == ord("v")) & spaced, (first == ord("f")) & spaced
+    chars, starts, ends, vertex, face = _obj_lines(text)
     if not face.any():
         return None
     values = chars.copy()
@@ -651,6 +644,16 @@ def _obj_polygons(text: bytes, name: str) -> tuple[np.ndarray, np.ndarray, np.nd
     lengths = np.diff(np.searchsorted(begins, np.flatnonzero(references == _NEWLINE)),
                       prepend=0)
     return points, index - 1, lengths
+
+
+def _obj_lines(text: bytes) -> tuple[np.ndarray, ...]:
+    """OBJ text (its lines not indented) as bytes ending in a newline, where each line starts
+    and ends (at its newline), and which lines are vertex and which face statements."""
+    chars = np.frombuffer(text + b"\n", dtype=np.uint8)
+    ends = np.flatnonzero(chars == _NEWLINE)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    first, spaced = chars[starts], _blanks(chars[np.minimum(starts + 1, ends)])
+    return chars, starts, ends, (first == ord("v")) & spaced, (first == ord("f")) & spaced
 
 
 def _obj_positions(values: np.ndarray) -> np.ndarray | None:
