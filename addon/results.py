@@ -548,7 +548,7 @@ class FitRun:
         self.key = source_key(source)
         self.uid = source.session_uid
         self.ref = (source.name, library_of(source))  # (name, library), as results are marked
-        self.scene_name = scene.name
+        self.scene_uid = scene.session_uid  # not its name: the user may rename it meanwhile
         self.layout = layout
         # The transform the mesh was taken with (now): every object of this fit is placed by
         # it, however the source moves meanwhile (or its animation, as the frame changes),
@@ -757,10 +757,16 @@ class FitRun:
             else:
                 self._show_end()
 
+    def _scene(self) -> bpy.types.Scene:
+        """The scene Fit was pressed in, also after a rename (another may take its old name);
+        the current scene once it is deleted."""
+        return next((s for s in bpy.data.scenes if s.session_uid == self.scene_uid),
+                    bpy.context.scene)
+
     def _record(self, delivered: tuple[int, ...] | None) -> list[int]:
         """This run's entry of the scene's DELIVERED_KEY before ``delivered`` is added to it;
         None removes it (the fit is over: a saved file does not keep it)."""
-        scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
+        scene = self._scene()
         record = scene.get(DELIVERED_KEY)
         before = list(record.get(self.run_id, ())) if record is not None else []
         if scene.library is not None:  # linked: not written from here
@@ -828,7 +834,7 @@ class FitRun:
             collection[NAME_KEY] = collection.name
         # Also one found by name alone (an earlier version's): it gets the pointer.
         _mark(collection, *self.ref, source)
-        scene = bpy.data.scenes.get(self.scene_name) or bpy.context.scene
+        scene = self._scene()
         if (collection != scene.collection
                 and collection not in scene.collection.children_recursive):
             scene.collection.children.link(collection)

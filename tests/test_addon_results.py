@@ -168,6 +168,30 @@ def test_results_follow_a_source_renamed_mid_fit(addon, blank_scene, tmp_path):
     refit.close("", cancelled=True)
 
 
+def test_results_stay_in_the_fits_scene_when_another_takes_its_name_mid_fit(
+        addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    scene = bpy.context.scene
+    source = monkey("Bunny")
+    run = results.FitRun(source, scene, "OVERLAY")
+    feed(run, ply, 1)
+    old_name = scene.name
+    scene.name = "Renamed"  # while it trains; a new scene takes the old name
+    other = bpy.data.scenes.new(old_name)
+    assert other.name == old_name
+    try:
+        feed(run, ply, 2, final=True)
+        run.close("", cancelled=False)
+        placed = {o.name for o in scene.objects if results.is_result(o)}
+        assert placed == {"Bunny · stage 1", "Bunny · stage 2", "Bunny · final"}
+        assert not [o for o in other.objects if results.is_result(o)]
+        assert results.DELIVERED_KEY not in other
+    finally:
+        bpy.data.scenes.remove(other)
+        scene.name = old_name
+
+
 def test_a_long_named_sources_second_final_keeps_its_suffix(addon, blank_scene):
     name = addon.addon.results.stage_object_name("é" * 200, None)  # cut to fit
     first, second = (bpy.data.objects.new(name, None) for _ in range(2))
