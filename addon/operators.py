@@ -541,6 +541,13 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
     def on_exit(job: jobs.Job) -> None:
         clear_temporaries(log_path.parent, writes)
         error = run.error or job.error  # the panel's (run.close's) one line
+        if not (error or job.cancelled or run.ended()):
+            # Exit status 0 without an end: a Python for training that is not the engine
+            # (a wrapper script that lost its arguments, say) must not pass for a success.
+            error = (f"{job.label} ended (exit status {job.process.returncode}) without "
+                     f"reporting a result; its log: {log_path}")
+            if isinstance(run, results.FitRun):
+                run.job_folder = None  # kept, with the log it names
         if ("report.json" in writes
                 and _file_stamp(log_path.parent / "report.json") != earlier_report):
             # A worker that ended without recording it (it died, or ignored a cancel until

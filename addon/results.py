@@ -659,6 +659,10 @@ class FitRun:
         if not self.absent:
             self._add_object(stage, ply, info, extra)
 
+    def ended(self) -> bool:
+        """Whether the worker said how the fit ended (finished, or cancelled by a signal)."""
+        return self.finished or self.cancelled
+
     def close(self, error: str, cancelled: bool) -> None:
         """The worker has exited: leave a one-line outcome in the progress entry, make what
         the fit did one undo step, and remove its own job folder if nothing came of it.
@@ -671,15 +675,16 @@ class FitRun:
         _runs.pop(self.key, None)
         _ended[self.key] = self
         self._record(None)
+        self.failure = self.error or error
         if cancelled or self.cancelled:
             self.outcome = Outcome.CANCELLED
-        elif self.error or error:
+        elif self.failure or not self.finished:
             self.outcome = Outcome.FAILED
+            self.failure = self.failure or "the worker ended without reporting a result"
         elif self.warning:
             self.outcome = Outcome.NO_SURFACE
         else:
-            self.outcome = Outcome.FINISHED if self.finished else Outcome.STOPPED
-        self.failure = self.error or error
+            self.outcome = Outcome.FINISHED
         if redo_available() and (self.changed or self.imported):
             _unstepped[self.key] = self
         elif self.changed and not self.absent:
@@ -930,7 +935,6 @@ class Outcome(enum.Enum):
     NO_SURFACE = "Finished without a final surface"
     CANCELLED = "Cancelled"
     FAILED = "Failed"
-    STOPPED = "Stopped"  # the worker exited without saying how
 
 
 def ended_run(key: str) -> FitRun | ExtractRun | None:
@@ -1315,6 +1319,10 @@ class ExtractRun:
         event = parse_event(line)
         if event is not None and event["event"] == "error":
             self.error = event.get("message", "unknown error")
+
+    def ended(self) -> bool:
+        """Whether the worker wrote its mesh (its only way of saying it finished)."""
+        return self.out.is_file()
 
     def close(self, error: str, cancelled: bool) -> None:
         _runs.pop(self.key, None)

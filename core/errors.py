@@ -13,6 +13,11 @@ class Cancelled(Exception):
     """The user asked to stop; raised between training steps."""
 
 
+class Diverged(Exception):
+    """Training's loss stopped being a number (NaN or infinite): the weights are lost, so the
+    fit fails, saying what to change, rather than going on to a field with no surface."""
+
+
 def is_stop(exc: BaseException) -> bool:
     """Whether ``exc`` is the user stopping: a cancel, Ctrl+C, or Ctrl+C that arrived inside
     a numba kernel, which re-raises it as the direct cause of a SystemError."""
@@ -40,13 +45,15 @@ READER_GONE = "the reader of the events went away (broken pipe)"
 
 
 def failure(exc: BaseException, out_of_memory: str = OUT_OF_MEMORY) -> tuple[str, str]:
-    """The kind ("user", "memory", "io", "setup" or "internal") and the one-line message of the
+    """The kind ("user", "training", "memory", "io", "setup" or "internal") and the one-line message of the
     failure ``exc``: what the command line prints and a fit's report.json records as its
     ``error``. ``out_of_memory`` is the advice for running out of memory. (The command line
     adds to an internal error's line the log of its traceback, which it writes only then.)
     """
     if isinstance(exc, UserError):
         return "user", one_line(exc)
+    if isinstance(exc, Diverged):
+        return "training", one_line(exc)
     if isinstance(exc, ModuleNotFoundError) and exc.name:
         # A Python of the user's own (the command line's, the add-on's Python for training)
         # without one of the dependencies: no bug, and no traceback to read.

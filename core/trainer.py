@@ -7,13 +7,14 @@ with :meth:`Trainer.field` (the pipeline extracts a mesh there).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 
 import torch
 
 from .device import autocast, keep_freed_memory, resolve_device, resolve_precision
-from .errors import Cancelled
+from .errors import Cancelled, Diverged
 from .loss import curriculum_loss
 from .network import SDFNetwork, sdf_field
 from .samples import SampleSet
@@ -99,9 +100,14 @@ class Trainer:
                 if last or step == 0 or now - last_report >= PROGRESS_INTERVAL_S:
                     last_report = now
                     elapsed = now - started
+                    # Checked where the loss is read anyway: no extra sync on a GPU. Once
+                    # NaN, the weights stay NaN, so a later check still catches it.
+                    loss_now = float(losses[step])
+                    if not math.isfinite(loss_now):
+                        raise self._diverged(k, losses[:step + 1])
                     yield {"event": "progress", "stage": k, "step": step + 1,
                            "steps": stage.steps, "done_steps": self.done_steps,
-                           "total_steps": total, "loss": float(losses[step]),
+                           "total_steps": total, "loss": loss_now,
                            "points_per_second": t.batch * (step + 1) / (now - stage_start),
                            "eta_seconds": elapsed / self.done_steps * (total - self.done_steps)}
             seconds = time.perf_counter() - stage_start
@@ -110,6 +116,16 @@ class Trainer:
             yield {"event": "stage_trained", "stage": k, "loss": float(tail.mean()),
                    "losses": history.tolist(), "train_seconds": seconds,
                    "points_per_second": t.batch * stage.steps / seconds}
+
+    def _diverged(self, stage: int, losses: torch.Tensor) -> Diverged:
+        """The failure of a stage whose ``losses`` (so far) end in one that is not finite."""
+        bad = torch.nonzero(~torch.isfinite(losses.float())).squeeze(1)
+        first = int(bad[0])
+        lr = self.schedule.training.lr
+        return Diverged(
+            f"training diverged: the loss became {float(losses[first])} at step {first + 1} "
+            f"of stage {stage}, so the network's weights are lost; lower the learning rate "
+            f"(training.lr is {lr:g}; the presets use 5e-4)")
 
     def field(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """The current network as an SDF of points in the normalised frame."""

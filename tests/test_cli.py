@@ -212,6 +212,25 @@ def test_sample_writes_npz(tmp_path):
     assert data["center"].shape == (3,) and float(data["scale"]) > 0
 
 
+def test_a_fit_whose_loss_stops_being_a_number_fails_saying_what_to_lower(tmp_path):
+    out = tmp_path / "fit"
+    result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", out, "--device", "cpu",
+                     "--set", "training.lr=1e30")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    line = result.stderr.strip().splitlines()[-1]  # after the sampling line
+    assert line.startswith("error: training diverged: the loss became nan at step ")
+    assert line.endswith("lower the learning rate (training.lr is 1e+30; the presets use 5e-4)")
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "failed" and report["error"] == line.removeprefix("error: ")
+    assert not (out / "model.pt").exists() and not (out / "final.ply").exists()
+    events = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", tmp_path / "ev",
+                     "--device", "cpu", "--set", "training.lr=1e30", "--events")
+    assert events.returncode == 1
+    last = json.loads(events.stdout.splitlines()[-1])
+    assert last["event"] == "error" and last["kind"] == "training"
+    assert "curriculum-sdf-error-" not in result.stderr + events.stderr  # no traceback log
+
+
 def test_cancel_through_stdin(tmp_path):
     out = tmp_path / "fit"
     result = run_cli("fit", "builtin:sphere", "--preset", "preview", "--out", out, "--events",

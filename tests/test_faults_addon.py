@@ -227,6 +227,32 @@ def test_worker_out_of_memory_or_disk_is_one_line(addon, suzanne, tmp_path, limi
     assert_nothing_left(out)
 
 
+def test_a_worker_that_exits_0_without_an_end_is_a_failure_naming_its_log(
+        addon, suzanne, tiny_preset, tmp_path):
+    # Passes the check of the Python (a real one answers it) but runs no fit: a wrapper
+    # script that lost its arguments, say.
+    wrapper = tmp_path / "python-without-the-engine"
+    wrapper.write_text(
+        f"#!{sys.executable}\n"
+        "import os, sys\n"
+        "if sys.argv[1:3] == ['-m', 'core']:\n"
+        "    sys.exit(0)\n"
+        f"os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])\n")
+    wrapper.chmod(0o755)
+    try:
+        set_training_python(addon, str(wrapper))
+        before = job_folders(addon)
+        with pytest.raises(RuntimeError, match="ended .exit status 0. without reporting a "
+                                               "result; its log: .*worker.log"):
+            bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU")
+    finally:
+        set_training_python(addon, "")
+    assert progress("Suzanne").status == "Failed"
+    assert not [o for o in bpy.data.objects if o.get("curriculum_sdf_source")]
+    kept = job_folders(addon) - before  # with the log the error names
+    assert len(kept) == 1 and (kept.pop() / "worker.log").is_file()
+
+
 def test_undo_mid_fit_keeps_imported_stages(addon, suzanne, tiny_preset, tmp_path):
     bpy.ops.ed.undo_push(message="before the fit")
     job = start(addon, suzanne, tiny_preset, tmp_path / "job")
