@@ -46,9 +46,10 @@ READER_GONE = "the reader of the events went away (broken pipe)"
 
 def failure(exc: BaseException, out_of_memory: str = OUT_OF_MEMORY) -> tuple[str, str]:
     """The kind ("user", "training", "memory", "io", "setup" or "internal") and the one-line
-    message of the failure ``exc``: what the command line prints and a fit's report.json records as its
-    ``error``. ``out_of_memory`` is the advice for running out of memory. (The command line
-    adds to an internal error's line the log of its traceback, which it writes only then.)
+    message of the failure ``exc``: what the command line prints and a fit's report.json
+    records as its ``error``. ``out_of_memory`` is the advice for running out of memory. (The
+    command line adds to an internal error's line the log of its traceback, which it writes
+    only then.)
     """
     if isinstance(exc, UserError):
         return "user", one_line(exc)
