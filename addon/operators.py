@@ -83,7 +83,10 @@ def output_folder(output_dir: str, option: str = OUTPUT_FOLDER) -> Path | None:
 
     The worker runs in the extension's folder, so a relative path would mean another place
     there: "//" is the .blend's folder, anything else relative is the working folder's.
+    Spaces around it are dropped, as around the Python for training: a pasted " /x" is
+    /x, not a folder " " in the working folder.
     """
+    output_dir = output_dir.strip()
     if not output_dir:
         return None
     deps.check_blend_relative(option, output_dir, "folder")
@@ -99,7 +102,7 @@ def fit_folder(context: bpy.types.Context, source: bpy.types.Object, output_dir:
     One Fits Folder serves every object, and a refit of one finds its own earlier fit
     there, which check_output_folder lets it replace.
     """
-    if output_dir:
+    if output_dir.strip():
         return output_folder(output_dir), OUTPUT_FOLDER
     fits = output_folder(context.scene.curriculum_sdf.fits_folder, FITS_FOLDER)
     if fits is None:

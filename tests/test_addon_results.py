@@ -368,6 +368,20 @@ def test_output_folders_are_checked_up_front_and_made_absolute(addon, blank_scen
                                output_dir="rel_out")
     assert plan.folder == tmp_path / "rel_out" and not plan.folder.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "job", "own"]
+    # Pasted with spaces around it: the folder named, not one called " " in the working one.
+    plan = operators.check_fit(bpy.context, bpy.context.active_object, preset=preset,
+                               output_dir=f" {job}\t ")
+    assert plan.folder == job
+    bpy.context.scene.curriculum_sdf.fits_folder = f"  {tmp_path / 'fits'} "
+    try:
+        plan = operators.check_fit(bpy.context, bpy.context.active_object, preset=preset)
+        assert plan.folder == tmp_path / "fits" / "Out"
+        bpy.context.scene.curriculum_sdf.fits_folder = "   "  # blank: no Fits Folder
+        plan = operators.check_fit(bpy.context, bpy.context.active_object, preset=preset)
+        assert plan.folder is None
+    finally:
+        bpy.context.scene.curriculum_sdf.fits_folder = ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "job", "own"]
 
 
 def fit_error(**kwargs) -> str:
