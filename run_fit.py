@@ -326,7 +326,14 @@ class Outputs:
         if outputs.render is not None and outputs.render.suffix.lower() != ".png":
             # The sheet is always PNG: a .jpg name would hold PNG data.
             raise ScriptError(f"--render {outputs.render}: the file name must end in .png")
+        named = {"--save": "the scene (--save)" if args.save else "--out's scene.blend",
+                 "--render": ("the contact sheet (--render)" if args.render
+                              else "--out's contact_sheet.png")}
         for file, option in outputs.files:
+            for folder, folder_option in outputs.folders:
+                if file == folder:  # found only after the fit, when the file cannot be saved
+                    raise ScriptError(f"{folder_option} {folder}: is also the path of "
+                                      f"{named[option]}; give each output a path of its own")
             if file.is_dir():
                 raise ScriptError(f"{option} {file}: is a folder")
         return outputs

@@ -426,6 +426,16 @@ ERRORS = {
     "excluded collection": (["{blend}", "--object", "Blob", "--object", "InExcluded",
                              "--out", "{dir}/refused/excluded"], True,
                             "error: --object InExcluded: not in view layer", 2),
+    # Two outputs on one path: found up front, not by a save that fails after the fit.
+    "save is the export folder": (["--demo", "--save", "{dir}/refused/s.blend", "--export-dir",
+                                   "{dir}/refused/s.blend"], False,
+                                  "error: --export-dir {dir}/refused/s.blend: is also the path "
+                                  "of the scene (--save); give each output a path of its own",
+                                  2),
+    "out's scene is the export folder": (["--demo", "--out", "{dir}/refused/o", "--export-dir",
+                                          "{dir}/refused/o/scene.blend"], False,
+                                         "error: --export-dir {dir}/refused/o/scene.blend: is "
+                                         "also the path of --out's scene.blend", 2),
     "render not png": (["--demo", "--render", "{dir}/refused/sheet.jpg"], False,
                        "error: --render {dir}/refused/sheet.jpg: the file name must end in "
                        ".png", 2),
