@@ -134,11 +134,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             write_json(out_dir / "report.json", report)
             reported = True
 
+            first_loss = None  # of the untrained network: what training should bring down
             for event in trainer.run(cancel):
                 if event["event"] != "stage_trained":
                     yield event
                     continue
                 k = event["stage"]
+                if first_loss is None:
+                    first_loss = event["losses"][0]
                 stage = schedule.stages[k - 1]
                 row = {"index": k, "steps": stage.steps, "layers": stage.layers,
                        "fade_in": stage.fade_in, "epsilon": stage.epsilon, "lambda": stage.lam,
@@ -164,6 +167,10 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        "no_surface": row["mesh"] is None,
                        **row, "mesh": _abs(out_dir, row["mesh"])}
 
+            rose = _loss_rose_warning(first_loss, report["stages"][-1]["loss"],
+                                      schedule.training.lr)
+            if rose:
+                yield {"event": "warning", "message": rose}
             final, surface = _extract(trainer, final_res, reference, FINAL_MESH, seed)
             if final["open_at_grid_bounds"]:
                 yield {"event": "warning", "message": open_at_bounds_warning(scale_option)}
@@ -238,6 +245,20 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
         return set()  # no report, or not ours: nothing here is known to be a fit's
     # A name is trusted only in the shape a fit gives it: a report cannot point elsewhere.
     return {name for name in names if isinstance(name, str) and is_fit_output(name, FIT_MESHES)}
+
+
+def _loss_rose_warning(first: float, last: float, lr: float) -> str | None:
+    """A warning when training ended with a loss no lower than its first step's.
+
+    A fit that learns anything ends several times below its first loss (a quarter of it
+    after the tests' 300 steps); one that ends above it has been pushed off the shape, as a
+    learning rate far too high does, and its field is no use whatever it meshes to.
+    """
+    if last < first:
+        return None
+    return (f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the "
+            "end), so the field has not learned the shape; a learning rate too high does "
+            f"this (training.lr is {lr:g}; the presets use 5e-4)")
 
 
 def _downsample(values: list[float], n: int) -> list[float]:
