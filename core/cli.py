@@ -44,18 +44,25 @@ EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a tool killed by a closed pipe rep
 OUT_OF_MEMORY_SAMPLE = "out of memory: try fewer --points"
 
 
-def load_input(spec: str) -> Mesh:
-    """A mesh file or ``builtin:NAME``."""
+def load_input(spec: str, name: str | None = None) -> Mesh:
+    """A mesh file or ``builtin:NAME``; ``name``: what a refusal of its content calls it."""
     from .mesh import load_mesh
     from .shapes import builtin_mesh, is_builtin
 
-    return builtin_mesh(spec) if is_builtin(spec) else load_mesh(spec)
+    return builtin_mesh(spec) if is_builtin(spec) else load_mesh(spec, name)
+
+
+# Of a default folder's name: room for _new_folder's "-N" under the usual 255-byte limit.
+DEFAULT_OUT_BYTES = 245
 
 
 def _default_out(spec: str) -> Path:
     """Where a fit of ``spec`` without --out goes: this, or the first free ``-N`` of it."""
     stem = spec.removeprefix("builtin:") if spec.startswith("builtin:") else Path(spec).stem
-    return Path("out") / f"fit-{stem}"
+    name = f"fit-{stem}"
+    while len(os.fsencode(name)) > DEFAULT_OUT_BYTES:  # by characters: none is cut in two
+        name = name[:-1]
+    return Path("out") / name
 
 
 @contextlib.contextmanager
@@ -184,13 +191,14 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         # Compared as files, not as path strings: a linked --out, or a disk that ignores case
         # (FINAL.PLY), leads to the same file all the same. A linked input is checked where
         # it points too: the fit's final.ply replaces the file the link names.
-        for named in {source, source.resolve()}:
+        # realpath, not resolve: it raises for a link that loops, which load_input names.
+        for named in {source, Path(os.path.realpath(source))}:
             if (named.is_file() and out_dir.is_dir()
                     and os.path.samefile(named.parent, out_dir)
                     and is_fit_output(named.name.lower())):
                 raise UserError(f"{source}: is the input mesh, and the fit writes a file of "
                                 "that name in --out; choose another --out")
-        mesh = load_input(args.mesh)
+        mesh = load_input(args.mesh, args.mesh_name)
 
         from .device import emulated_bf16_warning, resolve_device
         from .pipeline import run_fit  # which checks the device before it makes the folder
@@ -420,9 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--stage-resolution", type=int, help="per-stage mesh resolution")
     fit.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
     fit.add_argument("--events", action="store_true", help="JSON lines on stdout, nothing else")
-    fit.add_argument("--mesh-name", help="what errors call the mesh (default: its path; the "
-                                         "add-on gives its object's name; one that starts "
-                                         "with - as --mesh-name=-NAME)")
+    fit.add_argument("--mesh-name", help="what refusals of the mesh's content call it "
+                                         "(default: its path; the add-on gives its object's "
+                                         "name; one that starts with - as --mesh-name=-NAME)")
     fit.add_argument("--scale-steps-name", default="--scale-steps", metavar="NAME",
                      help="what warnings call --scale-steps when they advise it (the add-on "
                           "gives its Steps ×)")

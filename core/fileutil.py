@@ -557,8 +557,21 @@ def check_input_file(path: str | os.PathLike, what: str = "") -> Path:
         # Reading a named pipe would wait for a writer, a device never end.
         kind = _special_kind(path)
         raise UserError(f"{label}: is {kind}, not a regular file" if kind else
-                        f"{label}: no such file")
+                        f"{label}: {_missing(path)}")
     return path
+
+
+def _missing(path: Path) -> str:
+    """Why ``path``, which is no file or folder, cannot be read: a link that leads nowhere
+    is said to be one (its name exists, so "no such file" would puzzle)."""
+    if not path.is_symlink():
+        return "no such file"
+    try:
+        path.stat()
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "is a link that loops (it leads back to itself through links)"
+    return f"is a broken link (to {os.readlink(path)}, which does not exist)"
 
 
 def _special_kind(path: Path) -> str | None:

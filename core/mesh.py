@@ -96,8 +96,13 @@ class Mesh:
         return self.vertices[self.faces]
 
 
-def load_mesh(path: str | os.PathLike) -> Mesh:
-    """Read OBJ, PLY, STL, OFF or glTF/GLB (scenes are merged with their transforms)."""
+def load_mesh(path: str | os.PathLike, name: str | None = None) -> Mesh:
+    """Read OBJ, PLY, STL, OFF or glTF/GLB (scenes are merged with their transforms).
+
+    ``name`` is what a refusal of the mesh's content (no faces, flat, NaN) calls it: the
+    object it came from, say, where the file is a copy made for the fit. What is wrong with
+    the file itself is told with its path.
+    """
     path = check_input_file(path)
     suffix = path.suffix.lower()
     if suffix not in READABLE_SUFFIXES:
@@ -111,7 +116,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise UserError(f"{path}: cannot read mesh ({exc.strerror or exc})") from None
     with file:
         vertices, faces = _read_mesh(path, suffix, file)
-    mesh = check_mesh(vertices, faces, str(path))
+    mesh = check_mesh(vertices, faces, name or str(path))
     merged = _merge_equal_vertices(mesh.vertices)  # both repairs need it, and it is a sort
     return facing_out(consistent_winding(mesh, merged), merged)
 

@@ -250,7 +250,8 @@ def load_preset(name_or_path: str | os.PathLike,
     """Load a built-in or user preset by name, or any TOML file by path."""
     path = resolve_preset_path(name_or_path, user_dir)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        # utf-8-sig: a byte-order mark (Windows Notepad writes one) is no TOML, nor an error.
+        data = tomllib.loads(path.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read preset ({exc})") from None
     except tomllib.TOMLDecodeError as exc:

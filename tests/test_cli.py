@@ -245,6 +245,22 @@ def test_a_fit_whose_loss_rose_says_so_and_one_that_learned_does_not(tmp_path, f
     assert not [e for e in events if e["event"] == "warning"]
 
 
+def test_links_that_lead_nowhere_are_named_as_links(tmp_path):
+    (tmp_path / "a.obj").symlink_to("b.obj")
+    (tmp_path / "b.obj").symlink_to("a.obj")
+    (tmp_path / "gone.obj").symlink_to("nothing.obj")
+    loop = f"error: {tmp_path}/a.obj: is a link that loops"
+    broken = f"error: {tmp_path}/gone.obj: is a broken link (to nothing.obj, which does not"
+    for args, expected in [
+        (["fit", tmp_path / "a.obj", "--out", tmp_path / "out"], loop),
+        (["fit", tmp_path / "a.obj"], loop),  # its default out/ folder is never made
+        (["sample", tmp_path / "a.obj", "--out", tmp_path / "s.npz"], loop),
+        (["fit", tmp_path / "gone.obj", "--out", tmp_path / "out"], broken),
+    ]:
+        assert one_line_error(run_cli(*args, cwd=tmp_path)).startswith(expected), args
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.obj", "b.obj", "gone.obj"]
+
+
 def test_cancel_through_stdin(tmp_path):
     out = tmp_path / "fit"
     result = run_cli("fit", "builtin:sphere", "--preset", "preview", "--out", out, "--events",
@@ -540,6 +556,17 @@ def test_a_mesh_name_that_starts_with_a_dash(tmp_path, capsys):
     assert cli.main(["fit", str(mesh), "--mesh-name=-dash", "--preset", str(TINY),
                      "--out", str(tmp_path / "out"), "--device", "cpu"]) == 2
     assert capsys.readouterr().err.startswith("error: -dash: the mesh encloses no volume")
+    # Every refusal of the mesh's content, read or sampled; the file's own faults keep its
+    # path, where the file is what to look at.
+    flat = write(tmp_path / "flat.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    points = write(tmp_path / "points.obj", "v 0 0 0\nv 1 0 0\n")
+    damaged = write(tmp_path / "damaged.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3K\n")
+    for path, said in [(flat, "error: -dash: the mesh is flat"),
+                       (points, "error: -dash: the mesh has no faces"),
+                       (damaged, f"error: {damaged}: cannot read mesh")]:
+        assert cli.main(["fit", str(path), "--mesh-name=-dash", "--preset", str(TINY),
+                         "--out", str(tmp_path / "out"), "--device", "cpu"]) == 2
+        assert capsys.readouterr().err.startswith(said), path
     # A mesh file's own name after --.
     assert cli.main(["fit", "--preset", str(TINY), "--out", str(tmp_path / "out"), "--",
                      "-missing.obj"]) == 2

@@ -132,3 +132,17 @@ def test_scale_steps_help_says_its_default(command, capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert ("--scale-steps SCALE_STEPS multiply every stage's steps (keeps the schedule's "
             "shape; default: 1)") in text
+
+
+def test_a_long_file_name_leaves_room_for_a_second_default_folder(tmp_path):
+    stem = "é" * 125  # 250 bytes: out/fit-<stem>-2 would be past 255
+    (tmp_path / f"{stem}.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n",
+        encoding="utf-8")
+    for _ in range(2):
+        result = run_cli("fit", f"{stem}.obj", "--preset", TINY, "--device", "cpu",
+                         cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+    folders = sorted(p.name for p in (tmp_path / "out").iterdir())
+    short = "fit-" + "é" * 120  # 244 bytes
+    assert folders == [short, f"{short}-2"]

@@ -203,3 +203,14 @@ def test_the_panel_warns_of_a_stage_adding_two_layers(addon, blank_scene):
                    for t in draw_panel(addon))
     finally:
         path.unlink()
+
+
+def test_a_preset_saved_with_a_byte_order_mark_loads(tmp_path, monkeypatch):
+    # Windows Notepad starts UTF-8 files with one; it is no part of the TOML.
+    path = tmp_path / "notepad.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + 'description = "é"\n'.encode() + STAGES.encode())
+    schedule = load_preset(path)
+    assert [s.layers for s in schedule.stages] == [5, 7]
+    monkeypatch.setenv("CURRICULUM_SDF_USER_PRESETS", str(tmp_path))
+    [listed] = [p for p in list_presets() if p["name"] == "notepad"]
+    assert listed["valid"] and listed["description"] == "é"
