@@ -13,7 +13,9 @@ changes, so parts thinner than a coarse cell are kept. A new point whose nearby 
 all have one sign, one of them |f| > L * its distance, is not evaluated: it has that sign and
 a bound on |f|. Marching cubes reads exact values only at the two ends of an edge whose sign
 changes, and at every corner of the rare ambiguous cells; those get evaluated last, and all
-other corners keep their bounds.
+other corners keep their bounds. Last, the surface is followed out of the cells found into
+any pruned cell it runs into, so a field steeper than L (fitted to an open sheet, say) gets
+no holes where its surface was found.
 """
 
 from __future__ import annotations
@@ -103,6 +105,7 @@ def extract_surface(sdf: SDF, resolution: int, *, device: torch.device | str,
         if len(level.base) == 0:
             return None
         level.make_exact(sdf, grid, grid_size, batch_points, _read_by_marching(level.values))
+        level = _closed(level, sdf, grid, grid_size, batch_points)
     return _march_cells(level, grid)
 
 
@@ -241,6 +244,61 @@ class _Cells:
             self.exact[todo] = True
 
 
+def _closed(cells: _Cells, sdf: SDF, grid: _Grid, grid_size: int, batch_points: int
+            ) -> _Cells:
+    """The final ``cells`` and every cell the surface runs into from them.
+
+    Marching cubes' surface leaves a cell only through a face whose corners differ in sign,
+    and enters the cell beyond it there. Where that cell was pruned, the field is steeper
+    than the Lipschitz margin allows (a network fitted to an open sheet, say) and the mesh
+    would have a hole: the cell is added, its corners evaluated, until no surface runs out
+    of the cells but at the grid's bounds. A surface connected to one that was found is so
+    meshed as a dense grid meshes it, whatever the field's slope. For fields within the
+    margin nothing is added.
+    """
+    while True:
+        missing = _entered(cells, grid)
+        if len(missing) == 0:
+            return cells
+        corner = missing[:, None] + _OFFSETS.to(missing.device)
+        unique, inverse = torch.unique(_flat(corner.reshape(-1, 3), grid_size),
+                                       return_inverse=True)
+        found = _evaluate(sdf, grid.points(_unflat(unique, grid_size)), batch_points)
+        # The cells there already hold their own copies of the shared corners: the same
+        # exact values, so that marching cubes reads one value per point.
+        flat = _flat((cells.base[:, None] + _OFFSETS.to(cells.base.device))
+                     .view(-1, 2, 2, 2, 3), grid_size)
+        at = torch.searchsorted(unique, flat).clamp(max=len(unique) - 1)
+        shared = unique[at] == flat
+        cells.values[shared] = found[at[shared]]
+        cells.exact |= shared
+        cells = _Cells(torch.cat([cells.base, missing]),
+                       torch.cat([cells.values, found[inverse].view(-1, 2, 2, 2)]),
+                       torch.cat([cells.exact, torch.ones(len(missing), 2, 2, 2,
+                                                          dtype=torch.bool,
+                                                          device=missing.device)]), 1)
+        cells.make_exact(sdf, grid, grid_size, batch_points, _read_by_marching(cells.values))
+
+
+def _entered(cells: _Cells, grid: _Grid) -> torch.Tensor:
+    """The cells (bases (M, 3)) not among ``cells`` that a face of one of them with corners
+    of both signs opens onto, inside the grid."""
+    positive = cells.values.reshape(-1, 8) > 0
+    entered = []
+    for axis in range(3):
+        for side in (0, 1):
+            # The face's corners: those whose bit for this axis (4, 2, 1) equals ``side``.
+            face = positive[:, [c for c in range(8) if (c >> (2 - axis) & 1) == side]]
+            mixed = face.any(1) & ~face.all(1)
+            beyond = cells.base[mixed]
+            beyond[:, axis] += 1 if side else -1
+            inside = ((beyond >= 0) & (beyond < grid.resolution - 1)).all(1)
+            entered.append(_flat(beyond[inside], grid.resolution))
+    candidates = torch.unique(torch.cat(entered))
+    candidates = candidates[~torch.isin(candidates, _flat(cells.base, grid.resolution))]
+    return _unflat(candidates, grid.resolution)
+
+
 def _keep(values: torch.Tensor, base: torch.Tensor, stride: int, grid: _Grid,
           lipschitz: float) -> torch.Tensor:
     """Which cells (corner values (K, 2, 2, 2)) may contain a zero of the field.
@@ -283,13 +341,17 @@ def _flat(index: torch.Tensor, grid_size: int) -> torch.Tensor:
     return (index[..., 0] * grid_size + index[..., 1]) * grid_size + index[..., 2]
 
 
+def _unflat(flat: torch.Tensor, grid_size: int) -> torch.Tensor:
+    """The grid indices (K, 3) of integers made by _flat."""
+    return torch.stack([flat // (grid_size * grid_size), flat // grid_size % grid_size,
+                        flat % grid_size], 1)
+
+
 def _evaluate_unique(sdf: SDF, grid: _Grid, index: torch.Tensor, grid_size: int,
                      batch_points: int) -> torch.Tensor:
     """Values at grid indices (K, 3) that may repeat (cells share points): each once."""
     unique, inverse = torch.unique(_flat(index, grid_size), return_inverse=True)
-    points = torch.stack([unique // (grid_size * grid_size), unique // grid_size % grid_size,
-                          unique % grid_size], 1)
-    return _evaluate(sdf, grid.points(points), batch_points)[inverse]
+    return _evaluate(sdf, grid.points(_unflat(unique, grid_size)), batch_points)[inverse]
 
 
 def _march_cells(cells: _Cells, grid: _Grid) -> Surface | None:

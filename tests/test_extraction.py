@@ -110,6 +110,30 @@ def test_sparse_equals_dense(name, resolution):
     np.testing.assert_allclose(sparse.vertices, dense.vertices, atol=1e-6)
 
 
+def steep_sheet(p):
+    """A wavy sheet 0.02 thick whose field is 8 times steeper than a distance, as a network
+    fitted to an open, zero-thickness surface is near it: beyond the Lipschitz margin."""
+    wave = 0.2 * torch.sin(3 * p[:, 0]) * torch.cos(2 * p[:, 1])
+    across = (p[:, 2] - wave).abs() - 0.01
+    beyond = (p[:, :2].abs() - 0.7).clamp(min=0).norm(dim=1)
+    return 8 * torch.where(beyond > 0, (beyond**2 + across.clamp(min=0) ** 2).sqrt(), across)
+
+
+@pytest.mark.parametrize("resolution", [97, 128])
+def test_a_field_steeper_than_the_margin_is_meshed_whole_where_its_surface_was_found(
+        resolution):
+    # Pruned by the margin, most of the sheet's cells were left out: the mesh had holes
+    # (1500 open edges at 128³). Followed from the cells found, it is the dense mesh.
+    dense = extract_dense(steep_sheet, resolution, device="cpu")
+    sdf, calls = counting(steep_sheet)
+    sparse = extract_surface(sdf, resolution, device="cpu")
+    assert sum(calls) < 0.25 * resolution**3
+    np.testing.assert_array_equal(sparse.faces, dense.faces)
+    np.testing.assert_allclose(sparse.vertices, dense.vertices, atol=1e-6)
+    edges = np.sort(sparse.faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+    assert (np.unique(edges, axis=0, return_counts=True)[1] == 2).all()  # closed
+
+
 def test_thin_parts_survive_where_coarse_samples_miss_them():
     n = 64
     surface = extract_surface(thin_parts(n), n, device="cpu")
