@@ -9,7 +9,7 @@ import logging
 import os
 import re
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
@@ -838,22 +838,27 @@ def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     # two follow the mesh as a whole, so that they go on cancelling out.
     covered = judged[np.bincount(shell[~shared], minlength=count)[judged] == 0]
     notes = mesh.notes
+    doubled = np.zeros(len(mesh.faces), dtype=bool)
     if covered.size > 1:
         cancelled = _back_to_back(mesh, merged, face_shell, covered, volume[covered] > 0, size)
         judged = np.setdiff1d(judged, cancelled)
-        notes += _cancelled_note(np.isin(face_shell, cancelled), len(cancelled))
+        doubled = np.isin(face_shell, cancelled)
+        notes += _cancelled_note(doubled, len(cancelled))
     # Shells too small to judge follow the mesh as a whole, as all shells did once; with no
     # judged shell facing against it there is no cavity to tell from a solid, nothing to test.
     flip = np.full(count, turned)
     against = (volume[judged] < 0) != turned
     if against.any():
         flip[judged] = _inside_out(parts, own, shell, shared, count, judged, against, turned)
-    if not flip.any():
-        return replace(mesh, notes=notes)
     faces = mesh.faces.copy()
     turn = flip[face_shell]
     faces[turn] = faces[turn][:, ::-1]
-    return Mesh(vertices=mesh.vertices, faces=faces, notes=notes)
+    if not doubled.any() or doubled.all():  # all doubled: sampling refuses it, in its words
+        return Mesh(vertices=mesh.vertices, faces=faces, notes=notes)
+    # Left out, as the note says: neither their place in the box the mesh is normalised to,
+    # nor their distance in the samples, nor their faces in the metrics.
+    vertices, faces = _compacted(mesh.vertices, faces[~doubled])
+    return Mesh(vertices=vertices, faces=faces, notes=notes)
 
 
 def _cancelled_note(cancelled: np.ndarray, parts: int) -> tuple[str, ...]:
@@ -1306,10 +1311,15 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
             f"{name}: the mesh is flat and encloses no volume, so it has no inside; "
             "give it thickness (e.g. a Solidify modifier)"
         )
-    faces = faces[keep]
-    # Compact so that loose vertices do not stretch the normalisation box.
+    vertices, faces = _compacted(vertices, faces[keep])
+    return Mesh(vertices=vertices, faces=faces)
+
+
+def _compacted(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices ``faces`` use, and the faces renumbered: loose vertices would stretch the
+    normalisation box."""
     used, inverse = np.unique(faces, return_inverse=True)
-    return Mesh(vertices=vertices[used].copy(), faces=inverse.reshape(-1, 3).astype(np.int64))
+    return vertices[used].copy(), inverse.reshape(-1, 3).astype(np.int64)
 
 
 def is_flat(points: np.ndarray) -> bool:

@@ -128,9 +128,19 @@ def test_a_doubled_part_left_out_is_said_by_the_mesh_and_by_a_fit(tmp_path):
     note = ("24 of the mesh's 36 faces (2 parts) are doubled: each part lies back to back with "
             "a copy of itself facing the other way, and the two enclose nothing, so they are "
             "left out of the fit; delete one copy to fit it")
-    assert load_mesh(path).notes == (note,)
+    mesh = load_mesh(path)
+    assert mesh.notes == (note,)
+    # Left out as it says: the faces, and with them the vertices that would widen the box
+    # the mesh is normalised to, so the samples are the solid box's alone.
+    assert len(mesh.faces) == 12 and mesh.vertices.min(0).tolist() == [2, 0, 0]
     result = run_cli("sample", path, "--points", "2000", "--out", tmp_path / "s.npz")
     assert result.returncode == 0 and result.stderr.splitlines()[0] == f"warning: {note}"
+    samples = np.load(tmp_path / "s.npz")
+    assert samples["center"].tolist() == [2.5, 0.5, 0.5]
+    points = samples["points"] / samples["scale"] + samples["center"]
+    outside = np.abs(points - [2.5, 0.5, 0.5]) - 0.5
+    exact = np.linalg.norm(outside.clip(min=0), axis=1) + outside.max(1).clip(max=0)
+    np.testing.assert_allclose(samples["sdf"] / samples["scale"], exact, atol=1e-5)
     events = [json.loads(line) for line in run_cli(
         "fit", path, "--preset", TINY, "--scale-steps", "0.25", "--resolution", "32",
         "--stage-resolution", "16", "--out", tmp_path / "fit", "--events").stdout.splitlines()]
