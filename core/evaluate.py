@@ -359,16 +359,18 @@ def noise_floor(mesh: Mesh, seeds: int) -> dict[str, float]:
     Chamfer and EMD compare finite samples, so even the input scores above zero; a fit
     near these figures is as close as the metrics can tell.
     """
-    from .geometry import normalization_for
+    from .geometry import TriangleTree, normalization_for
     from .mesh import Mesh
-    from .metrics import CHAMFER_POINTS, EMD_POINTS, chamfer, emd, sample_surface
+    from .metrics import CHAMFER_POINTS, EMD_POINTS, bounding_points, chamfer, emd
 
     unit = Mesh(normalization_for(mesh.vertices).to_unit(mesh.vertices), mesh.faces)
+    tree = TriangleTree(unit.vertices, unit.faces)
 
     def pair(n: int, seed: int, metric: int) -> tuple[np.ndarray, np.ndarray]:
-        # The first side is the draw the fits' metrics compare against (core.metrics).
-        return (sample_surface(unit, n, np.random.default_rng([seed, metric])),
-                sample_surface(unit, n, np.random.default_rng([seed, metric, 1])))
+        # The first side is the draw the fits' metrics compare against (core.metrics), the
+        # second another of the same surface.
+        return tuple(bounding_points(unit, n, np.random.default_rng(key), tree)
+                     for key in ([seed, metric], [seed, metric, 1]))
 
     return {"chamfer_x1e3": statistics.fmean(chamfer(*pair(CHAMFER_POINTS, s, 0)) * 1e3
                                              for s in range(seeds)),

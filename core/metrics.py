@@ -2,9 +2,13 @@
 
 Both meshes are in the normalised frame. Samples come from generators seeded with ``seed``,
 the same on both sides, so the numbers are reproducible and identical meshes score zero.
+The input is sampled only where it bounds the solid the fit learns (``bounding_points``):
+a face buried inside another part is no surface any fit can have.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -16,6 +20,9 @@ CHAMFER_POINTS = 30_000
 ACCURACY_POINTS = 1_000
 ACCURACY_QUANTILE = 0.9
 EMD_POINTS = 500
+# How far off its face a sample's two sides are looked at, in the normalised frame (the
+# mesh within the unit sphere): far below any part's thickness that a fit can resolve.
+SIDE_OFFSET = 1e-5
 
 
 def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -23,17 +30,75 @@ def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray:
     return surface_points(mesh.vertices, mesh.faces, n, rng)[0]
 
 
-def surface_metrics(reference: Mesh, reconstruction: Mesh, seed: int = 0) -> dict[str, float]:
-    """``chamfer_x1e3``, ``mesh_accuracy`` and ``emd`` of ``reconstruction`` vs ``reference``."""
+def bounding_points(mesh: Mesh, n: int, rng: np.random.Generator,
+                    tree: TriangleTree | None = None) -> np.ndarray:
+    """``n`` points uniform over the part of the mesh's surface that is not inside its own
+    solid: points whose both sides have a winding number above 1/2 are drawn again.
+
+    Those are faces of overlapping parts that lie inside one another (two spheres joined,
+    crossing boxes: a quarter of their area), which the winding-number sign, and so the
+    fit, unites into one solid. Sampled too, they made a perfect fit score 20 to 100 times
+    its noise floor. The rest is kept: a closed mesh's whole surface, a cavity's walls, an
+    open sheet (outside on both sides, which the fit wraps in a thin shell). Where nothing
+    is inside, the first ``n`` draws are all kept, so a mesh measured against itself still
+    scores zero. ``tree``: the mesh's, if built already.
+    """
+    tree = tree or TriangleTree(mesh.vertices, mesh.faces)
+    tri = mesh.triangles
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    kept: list[np.ndarray] = []
+    count, draw = 0, n
+    while count < n:
+        points, face = surface_points(mesh.vertices, mesh.faces, draw, rng)
+        step = SIDE_OFFSET * normal[face]
+        sides = tree.winding_number(np.concatenate([points + step, points - step]))
+        inside = (sides[:draw] > 0.5) & (sides[draw:] > 0.5)
+        kept.append(points[~inside])
+        count += len(kept[-1])
+        # The next draw sized for what is missing at the fraction kept so far.
+        draw = max(64, int((n - count) * 1.2 * (draw / max(1, len(kept[-1])))))
+    return np.concatenate(kept)[:n]
+
+
+@dataclass(frozen=True)
+class Reference:
+    """An input mesh as the metrics measure against it: its faces, which mesh accuracy
+    measures distances to, and its samples for Chamfer and EMD (``bounding_points``),
+    drawn once with ``seed`` and used for every mesh of a fit."""
+
+    mesh: Mesh
+    seed: int
+    chamfer_points: np.ndarray
+    emd_points: np.ndarray
+
+    @classmethod
+    def of(cls, mesh: Mesh, seed: int = 0) -> Reference:
+        tree = TriangleTree(mesh.vertices, mesh.faces)
+        return cls(mesh, seed,
+                   bounding_points(mesh, CHAMFER_POINTS, _rng(seed, 0), tree),
+                   bounding_points(mesh, EMD_POINTS, _rng(seed, 2), tree))
+
+
+def _rng(seed: int, metric: int) -> np.random.Generator:
     # One generator per metric, the same on both sides: equal meshes get equal samples.
-    def draw(mesh: Mesh, n: int, metric: int) -> np.ndarray:
-        return sample_surface(mesh, n, np.random.default_rng([seed, metric]))
+    return np.random.default_rng([seed, metric])
+
+
+def surface_metrics(reference: Mesh | Reference, reconstruction: Mesh, seed: int = 0
+                    ) -> dict[str, float]:
+    """``chamfer_x1e3``, ``mesh_accuracy`` and ``emd`` of ``reconstruction`` vs ``reference``
+    (a Reference's own seed wins over ``seed``)."""
+    if isinstance(reference, Mesh):
+        reference = Reference.of(reference, seed)
+
+    def draw(n: int, metric: int) -> np.ndarray:
+        return sample_surface(reconstruction, n, _rng(reference.seed, metric))
 
     return {
-        "chamfer_x1e3": chamfer(draw(reference, CHAMFER_POINTS, 0),
-                                draw(reconstruction, CHAMFER_POINTS, 0)) * 1e3,
-        "mesh_accuracy": mesh_accuracy(reference, draw(reconstruction, ACCURACY_POINTS, 1)),
-        "emd": emd(draw(reference, EMD_POINTS, 2), draw(reconstruction, EMD_POINTS, 2)),
+        "chamfer_x1e3": chamfer(reference.chamfer_points, draw(CHAMFER_POINTS, 0)) * 1e3,
+        "mesh_accuracy": mesh_accuracy(reference.mesh, draw(ACCURACY_POINTS, 1)),
+        "emd": emd(reference.emd_points, draw(EMD_POINTS, 2)),
     }
 
 

@@ -37,7 +37,7 @@ from .fileutil import (
 )
 from .geometry import normalization_for
 from .mesh import FLAT_RATIO, Mesh, thin_parts
-from .metrics import surface_metrics
+from .metrics import Reference, surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
 from .samples import Normalization, SampleSet, check_encloses_volume, sample_sdf
@@ -127,7 +127,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         reported = False  # whether report.json is this fit's yet
         try:
             norm = samples.normalization
-            reference = Mesh(norm.to_unit(mesh.vertices), mesh.faces)
+            # Sampled once: every stage and the final mesh are measured against the same points.
+            reference = Reference.of(Mesh(norm.to_unit(mesh.vertices), mesh.faces), seed)
             trainer = Trainer(samples, schedule, device=device, seed=seed)
             report["precision"] = trainer.precision
             report["threads"] = thread_counts()
@@ -148,8 +149,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        "loss": event["loss"], "train_seconds": event["train_seconds"],
                        "points_per_second": event["points_per_second"],
                        "loss_curve": _downsample(event["losses"], LOSS_CURVE_POINTS)}
-                measured, surface = _extract(trainer, stage_res, reference, f"stage_{k}.ply",
-                                             seed)
+                measured, surface = _extract(trainer, stage_res, reference, f"stage_{k}.ply")
                 row |= measured
                 with _recorded() as written:
                     if surface is not None:
@@ -167,11 +167,12 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        "no_surface": row["mesh"] is None,
                        **row, "mesh": _abs(out_dir, row["mesh"])}
 
-            rose = _loss_rose_warning(first_loss, report["stages"][-1]["loss"],
-                                      schedule.training.lr)
-            if rose:
-                yield {"event": "warning", "message": rose}
-            final, surface = _extract(trainer, final_res, reference, FINAL_MESH, seed)
+            final, surface = _extract(trainer, final_res, reference, FINAL_MESH)
+            if surface is None:  # told after the mesh: a short fit's loss can rise too
+                rose = _loss_rose_warning(first_loss, report["stages"][-1]["loss"],
+                                          schedule.training.lr)
+                if rose:
+                    yield {"event": "warning", "message": rose}
             if final["open_at_grid_bounds"]:
                 yield {"event": "warning", "message": open_at_bounds_warning(scale_option)}
             with _recorded() as written:
@@ -248,17 +249,15 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
 
 
 def _loss_rose_warning(first: float, last: float, lr: float) -> str | None:
-    """A warning when training ended with a loss no lower than its first step's.
-
-    A fit that learns anything ends several times below its first loss (a quarter of it
-    after the tests' 300 steps); one that ends above it has been pushed off the shape, as a
-    learning rate far too high does, and its field is no use whatever it meshes to.
-    """
+    """What a fit whose final field has no surface says when its loss ended no lower than
+    its first step's: the likelier cause then is a learning rate that pushed the field off
+    the shape, not a part thinner than a cell. (Alone, a rise says little: a fit of a few
+    dozen steps can end above its first loss and still find the surface.)"""
     if last < first:
         return None
     return (f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the "
-            "end), so the field has not learned the shape; a learning rate too high does "
-            f"this (training.lr is {lr:g}; the presets use 5e-4)")
+            "end): a learning rate too high does this, and leaves no surface at any "
+            f"resolution (training.lr is {lr:g}; the presets use 5e-4)")
 
 
 def _downsample(values: list[float], n: int) -> list[float]:
@@ -292,7 +291,7 @@ def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
             f"{advice}")
 
 
-def _extract(trainer: Trainer, resolution: int, reference: Mesh, name: str, seed: int
+def _extract(trainer: Trainer, resolution: int, reference: Reference, name: str
              ) -> tuple[dict, Surface | None]:
     """Mesh the current field and measure it against ``reference`` (in the unit frame):
     the report's row of the file ``name``, and the surface (None: no zero level), which
@@ -302,7 +301,7 @@ def _extract(trainer: Trainer, resolution: int, reference: Mesh, name: str, seed
     surface = extract_surface(trainer.field(), resolution, device=trainer.device)
     row = mesh_row(surface, resolution, time.perf_counter() - t0, name)
     if surface is not None:
-        metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces), seed=seed)
+        metrics = surface_metrics(reference, Mesh(surface.vertices, surface.faces))
         row |= {key: float(value) for key, value in metrics.items()}
     return row, surface
 

@@ -231,13 +231,16 @@ def test_a_fit_whose_loss_stops_being_a_number_fails_saying_what_to_lower(tmp_pa
     assert "curriculum-sdf-error-" not in result.stderr + events.stderr  # no traceback log
 
 
-def test_a_fit_whose_loss_rose_says_so_and_one_that_learned_does_not(tmp_path, fitted):
+def test_a_fit_without_a_surface_whose_loss_rose_says_so_and_one_that_learned_does_not(
+        tmp_path, fitted):
     # lr 0.1: finite, but it pushes the field off the shape (no surface at all here).
     result = run_cli("fit", "builtin:sphere", "--preset", TINY, "--out", tmp_path / "fit",
                      "--device", "cpu", "--set", "training.lr=0.1")
     warnings = [line for line in result.stderr.splitlines() if line.startswith("warning: ")]
     assert len(warnings) == 1, result.stderr
     assert warnings[0].startswith("warning: the training loss rose (from ")
+    assert result.stderr.strip().splitlines()[-1].startswith("error: the fitted field has no "
+                                                             "surface")
     assert "(training.lr is 0.1; the presets use 5e-4)" in warnings[0]
     report = json.loads((tmp_path / "fit" / "report.json").read_text())
     assert report["stages"][-1]["loss"] >= report["stages"][0]["loss_curve"][0]

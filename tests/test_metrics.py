@@ -101,3 +101,35 @@ def test_sampling_is_area_weighted_and_skips_zero_area_faces():
     points = sample_surface(mesh, 50_000, np.random.default_rng(0))
     assert np.abs(points).max() < 1.5
     assert np.mean(points[:, 2] == 1.0) == pytest.approx(0.2, abs=0.01)
+
+
+def moved(mesh, offset):
+    return Mesh(mesh.vertices + offset, mesh.faces)
+
+
+def test_faces_inside_the_solid_are_not_measured_against():
+    from core.metrics import CHAMFER_POINTS, Reference, bounding_points
+
+    # Two spheres overlapping: the fit learns their union, whose surface has no part of
+    # either sphere that lies inside the other (a quarter of their area here).
+    left, right = moved(icosphere(0.5, 4), [-0.25, 0, 0]), moved(icosphere(0.5, 4), [0.25, 0, 0])
+    joined = merge(left, right)
+    points = bounding_points(joined, 20_000, np.random.default_rng(0))
+    assert len(points) == 20_000
+    inside_other = ((np.linalg.norm(points - [-0.25, 0, 0], axis=1) < 0.49)
+                    | (np.linalg.norm(points - [0.25, 0, 0], axis=1) < 0.49))
+    assert not inside_other.any()
+    import torch
+
+    from core.extraction import extract_surface
+
+    centres = torch.tensor([[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]])
+    union = extract_surface(lambda p: (torch.cdist(p, centres).amin(1) - 0.5), 128,
+                            device="cpu")
+    fit = Mesh(union.vertices, union.faces)  # a perfect fit, but for the grid
+    assert surface_metrics(joined, fit)["chamfer_x1e3"] < 0.4  # the floor, not 20 times it
+    # A closed mesh and an open sheet keep every draw: the same points as a plain sample.
+    for mesh in (icosphere(0.5, 3), square(0.0)):
+        reference = Reference.of(mesh, seed=4)
+        plain = sample_surface(mesh, CHAMFER_POINTS, np.random.default_rng([4, 0]))
+        np.testing.assert_array_equal(reference.chamfer_points, plain)
