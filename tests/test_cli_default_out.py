@@ -26,11 +26,11 @@ import sys, time
 from pathlib import Path
 from core import cli
 read = cli.load_input
-def load_input(spec):
+def load_input(spec, name=None):
     Path(sys.argv[1]).touch()
     while not Path(sys.argv[2]).exists():
         time.sleep(0.05)
-    return read(spec)
+    return read(spec, name)
 cli.load_input = load_input
 sys.exit(cli.main(sys.argv[3:]))
 """
