@@ -503,8 +503,9 @@ def start_reextract(final: bpy.types.Object, resolution: int, threads: int = -1)
     if results.replaced_model(final, model):
         # A refit into the same folder, and then an undo or an older saved version of the
         # file: the folder's model.pt is that refit's, a field of another shape.
-        raise UserError(f"{final.name}: its model {model.name} was replaced by a later fit "
-                        f"into {model.parent}; fit again to re-extract")
+        raise UserError(f"{final.name}: its model {model.name} in {model.parent} is no "
+                        "longer the one its fit wrote (a later fit into that folder replaced "
+                        "it, or it was changed); fit again to re-extract")
     # Absolute: the worker runs in another folder, and a path starting with "-" would read
     # as an option.
     model = Path(os.path.abspath(model))
@@ -924,7 +925,7 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
 
 
 class SCENE_OT_curriculum_sdf_preset_delete(bpy.types.Operator):
-    """Delete the selected preset (only your own; built-ins stay)"""
+    """Delete the selected preset (only your own, saved by Save Preset; built-ins stay)"""
 
     bl_idname = "scene.curriculum_sdf_preset_delete"
     bl_label = "Delete Preset"
@@ -935,8 +936,9 @@ class SCENE_OT_curriculum_sdf_preset_delete(bpy.types.Operator):
         if preset is None:
             cls.poll_message_set("The chosen preset is not there")
             return False
-        if preset["builtin"]:
-            cls.poll_message_set("Built-in presets cannot be deleted")
+        problem = presets.undeletable(preset)
+        if problem:
+            cls.poll_message_set(problem)
             return False
         return True
 

@@ -175,12 +175,28 @@ def save(schedule: core_schedule.Schedule, name: str) -> tuple[Path, bool]:
     return path, replaced
 
 
+def undeletable(preset: dict[str, Any]) -> str:
+    """Why Delete Preset leaves ``preset`` (one of ``available()``) alone; "" where it may
+    delete it: only a file of the add-on's own folder, where Save Preset writes. The
+    folder CURRICULUM_SDF_USER_PRESETS names is a studio's or a script's, which the add-on
+    only reads (Save Preset never writes there either)."""
+    if preset["builtin"]:
+        return f"{preset['name']!r} is a built-in preset and cannot be deleted"
+    own = _listed_dir()
+    if own is None or Path(preset["path"]).parent != own:
+        return (f"{preset['name']!r} is {preset['path']}, in the folder "
+                f"{core_schedule.USER_PRESETS_VARIABLE} names, which the add-on only reads; "
+                "delete it there")
+    return ""
+
+
 def delete(name: str) -> None:
     preset = find(name)
     if preset is None:
         raise UserError(f"no preset named {name!r}")
-    if preset["builtin"]:
-        raise UserError(f"{name!r} is a built-in preset and cannot be deleted")
+    problem = undeletable(preset)
+    if problem:
+        raise UserError(problem)
     Path(preset["path"]).unlink(missing_ok=True)
 
 

@@ -53,6 +53,9 @@ if TYPE_CHECKING:
 DEFAULT_PRESETS = "paper,deepsdf,sur,sur_wo,sam"
 METRICS = ("chamfer_x1e3", "emd", "mesh_accuracy")
 MAX_LABEL = 64
+# Each seed is one fit per mesh and variant: more than this is a slip (a plan of billions
+# would fill the memory before the first fit), not an evaluation.
+MAX_SEEDS = 1000
 # Characters Windows refuses in a file name: an evaluation folder must copy to any system.
 _NOT_IN_LABELS = frozenset('/\\:*?"<>|')
 
@@ -243,13 +246,19 @@ def _fit_key(mesh_digest: str, schedule: Schedule, seed: int) -> dict:
 
 
 def _reusable_report(folder: Path, key: dict) -> dict | None:
-    """The report of a complete earlier fit made with the same mesh, schedule and seed."""
+    """The report of a complete earlier fit made with the same mesh, schedule and seed.
+
+    Its ``final`` is the fit's own: an ``extract`` onto its final.ply since then moved those
+    measurements to ``fitted_final`` and left ``final`` describing a mesh it did not measure.
+    """
     try:
         report = json.loads((folder / "report.json").read_text())
         earlier = json.loads((folder / FIT_KEY).read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return report if report.get("status") == "complete" and earlier == key else None
+    if report.get("status") != "complete" or earlier != key:
+        return None
+    return report | {"final": report.get("fitted_final", report["final"])}
 
 
 def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, out_dir: Path, *,
@@ -621,8 +630,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
-    if args.seeds < 1:
-        raise UserError(f"--seeds must be at least 1 (got {args.seeds})")
+    if not 1 <= args.seeds <= MAX_SEEDS:
+        raise UserError(f"--seeds must be 1..{MAX_SEEDS} (got {args.seeds})")
     variants = build_variants(args.presets, args.variant, args.overrides, args.scale_steps)
     labels = [v.label for v in variants]
     if args.baseline is not None and args.baseline not in labels:

@@ -87,6 +87,29 @@ def test_presets_save_load_delete(addon, blank_scene):
     assert not path.exists() and settings.preset == "preview"
 
 
+def test_delete_leaves_the_presets_of_the_variables_folder_alone(addon, blank_scene,
+                                                                   tiny_preset, tmp_path,
+                                                                   monkeypatch):
+    # A studio's folder (CURRICULUM_SDF_USER_PRESETS): read by the add-on, never changed.
+    studio = tmp_path / "studio"
+    studio.mkdir()
+    shared = studio / "shared.toml"
+    shared.write_text(tiny_preset.read_text(encoding="utf-8"), encoding="utf-8")
+    monkeypatch.setenv("CURRICULUM_SDF_USER_PRESETS", str(studio))
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = "shared"
+    try:
+        assert not bpy.ops.scene.curriculum_sdf_preset_delete.poll()
+        with pytest.raises(addon.core.errors.UserError,
+                           match=f"'shared' is {shared}, in the folder "
+                                 "CURRICULUM_SDF_USER_PRESETS names, which the add-on only "
+                                 "reads; delete it there"):
+            addon.addon.presets.delete("shared")
+        assert shared.is_file()
+    finally:
+        settings.preset = "preview"
+
+
 def test_a_built_in_name_in_another_case_is_refused(addon, blank_scene):
     # On a case-insensitive disk Paper.toml would be found for "paper", and "paper" always
     # means the built-in: the saved preset could never be loaded.

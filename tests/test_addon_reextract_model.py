@@ -74,14 +74,15 @@ def test_reextract_refuses_a_model_a_later_fit_into_its_folder_replaced(addon, f
     activate(box)
     assert bpy.ops.object.curriculum_sdf_fit(device="CPU") == {"FINISHED"}
     assert height(bpy.data.objects["Box · final"]) == pytest.approx(3.0, abs=0.5)
-    replaced = (f"Box · final: its model model.pt was replaced by a later fit into "
-                f"{fits / 'Box'}; fit again to re-extract")
+    replaced = (f"Box · final: its model model.pt in {fits / 'Box'} is no longer the one its "
+                "fit wrote (a later fit into that folder replaced it, or it was changed); fit "
+                "again to re-extract")
 
     # Undo: the first fit's final is back, its model.pt is not.
     bpy.ops.ed.undo()
     final = bpy.data.objects["Box · final"]
     assert final["resolution"] == 24
-    with pytest.raises(RuntimeError, match="was replaced by a later fit") as refused:
+    with pytest.raises(RuntimeError, match="is no longer the one its fit wrote") as refused:
         reextract(32)
     assert str(refused.value).strip() == f"Error: {replaced}"
     assert final["resolution"] == 24 and height(final) == pytest.approx(1.0, abs=0.5)
@@ -89,7 +90,7 @@ def test_reextract_refuses_a_model_a_later_fit_into_its_folder_replaced(addon, f
     # The version saved before the refit.
     assert bpy.ops.wm.open_mainfile(filepath=str(v1)) == {"FINISHED"}
     final = bpy.data.objects["Box · final"]
-    with pytest.raises(RuntimeError, match="was replaced by a later fit") as refused:
+    with pytest.raises(RuntimeError, match="is no longer the one its fit wrote") as refused:
         reextract(32)
     assert str(refused.value).strip() == f"Error: {replaced}"
     assert height(final) == pytest.approx(1.0, abs=0.5)

@@ -219,6 +219,9 @@ def test_overrides_and_sweeps():
                              ("lpt²", "device name"), ("conout$.a", "device name"),
                              ("trailing.", "ends with a dot"))],
     (["builtin:sphere", "--presets", "{hidden}"], "starts with a dot"),
+    # A plan of billions of fits would fill the memory before the first one.
+    (["builtin:sphere", "--presets", "{tiny}", "--seeds", "3000000000"],
+     "--seeds must be 1..1000 (got 3000000000)"),
     (["builtin:sphere", "--presets", "", "--variant", "A=preview", "--variant", "a=preview"],
      "would share one folder"),
     # One file named twice would be fitted twice and count twice in every mean.
@@ -327,3 +330,18 @@ def test_evaluate_passes_on_a_fits_warning(tmp_path):
     # Its stages cut to 2, 3 and 6 steps, before any fit.
     assert result.stderr.startswith("warning: variant tiny: --scale-steps 0.05 leaves 3 of 3 "
                                     "stages with under 10 steps (stage 1: 2 of 30,")
+
+
+def test_a_fit_re_extracted_since_counts_with_its_own_measurements(tmp_path):
+    from core.evaluate import FIT_KEY, _reusable_report
+
+    # What `extract --out FITDIR/final.ply` leaves: final describes the new mesh, unmeasured.
+    fitted = {"mesh": "final.ply", "resolution": 40, "chamfer_x1e3": 0.42, "emd": 0.13,
+              "mesh_accuracy": 0.01}
+    extracted = fitted | {"chamfer_x1e3": None, "emd": None, "mesh_accuracy": None,
+                          "re_extracted": True}
+    key = {"mesh": "sphere", "seed": 0}
+    (tmp_path / "report.json").write_text(json.dumps(
+        {"status": "complete", "final": extracted, "fitted_final": fitted, "stages": []}))
+    (tmp_path / FIT_KEY).write_text(json.dumps(key))
+    assert _reusable_report(tmp_path, key)["final"] == fitted
