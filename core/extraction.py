@@ -410,8 +410,11 @@ def _march(values: torch.Tensor, spacing: float, mask: torch.Tensor | None = Non
     # OFF_ZERO of a spacing: a vertex on an edge where the field is L-Lipschitz is then
     # OFF_ZERO / (OFF_ZERO + L) of the edge from either end, where the field's interpolation
     # is within OFF_ZERO of a spacing of zero.
-    magnitude = np.maximum(np.abs(volume), OFF_ZERO * spacing)
-    volume = np.where(volume > 0, magnitude, -magnitude)
+    # In place, a slab at a time: at 1024³ whole-volume temporaries took 15 GB.
+    floor = np.float32(OFF_ZERO * spacing)
+    for slab in np.array_split(volume, max(1, volume.shape[0] // 16)):
+        near = (slab < floor) & (slab > -floor)
+        slab[near] = np.where(slab[near] > 0, floor, -floor)
     # "ascent": the field grows outwards (negative inside), so faces wind counter-clockwise
     # seen from outside and their normals point out. With vertices apart there are no
     # degenerate faces to remove.
