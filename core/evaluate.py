@@ -138,8 +138,11 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         if not sep or not label or not spec:
             raise UserError(f"--variant {text!r}: expected LABEL=PRESET[:key=value...]")
         _check_label(label, f"--variant {text!r}")
-        preset, *own = spec.split(":")
-        add(label, load_preset(preset), [*overrides, *own])
+        # An override has an "=", a preset path may have ":" (C:\presets, a:b/x.toml):
+        # everything before the first part with an "=" is the preset.
+        parts = spec.split(":")
+        first = next((k for k, part in enumerate(parts) if k and "=" in part), len(parts))
+        add(label, load_preset(":".join(parts[:first])), [*overrides, *parts[first:]])
     seen: dict[str, str] = {}
     for label in (v.label for v in out):
         earlier = seen.get(folder_key(label))

@@ -178,7 +178,7 @@ def test_nothing_outside_the_fits_folder_is_removed(tmp_path):
     assert sorted(p.name for p in victim.rglob("*")) == ["seed-0", "thesis.txt"]
 
 
-def test_overrides_and_sweeps():
+def test_overrides_and_sweeps(tmp_path):
     paper = load_preset("paper")
     fixed = apply_overrides(paper, ["stages.lambda=0.2", "training.easy=keep"], 0.5)
     assert all(s.lam == 0.2 for s in fixed.stages)
@@ -186,6 +186,13 @@ def test_overrides_and_sweeps():
     variants = build_variants("deepsdf", ["H-S^E-=paper:training.hard=keep:training.easy=keep"],
                               [], 1.0)
     assert [v.label for v in variants] == ["deepsdf", "H-S^E-"]
+    # A preset whose path has a ":" (a Windows drive, a folder a:b): the overrides are the
+    # parts with an "=".
+    (tmp_path / "a:b").mkdir()
+    (tmp_path / "a:b" / "mine.toml").write_text(TINY.read_text())
+    [colon] = build_variants("", [f"x={tmp_path}/a:b/mine.toml:stages.lambda=0.3"], [], 1.0)
+    assert colon.schedule.file == str(tmp_path / "a:b" / "mine.toml")
+    assert all(s.lam == 0.3 for s in colon.schedule.stages)
     with pytest.raises(UserError, match="stage 1: lambda"):
         apply_overrides(paper, ["stages.lambda=1.5"])
     with pytest.raises(UserError, match="unknown section"):
