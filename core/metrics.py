@@ -23,6 +23,8 @@ EMD_POINTS = 500
 # How far off its face a sample's two sides are looked at, in the normalised frame (the
 # mesh within the unit sphere): far below any part's thickness that a fit can resolve.
 SIDE_OFFSET = 1e-5
+# Below this share of a draw outside, no surface bounds the solid (see bounding_points).
+MIN_BOUNDING_SHARE = 0.01
 
 
 def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -47,18 +49,27 @@ def bounding_points(mesh: Mesh, n: int, rng: np.random.Generator,
     tri = mesh.triangles
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-    kept: list[np.ndarray] = []
-    count, draw = 0, n
-    while count < n:
-        points, face = surface_points(mesh.vertices, mesh.faces, draw, rng)
+
+    def draw(count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``count`` points, and which of them are outside on at least one side."""
+        points, face = surface_points(mesh.vertices, mesh.faces, count, rng)
         step = SIDE_OFFSET * normal[face]
         sides = tree.winding_number(np.concatenate([points + step, points - step]))
-        inside = (sides[:draw] > 0.5) & (sides[draw:] > 0.5)
-        kept.append(points[~inside])
-        count += len(kept[-1])
-        # The next draw sized for what is missing at the fraction kept so far.
-        draw = max(64, int((n - count) * 1.2 * (draw / max(1, len(kept[-1])))))
-    return np.concatenate(kept)[:n]
+        return points, (sides[:count] <= 0.5) | (sides[count:] <= 0.5)
+
+    points, bounding = draw(n)
+    share = float(bounding.mean())
+    if share < MIN_BOUNDING_SHARE:
+        # Next to nothing bounds a solid (a mesh whose winding number says inside on both
+        # sides of its faces): measured against all of it, as there is nothing better.
+        return points
+    found = [points[bounding]]
+    count = len(found[0])
+    while count < n:
+        more, more_bounding = draw(int((n - count) / share * 1.2) + 64)
+        found.append(more[more_bounding])
+        count += len(found[-1])
+    return np.concatenate(found)[:n]
 
 
 @dataclass(frozen=True)

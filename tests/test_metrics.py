@@ -133,3 +133,16 @@ def test_faces_inside_the_solid_are_not_measured_against():
         reference = Reference.of(mesh, seed=4)
         plain = sample_surface(mesh, CHAMFER_POINTS, np.random.default_rng([4, 0]))
         np.testing.assert_array_equal(reference.chamfer_points, plain)
+
+
+def test_a_mesh_that_next_to_nothing_bounds_is_measured_against_all_of_it():
+    from core.metrics import bounding_points
+
+    class InsideEverywhere:  # a winding number above 1/2 on both sides of every face
+        def winding_number(self, points):
+            return np.ones(len(points))
+
+    # Drawing again could never fill the set: the plain draw is kept instead.
+    mesh = icosphere(0.5, 2)
+    points = bounding_points(mesh, 2000, np.random.default_rng(5), tree=InsideEverywhere())
+    np.testing.assert_array_equal(points, sample_surface(mesh, 2000, np.random.default_rng(5)))
