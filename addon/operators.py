@@ -28,6 +28,7 @@ from ..core.fileutil import (
     check_not_held,
     check_output_dir,
     check_writable,
+    file_stamp,
     folder_busy,
     folder_content,
     folder_name,
@@ -540,7 +541,7 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
 
     # The report already there is an earlier fit's: one left running by a Blender that
     # crashed is that fit's to explain, not this worker's to end.
-    earlier_report = _file_stamp(log_path.parent / "report.json")
+    earlier_report = file_stamp(log_path.parent / "report.json")
 
     def on_exit(job: jobs.Job) -> None:
         clear_temporaries(log_path.parent, writes)
@@ -553,7 +554,7 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
             if isinstance(run, results.FitRun):
                 run.job_folder = None  # kept, with the log it names
         if ("report.json" in writes
-                and _file_stamp(log_path.parent / "report.json") != earlier_report):
+                and file_stamp(log_path.parent / "report.json") != earlier_report):
             # A worker that ended without recording it (it died, or ignored a cancel until
             # jobs.Job.stop killed it) left its report running: it gets the end the panel
             # shows, in the status the worker writes itself.
@@ -578,16 +579,6 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
         release_lock()
         run.close(str(exc), cancelled=False)
         raise
-
-
-def _file_stamp(path: Path) -> tuple[int, int] | None:
-    """Which file ``path`` is now (a fit replaces its report whole, so a new inode), None where
-    there is none."""
-    try:
-        stat = path.stat()
-    except OSError:
-        return None
-    return stat.st_ino, stat.st_mtime_ns
 
 
 def clear_temporaries(folder: Path, writes: tuple[str, ...]) -> None:

@@ -43,7 +43,7 @@ import numpy as np
 from mathutils import Matrix
 
 from ..core.errors import UserError, no_surface
-from ..core.fileutil import LOCK_NAME, hold_folder, remove_if_empty
+from ..core.fileutil import LOCK_NAME, file_stamp, hold_folder, remove_if_empty
 from ..core.ply import read_ply
 from . import properties
 
@@ -1300,6 +1300,8 @@ class ExtractRun:
         self.ref = source_of(final)
         self.key = job_key(final)
         self.out = out
+        # An earlier Re-extract's mesh at this resolution, left there: no sign of this one.
+        self.found = file_stamp(out)
         self.resolution = resolution
         self.error = ""
         self.outcome: Outcome | None = None  # once it has ended (close)
@@ -1322,7 +1324,7 @@ class ExtractRun:
 
     def ended(self) -> bool:
         """Whether the worker wrote its mesh (its only way of saying it finished)."""
-        return self.out.is_file()
+        return self.out.is_file() and file_stamp(self.out) != self.found
 
     def close(self, error: str, cancelled: bool) -> None:
         _runs.pop(self.key, None)
@@ -1339,7 +1341,7 @@ class ExtractRun:
                           f"{self.resolution}³ mesh is in {self.out} (leave Edit Mode and "
                           "Re-extract again to use it)")
             item.status, item.error = "Not applied", self.error
-        elif ready and self.out.is_file() and redo_available():
+        elif ready and self.ended() and redo_available():
             # The user is back in the undo history: the swap's step would delete their redo
             # steps, and a swap without one would vanish at the next undo or redo. A fit's
             # objects wait for their step (FitRun.close), as training is long to redo;
@@ -1348,7 +1350,7 @@ class ExtractRun:
                           f"are back in the undo history); the {self.resolution}³ mesh is in "
                           f"{self.out} (Re-extract again to use it)")
             item.status, item.error = "Not applied", self.error
-        elif ready and self.out.is_file():
+        elif ready and self.ended():
             replace_mesh(obj, self.out, self.resolution)
             push_undo(f"{obj.name} at {self.resolution}³")
             self.outcome = Outcome.FINISHED
@@ -1357,5 +1359,6 @@ class ExtractRun:
             self.outcome = Outcome.CANCELLED
             item.status, item.error = "Cancelled", ""
         else:
-            self.error = self.error or error or f"{self.object_name} is gone"
+            self.error = (self.error or error or (f"{self.object_name} is gone" if obj is None
+                                                   else "the worker wrote no mesh"))
             item.status, item.error = "Failed", self.error

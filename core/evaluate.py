@@ -261,7 +261,11 @@ def _reusable_report(folder: Path, key: dict) -> dict | None:
         return None
     if report.get("status") != "complete" or earlier != key:
         return None
-    return report | {"final": report.get("fitted_final", report["final"])}
+    fitted = report.get("fitted_final")
+    if fitted is None:
+        return report
+    # Its mesh file is the re-extracted one now (fitted_final names none), still a surface.
+    return report | {"final": {"mesh": report["final"].get("mesh"), **fitted}}
 
 
 def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, out_dir: Path, *,

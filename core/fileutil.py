@@ -547,6 +547,16 @@ def check_output_file(path: Path, suffix: str, *inputs: Path, overwrite: bool = 
         raise UserError(f"{path}: already exists; choose another --out or pass --overwrite")
 
 
+def file_stamp(path: Path) -> tuple[int, int] | None:
+    """Which file ``path`` is now (inode and modification time: a file written atomically,
+    as every output here is, is a new inode), None where there is none."""
+    try:
+        stat_result = path.stat()
+    except OSError:
+        return None
+    return stat_result.st_ino, stat_result.st_mtime_ns
+
+
 def check_input_file(path: str | os.PathLike, what: str = "") -> Path:
     """``path`` as a Path if it is a readable file's name; else a UserError that says why."""
     path = Path(path)

@@ -340,15 +340,18 @@ def test_evaluate_passes_on_a_fits_warning(tmp_path):
 
 
 def test_a_fit_re_extracted_since_counts_with_its_own_measurements(tmp_path):
-    from core.evaluate import FIT_KEY, _reusable_report
-
-    # What `extract --out FITDIR/final.ply` leaves: final describes the new mesh, unmeasured.
-    fitted = {"mesh": "final.ply", "resolution": 40, "chamfer_x1e3": 0.42, "emd": 0.13,
-              "mesh_accuracy": 0.01}
-    extracted = fitted | {"chamfer_x1e3": None, "emd": None, "mesh_accuracy": None,
-                          "re_extracted": True}
-    key = {"mesh": "sphere", "seed": 0}
-    (tmp_path / "report.json").write_text(json.dumps(
-        {"status": "complete", "final": extracted, "fitted_final": fitted, "stages": []}))
-    (tmp_path / FIT_KEY).write_text(json.dumps(key))
-    assert _reusable_report(tmp_path, key)["final"] == fitted
+    args = ["evaluate", "builtin:sphere", "--presets", TINY, "--out", tmp_path / "ev",
+            "--device", "cpu"]
+    assert run_cli(*args).returncode == 0
+    first = json.loads((tmp_path / "ev" / "results.json").read_text())["fits"][0]["final"]
+    fit = tmp_path / "ev" / "fits" / "sphere" / "tiny" / "seed-0"
+    extracted = run_cli("extract", fit / "model.pt", "--resolution", "24", "--out",
+                        fit / "final.ply", "--overwrite")
+    assert extracted.returncode == 0, extracted.stderr
+    assert json.loads((fit / "report.json").read_text())["final"]["chamfer_x1e3"] is None
+    again = run_cli(*args)
+    assert again.returncode == 0, again.stderr
+    assert "done earlier" in again.stderr
+    [reused] = json.loads((tmp_path / "ev" / "results.json").read_text())["fits"]
+    assert reused["final"]["chamfer_x1e3"] == first["chamfer_x1e3"]
+    assert "| tiny | 1/1 |" in (tmp_path / "ev" / "results.md").read_text()

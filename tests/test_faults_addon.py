@@ -21,6 +21,7 @@ import pytest
 
 from .addon_helpers import (
     UserErrorType,
+    activate,
     mesh_object,
     progress,
     result,
@@ -227,10 +228,10 @@ def test_worker_out_of_memory_or_disk_is_one_line(addon, suzanne, tmp_path, limi
     assert_nothing_left(out)
 
 
-def test_a_worker_that_exits_0_without_an_end_is_a_failure_naming_its_log(
-        addon, suzanne, tiny_preset, tmp_path):
-    # Passes the check of the Python (a real one answers it) but runs no fit: a wrapper
-    # script that lost its arguments, say.
+@pytest.fixture
+def python_without_the_engine(addon, tmp_path):
+    """A "Python for training" that passes the check of the Python (a real one answers it)
+    but runs no worker, exiting 0: a wrapper script that lost its arguments, say."""
     wrapper = tmp_path / "python-without-the-engine"
     wrapper.write_text(
         f"#!{sys.executable}\n"
@@ -239,18 +240,39 @@ def test_a_worker_that_exits_0_without_an_end_is_a_failure_naming_its_log(
         "    sys.exit(0)\n"
         f"os.execv({sys.executable!r}, [{sys.executable!r}, *sys.argv[1:]])\n")
     wrapper.chmod(0o755)
-    try:
-        set_training_python(addon, str(wrapper))
-        before = job_folders(addon)
-        with pytest.raises(RuntimeError, match="ended .exit status 0. without reporting a "
-                                               "result; its log: .*worker.log"):
-            bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU")
-    finally:
-        set_training_python(addon, "")
+    yield wrapper
+    set_training_python(addon, "")
+
+
+NO_RESULT = "ended .exit status 0. without reporting a result; its log: .*"
+
+
+def test_a_worker_that_exits_0_without_an_end_is_a_failure_naming_its_log(
+        addon, suzanne, tiny_preset, python_without_the_engine):
+    set_training_python(addon, str(python_without_the_engine))
+    before = job_folders(addon)
+    with pytest.raises(RuntimeError, match=NO_RESULT + "worker.log"):
+        bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU")
     assert progress("Suzanne").status == "Failed"
     assert not [o for o in bpy.data.objects if o.get("curriculum_sdf_source")]
     kept = job_folders(addon) - before  # with the log the error names
     assert len(kept) == 1 and (kept.pop() / "worker.log").is_file()
+
+
+def test_a_reextract_worker_that_exits_0_is_a_failure_despite_an_earlier_mesh(
+        addon, suzanne, tiny_preset, tmp_path, python_without_the_engine):
+    assert bpy.ops.object.curriculum_sdf_fit(preset=str(tiny_preset), device="CPU",
+                                             output_dir=str(tmp_path / "job")) == {"FINISHED"}
+    final = addon.addon.results.final_object("Suzanne")
+    activate(final)
+    assert bpy.ops.object.curriculum_sdf_reextract(resolution=16) == {"FINISHED"}
+    faces = len(final.data.polygons)
+    assert (tmp_path / "job" / "final_16.ply").is_file()  # left there: no sign of the next
+    set_training_python(addon, str(python_without_the_engine))
+    with pytest.raises(RuntimeError, match=NO_RESULT + "extract"):
+        bpy.ops.object.curriculum_sdf_reextract(resolution=16)
+    assert progress("Suzanne").status == "Failed"
+    assert len(final.data.polygons) == faces
 
 
 def test_undo_mid_fit_keeps_imported_stages(addon, suzanne, tiny_preset, tmp_path):
