@@ -259,7 +259,14 @@ def _closed(cells: _Cells, sdf: SDF, grid: _Grid, grid_size: int, batch_points: 
     while True:
         missing = _entered(cells, grid)
         if len(missing) == 0:
-            return cells
+            # An evaluated corner whose bound had the wrong sign (the field is that steep)
+            # makes new edges that change sign, whose other ends marching cubes reads too;
+            # once exact, they may open faces onto further cells.
+            needed = _read_by_marching(cells.values)
+            if not (needed & ~cells.exact).any():
+                return cells
+            cells.make_exact(sdf, grid, grid_size, batch_points, needed)
+            continue
         corner = missing[:, None] + _OFFSETS.to(missing.device)
         unique, inverse = torch.unique(_flat(corner.reshape(-1, 3), grid_size),
                                        return_inverse=True)

@@ -134,6 +134,25 @@ def test_a_field_steeper_than_the_margin_is_meshed_whole_where_its_surface_was_f
     assert (np.unique(edges, axis=0, return_counts=True)[1] == 2).all()  # closed
 
 
+@pytest.mark.parametrize("centre, radius, half", [
+    ((0.0864, -0.0770, 0.0458), 0.6556, 0.0693),  # a bound of the wrong sign, evaluated
+    ((-0.21, 0.13, 0.05), 0.52, 0.04),
+    ((0.11, 0.02, -0.17), 0.71, 0.09),
+])
+def test_a_steep_shell_is_meshed_exactly_as_dense(centre, radius, half):
+    # A shell 10 times steeper than a distance: bounds of the wrong sign get evaluated while
+    # the surface is followed, and each new sign change needs exact values at both ends.
+    c = torch.tensor(centre)
+
+    def shell(p):
+        return 10 * (((p - c).norm(dim=1) - radius).abs() - half)
+
+    dense = extract_dense(shell, 48, device="cpu")
+    sparse = extract_surface(shell, 48, device="cpu")
+    np.testing.assert_array_equal(sparse.faces, dense.faces)
+    np.testing.assert_allclose(sparse.vertices, dense.vertices, atol=1e-6)
+
+
 def test_thin_parts_survive_where_coarse_samples_miss_them():
     n = 64
     surface = extract_surface(thin_parts(n), n, device="cpu")
