@@ -331,8 +331,10 @@ class Outputs:
                               else "--out's contact_sheet.png")}
         for file, option in outputs.files:
             for folder, folder_option in outputs.folders:
-                if file == folder:  # found only after the fit, when the file cannot be saved
-                    raise ScriptError(f"{folder_option} {folder}: is also the path of "
+                # Found only after the fit, when the file cannot be saved.
+                if file == folder or file in folder.parents:
+                    where = "is also" if file == folder else "lies inside"
+                    raise ScriptError(f"{folder_option} {folder}: {where} the path of "
                                       f"{named[option]}; give each output a path of its own")
             if file.is_dir():
                 raise ScriptError(f"{option} {file}: is a folder")

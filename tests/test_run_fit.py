@@ -436,6 +436,10 @@ ERRORS = {
                                           "{dir}/refused/o/scene.blend"], False,
                                          "error: --export-dir {dir}/refused/o/scene.blend: is "
                                          "also the path of --out's scene.blend", 2),
+    "export folder inside the save": (["--demo", "--save", "{dir}/refused/t.blend",
+                                       "--export-dir", "{dir}/refused/t.blend/meshes"], False,
+                                      "error: --export-dir {dir}/refused/t.blend/meshes: lies "
+                                      "inside the path of the scene (--save)", 2),
     "render not png": (["--demo", "--render", "{dir}/refused/sheet.jpg"], False,
                        "error: --render {dir}/refused/sheet.jpg: the file name must end in "
                        ".png", 2),
