@@ -86,6 +86,13 @@ METRIC_KEYS = ("chamfer_x1e3",)
 # Only where the source's world matrix has a part an object's transform cannot hold (shear):
 # that part, 16 numbers by rows, baked into the object's mesh and into a Re-extract's mesh.
 MESH_MATRIX_KEY = "curriculum_sdf_mesh_matrix"
+# A few vertices of a final's mesh (indices, positions) as it was delivered: a Re-extract
+# finds from them the map the user's Apply > All Transforms or Set Origin made of the mesh
+# since (its data moved, the object's matrix the other way) and maps the new mesh by it.
+ANCHOR_KEY = "curriculum_sdf_anchors"
+# How far (of the mesh's size) the anchors may miss one affine map: beyond, the mesh was
+# edited, not transformed, and the new one replaces it as extracted.
+ANCHOR_TOLERANCE = 1e-4
 # How far an object's transform may miss the source's matrix, relative to the length of each
 # of its axes, and leave the mesh as extracted: above what Blender's own float32 decomposition
 # misses by (1e-6; more near a 90° Euler pitch, where baking is as right), below any visible
@@ -464,11 +471,45 @@ def place(obj: bpy.types.Object, matrix: Matrix) -> None:
 
 def _bake(mesh: bpy.types.Mesh, matrix: np.ndarray) -> None:
     """Map ``mesh``'s vertices by the 4 x 4 ``matrix`` (in double precision)."""
-    vertices = np.empty(len(mesh.vertices) * 3)
-    mesh.vertices.foreach_get("co", vertices)
-    vertices = vertices.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]
+    vertices = _vertices(mesh) @ matrix[:3, :3].T + matrix[:3, 3]
     mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
     mesh.update()
+
+
+def _vertices(mesh: bpy.types.Mesh) -> np.ndarray:
+    vertices = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", vertices)
+    return vertices.reshape(-1, 3)
+
+
+def anchors(mesh: bpy.types.Mesh) -> dict[str, Any]:
+    """ANCHOR_KEY's record of ``mesh`` as extracted (placed, before any map of the user's):
+    its extreme vertices along each axis (never all in one plane on a mesh with volume) and
+    a few spread through it."""
+    vertices = _vertices(mesh)
+    spread = np.linspace(0, len(vertices) - 1, 7).astype(np.int64)
+    index = np.unique(np.concatenate([vertices.argmin(0), vertices.argmax(0), spread]))
+    return {"count": len(vertices), "index": index.tolist(),
+            "at": vertices[index].ravel().tolist()}
+
+
+def _moved_since_delivered(obj: bpy.types.Object) -> np.ndarray | None:
+    """The 4 x 4 affine map that takes ``obj``'s mesh from where it was extracted to where it
+    is now; None where it did not move, was edited (no one map fits), or has no anchors."""
+    record = obj.get(ANCHOR_KEY)
+    if record is None or len(obj.data.vertices) != record["count"]:
+        return None
+    index = np.array(record["index"], dtype=np.int64)
+    before = np.array(record["at"], dtype=np.float64).reshape(-1, 3)
+    now = _vertices(obj.data)[index]
+    homogeneous = np.c_[before, np.ones(len(before))]
+    solution = np.linalg.lstsq(homogeneous, now, rcond=None)[0]  # now ≈ homogeneous @ it
+    size = float(np.ptp(before, axis=0).max())
+    if np.abs(homogeneous @ solution - now).max() > ANCHOR_TOLERANCE * max(size, 1e-30):
+        return None
+    moved = np.eye(4)
+    moved[:3, :3], moved[:3, 3] = solution[:3].T, solution[3]
+    return None if np.allclose(moved, np.eye(4), atol=1e-6) else moved
 
 
 def world_width(matrix: Matrix, points: np.ndarray) -> float:
@@ -900,6 +941,7 @@ class FitRun:
                 obj[key] = info[key]
         if stage is None:
             obj[FINAL_KEY] = True
+            obj[ANCHOR_KEY] = anchors(obj.data)
         for key, value in extra.items():
             obj[key] = value
         self._record((_delivery(stage),))
@@ -963,7 +1005,7 @@ def unmark(obj: bpy.types.Object) -> None:
     """Make a result object an ordinary one: no fit finds, replaces or re-extracts it."""
     _forget_marks()
     for key in (SOURCE_KEY, SOURCE_LIBRARY_KEY, SOURCE_OBJECT_KEY, RUN_KEY, STAGE_KEY,
-                FINAL_KEY, MESH_MATRIX_KEY, NAME_KEY, MODEL_DIGEST_KEY, *PATH_KEYS):
+                FINAL_KEY, MESH_MATRIX_KEY, ANCHOR_KEY, NAME_KEY, MODEL_DIGEST_KEY, *PATH_KEYS):
         obj.pop(key, None)
 
 
@@ -977,12 +1019,16 @@ def remove_object(obj: bpy.types.Object) -> None:
 
 def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> None:
     """Swap ``obj``'s mesh for the one in ``ply`` (Re-extract), keeping object, transform and
-    alignment (what place baked into the old mesh goes into the new one) and the mesh's
-    name."""
+    alignment (what place baked into the old mesh goes into the new one, and so does what the
+    user's Apply Transforms or Set Origin made of it since) and the mesh's name."""
     old, name = obj.data, obj.data.name
+    moved = _moved_since_delivered(obj)
     mesh = mesh_from_ply(ply, name)
     if MESH_MATRIX_KEY in obj:
         _bake(mesh, np.array(obj[MESH_MATRIX_KEY], dtype=np.float64).reshape(4, 4))
+    obj[ANCHOR_KEY] = anchors(mesh)
+    if moved is not None:
+        _bake(mesh, moved)
     obj.data = mesh
     obj["resolution"] = resolution
     for key in METRIC_KEYS:  # they measured the mesh just replaced
