@@ -35,7 +35,8 @@ def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray:
 def bounding_points(mesh: Mesh, n: int, rng: np.random.Generator,
                     tree: TriangleTree | None = None) -> np.ndarray:
     """``n`` points uniform over the part of the mesh's surface that is not inside its own
-    solid: points whose both sides have a winding number above 1/2 are drawn again.
+    solid: points with a winding number above 1/2 on both sides, and above 3/2 on one (in
+    another part), are drawn again.
 
     Those are faces of overlapping parts that lie inside one another (two spheres joined,
     crossing boxes: a quarter of their area), which the winding-number sign, and so the
@@ -55,7 +56,12 @@ def bounding_points(mesh: Mesh, n: int, rng: np.random.Generator,
         points, face = surface_points(mesh.vertices, mesh.faces, count, rng)
         step = SIDE_OFFSET * normal[face]
         sides = tree.winding_number(np.concatenate([points + step, points - step]))
-        return points, (sides[:count] <= 0.5) | (sides[count:] <= 0.5)
+        front, back = sides[:count], sides[count:]
+        # Buried: inside on both sides, and inside another solid on one (about 1 and 2). A
+        # point near a concave crease of one solid also steps inside from both sides, to
+        # about 1 each: it bounds the solid all the same.
+        buried = (np.minimum(front, back) > 0.5) & (np.maximum(front, back) > 1.5)
+        return points, ~buried
 
     points, bounding = draw(n)
     share = float(bounding.mean())

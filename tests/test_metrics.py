@@ -128,11 +128,27 @@ def test_faces_inside_the_solid_are_not_measured_against():
                             device="cpu")
     fit = Mesh(union.vertices, union.faces)  # a perfect fit, but for the grid
     assert surface_metrics(joined, fit)["chamfer_x1e3"] < 0.4  # the floor, not 20 times it
-    # A closed mesh and an open sheet keep every draw: the same points as a plain sample.
-    for mesh in (icosphere(0.5, 3), square(0.0)):
-        reference = Reference.of(mesh, seed=4)
-        plain = sample_surface(mesh, CHAMFER_POINTS, np.random.default_rng([4, 0]))
-        np.testing.assert_array_equal(reference.chamfer_points, plain)
+    # A closed mesh, a star prism's concave creases (a step off them lands inside from
+    # both sides) and an open sheet keep every draw: the same points as a plain sample.
+    for mesh in (icosphere(0.5, 3), star_prism(), square(0.0)):
+        for seed in range(4):
+            reference = Reference.of(mesh, seed=seed)
+            plain = sample_surface(mesh, CHAMFER_POINTS, np.random.default_rng([seed, 0]))
+            np.testing.assert_array_equal(reference.chamfer_points, plain)
+
+
+def star_prism(points=40):
+    """A closed prism over a star of ``points`` tips: 80 concave edges down its sides."""
+    angle = np.linspace(0, 2 * np.pi, 2 * points, endpoint=False)
+    radius = np.where(np.arange(2 * points) % 2, 0.5, 1.0)
+    ring = np.c_[radius * np.cos(angle), radius * np.sin(angle)]
+    n = len(ring)
+    vertices = np.r_[np.c_[ring, np.full(n, -0.15)], np.c_[ring, np.full(n, 0.15)],
+                     [[0, 0, -0.15], [0, 0, 0.15]]]
+    faces = [face for i in range(n) for j in [(i + 1) % n]
+             for face in ((i, j, n + j), (i, n + j, n + i), (2 * n, j, i),
+                          (2 * n + 1, n + i, n + j))]
+    return Mesh(vertices, np.array(faces))
 
 
 def test_a_mesh_that_next_to_nothing_bounds_is_measured_against_all_of_it():
