@@ -183,7 +183,8 @@ def undeletable(preset: dict[str, Any]) -> str:
     if preset["builtin"]:
         return f"{preset['name']!r} is a built-in preset and cannot be deleted"
     own = _listed_dir()
-    if own is None or Path(preset["path"]).parent != own:
+    # The same folder however spelled: the variable may name the add-on's own through a link.
+    if own is None or not core_schedule.same_folder(Path(preset["path"]).parent, own):
         return (f"{preset['name']!r} is {preset['path']}, in the folder "
                 f"{core_schedule.USER_PRESETS_VARIABLE} names, which the add-on only reads; "
                 "delete it there")

@@ -135,12 +135,13 @@ def preset_folders(user_dir: str | os.PathLike | None = None) -> list[Path]:
     folders = [BUILTIN_DIR]
     for folder in (user_preset_dir(), user_dir or None):
         # One folder named twice (the variable set to the add-on's) is listed once.
-        if folder is not None and not any(_same_folder(folder, f) for f in folders):
+        if folder is not None and not any(same_folder(folder, f) for f in folders):
             folders.append(Path(os.path.abspath(folder)))
     return folders
 
 
-def _same_folder(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+def same_folder(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two spellings (links, case on a disk that ignores it) name one folder."""
     return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
 
 
@@ -215,7 +216,7 @@ def where_looked(name: str, user_dir: str | os.PathLike | None = None) -> str:
     where = []
     for folder in preset_folders(user_dir):
         marks = ["built-in"] if folder == BUILTIN_DIR else []
-        if user_preset_dir() is not None and _same_folder(folder, user_preset_dir()):
+        if user_preset_dir() is not None and same_folder(folder, user_preset_dir()):
             marks.append(USER_PRESETS_VARIABLE)
         if not folder.is_dir():
             marks.append("not a folder")

@@ -106,6 +106,15 @@ def test_delete_leaves_the_presets_of_the_variables_folder_alone(addon, blank_sc
                                  "reads; delete it there"):
             addon.addon.presets.delete("shared")
         assert shared.is_file()
+        # The variable naming the add-on's own folder through a link: its presets are its own.
+        own = addon.addon.presets.user_dir()
+        (own / "mine.toml").write_text(tiny_preset.read_text(encoding="utf-8"),
+                                       encoding="utf-8")
+        (tmp_path / "link").symlink_to(own)
+        monkeypatch.setenv("CURRICULUM_SDF_USER_PRESETS", str(tmp_path / "link"))
+        settings.preset = "mine"
+        assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
+        assert not (own / "mine.toml").exists()
     finally:
         settings.preset = "preview"
 
