@@ -140,8 +140,12 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         _check_label(label, f"--variant {text!r}")
         # An override has an "=", a preset path may have ":" (C:\presets, a:b/x.toml):
         # everything before the first part with an "=" is the preset.
+        # Unless that names no file: then a part without "=" is a mistyped override
+        # (paper:training.hard), which the overrides' check names.
         parts = spec.split(":")
         first = next((k for k, part in enumerate(parts) if k and "=" in part), len(parts))
+        if first > 1 and not Path(":".join(parts[:first])).is_file():
+            first = 1
         add(label, load_preset(":".join(parts[:first])), [*overrides, *parts[first:]])
     seen: dict[str, str] = {}
     for label in (v.label for v in out):

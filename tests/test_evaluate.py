@@ -193,6 +193,8 @@ def test_overrides_and_sweeps(tmp_path):
     [colon] = build_variants("", [f"x={tmp_path}/a:b/mine.toml:stages.lambda=0.3"], [], 1.0)
     assert colon.schedule.file == str(tmp_path / "a:b" / "mine.toml")
     assert all(s.lam == 0.3 for s in colon.schedule.stages)
+    with pytest.raises(UserError, match="training.hard"):  # an override missing its value
+        build_variants("", ["typo=paper:training.hard"], [], 1.0)
     with pytest.raises(UserError, match="stage 1: lambda"):
         apply_overrides(paper, ["stages.lambda=1.5"])
     with pytest.raises(UserError, match="unknown section"):
