@@ -639,10 +639,20 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
         raise ScriptError(f"--object {name}: objects linked from {len(visible)} library "
                           f"files have this name; pass {choices}")
     if not visible:
-        layer = bpy.context.view_layer
-        raise ScriptError(f"--object {name}: not in view layer '{layer.name}' of scene "
-                          f"'{bpy.context.scene.name}' (another scene, or an excluded "
-                          "collection)")
+        scene, layer = bpy.context.scene, bpy.context.view_layer
+        where = f"not in view layer '{layer.name}' of scene '{scene.name}'"
+        uids = {o.session_uid for o in found}
+        if any(o.session_uid in uids for o in scene.objects):
+            raise ScriptError(f"--object {name}: {where} (in a collection excluded from it); "
+                              "include the collection (its checkbox in the Outliner) to fit it")
+        elsewhere = sorted(s.name for s in bpy.data.scenes
+                           if any(o.session_uid in uids for o in s.objects))
+        if elsewhere:
+            scenes = ", ".join(f"'{n}'" for n in elsewhere)
+            raise ScriptError(f"--object {name}: {where}, the scene the .blend opens with; it "
+                              f"is in scene {scenes}: save the .blend with that scene active "
+                              "to fit it")
+        raise ScriptError(f"--object {name}: {where}, nor in any scene")
     obj = visible[0]
     refuse_missing_library(session, obj)
     if obj.type not in session.source.FITTABLE_TYPES:

@@ -821,3 +821,30 @@ def test_sigterm_while_blender_starts_is_a_clean_cancel(workdir: Path, slow_pres
     assert process.returncode in (130, -signal.SIGTERM), stdout + stderr
     assert "Traceback" not in stdout + stderr
     assert process.returncode == -signal.SIGTERM or stderr.splitlines()[-1] == "cancelled"
+
+
+TWO_SCENES = """\
+import sys, bpy, bmesh
+bpy.ops.wm.read_homefile(use_empty=True)
+bpy.context.scene.name = "Main"
+props = bpy.data.scenes.new("Props")
+mesh = bpy.data.meshes.new("Vase")
+bm = bmesh.new()
+bmesh.ops.create_cube(bm, size=1.0)
+bm.to_mesh(mesh)
+props.collection.objects.link(bpy.data.objects.new("Vase", mesh))
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+"""
+
+
+def test_an_object_only_in_another_scene_is_refused_naming_that_scene(tmp_path: Path) -> None:
+    blend = tmp_path / "shot.blend"
+    made = python("-c", TWO_SCENES, blend)
+    assert made.returncode == 0, made.stderr
+    result = python(SCRIPT, blend, "--object", "Vase", "--out", tmp_path / "out")
+    assert result.returncode == 2
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert errors == ["error: --object Vase: not in view layer 'ViewLayer' of scene 'Main', the "
+                      "scene the .blend opens with; it is in scene 'Props': save the .blend "
+                      "with that scene active to fit it"], result.stderr
+    assert not (tmp_path / "out").exists()
