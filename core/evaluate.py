@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import UserError, no_surface
+from .errors import Diverged, UserError, no_surface
 from .fileutil import (
     atomic_path,
     check_not_held,
@@ -263,13 +263,26 @@ def _reusable_report(folder: Path, key: dict) -> dict | None:
         earlier = json.loads((folder / FIT_KEY).read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if report.get("status") != "complete" or earlier != key:
+    if earlier != key:
+        return None
+    if report.get("status") == "failed" and report.get("error_kind") == "training":
+        return _diverged_result(report)
+    if report.get("status") != "complete":
         return None
     fitted = report.get("fitted_final")
     if fitted is None:
         return report
     # Its mesh file is the re-extracted one now (fitted_final names none), still a surface.
     return report | {"final": {"mesh": report["final"].get("mesh"), **fitted}}
+
+
+def _diverged_result(report: dict) -> dict:
+    """A fit whose training diverged, as a result: no final surface, its error kept. The same
+    settings diverge again, so a rerun reuses it rather than fitting it once more."""
+    resolution = report.get("schedule", {}).get("extraction", {}).get("final_resolution")
+    final = {"mesh": None, "resolution": resolution, "chamfer_x1e3": None, "emd": None,
+             "mesh_accuracy": None, "diverged": report["error"]}
+    return report | {"final": final, "stages": report.get("stages", [])}
 
 
 def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, out_dir: Path, *,
@@ -337,17 +350,22 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
                                     "(a symbolic link?); not removing or writing it")
                 shutil.rmtree(folder, ignore_errors=True)
                 log(f"{step}: fitting")
-                for event in run_fit(meshes[label], variant.schedule, folder, device=device,
-                                     seed=seed, samples=samples_for(label, seed, variant),
-                                     mesh_name=specs[label]):
-                    if event["event"] == "warning":  # a part too thin for the grid
-                        log(f"{step}: warning: {event['message']}")
+                try:
+                    for event in run_fit(meshes[label], variant.schedule, folder,
+                                         device=device, seed=seed,
+                                         samples=samples_for(label, seed, variant),
+                                         mesh_name=specs[label]):
+                        if event["event"] == "warning":  # a part too thin for the grid
+                            log(f"{step}: warning: {event['message']}")
+                except Diverged:
+                    pass  # a result of its settings, as a field without a surface is
                 write_json(folder / FIT_KEY, key)
                 report = _reusable_report(folder, key)
             if report["final"]["mesh"] is None:
                 without_surface += 1
-                log(f"{step}: {'done earlier; ' if reused else ''}"
-                    f"{no_surface(report['final']['resolution'])}; {label} drops out of "
+                why = (report["final"].get("diverged")
+                       or no_surface(report["final"]["resolution"]))
+                log(f"{step}: {'done earlier; ' if reused else ''}{why}; {label} drops out of "
                     f"{variant.label}'s means")
             elif reused:
                 log(f"{step}: done earlier")
@@ -577,6 +595,8 @@ def plot_results(results: dict, out_dir: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for variant, c in curves.items():
+        if not c["steps"]:  # every fit of it diverged in its first stage
+            continue
         total = c["steps"][-1]
         loss = c["loss"]
         ax.plot([total * (i + 0.5) / len(loss) for i in range(len(loss))], loss, label=variant)

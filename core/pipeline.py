@@ -199,8 +199,9 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             # as the fit's throws it in instead, as the command line does.
             stopped = is_stop(exc) or isinstance(exc, GeneratorExit)
             # A failure says why, in the command line's words; a cancel needs no reason.
-            report |= {"status": "cancelled"} if stopped else {"status": "failed",
-                                                                 "error": failure(exc)[1]}
+            kind, error = failure(exc)
+            report |= ({"status": "cancelled"} if stopped else
+                       {"status": "failed", "error": error, "error_kind": kind})
             report |= {"total_seconds": time.perf_counter() - started,
                        # Less those gone meanwhile: deleted once this fit completed, or
                        # replaced by a mesh of its own that went again with a failed write.

@@ -357,3 +357,20 @@ def test_a_fit_re_extracted_since_counts_with_its_own_measurements(tmp_path):
     [reused] = json.loads((tmp_path / "ev" / "results.json").read_text())["fits"]
     assert reused["final"]["chamfer_x1e3"] == first["chamfer_x1e3"]
     assert "| tiny | 1/1 |" in (tmp_path / "ev" / "results.md").read_text()
+
+
+def test_a_variant_whose_training_diverges_is_a_result_not_the_end(tmp_path):
+    # A sweep over learning rates: the one far too high diverges; the evaluation goes on,
+    # counts it as a fit without a surface, and a rerun does not fit it again.
+    args = ["evaluate", "builtin:sphere", "--presets", TINY, "--variant",
+            f"hot={TINY}:training.lr=1e30", "--out", tmp_path / "ev", "--device", "cpu"]
+    for rerun in (False, True):
+        result = run_cli(*args)
+        assert result.returncode == 0, result.stderr
+        said = "done earlier; training diverged" if rerun else "training diverged: the loss"
+        assert f"[2/2] sphere · hot · seed 0: {said}" in result.stderr
+        assert result.stderr.count(": fitting") == (0 if rerun else 2)
+        results = json.loads((tmp_path / "ev" / "results.json").read_text())
+        assert results["per_variant"]["hot"]["fits_without_surface"] == 1
+        assert results["per_variant"]["tiny"]["meshes_with_surface"] == 1
+        assert (tmp_path / "ev" / "loss.png").is_file()
