@@ -597,7 +597,8 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
     # A .blend given here, or opened by Blender itself (`blender -b scene.blend --python
     # run_fit.py -- ...`): only the factory startup scene's Cube is nobody's object to fit.
     if not args.blend and not bpy.data.filepath:
-        raise ScriptError("nothing to fit: open a .blend, or pass --mesh FILE or --demo")
+        raise ScriptError("nothing to fit: open a .blend, or pass --mesh FILE, --demo or "
+                          "--object NAME")
     is_result = session.results.is_result
     # Earlier results are outputs, not sources: a default run fits what the user made.
     selected = [o for o in view_layer.objects

@@ -417,7 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("mesh", help="OBJ/PLY/STL/OFF/GLB file, or builtin:torus|sphere|box|capsule")
     fit.add_argument("--preset", default="paper",
                      help="preset name or TOML file (default: paper, the full 2000-step "
-                          "schedule: about 80 min on a 2-core CPU; preview takes under a minute)")
+                          "schedule: about 7 min on a 2-core CPU with AMX, over an hour on "
+                          "one without bf16; preview takes under a minute)")
     fit.add_argument("--out", help="output folder (default: a new out/fit-<name>)")
     fit.add_argument("--device", default="auto", help="auto, cpu or cuda")
     fit.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
@@ -512,12 +513,15 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         args = build_parser().parse_args(argv)
-    except _UsageError as exc:
+    except (_UsageError, ModuleNotFoundError) as exc:
+        # Before any command runs: a mistake in the arguments, or a Python without a
+        # dependency the subcommands' modules import (numpy), told as any run tells it.
+        kind, message = ("user", str(exc)) if isinstance(exc, _UsageError) else failure(exc)
         if "--events" in argv:  # a reader of events only must hear of it too
-            print(json.dumps({"event": "error", "kind": "user", "message": str(exc)}),
+            print(json.dumps({"event": "error", "kind": kind, "message": message}),
                   flush=True)
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USER
+        print(f"error: {message}", file=sys.stderr)
+        return EXIT_USER if kind == "user" else EXIT_INTERNAL
     _stop_on_sigterm()
     events = getattr(args, "events", False)
     real_stdout = sys.stdout

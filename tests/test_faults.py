@@ -615,7 +615,9 @@ def test_read_ply_reads_any_ply_and_says_where_a_damaged_one_fails(tmp_path):
     ("igl", "libigl", ["fit", "{mesh}", "--preset", "{tiny}", "--out", "{out}"]),
     ("matplotlib", "matplotlib", ["evaluate", "builtin:sphere", "--presets", "{tiny}",
                                   "--scale-steps", "0.3", "--out", "{out}"]),
-], ids=["fit without libigl", "evaluate without matplotlib"])
+    # Needed already to read the arguments (the subcommands' modules import it).
+    ("numpy", "numpy", ["presets", "show", "paper"]),
+], ids=["fit without libigl", "evaluate without matplotlib", "presets without numpy"])
 def test_a_python_without_a_dependency_says_which_in_one_line(tmp_path, tiny_preset, module,
                                                               package, command):
     # Python's own way to make an import fail: the module's entry set to None.
