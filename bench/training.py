@@ -13,6 +13,7 @@ ratio any trainer could reach here without doing less arithmetic.
 from __future__ import annotations
 
 import dataclasses
+import math
 import statistics
 import time
 from collections.abc import Callable
@@ -82,8 +83,12 @@ def reference_step_seconds(device: torch.device, batch: int = 16384, repeats: in
 
 
 def trainer_step_seconds(device: torch.device, precision: str, repeats: int = 5) -> float:
-    """One full-depth stage of the paper preset through the real Trainer."""
-    steps = max(8, repeats + 2)
+    """One full-depth stage of the paper preset through the real Trainer.
+
+    Timed between its progress events, which read the loss (a sync on a GPU) at most every
+    0.2 s: a GPU's few milliseconds a step need hundreds of steps for several intervals.
+    """
+    steps = max(8, repeats + 2) if device.type == "cpu" else 400
     schedule = dataclasses.replace(load_preset("paper"), name="bench",
                                    stages=(Stage(steps=steps, layers=8, lam=0.5),))
     trainer = Trainer(_random_samples(500_000), schedule, device=str(device),
@@ -173,6 +178,9 @@ def quality_check(mesh_spec: str = "builtin:torus", preset: str = "preview",
                 pass
             surface = extract_surface(trainer.field(), schedule.extraction.final_resolution,
                                       device=device)
+            if surface is None:  # shows as nan in the means, rather than ending the benchmark
+                values.append(math.nan)
+                continue
             fitted = Mesh(surface.vertices, surface.faces)
             values.append(surface_metrics(reference, fitted, seed=seed)["chamfer_x1e3"])
         return values

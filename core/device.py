@@ -37,7 +37,20 @@ def resolve_device(name: str) -> torch.device:
             f"--device {name} was requested but this torch ({torch.__version__}) sees no CUDA "
             "device; use --device cpu or auto"
         )
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        # Else it fails at the first tensor moved there, after sampling, as an internal error.
+        raise UserError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA "
+                        f"device(s), cuda:0 to cuda:{torch.cuda.device_count() - 1}")
+    return device
+
+
+def cuda_has_fast_bf16(device: torch.device) -> bool:
+    """Ampere (compute capability 8.0) or later: bf16 on tensor cores. Earlier GPUs (T4,
+    V100) only emulate it, slower than fp32, though torch can make bf16 tensors there."""
+    import torch
+
+    return torch.cuda.get_device_capability(device) >= (8, 0)
 
 
 def cpu_has_fast_bf16() -> bool:
@@ -52,10 +65,8 @@ def cpu_has_fast_bf16() -> bool:
 def resolve_precision(name: str, device: torch.device) -> str:
     """``auto`` uses bf16 autocast only where the hardware makes it pay; else fp32."""
     if name == "auto":
-        import torch
-
         if device.type == "cuda":
-            return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+            return "bf16" if cuda_has_fast_bf16(device) else "fp32"
         return "bf16" if cpu_has_fast_bf16() else "fp32"
     if name not in ("fp32", "bf16"):
         raise UserError(f"unknown precision {name!r} (use auto, fp32 or bf16)")
@@ -65,9 +76,14 @@ def resolve_precision(name: str, device: torch.device) -> str:
 def emulated_bf16_warning(precision: str, device: torch.device) -> str | None:
     """What to say when bf16 was asked for on a CPU that only emulates it: it runs several
     times slower than fp32 there, which ``auto`` would have picked."""
-    if precision == "bf16" and device.type == "cpu" and not cpu_has_fast_bf16():
+    if precision != "bf16":
+        return None
+    if device.type == "cpu" and not cpu_has_fast_bf16():
         return ("this CPU has no AMX or AVX512-BF16, so bf16 is emulated and runs several "
                 "times slower than fp32; precision fp32 (or auto) is faster here")
+    if device.type == "cuda" and not cuda_has_fast_bf16(device):
+        return ("this GPU predates Ampere (compute capability 8.0), so bf16 is emulated and "
+                "runs slower than fp32; precision fp32 (or auto) is faster here")
     return None
 
 

@@ -38,7 +38,19 @@ def test_the_sample_set_and_the_network_live_on_the_gpu(trained):
     trainer, _ = trained
     assert trainer.points.device.type == trainer.sdf.device.type == "cuda"
     assert all(p.device.type == "cuda" for p in trainer.net.parameters())
-    assert trainer.precision == ("bf16" if torch.cuda.is_bf16_supported() else "fp32")
+    # bf16 only from Ampere on: before, torch makes bf16 tensors but emulates their matmuls.
+    assert trainer.precision == ("bf16" if torch.cuda.get_device_capability() >= (8, 0)
+                                 else "fp32")
+
+
+def test_a_gpu_the_machine_does_not_have_is_one_line():
+    from core.device import resolve_device
+    from core.errors import UserError
+
+    count = torch.cuda.device_count()
+    with pytest.raises(UserError, match=f"--device cuda:{count}: this machine has {count} "):
+        resolve_device(f"cuda:{count}")
+    assert resolve_device(f"cuda:{count - 1}").index == count - 1
 
 
 def test_training_on_the_gpu_lowers_the_loss(trained):
