@@ -21,8 +21,9 @@ fi
 if ! missing=$("$py" -c '
 import importlib.util, sys
 names = ("numba", "scipy", "skimage", "trimesh", "igl", "pytest")
-print(" ".join(n for n in names if importlib.util.find_spec(n) is None))
-sys.exit(any(importlib.util.find_spec(n) is None for n in names))' 2>&1); then
+missing = [n for n in names if importlib.util.find_spec(n) is None]
+print(" ".join(missing))
+sys.exit(bool(missing))' 2>&1); then
     echo "error: $py lacks $missing (requirements.txt has the versions)" >&2
     exit 2
 fi

@@ -40,6 +40,12 @@ def no_surface(resolution: int | str) -> str:
             "cell, or tiny beside the whole mesh, or a fit too short to form one?)")
 
 
+def learning_rate_note(lr: float) -> str:
+    """What a fit that training pushed off the shape (its loss NaN, or risen) says of its
+    learning rate, after advising a lower one."""
+    return f"(training.lr is {lr:g}; the presets use 5e-4)"
+
+
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"
 READER_GONE = "the reader of the events went away (broken pipe)"
 

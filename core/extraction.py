@@ -258,33 +258,35 @@ def _closed(cells: _Cells, sdf: SDF, grid: _Grid, grid_size: int, batch_points: 
     """
     while True:
         missing = _entered(cells, grid)
-        if len(missing) == 0:
-            # An evaluated corner whose bound had the wrong sign (the field is that steep)
-            # makes new edges that change sign, whose other ends marching cubes reads too;
-            # once exact, they may open faces onto further cells.
-            needed = _read_by_marching(cells.values)
-            if not (needed & ~cells.exact).any():
-                return cells
-            cells.make_exact(sdf, grid, grid_size, batch_points, needed)
-            continue
-        corner = missing[:, None] + _OFFSETS.to(missing.device)
-        unique, inverse = torch.unique(_flat(corner.reshape(-1, 3), grid_size),
-                                       return_inverse=True)
-        found = _evaluate(sdf, grid.points(_unflat(unique, grid_size)), batch_points)
-        # The cells there already hold their own copies of the shared corners: the same
-        # exact values, so that marching cubes reads one value per point.
-        flat = _flat((cells.base[:, None] + _OFFSETS.to(cells.base.device))
-                     .view(-1, 2, 2, 2, 3), grid_size)
-        at = torch.searchsorted(unique, flat).clamp(max=len(unique) - 1)
-        shared = unique[at] == flat
-        cells.values[shared] = found[at[shared]]
-        cells.exact |= shared
-        cells = _Cells(torch.cat([cells.base, missing]),
-                       torch.cat([cells.values, found[inverse].view(-1, 2, 2, 2)]),
-                       torch.cat([cells.exact, torch.ones(len(missing), 2, 2, 2,
-                                                          dtype=torch.bool,
-                                                          device=missing.device)]), 1)
-        cells.make_exact(sdf, grid, grid_size, batch_points, _read_by_marching(cells.values))
+        if len(missing):
+            cells = _joined(cells, missing, sdf, grid, grid_size, batch_points)
+        # An evaluated corner whose bound had the wrong sign (the field is that steep) makes
+        # new edges that change sign, whose other ends marching cubes reads too; once exact,
+        # they may open faces onto further cells.
+        needed = _read_by_marching(cells.values)
+        if not len(missing) and not (needed & ~cells.exact).any():
+            return cells
+        cells.make_exact(sdf, grid, grid_size, batch_points, needed)
+
+
+def _joined(cells: _Cells, new: torch.Tensor, sdf: SDF, grid: _Grid, grid_size: int,
+            batch_points: int) -> _Cells:
+    """``cells`` and the final cells of bases ``new``, whose corners are evaluated."""
+    corner = new[:, None] + _OFFSETS.to(new.device)
+    unique, inverse = torch.unique(_flat(corner.reshape(-1, 3), grid_size), return_inverse=True)
+    found = _evaluate(sdf, grid.points(_unflat(unique, grid_size)), batch_points)
+    # The cells there already hold their own copies of the shared corners: the same exact
+    # values, so that marching cubes reads one value per point.
+    flat = _flat((cells.base[:, None] + _OFFSETS.to(cells.base.device)).view(-1, 2, 2, 2, 3),
+                 grid_size)
+    at = torch.searchsorted(unique, flat).clamp(max=len(unique) - 1)
+    shared = unique[at] == flat
+    cells.values[shared] = found[at[shared]]
+    cells.exact |= shared
+    return _Cells(torch.cat([cells.base, new]),
+                  torch.cat([cells.values, found[inverse].view(-1, 2, 2, 2)]),
+                  torch.cat([cells.exact, torch.ones(len(new), 2, 2, 2, dtype=torch.bool,
+                                                     device=new.device)]), 1)
 
 
 def _entered(cells: _Cells, grid: _Grid) -> torch.Tensor:

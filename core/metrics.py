@@ -80,11 +80,11 @@ def bounding_points(mesh: Mesh, n: int, rng: np.random.Generator,
 
 @dataclass(frozen=True)
 class Reference:
-    """An input mesh as the metrics measure against it: its faces, which mesh accuracy
-    measures distances to, and its samples for Chamfer and EMD (``bounding_points``),
-    drawn once with ``seed`` and used for every mesh of a fit."""
+    """An input mesh as the metrics measure against it: the tree of its faces, which mesh
+    accuracy measures distances to, and its samples for Chamfer and EMD
+    (``bounding_points``), built and drawn once with ``seed`` for every mesh of a fit."""
 
-    mesh: Mesh
+    tree: TriangleTree
     seed: int
     chamfer_points: np.ndarray
     emd_points: np.ndarray
@@ -92,7 +92,7 @@ class Reference:
     @classmethod
     def of(cls, mesh: Mesh, seed: int = 0) -> Reference:
         tree = TriangleTree(mesh.vertices, mesh.faces)
-        return cls(mesh, seed,
+        return cls(tree, seed,
                    bounding_points(mesh, CHAMFER_POINTS, _rng(seed, 0), tree),
                    bounding_points(mesh, EMD_POINTS, _rng(seed, 2), tree))
 
@@ -114,7 +114,7 @@ def surface_metrics(reference: Mesh | Reference, reconstruction: Mesh, seed: int
 
     return {
         "chamfer_x1e3": chamfer(reference.chamfer_points, draw(CHAMFER_POINTS, 0)) * 1e3,
-        "mesh_accuracy": mesh_accuracy(reference.mesh, draw(ACCURACY_POINTS, 1)),
+        "mesh_accuracy": mesh_accuracy(reference.tree, draw(ACCURACY_POINTS, 1)),
         "emd": emd(reference.emd_points, draw(EMD_POINTS, 2)),
     }
 
@@ -130,9 +130,9 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(a_to_b**2) + np.mean(b_to_a**2))
 
 
-def mesh_accuracy(reference: Mesh, points: np.ndarray) -> float:
-    """Distance to the reference surface within which 90% of ``points`` lie."""
-    squared = TriangleTree(reference.vertices, reference.faces).closest(points)[0]
+def mesh_accuracy(reference: TriangleTree, points: np.ndarray) -> float:
+    """Distance to the reference surface (its tree) within which 90% of ``points`` lie."""
+    squared = reference.closest(points)[0]
     return float(np.quantile(np.sqrt(squared), ACCURACY_QUANTILE))
 
 

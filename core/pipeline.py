@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .device import resolve_device, thread_counts
-from .errors import failure, is_stop
+from .errors import failure, is_stop, learning_rate_note
 from .extraction import Surface, extract_surface
 from .fileutil import (
     FINAL_MESH,
@@ -258,7 +258,7 @@ def _loss_rose_warning(first: float, last: float, lr: float) -> str | None:
         return None
     return (f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the "
             "end): a learning rate too high does this, and leaves no surface at any "
-            f"resolution (training.lr is {lr:g}; the presets use 5e-4)")
+            f"resolution {learning_rate_note(lr)}")
 
 
 def _downsample(values: list[float], n: int) -> list[float]:

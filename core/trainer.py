@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 import torch
 
 from .device import autocast, keep_freed_memory, resolve_device, resolve_precision
-from .errors import Cancelled, Diverged
+from .errors import Cancelled, Diverged, learning_rate_note
 from .loss import curriculum_loss
 from .network import SDFNetwork, sdf_field
 from .samples import SampleSet
@@ -121,11 +121,10 @@ class Trainer:
         """The failure of a stage whose ``losses`` (so far) end in one that is not finite."""
         bad = torch.nonzero(~torch.isfinite(losses.float())).squeeze(1)
         first = int(bad[0])
-        lr = self.schedule.training.lr
         return Diverged(
             f"training diverged: the loss became {float(losses[first])} at step {first + 1} "
             f"of stage {stage}, so the network's weights are lost; lower the learning rate "
-            f"(training.lr is {lr:g}; the presets use 5e-4)")
+            f"{learning_rate_note(self.schedule.training.lr)}")
 
     def field(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """The current network as an SDF of points in the normalised frame."""
