@@ -165,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
                "(Ctrl+C, SIGTERM); 141 stdout was closed (| head), a cancel too.",
     )
     parser.add_argument("blend", nargs="?", help=".blend file to open first")
+    parser.add_argument("--scene", metavar="NAME",
+                        help="the scene to fit in, and the one --save saves as active "
+                             "(default: the one the .blend opens with)")
     parser.add_argument("--object", action="append", default=[], metavar="NAME",
                         help="object to fit: a mesh, or a curve, surface, text or metaball "
                              "(repeatable; default: the selected meshes, else the active "
@@ -650,9 +653,9 @@ def named_object(session: Session, name: str, in_view_layer: set[int]) -> bpy.ty
                            if any(o.session_uid in uids for o in s.objects))
         if elsewhere:
             scenes = ", ".join(f"'{n}'" for n in elsewhere)
-            raise ScriptError(f"--object {name}: {where}, the scene the .blend opens with; it "
-                              f"is in scene {scenes}: save the .blend with that scene active "
-                              "to fit it")
+            scene_option = f"--scene {shlex.quote(elsewhere[0])}"
+            raise ScriptError(f"--object {name}: {where}; it is in scene {scenes}: pass "
+                              f"{scene_option} to fit it there")
         raise ScriptError(f"--object {name}: {where}, nor in any scene")
     obj = visible[0]
     refuse_missing_library(session, obj)
@@ -1036,6 +1039,24 @@ def open_scene(args: argparse.Namespace) -> None:
         # enabled: reading the home file must not reset it.
         with INTERRUPT.deferred():
             bpy.ops.wm.read_homefile(use_empty=True)
+    if args.scene is not None:
+        switch_scene(args.scene)
+
+
+def switch_scene(name: str) -> None:
+    """--scene NAME: make it the window's scene, which is what the add-on's operator, the
+    imports of --mesh and --demo and --save take as the scene (``bpy.context.scene``)."""
+    import bpy
+
+    scene = bpy.data.scenes.get(name)
+    if scene is None:
+        names = ", ".join(shlex.quote(s.name) for s in bpy.data.scenes)
+        raise ScriptError(f"--scene {name}: no such scene (there are: {names})")
+    window = bpy.context.window or next(iter(bpy.context.window_manager.windows), None)
+    if window is None:  # a file saved without its interface: no window to show another scene
+        raise ScriptError(f"--scene {name}: this .blend has no window to switch scenes in; "
+                          "save it with that scene active instead")
+    window.scene = scene
 
 
 def run(argv: list[str]) -> int:

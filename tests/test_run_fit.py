@@ -77,7 +77,8 @@ DESCRIBE = """\
 import json, sys, bpy
 bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
 print("JSON" + json.dumps({
-    "scenes": [s.name for s in bpy.data.scenes],
+    "scenes": [s.name for s in bpy.data.scenes], "scene": bpy.context.scene.name,
+    "in_scene": {s.name: sorted(o.name for o in s.objects) for s in bpy.data.scenes},
     "cameras": len(bpy.data.cameras), "curves": len(bpy.data.curves),
     "worlds": len(bpy.data.worlds),
     "active": getattr(bpy.context.view_layer.objects.active, "name", None),
@@ -832,7 +833,9 @@ mesh = bpy.data.meshes.new("Vase")
 bm = bmesh.new()
 bmesh.ops.create_cube(bm, size=1.0)
 bm.to_mesh(mesh)
-props.collection.objects.link(bpy.data.objects.new("Vase", mesh))
+vase = bpy.data.objects.new("Vase", mesh)
+props.collection.objects.link(vase)
+vase.select_set(True, view_layer=props.view_layers[0])
 bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
 """
 
@@ -844,7 +847,30 @@ def test_an_object_only_in_another_scene_is_refused_naming_that_scene(tmp_path: 
     result = python(SCRIPT, blend, "--object", "Vase", "--out", tmp_path / "out")
     assert result.returncode == 2
     errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert errors == ["error: --object Vase: not in view layer 'ViewLayer' of scene 'Main', the "
-                      "scene the .blend opens with; it is in scene 'Props': save the .blend "
-                      "with that scene active to fit it"], result.stderr
+    assert errors == ["error: --object Vase: not in view layer 'ViewLayer' of scene 'Main'; it "
+                      "is in scene 'Props': pass --scene Props to fit it there"], result.stderr
     assert not (tmp_path / "out").exists()
+
+    result = python(SCRIPT, blend, "--scene", "Prop s", "--out", tmp_path / "out")
+    assert result.returncode == 2
+    assert result.stderr.splitlines()[-1] == ("error: --scene Prop s: no such scene (there are: "
+                                              "Main, Props)"), result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_scene_option_fits_what_is_selected_there_and_saves_it_active(
+        tmp_path: Path, workdir: Path) -> None:
+    # A farm's .blend opened by Blender itself, as `blender -b shot.blend --python run_fit.py
+    # -- --scene Props`: the selection of the Props scene's view layer is what is fitted.
+    blend = tmp_path / "shot.blend"
+    made = python("-c", TWO_SCENES, blend)
+    assert made.returncode == 0, made.stderr
+    result = python(*blender_style("--scene", "Props", "--preset", workdir / "micro.toml",
+                                   "--out", tmp_path / "out", opened=blend))
+    assert_ok(result)
+    assert "Vase: 3 stage objects + final" in result.stdout
+    saved = describe(tmp_path / "out" / "scene.blend")
+    assert saved["scene"] == "Props"
+    assert saved["in_scene"] == {"Main": [], "Props": [
+        "Vase", "Vase · final", *(f"Vase · stage {n}" for n in range(1, STAGES + 1))]}
+    assert describe(blend)["scene"] == "Main"  # the .blend opened is left as it was
