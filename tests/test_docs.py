@@ -1,9 +1,13 @@
 """The README and docs/ point at files that exist: a moved page or test file breaks a link."""
 
+import argparse
 import re
 from pathlib import Path
 
 import pytest
+
+import run_fit
+from core import cli
 
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -34,3 +38,23 @@ def test_every_docs_page_is_linked_from_the_readme():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     unlinked = [page_id(p) for p in PAGES[1:] if f"]({page_id(p)})" not in readme]
     assert not unlinked, f"docs pages the README never links to: {unlinked}"
+
+
+def options(parser: argparse.ArgumentParser) -> dict[str, list[str]]:
+    """Every --option of ``parser``, by command for one with subcommands ("" for none)."""
+    found: dict[str, list[str]] = {"": []}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found.update({name: options(sub)[""]})
+        found[""] += [o for o in action.option_strings if o.startswith("--") and o != "--help"]
+    return found
+
+
+@pytest.mark.parametrize("page, parser", [("docs/run_fit.md", run_fit.build_parser),
+                                          ("docs/cli.md", cli.build_parser)])
+def test_every_option_is_in_its_reference_page_or_the_readme(page, parser):
+    text = "\n".join((ROOT / name).read_text(encoding="utf-8") for name in (page, "README.md"))
+    missing = [f"{command} {option}".strip() for command, names in options(parser()).items()
+               for option in names if not re.search(re.escape(option) + r"(?![\w-])", text)]
+    assert not missing, f"{page} and the README never mention {missing}"
