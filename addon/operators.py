@@ -49,6 +49,7 @@ from ..core.schedule import (
     check_scale_steps,
     replace_settings,
     scaled_schedule,
+    scaled_settings,
 )
 from . import deps, jobs, presets, properties, results
 from .source import refusal, source_mesh
@@ -400,12 +401,8 @@ def schedule_argv(plan: FitPlan) -> list[str]:
     short in the command line's words: Fit says that itself, naming the setting
     (FitPlan.short_steps). After the overrides, as the steps they set scaled.
     """
-    overrides = [f"--set={text}" for text in plan.overrides]
-    if plan.steps_scale == 1.0:
-        return overrides
-    return [*overrides, *(f"--set=stages.{k}.steps={stage.steps}"
-              for k, stage in enumerate(plan.schedule.stages, 1)),
-            f"--set=training.lr_decay_every={plan.schedule.training.lr_decay_every}"]
+    scaled = scaled_settings(plan.schedule) if plan.steps_scale != 1.0 else []
+    return [f"--set={text}" for text in (*plan.overrides, *scaled)]
 
 
 def fit_device(context: bpy.types.Context, device: str) -> str:

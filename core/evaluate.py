@@ -37,6 +37,7 @@ from .fileutil import (
     folder_content,
     hold_folder_when_made,
     is_windows_device,
+    read_report,
     write_json,
 )
 from .schedule import (
@@ -144,7 +145,8 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         # (paper:training.hard), which the overrides' check names.
         parts = spec.split(":")
         first = next((k for k, part in enumerate(parts) if k and "=" in part), len(parts))
-        if first > 1 and not Path(":".join(parts[:first])).is_file():
+        preset = ":".join(parts[:first])
+        if first > 1 and not Path(preset).is_file() and not preset.lower().endswith(".toml"):
             first = 1
         add(label, load_preset(":".join(parts[:first])), [*overrides, *parts[first:]])
     seen: dict[str, str] = {}
@@ -258,22 +260,23 @@ def _reusable_report(folder: Path, key: dict) -> dict | None:
     Its ``final`` is the fit's own: an ``extract`` onto its final.ply since then moved those
     measurements to ``fitted_final`` and left ``final`` describing a mesh it did not measure.
     """
+    report = read_report(folder)
     try:
-        report = json.loads((folder / "report.json").read_text())
-        earlier = json.loads((folder / FIT_KEY).read_text())
-    except (OSError, json.JSONDecodeError):
+        earlier = json.loads((folder / FIT_KEY).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
         return None
-    if earlier != key:
+    if report is None or earlier != key:
         return None
     if report.get("status") == "failed" and report.get("error_kind") == "training":
         return _diverged_result(report)
-    if report.get("status") != "complete":
+    if report.get("status") != "complete" or not isinstance(report.get("final"), dict):
         return None
     fitted = report.get("fitted_final")
-    if fitted is None:
-        return report
-    # Its mesh file is the re-extracted one now (fitted_final names none), still a surface.
-    return report | {"final": {"mesh": report["final"].get("mesh"), **fitted}}
+    if fitted is not None:
+        # Its mesh file is the re-extracted one now (fitted_final names none), still a surface.
+        report = report | {"final": {"mesh": report["final"].get("mesh"), **fitted}}
+    # A fit from a version that measured less is fitted again, as it cannot be compared.
+    return report if all(metric in report["final"] for metric in METRICS) else None
 
 
 def _diverged_result(report: dict) -> dict:
@@ -391,30 +394,15 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
 
 
 def noise_floor(mesh: Mesh, seeds: int) -> dict[str, float]:
-    """The metrics of a perfect fit: ``mesh`` against itself, its second side sampled
-    independently of the first, as a reconstruction's is; the mean over ``seeds`` draws.
-
-    Chamfer and EMD compare finite samples, so even the input scores above zero; a fit
-    near these figures is as close as the metrics can tell.
-    """
-    from .geometry import TriangleTree, normalization_for
+    """The metrics of a perfect fit (``core.metrics.noise_floor``) of ``mesh``, in the frame
+    the fits are measured in: the mean over ``seeds`` draws."""
+    from .geometry import normalization_for
     from .mesh import Mesh
-    from .metrics import CHAMFER_POINTS, EMD_POINTS, bounding_points, chamfer, emd
+    from .metrics import noise_floor as floor_of
 
     unit = Mesh(normalization_for(mesh.vertices).to_unit(mesh.vertices), mesh.faces)
-    tree = TriangleTree(unit.vertices, unit.faces)
-
-    def pair(n: int, seed: int, metric: int) -> tuple[np.ndarray, np.ndarray]:
-        # The first side is the draw the fits' metrics compare against (core.metrics), the
-        # second another of the same surface.
-        return tuple(bounding_points(unit, n, np.random.default_rng(key), tree)
-                     for key in ([seed, metric], [seed, metric, 1]))
-
-    return {"chamfer_x1e3": statistics.fmean(chamfer(*pair(CHAMFER_POINTS, s, 0)) * 1e3
-                                             for s in range(seeds)),
-            "emd": statistics.fmean(emd(*pair(EMD_POINTS, s, 2)) for s in range(seeds)),
-            # Points drawn on the input lie on it: distance 0 up to rounding.
-            "mesh_accuracy": 0.0}
+    floors = [floor_of(unit, seed) for seed in range(seeds)]
+    return {metric: statistics.fmean(f[metric] for f in floors) for metric in METRICS}
 
 
 def _mean(values: list[float]) -> float | None:
@@ -610,11 +598,12 @@ def plot_results(results: dict, out_dir: Path) -> list[Path]:
     # and a variant with none gets no bar (a zero would look like the best).
     ticks = [v if s["meshes_with_surface"] == n_meshes else f"{v} ({s['meshes_with_surface']}"
              f"/{n_meshes})" for v, s in per_variant.items()]
-    keys = (("chamfer_mean", "Chamfer ×10³"), ("emd_mean", "EMD"),
-            ("mesh_accuracy_mean", "mesh accuracy"))
+    # Scaled as results.md's table is (the paper's Table 2).
+    keys = (("chamfer_mean", "Chamfer ×10³", 1.0), ("emd_mean", "EMD", 1.0),
+            ("mesh_accuracy_mean", "mesh accuracy ×10¹", 10.0))
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
-    for ax, (key, title) in zip(axes, keys, strict=True):
-        values = [math.nan if s[key] is None else s[key] for s in per_variant.values()]
+    for ax, (key, title, scale) in zip(axes, keys, strict=True):
+        values = [math.nan if s[key] is None else s[key] * scale for s in per_variant.values()]
         ax.bar(ticks, values, color=[f"C{i}" for i in range(len(ticks))])
         ax.set_title(title)
         ax.tick_params(axis="x", rotation=30)

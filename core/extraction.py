@@ -5,7 +5,7 @@ The grid of resolution N has N points per axis over [-1, 1]^3: point (i, j, k) s
 this arithmetic cost it about 5% in its metrics).
 
 ``extract_surface`` gives the same mesh as ``extract_dense`` with a small fraction of the
-evaluations, assuming the field is L-Lipschitz (``lipschitz``). It evaluates a coarse
+evaluations, assuming the field is L-Lipschitz (L = ``LIPSCHITZ``). It evaluates a coarse
 lattice, then halves the cells level by level, keeping only cells that may hold a zero:
 every point of a cell is within half its diagonal of a corner, so corners of one sign with
 |f| > L * half-diagonal rule a zero out. That test looks at every cell, not only at sign
@@ -73,8 +73,8 @@ def extract_dense(sdf: SDF, resolution: int, *, device: torch.device | str,
 
 
 def extract_surface(sdf: SDF, resolution: int, *, device: torch.device | str,
-                    batch_points: int = BATCH_POINTS, precision: str | None = None,
-                    lipschitz: float = LIPSCHITZ) -> Surface | None:
+                    batch_points: int = BATCH_POINTS, precision: str | None = None
+                    ) -> Surface | None:
     """Mesh the zero level set of ``sdf`` (negative inside) at ``resolution``^3, or None.
 
     ``sdf`` maps float32 points (M, 3) on ``device`` to (M,) values. ``precision`` ("fp32",
@@ -99,9 +99,9 @@ def extract_surface(sdf: SDF, resolution: int, *, device: torch.device | str,
                        .view(-1, 2, 2, 2),
                        exact=torch.ones(cells**3, 2, 2, 2, dtype=torch.bool, device=grid.device),
                        stride=stride)
-        level = level.select(_keep(level.values, level.base, stride, grid, lipschitz))
+        level = level.select(_keep(level.values, level.base, stride, grid))
         while level.stride > 1:
-            level = level.subdivide(sdf, grid, grid_size, lipschitz, batch_points)
+            level = level.subdivide(sdf, grid, grid_size, batch_points)
         if len(level.base) == 0:
             return None
         level.make_exact(sdf, grid, grid_size, batch_points, _read_by_marching(level.values))
@@ -164,8 +164,7 @@ class _Cells:
     def select(self, keep: torch.Tensor) -> _Cells:
         return _Cells(self.base[keep], self.values[keep], self.exact[keep], self.stride)
 
-    def subdivide(self, sdf: SDF, grid: _Grid, grid_size: int, lipschitz: float,
-                  batch_points: int) -> _Cells:
+    def subdivide(self, sdf: SDF, grid: _Grid, grid_size: int, batch_points: int) -> _Cells:
         """Split each cell in 8 and keep the children that may hold surface.
 
         A new point whose provers all have one sign, and one of them |f| > L * its distance,
@@ -181,7 +180,7 @@ class _Cells:
         corners = (slice(None),) + (slice(0, None, 2),) * 3
         patch[corners], patch_exact[corners] = self.values, self.exact
         stride = self.stride // 2
-        margin = lipschitz * stride * grid.spacing
+        margin = LIPSCHITZ * stride * grid.spacing
         for odd_count in (1, 2, 3):
             for odd in itertools.combinations(range(3), odd_count):
                 local = [1 if a in odd else slice(0, None, 2) for a in range(3)]
@@ -211,7 +210,7 @@ class _Cells:
         for offset in _OFFSETS.tolist():
             child = (slice(None), *(slice(o, o + 2) for o in offset))
             base = self.base * 2 + torch.tensor(offset, device=device)
-            keep = _keep(patch[child], base, stride, grid, lipschitz)
+            keep = _keep(patch[child], base, stride, grid)
             bases.append(base[keep])
             values.append(patch[child][keep])
             exact.append(patch_exact[child][keep])
@@ -223,7 +222,7 @@ class _Cells:
         # Bounds lose a spacing per step, so children kept only because of a bound corner
         # get exact corners and a second test, which the finer levels repay.
         children.make_exact(sdf, grid, grid_size, batch_points)
-        return children.select(_keep(children.values, children.base, stride, grid, lipschitz))
+        return children.select(_keep(children.values, children.base, stride, grid))
 
     def make_exact(self, sdf: SDF, grid: _Grid, grid_size: int, batch_points: int,
                    needed: torch.Tensor | None = None) -> None:
@@ -308,8 +307,7 @@ def _entered(cells: _Cells, grid: _Grid) -> torch.Tensor:
     return _unflat(candidates, grid.resolution)
 
 
-def _keep(values: torch.Tensor, base: torch.Tensor, stride: int, grid: _Grid,
-          lipschitz: float) -> torch.Tensor:
+def _keep(values: torch.Tensor, base: torch.Tensor, stride: int, grid: _Grid) -> torch.Tensor:
     """Which cells (corner values (K, 2, 2, 2)) may contain a zero of the field.
 
     Every point of a cell is within half its diagonal of a corner, so corners of one sign with
@@ -317,7 +315,7 @@ def _keep(values: torch.Tensor, base: torch.Tensor, stride: int, grid: _Grid,
     that is all marching cubes looks at. Cells wholly in the padding past the grid go too.
     """
     half_diagonal = 0.5 * np.sqrt(3.0) * stride * grid.spacing
-    threshold = lipschitz * half_diagonal if stride > 1 else 0.0
+    threshold = LIPSCHITZ * half_diagonal if stride > 1 else 0.0
     may_cross = (values.amin((1, 2, 3)) <= threshold) & (values.amax((1, 2, 3)) > -threshold)
     return may_cross & (base * stride < grid.resolution - 1).all(1)
 
@@ -424,9 +422,9 @@ def _march(values: torch.Tensor, spacing: float, mask: torch.Tensor | None = Non
     for slab in np.array_split(volume, max(1, volume.shape[0] // 16)):
         near = (slab < floor) & (slab > -floor)
         slab[near] = np.where(slab[near] > 0, floor, -floor)
-    # "ascent": the field grows outwards (negative inside), so faces wind counter-clockwise
-    # seen from outside and their normals point out. With vertices apart there are no
-    # degenerate faces to remove.
+    # With this field (negative inside), "descent" is the choice that winds faces
+    # counter-clockwise seen from outside, normals out (test_faces_wind_outwards); "ascent"
+    # turns every face inside out. With vertices apart there are no degenerate faces to remove.
     vertices, faces, _, _ = marching_cubes(volume, level=0.0, gradient_direction="descent",
                                            allow_degenerate=True,
                                            mask=None if mask is None else mask.cpu().numpy())

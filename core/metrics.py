@@ -25,6 +25,8 @@ EMD_POINTS = 500
 SIDE_OFFSET = 1e-5
 # Below this share of a draw outside, no surface bounds the solid (see bounding_points).
 MIN_BOUNDING_SHARE = 0.01
+# Each metric draws from its own generator, [seed, metric] (see _rng).
+_CHAMFER, _ACCURACY, _EMD = 0, 1, 2
 
 
 def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -93,13 +95,13 @@ class Reference:
     def of(cls, mesh: Mesh, seed: int = 0) -> Reference:
         tree = TriangleTree(mesh.vertices, mesh.faces)
         return cls(tree, seed,
-                   bounding_points(mesh, CHAMFER_POINTS, _rng(seed, 0), tree),
-                   bounding_points(mesh, EMD_POINTS, _rng(seed, 2), tree))
+                   bounding_points(mesh, CHAMFER_POINTS, _rng(seed, _CHAMFER), tree),
+                   bounding_points(mesh, EMD_POINTS, _rng(seed, _EMD), tree))
 
 
-def _rng(seed: int, metric: int) -> np.random.Generator:
+def _rng(seed: int, metric: int, *more: int) -> np.random.Generator:
     # One generator per metric, the same on both sides: equal meshes get equal samples.
-    return np.random.default_rng([seed, metric])
+    return np.random.default_rng([seed, metric, *more])
 
 
 def surface_metrics(reference: Mesh | Reference, reconstruction: Mesh, seed: int = 0
@@ -113,9 +115,29 @@ def surface_metrics(reference: Mesh | Reference, reconstruction: Mesh, seed: int
         return sample_surface(reconstruction, n, _rng(reference.seed, metric))
 
     return {
-        "chamfer_x1e3": chamfer(reference.chamfer_points, draw(CHAMFER_POINTS, 0)) * 1e3,
-        "mesh_accuracy": mesh_accuracy(reference.tree, draw(ACCURACY_POINTS, 1)),
-        "emd": emd(reference.emd_points, draw(EMD_POINTS, 2)),
+        "chamfer_x1e3": chamfer(reference.chamfer_points, draw(CHAMFER_POINTS, _CHAMFER)) * 1e3,
+        "mesh_accuracy": mesh_accuracy(reference.tree, draw(ACCURACY_POINTS, _ACCURACY)),
+        "emd": emd(reference.emd_points, draw(EMD_POINTS, _EMD)),
+    }
+
+
+def noise_floor(mesh: Mesh, seed: int = 0) -> dict[str, float]:
+    """The metrics of a perfect fit of ``mesh``: its Reference with ``seed`` against another
+    draw of the same surface, independent of the first, as a reconstruction's is.
+
+    Chamfer and EMD compare finite samples, so even the input scores above zero; a fit
+    near these figures is as close as the metrics can tell.
+    """
+    reference = Reference.of(mesh, seed)
+
+    def again(n: int, metric: int) -> np.ndarray:
+        return bounding_points(mesh, n, _rng(seed, metric, 1), reference.tree)
+
+    return {
+        "chamfer_x1e3": chamfer(reference.chamfer_points, again(CHAMFER_POINTS, _CHAMFER)) * 1e3,
+        # Points drawn on the input lie on it: distance 0 up to rounding.
+        "mesh_accuracy": 0.0,
+        "emd": emd(reference.emd_points, again(EMD_POINTS, _EMD)),
     }
 
 

@@ -26,8 +26,9 @@ class SDFNetwork(nn.Module):
         width, depth, skip = settings.width, settings.depth, settings.skip_layer
         in_dim = 3 + settings.latent_size
         self.in_dim = in_dim
-        # One shape needs no latent code; with latent_size > 0 it is a learned input.
-        self.latent = (nn.Parameter(torch.randn(settings.latent_size) * 0.01)
+        # One shape needs no latent code; with latent_size > 0 it is a learned input, drawn
+        # from N(0, 0.1²) as the official training code draws its codes.
+        self.latent = (nn.Parameter(torch.randn(settings.latent_size) * 0.1)
                        if settings.latent_size else None)
         hidden = []
         for i in range(depth):
@@ -61,7 +62,8 @@ class SDFNetwork(nn.Module):
             y = self._first_layer(x) if i == 0 else self.hidden[i](x)
             if i == active - 1 and alpha < 1.0:
                 # x is already a ReLU output, so at alpha = 0 this layer is the identity and
-                # the grown network computes exactly what the smaller one did.
+                # the grown network computes exactly what the smaller one did (its dropout
+                # aside, which in training drops from x too, as the official code's does).
                 y = (1.0 - alpha) * x + alpha * y
             x = self._activate(y)
         return torch.tanh(self.output(x)).squeeze(1)

@@ -13,7 +13,8 @@ from .geometry import Normalization, normalization_for, signed_distance
 from .mesh import Mesh
 from .schedule import SamplingSettings
 
-__all__ = ["Normalization", "SampleSet", "sample_sdf", "save_samples"]
+__all__ = ["Normalization", "SampleSet", "check_encloses_volume", "sample_sdf", "save_samples",
+           "surface_points"]
 
 
 @dataclass(frozen=True)

@@ -362,7 +362,7 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
         else:
             raise UserError(f"override {text!r}: unknown section {section!r}")
     unscaled_steps = [stage["steps"] for stage in data["stages"]]
-    if scale_steps != 1.0:
+    if scale_steps != 1.0:  # what this changes, scaled_settings lists
         for stage in data["stages"]:
             if _is_number(stage["steps"]):
                 stage["steps"] = max(1, round(stage["steps"] * scale_steps))
@@ -379,6 +379,13 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
     scaled = schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)",
                                 file=schedule.file)
     return scaled, unscaled_steps
+
+
+def scaled_settings(schedule: Schedule) -> list[str]:
+    """Every setting a step scale changes (``_overridden``), as ``--set`` texts holding
+    ``schedule``'s values: a worker given them trains its steps without scaling again."""
+    return [*(f"stages.{k}.steps={stage.steps}" for k, stage in enumerate(schedule.stages, 1)),
+            f"training.lr_decay_every={schedule.training.lr_decay_every}"]
 
 
 def _is_number(value: object) -> bool:

@@ -21,6 +21,13 @@ from .samples import SampleSet
 from .schedule import Schedule
 
 PROGRESS_INTERVAL_S = 0.2
+# A latent code (latent_size > 0) trains as the official code's specs train it: its own
+# learning rate (decayed as the network's), a penalty on its size that ramps in over the
+# first steps, and a projection back into the ball of radius CODE_BOUND after each step.
+LATENT_LR = 1e-3
+CODE_REG = 1e-4
+CODE_REG_RAMP_STEPS = 100
+CODE_BOUND = 1.0
 
 
 class Trainer:
@@ -35,7 +42,12 @@ class Trainer:
         self.precision = resolve_precision(precision or schedule.training.precision, self.device)
         torch.manual_seed(seed)
         self.net = self.network_class(schedule.network).to(self.device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=schedule.training.lr)
+        self.latent = self.net.latent
+        decoder = [p for p in self.net.parameters() if p is not self.latent]
+        groups = [{"params": decoder, "lr": schedule.training.lr, "base_lr": schedule.training.lr}]
+        if self.latent is not None:
+            groups.append({"params": [self.latent], "lr": LATENT_LR, "base_lr": LATENT_LR})
+        self.optimizer = torch.optim.Adam(groups)
         # The sample set lives on the device once; each step gathers only its batch.
         self.points = torch.as_tensor(samples.points, device=self.device)
         self.sdf = torch.as_tensor(samples.sdf, device=self.device)
@@ -58,9 +70,15 @@ class Trainer:
         return torch.randint(len(self.sdf), (batch,), device=self.device,
                              generator=self.generator)
 
-    def _learning_rate(self) -> float:
+    def _decay(self) -> float:
         t = self.schedule.training
-        return t.lr * t.lr_decay ** (self.done_steps // t.lr_decay_every)
+        return t.lr_decay ** (self.done_steps // t.lr_decay_every)
+
+    def _code_penalty(self) -> torch.Tensor | float:
+        if self.latent is None:
+            return 0.0
+        ramp = min(1.0, self.done_steps / CODE_REG_RAMP_STEPS)
+        return CODE_REG * ramp * self.latent.float().pow(2).mean()
 
     def run(self, cancel: Callable[[], bool] | None = None) -> Iterator[dict]:
         t = self.schedule.training
@@ -83,16 +101,19 @@ class Trainer:
                 # alpha reaches 1 on the stage's last step, so the stage ends with a plain layer.
                 alpha = (step + 1) / stage.steps if stage.fade_in else 1.0
                 for group in self.optimizer.param_groups:
-                    group["lr"] = self._learning_rate()
+                    group["lr"] = group["base_lr"] * self._decay()
                 idx = self._batch_indices()
                 with autocast(self.device, self.precision):
                     pred = self.net(self.points[idx], stage.layers, alpha)
                 loss = curriculum_loss(pred, self.sdf[idx], epsilon=stage.epsilon, lam=stage.lam,
                                        delta=t.delta, hard=t.hard, semi_hard=t.semi_hard,
-                                       easy=t.easy)
+                                       easy=t.easy) + self._code_penalty()
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
+                if self.latent is not None:
+                    with torch.no_grad():
+                        self.latent.mul_(CODE_BOUND / self.latent.norm().clamp(min=CODE_BOUND))
                 losses[step] = loss.detach()
                 self.done_steps += 1
                 now = time.perf_counter()

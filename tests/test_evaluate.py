@@ -195,6 +195,9 @@ def test_overrides_and_sweeps(tmp_path):
     assert all(s.lam == 0.3 for s in colon.schedule.stages)
     with pytest.raises(UserError, match="training.hard"):  # an override missing its value
         build_variants("", ["typo=paper:training.hard"], [], 1.0)
+    # A missing preset file whose path has a ":" is named whole, not by its first part.
+    with pytest.raises(UserError, match=r"preset file C:\\x\\p.toml: no such file"):
+        build_variants("", ["y=C:\\x\\p.toml:stages.lambda=0.3"], [], 1.0)
     with pytest.raises(UserError, match="stage 1: lambda"):
         apply_overrides(paper, ["stages.lambda=1.5"])
     with pytest.raises(UserError, match="unknown section"):
@@ -357,6 +360,23 @@ def test_a_fit_re_extracted_since_counts_with_its_own_measurements(tmp_path):
     [reused] = json.loads((tmp_path / "ev" / "results.json").read_text())["fits"]
     assert reused["final"]["chamfer_x1e3"] == first["chamfer_x1e3"]
     assert "| tiny | 1/1 |" in (tmp_path / "ev" / "results.md").read_text()
+
+
+def test_a_fit_that_measured_less_is_fitted_again_not_reused(tmp_path):
+    # A fit from a version without one of today's metrics cannot stand in the table.
+    args = ["evaluate", "builtin:sphere", "--presets", TINY, "--out", tmp_path / "ev",
+            "--device", "cpu"]
+    assert run_here(*args).returncode == 0
+    report_path = tmp_path / "ev" / "fits" / "sphere" / "tiny" / "seed-0" / "report.json"
+    report = json.loads(report_path.read_text())
+    del report["final"]["emd"]
+    report_path.write_text(json.dumps(report))
+    again = run_here(*args)
+    assert again.returncode == 0, again.stderr
+    assert "done earlier" not in again.stderr
+    assert json.loads(report_path.read_text())["final"]["emd"] > 0
+    [fit] = json.loads((tmp_path / "ev" / "results.json").read_text())["fits"]
+    assert fit["final"]["emd"] > 0
 
 
 def test_a_variant_whose_training_diverges_is_a_result_not_the_end(tmp_path):

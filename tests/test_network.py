@@ -43,3 +43,30 @@ def test_output_range_and_latent():
     y = net(torch.rand(7, 3) * 4 - 2)
     assert y.shape == (7,) and (y.abs() < 1).all()
     assert net.latent is not None and net.latent.shape == (4,)
+
+
+def test_a_latent_code_trains_as_the_official_code_trains_it():
+    from core.samples import sample_sdf
+    from core.schedule import apply_overrides, load_preset
+    from core.shapes import builtin_mesh
+    from core.trainer import CODE_BOUND, LATENT_LR, Trainer
+
+    from .helpers import TINY
+
+    schedule = apply_overrides(load_preset(TINY), [
+        "network.latent_size=8", "sampling.points=4000", "training.batch=512",
+        "training.lr_decay_every=3", "stages.steps=4"])
+    samples = sample_sdf(builtin_mesh("builtin:sphere"), schedule.sampling, seed=0)
+    trainer = Trainer(samples, schedule, device="cpu", seed=0)
+    with torch.no_grad():
+        trainer.net.latent.fill_(5.0)  # far outside the code's ball
+    list(trainer.run())
+    # Projected back into the ball after every step; its own learning rate, halved with the
+    # network's: every 3 steps, as the last step began.
+    assert float(trainer.net.latent.detach().norm()) <= CODE_BOUND + 1e-6
+    network, latent = trainer.optimizer.param_groups
+    assert latent["params"] == [trainer.net.latent]
+    decay = 0.5 ** ((schedule.total_steps - 1) // 3)
+    assert latent["lr"] == pytest.approx(LATENT_LR * decay)
+    assert network["lr"] == pytest.approx(schedule.training.lr * decay)
+    assert not any(p is trainer.net.latent for p in network["params"])
