@@ -47,8 +47,10 @@ from ..core.fileutil import LOCK_NAME, file_stamp, hold_folder, remove_if_empty
 from ..core.ply import read_ply
 from . import properties
 
-# Custom property keys on result objects (the contract's names).
-STAGE_KEYS = ("layers", "epsilon", "lambda", "steps", "loss", "chamfer_x1e3")
+# Custom property keys on result objects (the contract's names); of them, what measures the
+# object's own mesh, which a re-extracted mesh has not been measured by.
+METRIC_KEYS = ("chamfer_x1e3",)
+STAGE_KEYS = ("layers", "epsilon", "lambda", "steps", "loss", *METRIC_KEYS)
 SOURCE_KEY = "curriculum_sdf_source"  # also on the result collection
 # Only where the source is linked: the library's file path, so a local object with the
 # same name keeps results of its own.
@@ -81,8 +83,6 @@ PATH_KEYS = (MODEL_KEY, REPORT_KEY)
 # and an undo or an older saved .blend brings back a final it is no longer the model of:
 # Re-extract compares the file with it. Finals of earlier versions have none.
 MODEL_DIGEST_KEY = "curriculum_sdf_model_sha256"
-# What the final object's own mesh is measured by; a re-extracted mesh has no measurement.
-METRIC_KEYS = ("chamfer_x1e3",)
 # Only where the source's world matrix has a part an object's transform cannot hold (shear):
 # that part, 16 numbers by rows, baked into the object's mesh and into a Re-extract's mesh.
 MESH_MATRIX_KEY = "curriculum_sdf_mesh_matrix"

@@ -6,7 +6,9 @@ points) → ``schedule`` (curriculum stages from a preset) → ``network`` + ``l
 and ``cli`` is the command line built on exactly those calls.
 
 Importing this package must stay cheap and torch-free: the Blender add-on imports
-``core.schedule`` and ``core.ply`` inside Blender, where torch may not be installed.
+``schedule``, ``ply``, ``mesh``, ``fileutil``, ``device``, ``cli`` and a few more inside
+Blender, where torch may not be installed; those import torch, numba and trimesh inside the
+functions that need them (tests/test_layering.py holds the list).
 """
 
 from __future__ import annotations

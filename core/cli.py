@@ -58,8 +58,9 @@ DEFAULT_OUT_BYTES = 245
 
 def _default_out(spec: str) -> Path:
     """Where a fit of ``spec`` without --out goes: this, or the first free ``-N`` of it."""
-    stem = spec.removeprefix("builtin:") if spec.startswith("builtin:") else Path(spec).stem
-    name = f"fit-{stem}"
+    from .shapes import input_stem
+
+    name = f"fit-{input_stem(spec)}"
     while len(os.fsencode(name)) > DEFAULT_OUT_BYTES:  # by characters: none is cut in two
         name = name[:-1]
     return Path("out") / name
@@ -409,12 +410,15 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .shapes import BUILTIN_SHAPES
+
     parser = _Parser(prog="python -m core", description="Curriculum DeepSDF on one mesh.")
     parser.add_argument("--version", action="version", version=f"Curriculum SDF {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     fit = sub.add_parser("fit", help="fit a mesh stage by stage")
-    fit.add_argument("mesh", help="OBJ/PLY/STL/OFF/GLB file, or builtin:torus|sphere|box|capsule")
+    fit.add_argument("mesh", help="OBJ/PLY/STL/OFF/GLB/glTF file, or builtin:NAME ("
+                     f"{'|'.join(BUILTIN_SHAPES)})")
     fit.add_argument("--preset", default="paper",
                      help="preset name or TOML file (default: paper, the full 2000-step "
                           "schedule: about 7 min on a 2-core CPU with AMX, over an hour on "

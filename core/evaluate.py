@@ -179,9 +179,11 @@ def check_distinct_preset_files(entries: list[tuple[str, Schedule]]) -> None:
 def _mesh_labels(specs: list[str]) -> list[str]:
     """A distinct, safe folder name per mesh: its builtin name or file stem, numbered when
     two would share a folder; a stem that is no safe name (``...obj``) becomes ``mesh``."""
+    from .shapes import input_stem
+
     labels: list[str] = []
     for spec in specs:
-        base = spec.removeprefix("builtin:") if spec.startswith("builtin:") else Path(spec).stem
+        base = input_stem(spec)
         base = base if label_problem(base) is None else "mesh"
         label, n = base, 1
         while folder_key(label) in map(folder_key, labels):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from .errors import UserError
 from .mesh import Mesh, check_mesh
 
@@ -11,6 +13,11 @@ BUILTIN_SHAPES = ("torus", "sphere", "box", "capsule")
 
 def is_builtin(spec: str) -> bool:
     return spec.startswith(PREFIX)
+
+
+def input_stem(spec: str) -> str:
+    """What names an input in folder names: a built-in's name, else the file's stem."""
+    return spec.removeprefix(PREFIX) if is_builtin(spec) else Path(spec).stem
 
 
 def builtin_mesh(spec: str) -> Mesh:
