@@ -410,6 +410,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .schedule import PRECISIONS
     from .shapes import BUILTIN_SHAPES
 
     parser = _Parser(prog="python -m core", description="Curriculum DeepSDF on one mesh.")
@@ -425,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "one without bf16; preview takes under a minute)")
     fit.add_argument("--out", help="output folder (default: a new out/fit-<name>)")
     fit.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    fit.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
+    fit.add_argument("--precision", choices=PRECISIONS, default=None,
                      help="number format for training (default: the preset's, auto)")
     fit.add_argument("--seed", type=int, default=0,
                      help="seed of the samples and the network's start (default: 0)")
@@ -457,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     extract.add_argument("--resolution", type=int,
                          help="grid points per axis (default: the fit's final resolution)")
     extract.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    extract.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
+    extract.add_argument("--precision", choices=PRECISIONS, default=None,
                          help="number format (default: the one the fit used)")
     extract.add_argument("--out", required=True, help="the .ply to write")
     extract.add_argument("--overwrite", action="store_true", help="replace an existing --out")
