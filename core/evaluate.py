@@ -147,8 +147,8 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         first = next((k for k, part in enumerate(parts) if k and "=" in part), len(parts))
         preset = ":".join(parts[:first])
         if first > 1 and not Path(preset).is_file() and not preset.lower().endswith(".toml"):
-            first = 1
-        add(label, load_preset(":".join(parts[:first])), [*overrides, *parts[first:]])
+            first, preset = 1, parts[0]
+        add(label, load_preset(preset), [*overrides, *parts[first:]])
     seen: dict[str, str] = {}
     for label in (v.label for v in out):
         earlier = seen.get(folder_key(label))
