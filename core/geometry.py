@@ -20,6 +20,8 @@ compile, later processes load the machine code from the cache.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numba
@@ -39,6 +41,18 @@ LEAF_SIZE = 4
 BETA_FAST = 1.5
 BETA_SURE = 3.0
 MARGIN = 0.3
+# A triangle longer than this many times the mesh's typical size (the square root of its mean
+# triangle area) is cut into pieces for the winding number, which is the same for the pieces.
+# Many long triangles side by side (a cylinder's sides, a round cap cut as a fan) make every
+# node of the tree as large as they are long, so no node is far from a query and each one
+# sums every triangle: an 8k-face cylinder took 28 times the 69k-face bunny's time.
+LONG_TRIANGLE = 8.0
+# At most this many pieces per triangle of the mesh, over all (the rest stays long): cutting
+# costs memory and a bigger tree, and gains less the finer it goes.
+MAX_PIECES = 32
+# A kernel holds the interpreter for as long as it runs, so that Ctrl+C and SIGTERM wait for
+# it (minutes, on a mesh of long triangles): queries go in chunks of about this many seconds.
+CHUNK_SECONDS = 0.25
 # Queries are processed in blocks so that each thread allocates its traversal stack once and the
 # two cores share the work evenly whatever order the points come in.
 BLOCK = 256
@@ -75,7 +89,10 @@ def normalization_for(vertices: np.ndarray) -> Normalization:
 class TriangleTree:
     """A BVH over one triangle set, built once and queried many times."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, cut_long: bool = True
+                 ) -> None:
+        """``cut_long``: whether winding numbers are taken over the triangles cut where they
+        are long (LONG_TRIANGLE), in a tree of their own, built at the first query."""
         v = np.ascontiguousarray(vertices, dtype=np.float64)
         f = np.ascontiguousarray(faces, dtype=np.int64)
         self.faces = len(f)
@@ -93,6 +110,7 @@ class TriangleTree:
         self._row[self._order] = np.arange(len(self._order))
         self._tri = _triangle_table(v, f, self._order)
         self._expansion: np.ndarray | None = None
+        self._winder: TriangleTree | None = None if cut_long else self
 
     def closest(
         self, points: np.ndarray, hint_faces: np.ndarray | None = None
@@ -110,11 +128,14 @@ class TriangleTree:
             if hint.shape != (len(p),) or (len(p) and hint.max() >= self.faces):
                 raise ValueError("hint_faces needs one face index (or -1) per point")
             hint = np.where(hint >= 0, self._row[np.maximum(hint, 0)], -1)
-        with numba.parallel_chunksize(1):
-            return _closest(
-                p, _spatial_order(p), hint, self._tri, self._order, self._box,
-                self._first, self._count, BLOCK, STACK,
-            )
+
+        def query(chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            with numba.parallel_chunksize(1):
+                return _closest(p[chunk], np.arange(len(chunk)), hint[chunk], self._tri,
+                                self._order, self._box, self._first, self._count, BLOCK, STACK)
+
+        d2, face = _in_chunks(p, query)
+        return d2, face
 
     def winding_number(self, points: np.ndarray, level: float | np.ndarray = 0.5
                        ) -> np.ndarray:
@@ -124,23 +145,86 @@ class TriangleTree:
         from it: it is made to decide which side of ``level`` a point is on (of 1/2: inside
         or outside). ``level`` may be one per point.
         """
+        if self._winder is None:
+            self._winder = self._cut_where_long()
+        return self._winder._winding_number(_as_points(points), level)
+
+    def _winding_number(self, p: np.ndarray, level: float | np.ndarray) -> np.ndarray:
         if self._expansion is None:
             self._expansion = _expansions(
                 self._tri, self._box, self._first, self._count, self._span
             )
-        p = _as_points(points)
         w = self._winding(p, BETA_FAST)
         unsure = np.flatnonzero(np.abs(w - level) < MARGIN)
         if len(unsure):
             w[unsure] = self._winding(p[unsure], BETA_SURE)
         return w
 
+    def _cut_where_long(self) -> TriangleTree:
+        """This tree, or one over its triangles cut by halving their longest edges until no
+        edge is longer than LONG_TRIANGLE typical sizes."""
+        a = self._tri[:, :3]
+        b, c = a + self._tri[:, 3:6], a + self._tri[:, 6:9]
+        typical = math.sqrt(float(np.linalg.norm(np.cross(b - a, c - a), axis=1).mean()) / 2)
+        limit = LONG_TRIANGLE * typical
+        longest = np.sqrt(np.maximum.reduce([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1),
+                                             ((a - c) ** 2).sum(1)]))
+        if not typical or not (longest > limit).any():
+            return self
+        vertices = np.stack([a, b, c], axis=1).reshape(-1, 3)
+        faces = np.arange(len(vertices), dtype=np.int64).reshape(-1, 3)
+        pieces = _cut_long_edges(vertices, faces, limit, MAX_PIECES * self.faces)
+        return TriangleTree(*pieces, cut_long=False)
+
     def _winding(self, p: np.ndarray, beta: float) -> np.ndarray:
-        with numba.parallel_chunksize(1):
-            return _winding(
-                p, _spatial_order(p), self._tri, self._first, self._count, self._expansion,
-                beta, BLOCK, STACK,
-            )
+        def query(chunk: np.ndarray) -> tuple[np.ndarray]:
+            with numba.parallel_chunksize(1):
+                return (_winding(p[chunk], np.arange(len(chunk)), self._tri, self._first,
+                                 self._count, self._expansion, beta, BLOCK, STACK),)
+
+        return _in_chunks(p, query)[0]
+
+
+def _in_chunks(points: np.ndarray, query: Callable[[np.ndarray], tuple[np.ndarray, ...]]
+               ) -> tuple[np.ndarray, ...]:
+    """``query`` of chunks of ``points`` (the indices of each, in spatial order), of about
+    CHUNK_SECONDS each, put together in the points' order."""
+    order = _spatial_order(points)
+    size, start, results = 4096, 0, None
+    while start < len(order) or results is None:
+        chunk = order[start:start + size]
+        began = time.perf_counter()
+        found = query(chunk)
+        took = time.perf_counter() - began
+        if results is None:
+            results = tuple(np.empty(len(points), dtype=r.dtype) for r in found)
+        for whole, part in zip(results, found, strict=True):
+            whole[chunk] = part
+        start += len(chunk)
+        size = int(np.clip(size * CHUNK_SECONDS / max(took, 1e-4), 1024, 1 << 20))
+    return results
+
+
+def _cut_long_edges(vertices: np.ndarray, faces: np.ndarray, limit: float, most: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``faces`` halved at the midpoint of their longest edge, and the halves again, until no
+    edge is longer than ``limit`` or another round would make more than ``most`` faces; the
+    midpoints are appended to ``vertices``."""
+    done = []
+    while len(faces) and sum(map(len, done)) + 2 * len(faces) <= most:
+        corner = vertices[faces]  # (F, 3 corners, 3)
+        opposite = np.stack([((corner[:, (k + 1) % 3] - corner[:, (k + 2) % 3]) ** 2).sum(1)
+                             for k in range(3)], axis=1)
+        long = opposite.max(1) > limit * limit
+        done.append(faces[~long])
+        faces, apex = faces[long], opposite[long].argmax(1)
+        # Turned so that corner 0 faces the longest edge, which keeps the winding.
+        faces = np.take_along_axis(faces, (apex[:, None] + np.arange(3)) % 3, axis=1)
+        middle = np.arange(len(vertices), len(vertices) + len(faces))
+        vertices = np.concatenate([vertices, 0.5 * (vertices[faces[:, 1]] + vertices[faces[:, 2]])])
+        faces = np.concatenate([np.stack([faces[:, 0], faces[:, 1], middle], 1),
+                                np.stack([faces[:, 0], middle, faces[:, 2]], 1)])
+    return vertices, np.concatenate([*done, faces])
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -287,11 +371,11 @@ def triangulate(vertices: np.ndarray, corners: np.ndarray, lengths: np.ndarray) 
     """Triangles covering polygons, in the polygons' order: polygon k has ``lengths[k]``
     corners (indices of ``vertices``), which follow one another in ``corners``.
 
-    A polygon's fan from its first corner covers it exactly when every triangle of the fan
-    faces the polygon's way, along its Newell normal: so for every convex polygon and many
-    concave ones, and that fan is kept. The others (a dart quad, an L, a star) are cut ear
-    by ear in their plane, where the fan would lay triangles outside them. A polygon with
-    no normal (degenerate) or with corners that are not vertices keeps its fan, for
+    A polygon is first cut by halving (``halving_pattern``), which covers it exactly when
+    every triangle faces the polygon's way, along its Newell normal: so for every convex
+    polygon and many concave ones. The others (a dart quad, an L, a star) are cut ear by
+    ear in their plane, where halving would lay triangles outside them. A polygon with no
+    normal (degenerate) or with corners that are not vertices keeps its halving, for
     check_mesh to drop or refuse; one of fewer than 3 corners (a point, an edge) gives none.
     """
     v = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -305,14 +389,32 @@ def triangulate(vertices: np.ndarray, corners: np.ndarray, lengths: np.ndarray) 
     for n in np.unique(lengths[lengths >= 3]).tolist():
         which = np.flatnonzero(lengths == n)
         polygons = corners[begins[which, None] + np.arange(n)]
-        triangles = np.stack([np.repeat(polygons[:, :1], n - 2, axis=1), polygons[:, 1:-1],
-                              polygons[:, 2:]], axis=-1)  # the fan from the first corner
+        pattern = halving_pattern(n)
+        triangles = polygons[:, pattern]
         if n > 3:
-            folded = np.flatnonzero(_folded_fans(v, polygons))
+            folded = np.flatnonzero(_folded(v, polygons, pattern))
             if len(folded):  # a kernel compiled only for meshes that have such polygons
                 triangles[folded] = _clip_ears(v, polygons[folded])
         faces[places[which, None] + np.arange(n - 2)] = triangles
     return faces
+
+
+def halving_pattern(n: int) -> np.ndarray:
+    """The n - 2 triangles (corner numbers) that cut an n-gon by halving: every second
+    corner is cut off with its neighbours, and so on round the corners left.
+
+    A fan from one corner would cut a round cap of thousands of corners into as many
+    slivers, each as long as the cap is wide, where the winding number's tree cannot tell
+    near from far (20 times the time of the 69k-face bunny for an 8k-face cylinder); halving
+    makes triangles as wide as they are apart, a few large ones in the middle.
+    """
+    left, out = list(range(n)), []
+    while len(left) > 3:
+        cuts = (len(left) - 1) // 2
+        out += [(left[2 * k], left[2 * k + 1], left[2 * k + 2]) for k in range(cuts)]
+        left = left[0:2 * cuts + 1:2] + left[2 * cuts + 1:]
+    out.append(tuple(left))
+    return np.array(out, dtype=np.int64).reshape(-1, 3)
 
 
 # --- kernels -------------------------------------------------------------------------------
@@ -418,7 +520,10 @@ def _triangle_table(vertices, faces, order):
         nrm = np.cross(ab, ac)
         nn = np.dot(nrm, nrm)
         aa, cc, bb = np.dot(ab, ab), np.dot(ac, ac), np.dot(bc, bc)
-        gram = aa * cc - np.dot(ab, ac) ** 2
+        # The Gram determinant aa * cc - (ab . ac)^2 is |ab x ac|^2: taken from the cross
+        # product, since the difference cancels to 0 or below on slivers (a many-cornered
+        # cap's rim, nearly straight), which divided by zero.
+        gram = nn
         tri[row, _A:_A + 3] = a
         tri[row, _AB:_AB + 3] = ab
         tri[row, _AC:_AC + 3] = ac
@@ -856,10 +961,8 @@ def _wedge_angle(corners, b, c, px, py, pz, ux, uy, uz):
 
 
 @numba.njit(cache=True, inline="always")
-def _fan_cross(vertices, corners, k):
-    # Twice the vector area of the fan's triangle 0, k, k + 1, from corner 0: exact far from
-    # the origin.
-    o, p, r = corners[0], corners[k], corners[k + 1]
+def _cross_of(vertices, o, p, r):
+    # Twice the vector area of the triangle o, p, r, from corner o: exact far from the origin.
     ax = vertices[p, 0] - vertices[o, 0]
     ay = vertices[p, 1] - vertices[o, 1]
     az = vertices[p, 2] - vertices[o, 2]
@@ -869,11 +972,21 @@ def _fan_cross(vertices, corners, k):
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
+@numba.njit(cache=True, inline="always")
+def _newell(vertices, corners):
+    # The polygon's normal, twice its vector area: the sum of its fan's crosses.
+    nx, ny, nz = 0.0, 0.0, 0.0
+    for k in range(1, corners.shape[0] - 1):
+        cx, cy, cz = _cross_of(vertices, corners[0], corners[k], corners[k + 1])
+        nx, ny, nz = nx + cx, ny + cy, nz + cz
+    return nx, ny, nz
+
+
 @numba.njit(cache=True)
-def _folded_fans(vertices, polygons):
-    # Whether a triangle of each polygon's fan faces against the polygon's normal (Newell's,
-    # the sum of the fan's), beyond rounding. NaN compares false, as do corners that are no
-    # vertex: such a polygon keeps its fan.
+def _folded(vertices, polygons, pattern):
+    # Whether a triangle of each polygon's ``pattern`` faces against the polygon's normal
+    # (Newell's), beyond rounding. NaN compares false, as do corners that are no vertex:
+    # such a polygon keeps its pattern.
     count, n = polygons.shape
     folded = np.zeros(count, np.bool_)
     for q in range(count):
@@ -883,14 +996,16 @@ def _folded_fans(vertices, polygons):
             valid = valid and 0 <= corners[k] < vertices.shape[0]
         if not valid:
             continue
-        nx, ny, nz, size = 0.0, 0.0, 0.0, 0.0
-        for k in range(1, n - 1):
-            cx, cy, cz = _fan_cross(vertices, corners, k)
-            nx, ny, nz = nx + cx, ny + cy, nz + cz
+        nx, ny, nz = _newell(vertices, corners)
+        size = 0.0
+        for t in range(pattern.shape[0]):
+            cx, cy, cz = _cross_of(vertices, corners[pattern[t, 0]], corners[pattern[t, 1]],
+                                   corners[pattern[t, 2]])
             size += math.sqrt(cx * cx + cy * cy + cz * cz)
         bound = -_FOLD * size * math.sqrt(nx * nx + ny * ny + nz * nz)
-        for k in range(1, n - 1):
-            cx, cy, cz = _fan_cross(vertices, corners, k)
+        for t in range(pattern.shape[0]):
+            cx, cy, cz = _cross_of(vertices, corners[pattern[t, 0]], corners[pattern[t, 1]],
+                                   corners[pattern[t, 2]])
             folded[q] = folded[q] or cx * nx + cy * ny + cz * nz < bound
     return folded
 
@@ -911,10 +1026,7 @@ def _clip_ears(vertices, polygons):
     before, after = np.empty(n, np.int64), np.empty(n, np.int64)
     for q in range(count):
         corners = polygons[q]
-        nx, ny, nz = 0.0, 0.0, 0.0
-        for k in range(1, n - 1):
-            cx, cy, cz = _fan_cross(vertices, corners, k)
-            nx, ny, nz = nx + cx, ny + cy, nz + cz
+        nx, ny, nz = _newell(vertices, corners)
         length = math.sqrt(nx * nx + ny * ny + nz * nz)
         nx, ny, nz = nx / length, ny / length, nz / length
         # u: square to the normal and to the axis the normal is least along.
@@ -960,7 +1072,10 @@ def _clip_ears(vertices, polygons):
                 made += 1
                 after[a], before[c] = c, a
                 left -= 1
-                at, tried = a, 0
+                # On past c, not back to a: ears cut round the outline in turn make
+                # triangles as wide as they are apart (see halving_pattern), where cutting
+                # the next ear at a would leave a fan of slivers.
+                at, tried = after[c], 0
             else:
                 at = c
                 tried += 1

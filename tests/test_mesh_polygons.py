@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from core.errors import UserError
-from core.geometry import signed_distance, triangulate
+from core.geometry import halving_pattern, signed_distance, triangulate
 from core.mesh import Mesh, load_mesh
 from core.samples import sample_sdf
 from core.schedule import SamplingSettings
@@ -186,7 +186,7 @@ def test_a_star_of_ten_corners_is_split_inside_it():
         split_outline(STAR[turn:] + STAR[:turn])
 
 
-def test_corners_on_a_straight_side_and_convex_polygons_keep_a_fan():
+def test_corners_on_a_straight_side_and_convex_polygons_are_halved():
     # Midpoints on the L's sides: a fan from (2, 0) still leaves it, so it is clipped; the
     # triangles of no area along the sides are dropped later by check_mesh.
     dotted = [(2, 0), (2, 1), (1.5, 1), (1, 1), (1, 2), (0, 2), (0, 1), (0, 0), (1, 0)]
@@ -194,14 +194,34 @@ def test_corners_on_a_straight_side_and_convex_polygons_keep_a_fan():
     flat = np.array(dotted, dtype=np.float64)[faces]
     turns = cross2(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
     assert (turns > -1e-12).all() and turns.sum() == pytest.approx(6.0)
-    # A convex polygon and a star-shaped one seen from its first corner keep the fan every
-    # reader makes: what other tools load is what is fitted.
-    for outline in ([(0, 0), (2, 0), (3, 1), (2, 2), (0, 2)], L_SHAPE[5:] + L_SHAPE[:5]):
-        faces = triangulate(plane_points(outline), np.arange(len(outline)), [len(outline)])
-        assert faces.tolist() == [[0, k, k + 1] for k in range(1, len(outline) - 1)]
+    # A convex polygon is cut by halving: every second corner with its neighbours, then the
+    # corners left (a quad: the fan from its first corner).
+    convex = [(0, 0), (2, 0), (3, 1), (2, 2), (1, 2.5), (0, 2)]
+    faces = triangulate(plane_points(convex), np.arange(6), [6])
+    assert faces.tolist() == [[0, 1, 2], [2, 3, 4], [0, 2, 4], [0, 4, 5]]
+    assert triangulate(plane_points(convex[:4]), np.arange(4), [4]).tolist() == [[0, 1, 2],
+                                                                                 [0, 2, 3]]
+    # An L whose halving leaves it is clipped instead, covering it all the same.
+    outline = L_SHAPE[5:] + L_SHAPE[:5]
+    faces = triangulate(plane_points(outline), np.arange(6), [6])
+    flat = np.array(outline, dtype=np.float64)[faces]
+    turns = cross2(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
+    assert (turns > 0).all() and turns.sum() == pytest.approx(6.0)
 
 
-def test_degenerate_polygons_keep_a_fan_and_self_crossing_ones_get_their_corners():
+def test_a_round_cap_is_cut_into_triangles_as_wide_as_they_are_apart():
+    # A fan from one corner of a 1000-gon is 998 slivers as long as the cap is wide; halving
+    # leaves half the triangles at the rim, a quarter one step in, and so on.
+    angle = np.linspace(0, 2 * np.pi, 1000, endpoint=False)
+    faces = triangulate(np.c_[np.cos(angle), np.sin(angle), np.zeros(1000)], np.arange(1000),
+                        [1000])
+    corners = np.c_[np.cos(angle), np.sin(angle)][faces]
+    edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(1)
+    assert len(faces) == 998
+    assert np.median(edges) < 0.02 and (edges > 1.0).sum() < 10
+
+
+def test_degenerate_polygons_keep_their_halving_and_self_crossing_ones_get_their_corners():
     points = np.array([(0, 0, 0), (1, 1, 0), (1, 0, 0), (0, 1, 0), (2, 2, 0), (3, 3, 0),
                        (2, 0, 0), (np.nan, 0, 0)], dtype=np.float64)
     # No area (a symmetric bow tie, corners on a line, a corner twice), a corner that is no
@@ -211,8 +231,8 @@ def test_degenerate_polygons_keep_a_fan_and_self_crossing_ones_get_their_corners
     with np.errstate(all="raise"):
         faces = triangulate(points, np.concatenate(degenerate).astype(np.int64),
                             [len(p) for p in degenerate])
-    assert faces.tolist() == [[p[0], p[k], p[k + 1]] for p in degenerate
-                              for k in range(1, len(p) - 1)]
+    assert faces.tolist() == [[p[i] for i in triangle] for p in degenerate if len(p) >= 3
+                              for triangle in halving_pattern(len(p))]
     # Bow ties with an area, whose fans fold: triangles of their own corners, however cut.
     for crossing in ([0, 4, 6, 3], [0, 6, 4, 2, 3]):
         faces = triangulate(points, np.array(crossing), [len(crossing)])

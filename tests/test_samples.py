@@ -129,6 +129,75 @@ def test_winding_number_agrees_with_exact_on_open_multipart_mesh():
     np.testing.assert_array_equal(fast[decided] > 0.5, exact[decided] > 0.5)
 
 
+def _cylinder(segments: int, decimals: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """A closed cylinder whose sides are slivers as long as it is tall, its caps halved
+    n-gons, its corners rounded as a file's ``%f`` rounds them."""
+    from core.geometry import triangulate
+
+    angle = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.c_[np.cos(angle), np.sin(angle)]
+    vertices = np.round(np.r_[np.c_[ring, -np.ones(segments)], np.c_[ring, np.ones(segments)]],
+                        decimals)
+    k = np.arange(segments)
+    nxt = (k + 1) % segments
+    caps = triangulate(vertices, np.r_[k[::-1], k + segments], [segments, segments])
+    sides = np.r_[np.c_[k, nxt, nxt + segments], np.c_[k, nxt + segments, k + segments]]
+    return vertices, np.r_[caps, sides]
+
+
+def test_long_triangles_are_cut_for_the_winding_number_with_the_same_signs():
+    from core.geometry import TriangleTree
+
+    vertices, faces = _cylinder(400)
+    tree = TriangleTree(vertices, faces)
+    p = _points(20000, -1.3, 1.3, seed=5)
+    cut = tree.winding_number(p)
+    assert tree._winder is not tree and tree._winder.faces > 4 * len(faces)
+    whole = TriangleTree(vertices, faces, cut_long=False).winding_number(p)
+    decided = np.abs(whole - 0.5) > 0.05
+    np.testing.assert_array_equal(cut[decided] > 0.5, whole[decided] > 0.5)
+    inside = (np.hypot(p[:, 0], p[:, 1]) < 0.99) & (np.abs(p[:, 2]) < 0.99)
+    outside = (np.hypot(p[:, 0], p[:, 1]) > 1.01) | (np.abs(p[:, 2]) > 1.01)
+    assert (cut[inside] > 0.5).all() and (cut[outside] < 0.5).all()
+    # Triangles all about one size (a sphere's) are queried as they are.
+    sphere = tc.icosphere(3)
+    round_tree = TriangleTree(sphere.vertices, sphere.faces)
+    round_tree.winding_number(p[:10])
+    assert round_tree._winder is round_tree
+
+
+def test_a_many_cornered_caps_nearly_straight_rim_is_measured():
+    # The rim triangles of a 50 000-gon, its corners rounded to 6 decimals: nearly straight,
+    # their Gram determinant cancelled to zero and the tree's build divided by it.
+    from core.geometry import TriangleTree
+
+    vertices, faces = _cylinder(50_000, decimals=6)
+    unit = normalization_for(vertices)  # the frame samples are drawn in
+    points = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.5], [0.5, 0.0, -0.9], [1.0, 0.0, 0.0]])
+    squared, _ = TriangleTree(unit.to_unit(vertices), faces).closest(unit.to_unit(points))
+    np.testing.assert_allclose(np.sqrt(squared) / unit.scale, [1.0, 0.5, 0.1, 0.0], atol=1e-6)
+
+
+def test_queries_go_in_chunks_of_a_fraction_of_a_second():
+    # A kernel holds the interpreter: Ctrl+C waits for the chunk it is in, no longer.
+    import time
+
+    from core import geometry
+
+    points = _points(200_000, seed=6)
+    took = []
+
+    def slow(chunk: np.ndarray) -> tuple[np.ndarray]:
+        began = time.perf_counter()
+        time.sleep(5e-6 * len(chunk))  # 1 s for them all
+        took.append(time.perf_counter() - began)
+        return (points[chunk, 0] * 2,)
+
+    [doubled] = geometry._in_chunks(points, slow)
+    np.testing.assert_array_equal(doubled, points[:, 0] * 2)
+    assert len(took) > 3 and max(took) < 4 * geometry.CHUNK_SECONDS
+
+
 def test_degenerate_faces_change_nothing():
     sphere = tc.icosphere(subdivisions=2, radius=1.0)
     f = np.asarray(sphere.faces)
