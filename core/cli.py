@@ -41,7 +41,11 @@ if TYPE_CHECKING:
 EXIT_OK, EXIT_INTERNAL, EXIT_USER = 0, 1, 2
 EXIT_CANCELLED = 130  # 128 + SIGINT, what shells report for Ctrl+C
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a tool killed by a closed pipe reports
-OUT_OF_MEMORY_SAMPLE = "out of memory: try fewer --points"
+# What to try, by command, where out of memory (the fit's: errors.OUT_OF_MEMORY).
+OUT_OF_MEMORY_ADVICE = {
+    "sample": "out of memory: try fewer --points",
+    "extract": "out of memory: try a lower --resolution (memory grows with its cube)",
+}
 
 
 def load_input(spec: str, name: str | None = None) -> Mesh:
@@ -542,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
 
         emit = ProgressBar().show
 
-    out_of_memory = OUT_OF_MEMORY_SAMPLE if args.command == "sample" else OUT_OF_MEMORY
+    out_of_memory = OUT_OF_MEMORY_ADVICE.get(args.command, OUT_OF_MEMORY)
 
     def fail(kind: str, message: str, code: int) -> int:
         if events:

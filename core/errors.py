@@ -43,7 +43,7 @@ def no_surface(resolution: int | str) -> str:
 def learning_rate_note(lr: float) -> str:
     """What a fit that training pushed off the shape (its loss NaN, or risen) says of its
     learning rate, after advising a lower one."""
-    return f"(training.lr is {lr:g}; the presets use 5e-4)"
+    return f"(training.lr is {lr:g}; the presets use 5e-4 to 1e-3)"
 
 
 OUT_OF_MEMORY = "out of memory: try a smaller [training] batch or fewer [sampling] points"

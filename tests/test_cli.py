@@ -219,7 +219,8 @@ def test_a_fit_whose_loss_stops_being_a_number_fails_saying_what_to_lower(tmp_pa
     assert result.returncode == 1 and "Traceback" not in result.stderr
     line = result.stderr.strip().splitlines()[-1]  # after the sampling line
     assert line.startswith("error: training diverged: the loss became nan at step ")
-    assert line.endswith("lower the learning rate (training.lr is 1e+30; the presets use 5e-4)")
+    assert line.endswith("lower the learning rate (training.lr is 1e+30; the presets use "
+                         "5e-4 to 1e-3)")
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "failed" and report["error"] == line.removeprefix("error: ")
     assert not (out / "model.pt").exists() and not (out / "final.ply").exists()
@@ -241,7 +242,7 @@ def test_a_fit_without_a_surface_whose_loss_rose_says_so_and_one_that_learned_do
     assert warnings[0].startswith("warning: the training loss rose (from ")
     assert result.stderr.strip().splitlines()[-1].startswith("error: the fitted field has no "
                                                              "surface")
-    assert "(training.lr is 0.1; the presets use 5e-4)" in warnings[0]
+    assert "(training.lr is 0.1; the presets use 5e-4 to 1e-3)" in warnings[0]
     report = json.loads((tmp_path / "fit" / "report.json").read_text())
     assert report["stages"][-1]["loss"] >= report["stages"][0]["loss_curve"][0]
     events = [json.loads(line) for line in fitted[1].stdout.splitlines()]  # the default lr

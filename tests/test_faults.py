@@ -296,6 +296,19 @@ def test_out_of_memory_is_one_line(tmp_path):
     assert not temporaries(out)
 
 
+def test_extract_out_of_memory_says_to_lower_the_resolution(tmp_path, tiny_preset):
+    fit = run_cli("fit", "builtin:sphere", "--preset", tiny_preset, "--out", tmp_path / "fit",
+                  "--device", "cpu")
+    assert fit.returncode == 0, fit.stderr
+    # 1024^3: a 4 GiB grid of values alone, over the same 6 GiB address space.
+    result = run_cli("extract", tmp_path / "fit" / "model.pt", "--resolution", "1024", "--out",
+                     tmp_path / "big.ply", "--device", "cpu",
+                     limits={resource.RLIMIT_AS: 6 << 30})
+    assert one_line_error(result, status=1) == ("error: out of memory: try a lower --resolution "
+                                                "(memory grows with its cube)")
+    assert not (tmp_path / "big.ply").exists()
+
+
 def test_full_disk_keeps_the_previous_result(tmp_path, tiny_preset):
     """A file-size limit stands in for a full disk: writes past it fail with EFBIG as they
     would with ENOSPC (Python ignores SIGXFSZ). Loop mounts need privileges, and read-only
