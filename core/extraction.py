@@ -41,6 +41,12 @@ BATCH_POINTS = 2**18
 LIPSCHITZ = 1.5
 # Cells per axis of the first, densely evaluated lattice.
 COARSE_CELLS = 16
+# Where the cells kept at stride 8 or finer (refined once at least: the first lattice's cells
+# are large) still cover more than this share of the grid (a field near zero all over: a fit
+# barely trained), the grid is evaluated densely: each kept cell costs many times a grid
+# point's memory, and evaluating all of them more points than the grid has (at 512^3: 13 GB
+# and 204 s, against 1.8 GB and 58 s dense).
+DENSE_SHARE = 0.5
 # Grid values nearer zero than this fraction of a spacing are moved out to it (see _march).
 OFF_ZERO = 1e-3
 
@@ -102,6 +108,12 @@ def extract_surface(sdf: SDF, resolution: int, *, device: torch.device | str,
         level = level.select(_keep(level.values, level.base, stride, grid))
         while level.stride > 1:
             level = level.subdivide(sdf, grid, grid_size, batch_points)
+            if level.mostly_kept(resolution):
+                break
+    if level.stride > 1:
+        return extract_dense(sdf, resolution, device=device, batch_points=batch_points,
+                             precision=precision)
+    with _evaluation_context(grid.device, precision):
         if len(level.base) == 0:
             return None
         level.make_exact(sdf, grid, grid_size, batch_points, _read_by_marching(level.values))
@@ -160,6 +172,11 @@ class _Cells:
     values: torch.Tensor
     exact: torch.Tensor
     stride: int
+
+    def mostly_kept(self, resolution: int) -> bool:
+        """Whether these cells, at stride 8 or finer, cover over DENSE_SHARE of the grid."""
+        share = len(self.base) * self.stride**3 / (resolution - 1) ** 3
+        return self.stride <= 8 and share > DENSE_SHARE
 
     def select(self, keep: torch.Tensor) -> _Cells:
         return _Cells(self.base[keep], self.values[keep], self.exact[keep], self.stride)

@@ -179,6 +179,23 @@ def test_sparse_evaluates_few_more_points_than_marching_cubes_sees_in_bounded_ba
     assert sum(calls) < 1.5 * seen.sum()
 
 
+def test_a_field_near_zero_all_over_is_evaluated_densely():
+    # A fit barely trained: every cell may hold surface, so refining would keep them all, at
+    # many times a grid point's memory each; past stride 8 the grid is evaluated whole.
+    n = 257
+
+    def faint(p: torch.Tensor) -> torch.Tensor:
+        return 1e-4 * torch.sin(20 * p[:, 0]) + 1e-5
+
+    sdf, calls = counting(faint)
+    sparse = extract_surface(sdf, n, device="cpu")
+    dense = extract_dense(faint, n, device="cpu")
+    # The coarse lattice and its one refinement to stride 8, then the grid: no more.
+    assert sum(calls) < 1.02 * n**3
+    np.testing.assert_array_equal(sparse.faces, dense.faces)
+    np.testing.assert_array_equal(sparse.vertices, dense.vertices)
+
+
 def test_marching_cubes_reads_edge_ends_and_every_corner_of_ambiguous_cells():
     def needed(positive_corners):
         values = -torch.ones(1, 2, 2, 2)
