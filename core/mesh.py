@@ -117,8 +117,54 @@ def load_mesh(path: str | os.PathLike, name: str | None = None) -> Mesh:
     with file:
         vertices, faces = _read_mesh(path, suffix, file)
     mesh = check_mesh(vertices, faces, name or str(path))
-    merged = _merge_equal_vertices(mesh.vertices)  # both repairs need it, and it is a sort
+    # All three repairs need it, and it is a sort.
+    mesh, merged = without_repeats(mesh, _merge_equal_vertices(mesh.vertices))
     return facing_out(consistent_winding(mesh, merged), merged)
+
+
+def without_repeats(mesh: Mesh, merged: np.ndarray) -> tuple[Mesh, np.ndarray]:
+    """``mesh`` with the copies of each face on the same places cut down to what their
+    winding numbers add up to, and a note saying so where there were any: one face where
+    more copies face one way than the other, one each way where as many face each way.
+
+    A part duplicated in place (Shift+D, then cancelled) is every face twice, which adds
+    nothing to the solid but a winding number of 2 inside; its edges, each shared by four
+    faces, made the winding repair's patches single faces and took it a minute on 300k faces.
+    A pair facing both ways is kept for facing_out, which leaves out a part back to back with
+    a copy of itself as enclosing nothing, and says so; three copies, one reversed, are a
+    solid. ``merged``: ``_merge_equal_vertices(mesh.vertices)``; returned with the mesh.
+    """
+    corners = merged[mesh.faces]
+    ordered = np.sort(corners, axis=1)
+    # Facing "forward": its corners run lowest, middle, highest, turned round.
+    forward = np.zeros(len(corners), dtype=bool)
+    for shift in range(3):
+        forward |= (corners == np.roll(ordered, shift, axis=1)).all(1)
+    if len(mesh.vertices) < 1 << 21:  # one number per face: ten times faster to sort
+        ordered = (ordered[:, 0] << 42) | (ordered[:, 1] << 21) | ordered[:, 2]
+    _, group = np.unique(ordered, axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    count = int(group.max()) + 1
+    if count == len(mesh.faces):
+        return mesh, merged
+    ahead = np.bincount(group, weights=forward, minlength=count)
+    back = np.bincount(group, weights=~forward, minlength=count)
+    first = []  # the first face of each group facing forward, then backward (-1: none)
+    for way in (forward, ~forward):
+        found = np.full(count, -1, dtype=np.int64)
+        ids = np.flatnonzero(way)[::-1]  # the last assignment wins: the first face
+        found[group[ids]] = ids
+        first.append(found)
+    keep = np.sort(np.concatenate([first[0][ahead >= back], first[1][back >= ahead]]))
+    keep = keep[keep >= 0]
+    if len(keep) == len(mesh.faces):  # pairs facing each way only
+        return mesh, merged
+    vertices, faces = _compacted(mesh.vertices, mesh.faces[keep])
+    note = (f"{len(mesh.faces) - len(keep):,} of the mesh's {len(mesh.faces):,} faces repeat "
+            "others on the same places (a part duplicated in place?); each is read once, or "
+            "once each way where as many copies face each way")
+    return (Mesh(vertices=vertices, faces=faces, notes=(*mesh.notes, note)),
+            _merge_equal_vertices(vertices))
 
 
 def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:
@@ -798,7 +844,7 @@ def consistent_winding(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:
     flip = ~kept ^ (flipped_area > kept_area)[patch]
     faces = mesh.faces.copy()
     faces[flip] = faces[flip][:, ::-1]
-    return Mesh(vertices=mesh.vertices, faces=faces)
+    return Mesh(vertices=mesh.vertices, faces=faces, notes=mesh.notes)
 
 
 def facing_out(mesh: Mesh, merged: np.ndarray | None = None) -> Mesh:

@@ -158,6 +158,34 @@ def test_a_box_tripled_with_one_copy_inside_out_is_a_solid(tmp_path):
                     tmp_path) == [True, False]
 
 
+def test_a_part_duplicated_in_place_is_read_once(tmp_path):
+    # Shift+D cancelled: every face twice, the copy with its own vertices or the same ones.
+    far = box((2, 0, 0), (3, 1, 1))
+    for copy in (CUBE, (CUBE[0], CUBE[1])):
+        vertices, faces = combine([CUBE, copy, far])
+        if copy[0] is CUBE[0]:  # the copy's faces on the first cube's own vertices
+            faces = np.concatenate([faces[:12], faces[:12], faces[24:]])
+        mesh = load_mesh(write_obj(tmp_path / "twice.obj", vertices, faces))
+        assert len(mesh.faces) == 24
+        assert mesh.notes == ("12 of the mesh's 36 faces repeat others on the same places (a "
+                              "part duplicated in place?); each is read once, or once each "
+                              "way where as many copies face each way",)
+        inside = signed_distance(mesh.vertices, mesh.faces, np.array([(0.5, 0.5, 0.5)]))
+        assert inside[0] == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("copies", [4, 6, 10])
+def test_a_part_stacked_facing_each_way_in_turn_encloses_nothing(tmp_path, copies):
+    # As many copies face each way: their winding numbers cancel, as a pair's do.
+    far = box((2, 0, 0), (3, 1, 1))
+    stack = [flipped(CUBE) if k % 2 else CUBE for k in range(copies)]
+    mesh = load_mesh(write_obj(tmp_path / "stack.obj", *combine([*stack, far])))
+    assert len(mesh.faces) == 12 and mesh.vertices.min(0).tolist() == [2, 0, 0]
+    assert mesh.notes[0].startswith(f"{12 * (copies - 2)} of the mesh's {12 * copies + 12} "
+                                    "faces repeat others")
+    assert mesh.notes[1].startswith("24 of the mesh's 36 faces (2 parts) are doubled")
+
+
 def block(size: int) -> Part:
     """The surface of a cube ``size`` wide cut into unit squares, welded: the sides of its
     unit cells that no other cell shares."""
