@@ -1072,10 +1072,7 @@ def _clip_ears(vertices, polygons):
                 made += 1
                 after[a], before[c] = c, a
                 left -= 1
-                # On past c, not back to a: ears cut round the outline in turn make
-                # triangles as wide as they are apart (see halving_pattern), where cutting
-                # the next ear at a would leave a fan of slivers.
-                at, tried = after[c], 0
+                at, tried = a, 0
             else:
                 at = c
                 tried += 1

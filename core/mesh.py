@@ -123,9 +123,10 @@ def load_mesh(path: str | os.PathLike, name: str | None = None) -> Mesh:
 
 
 def without_repeats(mesh: Mesh, merged: np.ndarray) -> tuple[Mesh, np.ndarray]:
-    """``mesh`` with the copies of each face on the same places cut down to what their
-    winding numbers add up to, and a note saying so where there were any: one face where
-    more copies face one way than the other, one each way where as many face each way.
+    """``mesh`` with the copies of each face on the same places, where they make up a part
+    copied whole (``_copied_whole``), cut down to what their winding numbers add up to, and
+    a note saying so where there were any: one face where more copies face one way than
+    the other, one each way where as many face each way.
 
     A part duplicated in place (Shift+D, then cancelled) is every face twice, which adds
     nothing to the solid but a winding number of 2 inside; its edges, each shared by four
@@ -147,6 +148,15 @@ def without_repeats(mesh: Mesh, merged: np.ndarray) -> tuple[Mesh, np.ndarray]:
     count = int(group.max()) + 1
     if count == len(mesh.faces):
         return mesh, merged
+    repeated = np.bincount(group, minlength=count)[group] > 1
+    whole = _copied_whole(corners, repeated)
+    if not whole.any():
+        return mesh, merged
+    # Only copies of whole regions are cut down: two parts that share a face (a box against
+    # another, inside out) share its corners and winding too, and each needs it until
+    # facing_out has turned them. The others each count alone.
+    group = np.where(repeated & ~whole, count + np.arange(len(group)), group)
+    count += len(group)
     ahead = np.bincount(group, weights=forward, minlength=count)
     back = np.bincount(group, weights=~forward, minlength=count)
     first = []  # the first face of each group facing forward, then backward (-1: none)
@@ -165,6 +175,25 @@ def without_repeats(mesh: Mesh, merged: np.ndarray) -> tuple[Mesh, np.ndarray]:
             "once each way where as many copies face each way")
     return (Mesh(vertices=vertices, faces=faces, notes=(*mesh.notes, note)),
             _merge_equal_vertices(vertices))
+
+
+def _copied_whole(corners: np.ndarray, repeated: np.ndarray) -> np.ndarray:
+    """Which of the faces ``repeated`` (a mask) lie in a region of repeated faces that meets
+    no other face along an edge: a part copied whole, not the faces two parts share."""
+    from .geometry import edges_in_order, linked_parts
+
+    order, starts = edges_in_order(corners)
+    face = order // 3
+    run = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(order))))
+    # A run of an edge with both repeated and other faces marks its repeated ones.
+    mixed = np.bincount(run, weights=~repeated[face], minlength=len(starts)) > 0
+    touched = np.zeros(len(corners), dtype=bool)
+    touched[face[mixed[run] & repeated[face]]] = True
+    # Repeated faces joined along an edge are one region; one touched face marks it all.
+    same_run = (run[1:] == run[:-1]) & repeated[face[1:]] & repeated[face[:-1]]
+    region, regions = linked_parts(len(corners), face[:-1][same_run], face[1:][same_run])
+    marked = np.bincount(region, weights=touched, minlength=regions) > 0
+    return repeated & ~marked[region]
 
 
 def _read_mesh(path: Path, suffix: str, file: BinaryIO) -> tuple[np.ndarray, np.ndarray]:

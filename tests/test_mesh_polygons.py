@@ -224,17 +224,17 @@ def test_a_round_cap_is_cut_into_triangles_as_wide_as_they_are_apart():
 def test_degenerate_polygons_keep_their_halving_and_self_crossing_ones_get_their_corners():
     points = np.array([(0, 0, 0), (1, 1, 0), (1, 0, 0), (0, 1, 0), (2, 2, 0), (3, 3, 0),
                        (2, 0, 0), (np.nan, 0, 0)], dtype=np.float64)
-    # No area (a symmetric bow tie, corners on a line, a corner twice), a corner that is no
-    # vertex, a corner at NaN; and a point, an edge, nothing.
-    degenerate = [[0, 1, 2, 3], [0, 1, 4, 5], [0, 1, 2, 0, 3], [0, 1, 2, 99], [0, 2, 7, 3],
-                  [0], [0, 1], []]
+    # No area (a symmetric bow tie, corners on a line), a corner that is no vertex, a corner
+    # at NaN; and a point, an edge, nothing.
+    degenerate = [[0, 1, 2, 3], [0, 1, 4, 5], [0, 1, 2, 99], [0, 2, 7, 3], [0], [0, 1], []]
     with np.errstate(all="raise"):
         faces = triangulate(points, np.concatenate(degenerate).astype(np.int64),
                             [len(p) for p in degenerate])
     assert faces.tolist() == [[p[i] for i in triangle] for p in degenerate if len(p) >= 3
                               for triangle in halving_pattern(len(p))]
-    # Bow ties with an area, whose fans fold: triangles of their own corners, however cut.
-    for crossing in ([0, 4, 6, 3], [0, 6, 4, 2, 3]):
+    # Bow ties with an area, and a corner twice, whose halvings fold: triangles of their own
+    # corners, however cut.
+    for crossing in ([0, 4, 6, 3], [0, 6, 4, 2, 3], [0, 1, 2, 0, 3]):
         faces = triangulate(points, np.array(crossing), [len(crossing)])
         assert faces.shape == (len(crossing) - 2, 3) and set(faces.ravel()) <= set(crossing)
 

@@ -161,9 +161,9 @@ def test_a_box_tripled_with_one_copy_inside_out_is_a_solid(tmp_path):
 def test_a_part_duplicated_in_place_is_read_once(tmp_path):
     # Shift+D cancelled: every face twice, the copy with its own vertices or the same ones.
     far = box((2, 0, 0), (3, 1, 1))
-    for copy in (CUBE, (CUBE[0], CUBE[1])):
-        vertices, faces = combine([CUBE, copy, far])
-        if copy[0] is CUBE[0]:  # the copy's faces on the first cube's own vertices
+    for own_vertices in (True, False):
+        vertices, faces = combine([CUBE, CUBE, far])
+        if not own_vertices:  # the copy's faces on the first cube's vertices
             faces = np.concatenate([faces[:12], faces[:12], faces[24:]])
         mesh = load_mesh(write_obj(tmp_path / "twice.obj", vertices, faces))
         assert len(mesh.faces) == 24
@@ -172,6 +172,17 @@ def test_a_part_duplicated_in_place_is_read_once(tmp_path):
                               "way where as many copies face each way",)
         inside = signed_distance(mesh.vertices, mesh.faces, np.array([(0.5, 0.5, 0.5)]))
         assert inside[0] == pytest.approx(-0.5)
+
+
+def test_two_parts_sharing_a_face_one_inside_out_keep_it_each(tmp_path):
+    # A box against another that is inside out: the faces between them have the same corners
+    # and winding, yet each box needs its own until the second is turned outwards.
+    right = box((1, 0, 0), (2, 1, 1))
+    mesh = load_mesh(write_obj(tmp_path / "touch.obj", *combine([CUBE, flipped(right)])))
+    assert len(mesh.faces) == 24 and mesh.notes == ()
+    inside = winding_number(mesh.vertices, mesh.faces, np.array([(0.999, .5, .5),
+                                                                 (1.001, .5, .5)]))
+    np.testing.assert_allclose(inside, [1, 1], atol=1e-6)
 
 
 @pytest.mark.parametrize("copies", [4, 6, 10])
