@@ -45,7 +45,8 @@ MARGIN = 0.3
 # triangle area) is cut into pieces for the winding number, which is the same for the pieces.
 # Many long triangles side by side (a cylinder's sides, a round cap cut as a fan) make every
 # node of the tree as large as they are long, so no node is far from a query and each one
-# sums every triangle: an 8k-face cylinder took 28 times the 69k-face bunny's time.
+# sums every triangle: 500 000 samples of an 8k-face cylinder took 17.4 s, against 1.4 s for
+# the 69k-face bunny (4.9 s cut).
 LONG_TRIANGLE = 8.0
 # At most this many pieces per triangle of the mesh, over all (the rest stays long): cutting
 # costs memory and a bigger tree, and gains less the finer it goes.
@@ -134,8 +135,7 @@ class TriangleTree:
                 return _closest(p[chunk], np.arange(len(chunk)), hint[chunk], self._tri,
                                 self._order, self._box, self._first, self._count, BLOCK, STACK)
 
-        d2, face = _in_chunks(p, query)
-        return d2, face
+        return _in_chunks(p, query)
 
     def winding_number(self, points: np.ndarray, level: float | np.ndarray = 0.5
                        ) -> np.ndarray:
@@ -405,8 +405,9 @@ def halving_pattern(n: int) -> np.ndarray:
 
     A fan from one corner would cut a round cap of thousands of corners into as many
     slivers, each as long as the cap is wide, where the winding number's tree cannot tell
-    near from far (20 times the time of the 69k-face bunny for an 8k-face cylinder); halving
-    makes triangles as wide as they are apart, a few large ones in the middle.
+    near from far (a 3000-cornered coin's winding numbers took 33 times as long: 3.67 s
+    against 0.11 s for 100k points); halving makes triangles as wide as they are apart, a
+    few large ones in the middle.
     """
     left, out = list(range(n)), []
     while len(left) > 3:

@@ -42,11 +42,11 @@ class Trainer:
         self.precision = resolve_precision(precision or schedule.training.precision, self.device)
         torch.manual_seed(seed)
         self.net = self.network_class(schedule.network).to(self.device)
-        self.latent = self.net.latent
-        decoder = [p for p in self.net.parameters() if p is not self.latent]
+        latent = self.net.latent
+        decoder = [p for p in self.net.parameters() if p is not latent]
         groups = [{"params": decoder, "lr": schedule.training.lr, "base_lr": schedule.training.lr}]
-        if self.latent is not None:
-            groups.append({"params": [self.latent], "lr": LATENT_LR, "base_lr": LATENT_LR})
+        if latent is not None:
+            groups.append({"params": [latent], "lr": LATENT_LR, "base_lr": LATENT_LR})
         self.optimizer = torch.optim.Adam(groups)
         # The sample set lives on the device once; each step gathers only its batch.
         self.points = torch.as_tensor(samples.points, device=self.device)
@@ -75,10 +75,11 @@ class Trainer:
         return t.lr_decay ** (self.done_steps // t.lr_decay_every)
 
     def _code_penalty(self) -> torch.Tensor | float:
-        if self.latent is None:
+        latent = self.net.latent
+        if latent is None:
             return 0.0
         ramp = min(1.0, self.done_steps / CODE_REG_RAMP_STEPS)
-        return CODE_REG * ramp * self.latent.float().pow(2).mean()
+        return CODE_REG * ramp * latent.float().pow(2).mean()
 
     def run(self, cancel: Callable[[], bool] | None = None) -> Iterator[dict]:
         t = self.schedule.training
@@ -111,9 +112,10 @@ class Trainer:
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
-                if self.latent is not None:
+                latent = self.net.latent
+                if latent is not None:
                     with torch.no_grad():
-                        self.latent.mul_(CODE_BOUND / self.latent.norm().clamp(min=CODE_BOUND))
+                        latent.mul_(CODE_BOUND / latent.norm().clamp(min=CODE_BOUND))
                 losses[step] = loss.detach()
                 self.done_steps += 1
                 now = time.perf_counter()
