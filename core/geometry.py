@@ -344,6 +344,29 @@ def winding_at_corners(corners: np.ndarray, faces: np.ndarray, face_starts: np.n
                                np.asarray(corner_starts, dtype=np.int64), tri)
 
 
+def winding_of_groups(vertices: np.ndarray, faces: np.ndarray, face_starts: np.ndarray,
+                      points: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """The exact winding number at each of ``points`` of the faces of its group ``group[i]``:
+    group g has the faces ``faces[face_starts[g]:face_starts[g + 1]]``.
+
+    With no tree, triangle by triangle, for many queries of small groups: a tree over each
+    group costs more to build and call than its few faces do to sum.
+    """
+    p = _as_points(points)
+    v = _as_points(vertices)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    a = v[f[:, 0]]
+    # The columns of the triangle table that _solid_angle reads, as _triangle_table makes them.
+    tri = np.ascontiguousarray(np.concatenate([a, v[f[:, 1]] - a, v[f[:, 2]] - a], axis=1))
+    starts = np.ascontiguousarray(face_starts, dtype=np.int64)
+    group = np.ascontiguousarray(group, dtype=np.int64)
+
+    def query(chunk: np.ndarray) -> tuple[np.ndarray]:
+        return (_winding_of_groups(p[chunk], group[chunk], starts, tri),)
+
+    return _in_chunks(p, query)[0]
+
+
 def edges_in_order(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The edges of the triangles ``ends`` (indices of places, from 0), edge k of face f (from
     its corner k to the next) as entry 3f + k, in an order in which the entries of each edge,
@@ -944,6 +967,18 @@ def _winding_at_corners(corners, faces, face_starts, corner_starts, tri):
                 for t in range(f0, f1):
                     w += _solid_angle(tri, t, px, py, pz)
             out[i] = w / (4.0 * math.pi)
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _winding_of_groups(points, group, face_starts, tri):
+    out = np.empty(points.shape[0])
+    for i in numba.prange(points.shape[0]):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        w = 0.0
+        for t in range(face_starts[group[i]], face_starts[group[i] + 1]):
+            w += _solid_angle(tri, t, px, py, pz)
+        out[i] = w / (4.0 * math.pi)
     return out
 
 

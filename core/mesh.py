@@ -51,6 +51,11 @@ _CONTAINMENT_PROBES = 4096
 # solid around them. All its vertices are probes: even as a triangle soup it has at most
 # three per face, fewer than _CONTAINMENT_PROBES.
 _OWN_FACES = 1024
+# A facing-in shell beside a retried cavity (_cavities_beside_crossing) of at most this many
+# faces is summed face by face at the cavity's probes; a larger one gets a tree.
+_SUMMED_FACES = 64
+# Cavities are retried in batches of about this many winding-number queries (40 bytes each).
+_BATCH_QUERIES = 1 << 22
 # The directions along which a shell's farthest vertices are among those probes.
 _DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
                         [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],
@@ -1075,21 +1080,24 @@ def _inside_out(mesh: Mesh, merged: np.ndarray, shell: np.ndarray, shared: np.nd
         step *= 2
     retried = np.flatnonzero(gated & against & ~agrees)
     if retried.size:
-        own_faces = [mesh.faces[face_order[face_starts[j]:face_starts[j + 1]]] for j in judged]
-        for k in retried:
-            agrees[k] = _cavity_beside_crossing(
-                mesh.vertices, own_faces, whole, against, lo[judged], hi[judged], k,
-                np.flatnonzero(telling[begins[k]:begins[k] + sizes[k]]) + begins[k], sign)
+        probed = [np.flatnonzero(telling[begins[k]:begins[k] + sizes[k]]) + begins[k]
+                  for k in retried]
+        agrees[retried] = _cavities_beside_crossing(
+            mesh.vertices, mesh.faces[face_order], face_starts, whole, judged, against,
+            lo[judged], hi[judged], retried, probed, sign)
     return (agrees != against) != turned
 
 
-def _cavity_beside_crossing(vertices: np.ndarray, own_faces: list[np.ndarray],
-                            whole: _WholeWinding, against: np.ndarray, lo: np.ndarray,
-                            hi: np.ndarray, k: int, probed: np.ndarray, sign: float) -> bool:
-    """Whether the facing-in shell ``k`` of the judged ones (their faces ``own_faces``, their
-    boxes ``lo``..``hi``), whose probes (``whole``'s points ``probed``) are not all in
-    solid, is still a cavity once the other facing-in shells that cross it are left out
-    (``sign`` -1 where the mesh is inside out, and "in" means against the mesh).
+def _cavities_beside_crossing(vertices: np.ndarray, shell_faces: np.ndarray,
+                              face_starts: np.ndarray, whole: _WholeWinding, judged: np.ndarray,
+                              against: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                              retried: np.ndarray, probed: list[np.ndarray], sign: float
+                              ) -> np.ndarray:
+    """Whether each facing-in shell ``judged[retried[i]]`` (``shell_faces``, grouped by shell
+    by ``face_starts``; the judged shells' boxes ``lo``..``hi``), whose probes (``whole``'s
+    points ``probed[i]``) are not all in solid, is still a cavity once the other facing-in
+    shells that cross it are left out (``sign`` -1 where the mesh is inside out, and "in"
+    means against the mesh).
 
     Two overlapping cavities each take 1 from the winding number inside the other, so
     there the sum is below 0 though the solid is all around both. A facing-in shell that
@@ -1098,24 +1106,64 @@ def _cavity_beside_crossing(vertices: np.ndarray, own_faces: list[np.ndarray],
     then told as one). Facing-out shells always count: a facing-in shell crossing one of
     them is still a solid united with it.
     """
-    from .geometry import TriangleTree
+    # Each retried shell is paired with every other facing-in shell whose box meets its own.
+    others = [np.flatnonzero(((lo <= hi[k]) & (lo[k] <= hi)).all(axis=1) & against
+                             & (np.arange(len(lo)) != k)) for k in retried]
+    queries = np.array([len(o) * len(p) for o, p in zip(others, probed, strict=True)])
+    result = np.zeros(len(retried), dtype=bool)
+    batch = np.cumsum(queries) // _BATCH_QUERIES
+    for b in np.unique(batch):
+        take = np.flatnonzero(batch == b)
+        result[take] = _cavities_in_batch(
+            vertices, shell_faces, face_starts, whole, judged,
+            [others[i] for i in take], [probed[i] for i in take], sign)
+    return result
 
-    overlap = ((lo <= hi[k]) & (lo[k] <= hi)).all(axis=1) & against
-    overlap[k] = False
-    # Left out by taking their own winding numbers off the whole mesh's: a tree over the
-    # small shells only, not another over the whole mesh for each shell retried.
-    probes = whole.points[probed]
-    crossing = np.zeros(len(probes))
-    crossed = False
-    for other in np.flatnonzero(overlap):
-        theirs = TriangleTree(vertices, own_faces[other]).winding_number(probes)
-        held = np.abs(theirs) > 0.5
-        if held.any() and not held.all():
-            crossing += theirs
-            crossed = True
-    if not crossed:
-        return False
-    return bool(((whole(probed, level=crossing) - crossing) * sign > 0).all())
+
+def _cavities_in_batch(vertices: np.ndarray, shell_faces: np.ndarray, face_starts: np.ndarray,
+                       whole: _WholeWinding, judged: np.ndarray, others: list[np.ndarray],
+                       probed: list[np.ndarray], sign: float) -> np.ndarray:
+    """``_cavities_beside_crossing`` for the shells whose probes are ``probed[i]``, and
+    ``others[i]`` the judged facing-in shells beside each: all the pairs' winding numbers
+    at once (one kernel call, not a tree and a call for each pair: 2000 overlapping cubes
+    made 120 000)."""
+    from .geometry import TriangleTree, winding_of_groups
+
+    counts = np.array([len(p) for p in probed])
+    slot_start = np.cumsum(counts) - counts
+    slots = np.concatenate(probed)  # the probes of all shells, one slot each
+    slot_owner = np.repeat(np.arange(len(probed)), counts)
+    pair_owner = np.repeat(np.arange(len(others)), [len(o) for o in others])
+    pair_shell = judged[np.concatenate(others)]
+    pair_size = counts[pair_owner]
+    pair = np.repeat(np.arange(len(pair_owner)), pair_size)
+    slot = (np.arange(len(pair)) - np.repeat(np.cumsum(pair_size) - pair_size, pair_size)
+            + slot_start[pair_owner][pair])
+    shell = pair_shell[pair]
+    points = whole.points[slots[slot]]
+    winding = np.empty(len(pair))
+    summed = np.diff(face_starts)[shell] <= _SUMMED_FACES
+    if summed.any():
+        winding[summed] = winding_of_groups(vertices, shell_faces, face_starts, points[summed],
+                                            shell[summed])
+    # Larger shells through a tree each, built once for all the probes beside them.
+    treed = np.flatnonzero(~summed)
+    large, label = np.unique(shell[treed], return_inverse=True)
+    order, starts = _grouped(label, len(large))
+    for k, big in enumerate(large):
+        at = treed[order[starts[k]:starts[k + 1]]]
+        own = shell_faces[face_starts[big]:face_starts[big + 1]]
+        winding[at] = TriangleTree(vertices, own).winding_number(points[at])
+    held = np.bincount(pair, np.abs(winding) > 0.5, len(pair_owner))
+    crossing = (held > 0) & (held < pair_size)
+    taken = crossing[pair]
+    level = np.bincount(slot[taken], winding[taken], len(slots))
+    crossed = np.bincount(pair_owner[crossing], minlength=len(probed)) > 0
+    if not crossed.any():
+        return crossed
+    asked = np.flatnonzero(crossed[slot_owner])
+    solid = (whole(slots[asked], level=level[asked]) - level[asked]) * sign > 0
+    return crossed & (np.bincount(slot_owner[asked], ~solid, len(probed)) == 0)
 
 
 class _WholeWinding:

@@ -124,11 +124,37 @@ def test_small_closed_cavities_apart_from_the_rest_are_left_out_of_the_tree(monk
     sizes = tree_sizes(monkeypatch)
     facing_out(combine(parts))
     # In the tree: the ball, the crossing cavities and the open one; the 64 others are each
-    # measured at their own vertices. Then each crossing cavity, retried, has a tree of the
-    # other.
+    # measured at their own vertices. Then each crossing cavity, retried, has the other's
+    # winding number summed face by face at its probes: small, it gets no tree.
     crossing, crossing_too, open_box = (len(f) for _, f in parts[-3:])
-    assert sizes == [len(parts[0][1]) + crossing + crossing_too + open_box, crossing_too,
-                     crossing]
+    assert sizes == [len(parts[0][1]) + crossing + crossing_too + open_box]
+
+
+def test_crossing_cavities_are_told_by_each_others_winding_numbers_with_or_without_a_tree(
+        monkeypatch):
+    # Two crossing cavities in a ball, each left out of the other's test: as cubes of 12
+    # faces (summed face by face) and as icospheres of 1280 (a tree each).
+    for shape, trees in ((SHAPES["cube"], 1), (part(tc.icosphere(3)), 3)):
+        parts = [part(tc.icosphere(3)), inside_out(moved(shape, (0, 0.3, 0), 0.2)),
+                 inside_out(moved(shape, (0.05, 0.4, 0.05), 0.2))]
+        sizes = tree_sizes(monkeypatch)
+        assert facing(facing_out(combine(parts)), parts) == [True, False, False]
+        assert len(sizes) == trees
+
+
+def test_the_winding_number_of_groups_is_exact():
+    import igl
+
+    parts = [moved(p, (3.0 * k, 0, 0), 1.0) for k, p in enumerate(SHAPES.values())]
+    mesh = combine(parts)
+    starts = np.cumsum([0] + [len(f) for _, f in parts])
+    points = np.random.default_rng(0).uniform(-2, 11, (400, 3))
+    group = np.arange(len(points)) % len(parts)
+    found = geometry.winding_of_groups(mesh.vertices, mesh.faces, starts, points, group)
+    exact = np.empty(len(points))
+    for g, (v, f) in enumerate(parts):
+        exact[group == g] = igl.winding_number(v, f, points[group == g])
+    assert np.abs(exact).max() > 0.9 and np.abs(found - exact).max() < 1e-6
 
 
 def test_the_winding_number_at_closed_shells_own_corners_is_exact():
