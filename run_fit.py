@@ -68,6 +68,10 @@ SINGLE_PRECISION_FILES = (".glb", ".gltf")
 # a visibly different shape: refused. From a tenth of that on it is said. A mesh near the
 # origin is ~1e-7 off: only one about a thousand times its size away is warned about.
 FLOAT32_WARN, FLOAT32_REFUSE = 1e-4, 1e-3
+# The sizes single precision holds a mesh at: beyond its largest number, or so small that
+# its vertices run into its smallest (1.2e-38, with 7 digits), no move toward the origin
+# helps; the mesh needs scaling.
+FLOAT32_SIZES = (1e-30, 3.4e38)
 
 # In the Python that trains (Blender's own may lack trimesh): reads each mesh file named
 # after the engine's folder as `python -m core fit` does, and prints a JSON list, per file
@@ -412,6 +416,9 @@ def check_mesh_files(session: Session, paths: Sequence[str]) -> None:
     One subprocess for all of them: its start and the engine's imports are most of the cost.
     """
     for path in paths:
+        if Path(path).suffix.lower() == ".off":
+            raise ScriptError(f"--mesh {path}: an OFF file, which Blender cannot import; fit "
+                              f"it with `python -m core fit {shlex.quote(path)}`")
         if Path(path).suffix.lower() not in IMPORTERS:
             raise ScriptError(f"--mesh {path}: unsupported file type "
                               f"(use {', '.join(sorted(IMPORTERS))})")
@@ -444,6 +451,12 @@ def check_precision(path: str, moved: float, size: float, far: float) -> None:
     share = moved / size
     if share <= FLOAT32_WARN:
         return
+    low, high = FLOAT32_SIZES
+    if not (far <= high and size >= low):
+        raise ScriptError(f"--mesh {path}: its size ({size:.3g} across, coordinates up to "
+                          f"{far:.3g}) is beyond what Blender's single-precision vertices hold "
+                          f"({low:g} to {high:g}); fit the file with `python -m core fit "
+                          f"{shlex.quote(path)}` (double precision) or scale the mesh")
     cause = (f"--mesh {path}: it lies far from the origin for its size (coordinates up to "
              f"{far:.3g}, {size:.3g} across), and Blender keeps vertices in single precision:")
     way_out = (f"fit the file with `python -m core fit {shlex.quote(path)}` (double precision) "
@@ -1024,10 +1037,15 @@ def open_scene(args: argparse.Namespace) -> None:
         if blend.suffix.lower() in IMPORTERS:
             raise ScriptError(f"{args.blend}: a mesh file, not a .blend; "
                               f"fit it with --mesh {shlex.quote(args.blend)}")
+        if blend.suffix.lower() == ".off":
+            raise ScriptError(f"{args.blend}: an OFF mesh file, not a .blend; fit it with "
+                              f"`python -m core fit {shlex.quote(args.blend)}`")
         if blend.is_dir():
             raise ScriptError(f"{args.blend}: is a folder, not a .blend file")
         if not blend.is_file():
-            raise ScriptError(f"{args.blend}: no such file")
+            # A named pipe or a device would wait for a writer or never end.
+            raise ScriptError(f"{args.blend}: " + ("is not a regular file" if blend.exists()
+                                                   else "no such file"))
         try:
             with INTERRUPT.deferred():
                 bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))

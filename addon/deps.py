@@ -301,7 +301,8 @@ def _probe_missing(python: TrainingPython, hint: str) -> Status:
         return Status(python.executable, (),
                       f"Python for training is a folder, not a program: {python.executable}")
     if python.custom and not Path(python.executable).is_file():
-        return Status(python.executable, (), f"Python for training not found: {python.executable}")
+        what = "is not a program" if Path(python.executable).exists() else "not found"
+        return Status(python.executable, (), f"Python for training {what}: {python.executable}")
     try:
         result = subprocess.run(
             [python.executable, "-c", _FIND_MISSING, *MODULES],

@@ -12,6 +12,7 @@ import queue
 import signal
 import subprocess
 import threading
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO
@@ -223,7 +224,11 @@ def start(job: Job) -> Job:
 def tick() -> float | None:
     """bpy.app.timers callback: apply what every worker sent; never blocks."""
     for job in list(_running.values()):
-        job.pump()
+        try:
+            job.pump()
+        except Exception:  # Blender drops a timer that raises: every other job would stall
+            traceback.print_exc()
+            _running.pop(job.key, None)
     redraw()
     return TICK_SECONDS if _running else None
 

@@ -12,6 +12,7 @@ import os
 import shutil
 import tempfile
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -498,6 +499,7 @@ def start_reextract(final: bpy.types.Object, resolution: int, threads: int = -1)
     if model is None or not model.is_file():
         raise UserError(f"{final.name}: its model file is missing "
                         f"({model or 'no path stored'})")
+    results.mesh_matrix(final)  # a damaged record is refused now, not once it has meshed
     if results.replaced_model(final, model):
         # A refit into the same folder, and then an undo or an older saved version of the
         # file: the folder's model.pt is that refit's, a field of another shape.
@@ -565,7 +567,13 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
             # or the command line's exit status for a user's mistake): its own job folder
             # stays, whose log and report say why.
             run.job_folder = None
-        run.close(error, job.cancelled)
+        try:
+            run.close(error, job.cancelled)
+        except UserError as exc:  # a record of the result's, edited in Custom Properties
+            results.abandon(run, str(exc))
+        except Exception as exc:  # a bug in applying it must cost this job only
+            traceback.print_exc()
+            results.abandon(run, f"internal error while applying the result: {exc}")
 
     try:
         return jobs.Job(key, argv, cwd=deps.EXTENSION_ROOT, env=python.env,
@@ -855,6 +863,10 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        if results.redo_available():
+            # Pressed back in the undo history: a change, like any other made there, so the
+            # redo steps end here, and the new mesh can be a step of its own when it comes.
+            results.push_undo(f"Re-extract of {final.name}")
         return self.launch(context, job)
 
 

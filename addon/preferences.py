@@ -23,6 +23,7 @@ CHECK_KEY = "deps:check"
 
 def _python_changed(_self: bpy.types.AddonPreferences, _context: bpy.types.Context) -> None:
     deps.forget_status()
+    properties.status().deps_message = ""  # the last Check's answer was of another Python
 
 
 class CurriculumSDFPreferences(bpy.types.AddonPreferences):

@@ -497,11 +497,15 @@ def _moved_since_delivered(obj: bpy.types.Object) -> np.ndarray | None:
     """The 4 x 4 affine map that takes ``obj``'s mesh from where it was extracted to where it
     is now; None where it did not move, was edited (no one map fits), or has no anchors."""
     record = obj.get(ANCHOR_KEY)
-    if record is None or len(obj.data.vertices) != record["count"]:
+    try:
+        if record is None or len(obj.data.vertices) != record["count"]:
+            return None
+        index = np.array(record["index"], dtype=np.int64)
+        before = np.array(record["at"], dtype=np.float64).reshape(len(index), 3)
+        now = _vertices(obj.data)[index]
+    except (KeyError, TypeError, ValueError, IndexError):
+        # Edited in Custom Properties: no record of where the mesh was, as if deleted.
         return None
-    index = np.array(record["index"], dtype=np.int64)
-    before = np.array(record["at"], dtype=np.float64).reshape(-1, 3)
-    now = _vertices(obj.data)[index]
     homogeneous = np.c_[before, np.ones(len(before))]
     solution = np.linalg.lstsq(homogeneous, now, rcond=None)[0]  # now ≈ homogeneous @ it
     size = float(np.ptp(before, axis=0).max())
@@ -743,9 +747,20 @@ class FitRun:
         item.warning = self.warning if self.outcome is Outcome.NO_SURFACE else ""
         if self.replaced:
             item.status += f"; {self.replaced_note()}"
-        notes = [*self.notes, *self.kept_notes(), *self._absent_note()]
+        notes = [*self.notes, *self._surfaceless_note(), *self.kept_notes(),
+                 *self._absent_note()]
         if notes and not item.error:
             item.warning = "; ".join([item.warning, *notes] if item.warning else notes)
+
+    def _surfaceless_note(self) -> list[str]:
+        """What the panel says of stages that found no surface, so made no object."""
+        empty = [k for k, event in sorted(self.stages.items()) if not event.get("mesh")]
+        if not empty:
+            return []
+        which = (f"stage {empty[0]}" if len(empty) == 1
+                 else "stages " + ", ".join(map(str, empty)))
+        return [f"{which} found no surface yet at {self.stages[empty[0]]['resolution']}³, so "
+                f"{'it has' if len(empty) == 1 else 'they have'} no object"]
 
     def kept_notes(self) -> list[str]:
         """What this run says of the earlier results it left as the user's own, one note
@@ -862,10 +877,12 @@ class FitRun:
         user, it takes the source's current name."""
         collection = result_collection(*owner)
         if collection is None:
-            # An unmarked one of that name: made by an add-on version before the marker.
+            # An unmarked one of that name: made by an add-on version before the marker,
+            # unless it holds objects of the user's own (then it is theirs).
             name = collection_name(self.ref[0])
             found = bpy.data.collections.get(name)
-            if found is None or found.library is not None or SOURCE_KEY in found:
+            if (found is None or found.library is not None or SOURCE_KEY in found
+                    or not all(map(is_result, found.all_objects))):
                 found = bpy.data.collections.new(name)
                 found[RUN_KEY] = self.run_id  # an undo past this run's step takes it
             collection = found
@@ -985,6 +1002,17 @@ def ended_run(key: str) -> FitRun | ExtractRun | None:
     return _ended.get(key)
 
 
+def abandon(run: FitRun | ExtractRun, message: str) -> None:
+    """End ``run`` as failed with ``message`` where its close raised: its progress entry must
+    not go on saying it runs, nor its key stay taken."""
+    _runs.pop(run.key, None)
+    _ended[run.key] = run
+    run.error = run.error or message
+    run.outcome = Outcome.FAILED
+    item = properties.progress(run.key, create=True)
+    item.running, item.status, item.error = False, "Failed", message
+
+
 def push_undo(what: str) -> None:
     """Make what the add-on just changed (a fit's objects, a Re-extract's mesh) an undo step.
 
@@ -1017,18 +1045,38 @@ def remove_object(obj: bpy.types.Object) -> None:
         bpy.data.meshes.remove(mesh)
 
 
+def mesh_matrix(obj: bpy.types.Object) -> np.ndarray | None:
+    """The 4 x 4 map that place baked into ``obj``'s mesh (MESH_MATRIX_KEY), None where it
+    baked none; UserError where the record is damaged (edited in Custom Properties)."""
+    record = obj.get(MESH_MATRIX_KEY)
+    if record is None:
+        return None
+    try:
+        matrix = np.array(record, dtype=np.float64).reshape(4, 4)
+    except (TypeError, ValueError):
+        matrix = np.full((4, 4), np.nan)
+    if not np.isfinite(matrix).all():
+        raise UserError(f"{obj.name}: its custom property {MESH_MATRIX_KEY} (where its mesh "
+                        "is placed) is damaged, so no new mesh can be placed where it was; fit "
+                        "again")
+    return matrix
+
+
 def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> None:
     """Swap ``obj``'s mesh for the one in ``ply`` (Re-extract), keeping object, transform and
     alignment (what place baked into the old mesh goes into the new one, and so does what the
-    user's Apply Transforms or Set Origin made of it since) and the mesh's name."""
+    user's Apply Transforms or Set Origin made of it since), and what the user gave the mesh:
+    its name, materials, custom properties and smooth shading."""
     old, name = obj.data, obj.data.name
+    baked = mesh_matrix(obj)
     moved = _moved_since_delivered(obj)
     mesh = mesh_from_ply(ply, name)
-    if MESH_MATRIX_KEY in obj:
-        _bake(mesh, np.array(obj[MESH_MATRIX_KEY], dtype=np.float64).reshape(4, 4))
+    if baked is not None:
+        _bake(mesh, baked)
     obj[ANCHOR_KEY] = anchors(mesh)
     if moved is not None:
         _bake(mesh, moved)
+    _keep_dressing(old, mesh)
     obj.data = mesh
     obj["resolution"] = resolution
     for key in METRIC_KEYS:  # they measured the mesh just replaced
@@ -1037,6 +1085,22 @@ def replace_mesh(obj: bpy.types.Object, ply: str | Path, resolution: int) -> Non
     if old.users == 0:
         bpy.data.meshes.remove(old)
         mesh.name = name  # free now; it got a ".001" while the old one had it
+
+
+def _keep_dressing(old: bpy.types.Mesh, new: bpy.types.Mesh) -> None:
+    """Give ``new`` what the user gave ``old``: its material slots (so that the object's
+    slots linked to the object stay too: Blender sizes them by the mesh's), its custom
+    properties and its shading: flat where most of its faces were (a new mesh is smooth)."""
+    for material in old.materials:
+        new.materials.append(material)
+    for key in old.keys():
+        new[key] = old[key]
+    sharp = old.attributes.get("sharp_face")
+    if sharp is not None and sharp.domain == "FACE" and len(sharp.data):
+        values = np.empty(len(sharp.data), dtype=bool)
+        sharp.data.foreach_get("value", values)
+        if values.mean() > 0.5:
+            new.shade_flat()
 
 
 def result_objects(source_name: str, library: str = "") -> list[bpy.types.Object]:
@@ -1393,8 +1457,9 @@ class ExtractRun:
             # objects wait for their step (FitRun.close), as training is long to redo;
             # meshing again is not.
             self.error = (f"{obj.name}'s mesh is unchanged, so that your redo steps stay (you "
-                          f"are back in the undo history); the {self.resolution}³ mesh is in "
-                          f"{self.out} (Re-extract again to use it)")
+                          "went back in the undo history while it re-extracted); the "
+                          f"{self.resolution}³ mesh is in {self.out} (Re-extract again to use "
+                          "it)")
             item.status, item.error = "Not applied", self.error
         elif ready and self.ended():
             replace_mesh(obj, self.out, self.resolution)

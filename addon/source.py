@@ -6,6 +6,7 @@ Only read: nothing here changes the source object or its mesh.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 
 import bmesh
@@ -114,12 +115,16 @@ _SHAPELESS_MODIFIERS = frozenset({"COLLISION", "SURFACE", "PARTICLE_SYSTEM"})
 # The smallest singular value of a transform, relative to its largest, that is still
 # invertible in Blender's single-precision matrices.
 SINGULAR_RATIO = 1e-6
+# The scales Blender's single-precision matrices hold: setting a result's matrix squares its
+# scale (1e20 became infinite), and inverting the source's cubes it (1e-20 had none).
+SCALE_RANGE = (1e-12, 1e12)
 
 
 def check_transform(source: bpy.types.Object) -> None:
     """Refuse a world matrix that cannot be inverted (instances are placed through its
-    inverse): one that is singular or not finite. Small scales are fine: relative to its
-    largest, not absolute, so a 1e-4 object (nested 0.01 FBX scales) fits like a 1 m one.
+    inverse): one that is singular or not finite, or scales beyond SCALE_RANGE. Small scales
+    are fine: relative to its largest, not absolute, so a 1e-4 object (nested 0.01 FBX
+    scales) fits like a 1 m one.
     """
     m = np.array(source.matrix_world, dtype=np.float64)
     if not np.isfinite(m).all():
@@ -129,6 +134,12 @@ def check_transform(source: bpy.types.Object) -> None:
         raise UserError(f"{source.name} has zero scale, or almost (below "
                         f"{SINGULAR_RATIO:g} of its largest), on at least one axis; "
                         "give it a scale on every axis")
+    low, high = SCALE_RANGE
+    if not low <= singular[-1] <= singular[0] <= high:
+        scale = singular[0] if singular[0] > high else singular[-1]
+        raise UserError(f"{source.name}'s scale ({scale:.3g}) is beyond what Blender's "
+                        f"transforms hold ({low:g} to {high:g}); apply its scale (Object > "
+                        "Apply > Scale) to fit it")
 
 
 def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
@@ -164,10 +175,34 @@ def source_mesh(context: bpy.types.Context, source: bpy.types.Object) -> Mesh:
         raise UserError(f"{source.name} is {type_phrase(source)} without depth; give it an "
                         "Extrude or Bevel Depth (Object Data Properties > Geometry) to fit it")
     if source.type == "META" and not len(faces):
-        # Blender meshes a whole family of metaballs as the one without a number.
-        raise UserError(f"{source.name} makes no surface of its own: Blender builds its "
-                        f"family's into '{source.name.split('.')[0]}'; fit that one")
+        raise UserError(_surfaceless_metaball(context, source))
     return check_mesh(vertices, faces, source.name)
+
+
+def _surfaceless_metaball(context: bpy.types.Context, source: bpy.types.Object) -> str:
+    """Why the metaball ``source`` has no faces to fit.
+
+    Blender meshes a family of metaballs (their names the same up to a trailing ".N")
+    into the one of them with the lowest number, no number lowest of all: the others have
+    none of their own.
+    """
+    family, number = _family_of(source.name)
+    members = [o for o in context.view_layer.objects
+               if o.type == "META" and _family_of(o.name)[0] == family]
+    basis = min(members, key=lambda o: _family_of(o.name)[1], default=source)
+    if basis != source:
+        return (f"{source.name} makes no surface of its own: Blender builds its family's into "
+                f"'{basis.name}'; fit that one")
+    return (f"{source.name} makes no surface: its elements (with those of its family, "
+            f"metaballs named {family}.001 and so on) enclose nothing; add an element, or "
+            "give them a larger Radius or Stiffness")
+
+
+def _family_of(name: str) -> tuple[str, int]:
+    """A metaball's family and its number in it (-1 for none): "Blob.v2.003" is ("Blob.v2",
+    3)."""
+    match = re.fullmatch(r"(.*)\.(\d+)", name)
+    return (match[1], int(match[2])) if match else (name, -1)
 
 
 def _evaluated_parts(context: bpy.types.Context, source: bpy.types.Object

@@ -31,6 +31,8 @@ from .errors import (
     failure,
     is_stop,
     no_surface,
+    raise_if_stopped,
+    stop_signalled,
 )
 from .version import version
 
@@ -53,7 +55,9 @@ def load_input(spec: str, name: str | None = None) -> Mesh:
     from .mesh import load_mesh
     from .shapes import builtin_mesh, is_builtin
 
-    return builtin_mesh(spec) if is_builtin(spec) else load_mesh(spec, name)
+    mesh = builtin_mesh(spec) if is_builtin(spec) else load_mesh(spec, name)
+    raise_if_stopped()  # trimesh, imported by the reading, swallows a Ctrl+C that came then
+    return mesh
 
 
 # Of a default folder's name: room for _new_folder's "-N" under the usual 255-byte limit.
@@ -286,7 +290,7 @@ def cmd_sample(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     t0 = time.perf_counter()
     samples = sample_sdf(mesh, settings, args.seed)
     # As fit refuses it: the samples of a mesh with no inside are no SDF to train on.
-    check_encloses_volume(samples, args.mesh)
+    check_encloses_volume(samples, mesh, args.mesh)
     save_samples(args.out, samples)
     print(f"{len(samples.sdf):,} samples in {time.perf_counter() - t0:.2f}s → {args.out}",
           file=sys.stderr)
@@ -505,23 +509,31 @@ def add_schedule_options(parser: argparse.ArgumentParser, what: str) -> None:
                              "default: 1)")
 
 
-def _stop_on_sigterm() -> None:
-    """SIGTERM (the add-on's second request to stop, or a system shutdown) stops like Ctrl+C.
+def _stop_on_signals() -> None:
+    """SIGTERM (the add-on's second request to stop, or a system shutdown) stops like Ctrl+C,
+    and both are kept in errors.stop_signalled, for where a library swallowed them.
 
     Unwinding instead of dying removes half-written temporary files and marks
     report.json cancelled, as a cancel between steps does.
     """
     def stop(_signum: int, _frame: object) -> None:
+        stop_signalled.set()
         raise KeyboardInterrupt
 
+    stop_signalled.clear()  # a stop of an earlier run in this process (a test's) is over
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, stop)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, stop)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    _stop_on_signals()
     try:
         args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:  # while the parser's imports load numpy
+        print("cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
     except (_UsageError, ModuleNotFoundError) as exc:
         # Before any command runs: a mistake in the arguments, or a Python without a
         # dependency the subcommands' modules import (numpy), told as any run tells it.
@@ -531,7 +543,6 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         print(f"error: {message}", file=sys.stderr)
         return EXIT_USER if kind == "user" else EXIT_INTERNAL
-    _stop_on_sigterm()
     events = getattr(args, "events", False)
     real_stdout = sys.stdout
     if events:
@@ -588,9 +599,9 @@ def main(argv: list[str] | None = None) -> int:
             return fail(*failure(exc), EXIT_INTERNAL)
         return EXIT_BROKEN_PIPE
     except Exception as exc:
-        kind, message = failure(exc, out_of_memory)
-        if kind == "internal" and is_stop(exc):  # Ctrl+C inside a numba kernel
+        if is_stop(exc):  # Ctrl+C inside a numba kernel, or a failure after one
             return stopped()
+        kind, message = failure(exc, out_of_memory)
         if kind == "user":
             return fail(kind, message, EXIT_USER)
         if kind == "internal":

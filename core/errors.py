@@ -1,4 +1,5 @@
 import sys
+import threading
 
 
 class UserError(Exception):
@@ -18,9 +19,24 @@ class Diverged(Exception):
     fit fails, saying what to change, rather than going on to a field with no surface."""
 
 
+# Set by the command line's Ctrl+C and SIGTERM handlers, which raise KeyboardInterrupt too: a
+# library that catches BaseException around its imports (trimesh does) swallows that, so the
+# stop is kept here for the next check to raise again.
+stop_signalled = threading.Event()
+
+
+def raise_if_stopped() -> None:
+    """Stop now (KeyboardInterrupt) where a Ctrl+C or SIGTERM came that was swallowed."""
+    if stop_signalled.is_set():
+        raise KeyboardInterrupt
+
+
 def is_stop(exc: BaseException) -> bool:
     """Whether ``exc`` is the user stopping: a cancel, Ctrl+C, or Ctrl+C that arrived inside
-    a numba kernel, which re-raises it as the direct cause of a SystemError."""
+    a numba kernel, which re-raises it as the direct cause of a SystemError; after a Ctrl+C
+    or SIGTERM, any failure."""
+    if stop_signalled.is_set():  # whatever failed after it (trimesh, cut off mid-import)
+        return True
     while exc is not None:
         if isinstance(exc, Cancelled | KeyboardInterrupt):
             return True

@@ -336,7 +336,8 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
             if report is None:
                 first_to_fit.setdefault(label, (seed, variant))
         for label, (seed, variant) in first_to_fit.items():
-            check_encloses_volume(samples_for(label, seed, variant), specs[label])
+            check_encloses_volume(samples_for(label, seed, variant), meshes[label],
+                                  specs[label])
         make_and_hold()
         write_json(out_dir / EVALUATION_MARK, _MARK)
         for variant in variants:  # once every mistake has had its say

@@ -276,7 +276,7 @@ def read_report(folder: Path) -> dict | None:
     return report if isinstance(report, dict) else None
 
 
-def fit_status(folder: Path) -> str | None:
+def fit_status(folder: str | os.PathLike) -> str | None:
     """The status of the fit in ``folder`` as it stands now: its report's (None without one),
     but ``interrupted`` where the report says ``running`` while no process holds the folder.
 
@@ -285,6 +285,7 @@ def fit_status(folder: Path) -> str | None:
     process that holds the folder itself is not the fit that wrote the report: the fit
     never asks.)
     """
+    folder = Path(folder)
     # The lock first: a fit that ends in between has written its end before letting go, and
     # one that starts in between writes its report only after sampling.
     held = _held_elsewhere(folder)
@@ -298,7 +299,7 @@ EndStatus = Literal["failed", "cancelled"]
 ENDS: tuple[EndStatus, ...] = ("failed", "cancelled")
 
 
-def mark_ended(folder: Path, status: EndStatus, error: str | None = None) -> None:
+def mark_ended(folder: str | os.PathLike, status: EndStatus, error: str | None = None) -> None:
     """Record in ``folder``'s report.json that its fit ended with ``status``, as the fit
     itself would have: "failed" with ``error``, or "cancelled"; where the report still says
     running. For the caller that saw the fit's process end without writing its end (kill -9,
@@ -310,6 +311,7 @@ def mark_ended(folder: Path, status: EndStatus, error: str | None = None) -> Non
     """
     if status not in ENDS:  # "complete" is the fit's own word, and only it can tell
         raise ValueError(f"mark_ended: status must be one of {', '.join(ENDS)} (got {status!r})")
+    folder = Path(folder)
     end = {"status": status} if error is None else {"status": status, "error": error}
     try:
         with hold_folder(folder):

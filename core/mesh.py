@@ -1405,7 +1405,8 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh") -> M
     points = vertices[np.unique(faces)]  # loose vertices take no part in any test
     if not np.isfinite(points).all():
         bad = int((~np.isfinite(points).all(axis=1)).sum())
-        raise UserError(f"{name}: {bad} vertices have NaN or infinite coordinates")
+        has = "1 vertex has" if bad == 1 else f"{bad:,} vertices have"
+        raise UserError(f"{name}: {has} NaN or infinite coordinates")
 
     # Before any arithmetic on them, which would overflow with numpy's warnings.
     reach = float(np.abs(points).max())

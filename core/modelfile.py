@@ -101,6 +101,8 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
                             f"(its stored schedule is invalid: {reason})") from None
         net = SDFNetwork(schedule.network)
         net.load_state_dict(payload["state_dict"])
+        if not all(torch.isfinite(t).all() for t in net.state_dict().values()):
+            raise ValueError("weights: NaN or infinite values")
         normalization = Normalization(center=payload["center"].cpu().numpy(),
                                       scale=float(payload["scale"]))
         center = np.asarray(normalization.center)
@@ -117,6 +119,10 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
             raise ValueError(f"precision {precision!r}")
     except (KeyError, TypeError, AttributeError, ValueError, RuntimeError) as exc:
         detail = f"bad {exc}" if isinstance(exc, ValueError) else type(exc).__name__
+        lines = str(exc).splitlines()
+        if isinstance(exc, RuntimeError) and len(lines) > 1:  # load_state_dict's list
+            detail = ("its weights do not fit its stored network: "
+                      f"{_shortened(lines[1].strip())}")
         raise UserError(f"{path}: damaged Curriculum SDF model ({detail})") from None
     net.to(device).eval()
     return SavedModel(net=net, schedule=schedule, normalization=normalization,

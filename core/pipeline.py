@@ -41,7 +41,7 @@ from .metrics import Reference, surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
 from .samples import Normalization, SampleSet, check_encloses_volume, sample_sdf
-from .schedule import Schedule, check_resolution, schedule_to_dict
+from .schedule import FEW_STEPS, Schedule, check_resolution, schedule_to_dict
 from .trainer import Trainer
 from .version import version
 
@@ -111,7 +111,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
         t0 = time.perf_counter()
         if samples is None:
             samples = sample_sdf(mesh, schedule.sampling, seed)
-        check_encloses_volume(samples, mesh_name)
+        check_encloses_volume(samples, mesh, mesh_name)
         report["samples"] = len(samples.sdf)
         report["sampling_seconds"] = time.perf_counter() - t0
         yield {"event": "sampled", "samples": report["samples"],
@@ -170,7 +170,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             final, surface = _extract(trainer, final_res, reference, FINAL_MESH)
             if surface is None:  # told after the mesh: a short fit's loss can rise too
                 rose = _loss_rose_warning(first_loss, report["stages"][-1]["loss"],
-                                          schedule.training.lr)
+                                          schedule, scale_option)
                 if rose:
                     yield {"event": "warning", "message": rose}
             if final["open_at_grid_bounds"]:
@@ -249,16 +249,21 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
     return {name for name in names if isinstance(name, str) and is_fit_output(name, FIT_MESHES)}
 
 
-def _loss_rose_warning(first: float, last: float, lr: float) -> str | None:
-    """What a fit whose final field has no surface says when its loss ended no lower than
-    its first step's: the likelier cause then is a learning rate that pushed the field off
-    the shape, not a part thinner than a cell. (Alone, a rise says little: a fit of a few
-    dozen steps can end above its first loss and still find the surface.)"""
+def _loss_rose_warning(first: float, last: float, schedule: Schedule, scale_option: str
+                       ) -> str | None:
+    """What a fit of ``schedule`` whose final field has no surface says when its loss ended
+    no lower than its first step's: the likelier cause then is a learning rate that pushed
+    the field off the shape, not a part thinner than a cell; or, where a stage had too few
+    steps to train (which the fit warned of), that. (Alone, a rise says little: a fit of a
+    few dozen steps can end above its first loss and still find the surface.)"""
     if last < first:
         return None
-    return (f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the "
-            "end): a learning rate too high does this, and leaves no surface at any "
-            f"resolution {learning_rate_note(lr)}")
+    rose = f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the end)"
+    if any(stage.steps < FEW_STEPS for stage in schedule.stages):
+        return (f"{rose} in {schedule.total_steps} steps, too few to train; train longer (a "
+                f"larger {scale_option})")
+    return (f"{rose}: a learning rate too high does this, and leaves no surface at any "
+            f"resolution {learning_rate_note(schedule.training.lr)}")
 
 
 def _downsample(values: list[float], n: int) -> list[float]:

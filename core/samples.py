@@ -17,6 +17,12 @@ __all__ = ["Normalization", "SampleSet", "check_encloses_volume", "sample_sdf", 
            "surface_points"]
 
 
+# The volume a mesh encloses in the unit frame (about 2 across) below which it encloses
+# nothing: a surface doubled back to back cancels to rounding, about 1e-16; a cube a
+# thousandth of the frame across is 8e-9.
+_NOTHING_ENCLOSED = 1e-9
+
+
 @dataclass(frozen=True)
 class SampleSet:
     points: np.ndarray  # (N, 3) float32, normalised frame
@@ -24,13 +30,25 @@ class SampleSet:
     normalization: Normalization
 
 
-def check_encloses_volume(samples: SampleSet, mesh_name: str) -> None:
+def check_encloses_volume(samples: SampleSet, mesh: Mesh, mesh_name: str) -> None:
     """A surface with no inside (every face doubled back to back, say) has no SDF to learn:
-    the network would learn "outside" everywhere and the fit end with no mesh at all."""
-    if not (samples.sdf < 0).any():
-        raise UserError(f"{mesh_name}: the mesh encloses no volume: none of its "
-                        f"{len(samples.sdf):,} samples is inside (are its faces doubled, "
-                        "back to back?)")
+    the network would learn "outside" everywhere and the fit end with no mesh at all. Nor
+    has a sample set of ``mesh`` that missed what it encloses, too small beside the whole
+    (parts far apart) for so few samples."""
+    if (samples.sdf < 0).any():
+        return
+    corners = samples.normalization.to_unit(mesh.vertices)[mesh.faces]
+    volume = float(np.einsum("ij,ij->", corners[:, 0],
+                             np.cross(corners[:, 1], corners[:, 2]))) / 6.0
+    cube = float(np.ptp(corners.reshape(-1, 3), axis=0).max()) ** 3  # the one it fits in
+    none_inside = f"none of its {len(samples.sdf):,} samples is inside"
+    if volume > _NOTHING_ENCLOSED:
+        raise UserError(f"{mesh_name}: {none_inside}: what the mesh encloses is small or thin "
+                        f"beside its size ({volume / cube:.2g} of the cube around it: parts far "
+                        "apart?); take more samples ([sampling] points), or fit its parts one "
+                        "by one")
+    raise UserError(f"{mesh_name}: the mesh encloses no volume: {none_inside} (are its faces "
+                    "doubled, back to back?)")
 
 
 def sample_sdf(mesh: Mesh, settings: SamplingSettings, seed: int) -> SampleSet:

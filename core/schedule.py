@@ -563,7 +563,8 @@ def _validate(s: Schedule, where: str) -> None:
     _check(100 <= samp.points <= MAX_SAMPLES, f"{where}: [sampling] points",
            f"must be 100..{MAX_SAMPLES} (got {samp.points})")
     _check(len(samp.near_std) >= 1 and all(0 < v <= 1 for v in samp.near_std),
-           f"{where}: [sampling] near_std", f"must be 1+ numbers in (0, 1] (got {samp.near_std})")
+           f"{where}: [sampling] near_std",
+           f"must be 1+ numbers in (0, 1] (got {list(samp.near_std)})")
     _check(0 <= samp.uniform_fraction < 1, f"{where}: [sampling] uniform_fraction",
            f"must be in [0, 1) (got {samp.uniform_fraction})")
     for key in ("resolution", "final_resolution"):

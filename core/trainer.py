@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 import torch
 
 from .device import autocast, keep_freed_memory, resolve_device, resolve_precision
-from .errors import Cancelled, Diverged, learning_rate_note
+from .errors import Cancelled, Diverged, learning_rate_note, stop_signalled
 from .loss import curriculum_loss
 from .network import SDFNetwork, sdf_field
 from .samples import SampleSet
@@ -97,7 +97,8 @@ class Trainer:
             stage_start = time.perf_counter()
             last_report = 0.0
             for step in range(stage.steps):
-                if cancel is not None and cancel():
+                # Also a Ctrl+C that a library swallowed (see errors.stop_signalled).
+                if (cancel is not None and cancel()) or stop_signalled.is_set():
                     raise Cancelled
                 # alpha reaches 1 on the stage's last step, so the stage ends with a plain layer.
                 alpha = (step + 1) / stage.steps if stage.fade_in else 1.0

@@ -627,6 +627,15 @@ def test_python_for_training_relative_to_an_unsaved_blend_is_refused(addon, suza
         with pytest.raises(RuntimeError, match=re.escape(expected)):
             bpy.ops.preferences.curriculum_sdf_check()
         assert expected.split(": ", 1)[1] in draw_panel(addon)  # the panel's second line
+        status = bpy.context.window_manager.curriculum_sdf
+        assert status.deps_message == expected  # Check's answer, under the setting
+        # Another Python: that answer was not of it, and goes; so does "not found" for a
+        # path that is there but is no program.
+        set_training_python(addon, os.devnull)
+        assert status.deps_message == ""
+        assert addon.addon.deps.status().problem == ("Python for training is not a program: "
+                                                     f"{os.devnull}")
+        set_training_python(addon, "//venv/bin/python")
         # Saved, it is the .blend's folder.
         blend = tmp_path / "scene.blend"
         assert bpy.ops.wm.save_as_mainfile(filepath=str(blend)) == {"FINISHED"}

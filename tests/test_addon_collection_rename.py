@@ -56,3 +56,17 @@ def test_a_new_collection_whose_name_was_taken_follows_the_source_too(addon, bla
     feed(run, ply, 2)
     run.close("", cancelled=False)
     assert collection.name == "Curriculum SDF: Stone" and taken.name == "Curriculum SDF: Rock"
+
+
+def test_a_collection_of_the_users_own_with_the_results_name_is_left_to_them(
+        addon, blank_scene, tmp_path):
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    theirs = bpy.data.collections.new("Curriculum SDF: Box")
+    bpy.context.scene.collection.children.link(theirs)
+    prop = monkey("Prop", theirs)
+    source = monkey("Box")
+    fitted(addon, source, ply)
+    collection = results.result_collection("Box")
+    assert collection != theirs and collection.name == "Curriculum SDF: Box.001"
+    assert list(theirs.objects) == [prop] and not results.is_result(theirs)

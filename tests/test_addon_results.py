@@ -236,6 +236,8 @@ def test_a_fit_without_a_final_surface_is_a_warning_that_says_what_to_do(
     assert results.final_object("Thin") is None
     # The worker warned before training: the box is a fraction of a cell of that grid.
     assert "a part of the mesh is only 0.004 thick" in item.warning
+    # Its stages had none either, so none has an object: said, not left to be noticed.
+    assert "stages 1, 2 found no surface yet at 32³, so they have no object" in item.warning
     shown = draw_panel(addon)
     assert "Finished without a final surface" in shown
     assert "no surface at 8³" in " ".join(shown)

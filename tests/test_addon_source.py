@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -36,6 +38,17 @@ def test_tiny_objects_fit_and_only_a_singular_transform_is_refused(addon, blank_
     bpy.context.view_layer.update()
     with pytest.raises(UserErrorType(addon), match="Broken: its transform holds"):
         source.source_mesh(bpy.context, broken)
+    # Beyond what single-precision matrices hold for the results (1e20 squared is infinite
+    # in float32; 1e-20 cubed has no inverse): refused in one line, not a traceback or a
+    # final placed at infinity.
+    for scale in (1e20, 1e-20):
+        huge = monkey(f"Scaled {scale:g}")
+        huge.scale = (scale,) * 3
+        bpy.context.view_layer.update()
+        said = (f"Scaled {scale:g}'s scale ({scale:g}) is beyond what Blender's transforms "
+                "hold (1e-12 to 1e+12); apply its scale (Object > Apply > Scale) to fit it")
+        with pytest.raises(UserErrorType(addon), match=re.escape(said)):
+            source.source_mesh(bpy.context, huge)
 
 
 def test_a_collection_disabled_in_viewports_is_named_as_the_collection(addon, blank_scene):
@@ -178,6 +191,24 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
     with pytest.raises(UserErrorType(addon), match="Ball.001 makes no surface of its own: "
                                                    "Blender builds its family's into 'Ball'"):
         source.source_mesh(bpy.context, second)
+    # Only a trailing number is the family's: Blender meshes "Egg.v2" and "Egg.v2.003" into
+    # the first, and with no "Egg.v2", into the lowest number.
+    family = [metaball_object(name) for name in ("Egg.v2.010", "Egg.v2.003", "Egg.v2.1x")]
+    bpy.context.view_layer.update()
+    assert [len(o.evaluated_get(bpy.context.evaluated_depsgraph_get()).to_mesh().polygons) > 0
+            for o in family] == [False, True, True]
+    with pytest.raises(UserErrorType(addon), match="Egg.v2.010 makes no surface of its own: "
+                                                   "Blender builds its family's into "
+                                                   "'Egg.v2.003'; fit that one"):
+        source.source_mesh(bpy.context, family[0])
+    # The family's own: no element to mesh, it is told so, not to fit itself.
+    lonely = metaball_object("Lonely", radius=0.0)
+    bpy.context.view_layer.update()
+    with pytest.raises(UserErrorType(addon), match="Lonely makes no surface: its elements "
+                                                   r"\(with those of its family, metaballs "
+                                                   r"named Lonely.001 and so on\) enclose "
+                                                   "nothing; add an element"):
+        source.source_mesh(bpy.context, lonely)
     # The whole way, worker included; the curve itself is not touched.
     points = [tuple(p.co) for p in curve.data.splines[0].bezier_points]
     activate(curve)
@@ -186,6 +217,16 @@ def test_curves_text_and_metaballs_fit_their_evaluated_mesh(addon, blank_scene, 
     assert len(results.final_object("Line").data.polygons) > 0
     assert [tuple(p.co) for p in curve.data.splines[0].bezier_points] == points
     assert curve.type == "CURVE" and not results.is_result(curve)
+
+
+def metaball_object(name: str, radius: float = 1.0) -> bpy.types.Object:
+    """A metaball of one ball (none where ``radius`` is 0) at the origin."""
+    data = bpy.data.metaballs.new(name)
+    if radius:
+        data.elements.new().radius = radius
+    obj = bpy.data.objects.new(name, data)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
 
 
 def triangle_area(vertices: np.ndarray, faces: np.ndarray) -> float:

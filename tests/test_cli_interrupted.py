@@ -68,6 +68,7 @@ def test_fit_status_is_the_reports_but_for_a_running_one_nobody_holds(tmp_path):
         assert fit_status(tmp_path) == status
     write_json(tmp_path / "report.json", {"status": "running"})
     assert fit_status(tmp_path) == "interrupted"
+    assert fit_status(str(tmp_path)) == "interrupted"  # a script's path may be a str
     # A process holding the folder itself is not the fit that wrote it: that one is gone.
     with hold_folder(tmp_path):
         assert fit_status(tmp_path) == "interrupted"

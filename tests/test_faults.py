@@ -547,7 +547,13 @@ def test_a_fit_with_no_final_surface_says_so_in_its_exit_status(tmp_path):
     (lambda p: p.update(center=torch.zeros(2, dtype=torch.float64)), "bad center"),
     (lambda p: p.update(scale=0.0), "bad scale"),
     (lambda p: p.update(precision="fp8"), "bad precision"),
-], ids=["nan center", "2-d center", "zero scale", "unknown precision"])
+    (lambda p: next(iter(p["state_dict"].values())).fill_(float("nan")),
+     "bad weights: NaN or infinite values"),
+    # Weights of another network: torch's own list, its first line named.
+    (lambda p: p["state_dict"].update({k: torch.zeros(3, 3) for k in list(p["state_dict"])[:1]}),
+     "its weights do not fit its stored network: size mismatch for "),
+], ids=["nan center", "2-d center", "zero scale", "unknown precision", "nan weights",
+        "weights of another width"])
 def test_a_damaged_model_file_is_named_damaged(tmp_path, awkward_fit, damage, message):
     payload = torch.load(awkward_fit[0] / "model.pt", weights_only=True)
     damage(payload)

@@ -110,7 +110,21 @@ def test_a_box_doubled_by_a_copy_of_itself_inside_out_encloses_nothing(tmp_path,
     samples = sample_sdf(mesh, SamplingSettings(points=2000), seed=0)
     with pytest.raises(UserError, match=r"encloses no volume: none of its 2,000 samples is "
                                         r"inside \(are its faces doubled, back to back\?\)"):
-        check_encloses_volume(samples, "doubled.obj")
+        check_encloses_volume(samples, mesh, "doubled.obj")
+
+
+def test_parts_too_small_for_the_samples_are_told_apart_from_a_mesh_enclosing_nothing(
+        tmp_path):
+    # Two boxes 1000 apart: each is a 500th of the frame, and 2000 samples all miss them.
+    mesh = load_mesh(write_obj(tmp_path / "apart.obj", *combine([CUBE, (CUBE[0] + 1000,
+                                                                         CUBE[1])])))
+    samples = sample_sdf(mesh, SamplingSettings(points=2000), seed=0)
+    with pytest.raises(UserError, match=r"apart.obj: none of its 2,000 samples is inside: what "
+                                        r"the mesh encloses is small or thin beside its size "
+                                        r"\(.* of the cube around it: parts far apart\?\); "
+                                        r"take more samples"):
+        check_encloses_volume(samples, mesh, "apart.obj")
+    check_encloses_volume(sample_sdf(mesh, SamplingSettings(), seed=0), mesh, "apart.obj")
 
 
 @pytest.mark.parametrize("layout", [lambda p: p, welded], ids=["separate vertices", "welded"])

@@ -164,7 +164,7 @@ def test_mark_ended_writes_only_an_end_and_gets_it_onto_a_full_disk(tmp_path, mo
     for status, error in (("cancelled", None), ("failed", "the worker was killed (signal 9)")):
         (tmp_path / "report.json").write_text(json.dumps(report, indent=2) + "\n",
                                               encoding="utf-8")
-        fileutil.mark_ended(tmp_path, status, error)
+        fileutil.mark_ended(str(tmp_path), status, error)  # a script's path may be a str
         # Its status in place of "running", the rest as it was (no room for the reason).
         assert report_of(tmp_path) == report | {"status": status}
 
@@ -209,3 +209,18 @@ def test_a_worker_whose_reader_went_away_records_why_it_failed(tmp_path, slow_pr
     report = report_of(out)
     # Before, "failed" with no reason: it was only in the worker's log.
     assert report["status"] == "failed" and report["error"] == READER_GONE
+
+
+def test_a_loss_that_rose_in_stages_too_short_to_train_blames_them_not_the_learning_rate():
+    from core.schedule import apply_overrides
+
+    preview = load_preset("preview")
+    rose = pipeline._loss_rose_warning(0.01, 0.02, preview, "Steps ×")
+    assert rose.endswith("a learning rate too high does this, and leaves no surface at any "
+                         "resolution (training.lr is 0.001; the presets use 5e-4 to 1e-3)")
+    short = apply_overrides(preview, [], scale_steps=0.005)
+    assert min(stage.steps for stage in short.stages) < 10
+    assert pipeline._loss_rose_warning(0.01, 0.02, short, "Steps ×") == (
+        "the training loss rose (from 0.01 at the first step to 0.02 at the end) in "
+        f"{short.total_steps} steps, too few to train; train longer (a larger Steps ×)")
+    assert pipeline._loss_rose_warning(0.02, 0.01, short, "Steps ×") is None

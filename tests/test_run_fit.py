@@ -394,10 +394,10 @@ ERRORS = {
                         "error: {dir}/garbage.obj: the mesh has no faces", 2),
     # Blender's importer reads NaN and infinity as 0.
     "nan vertex": (["--mesh", "{dir}/nan.obj", "--out", "{dir}/refused/nan"], False,
-                   "error: {dir}/nan.obj: 1 vertices have NaN or infinite coordinates", 2),
+                   "error: {dir}/nan.obj: 1 vertex has NaN or infinite coordinates", 2),
     # Named as given: relative to the working folder.
     "inf vertex, relative path": (["--mesh", "{rel}/inf.obj"], True,
-                                  "error: {rel}/inf.obj: 1 vertices have NaN or infinite "
+                                  "error: {rel}/inf.obj: 1 vertex has NaN or infinite "
                                   "coordinates", 2),
     # Blender's single precision would move the vertices by 0.25 (0.7% of the size); the
     # box, 0.01 across, would have no area left.
@@ -411,6 +411,21 @@ ERRORS = {
     "tiny and far from the origin": (["--mesh", "{dir}/far-box.obj"], True,
                                      "error: --mesh {dir}/far-box.obj: it lies far from the "
                                      "origin for its size", 2),
+    # At the origin, but beyond what float32 holds: scaling is the way out, not a move.
+    "beyond single precision": (["--mesh", "{dir}/huge.obj"], True,
+                                "error: --mesh {dir}/huge.obj: its size (1.73e+39 across, "
+                                "coordinates up to 5e+38) is beyond what Blender's single-"
+                                "precision vertices hold (1e-30 to 3.4e+38); fit the file with "
+                                "`python -m core fit {dir}/huge.obj` (double precision) or scale "
+                                "the mesh", 2),
+    "off mesh": (["--mesh", "{dir}/shape.off"], False,
+                 "error: --mesh {dir}/shape.off: an OFF file, which Blender cannot import; fit "
+                 "it with `python -m core fit {dir}/shape.off`", 2),
+    "off mesh as .blend": (["{dir}/shape.off"], False,
+                           "error: {dir}/shape.off: an OFF mesh file, not a .blend; fit it "
+                           "with `python -m core fit {dir}/shape.off`", 2),
+    "pipe as .blend": (["{dir}/pipe.blend"], False,
+                       "error: {dir}/pipe.blend: is not a regular file", 2),
     "mesh as .blend": (["{dir}/garbage.obj"], False,
                        "error: {dir}/garbage.obj: a mesh file, not a .blend; fit it with "
                        "--mesh {dir}/garbage.obj", 2),
@@ -543,6 +558,9 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
                                              encoding="utf-8")
     write_obj(workdir / "far.obj", *sphere(10.0, FAR))
     write_obj(workdir / "far-box.obj", *box((0.01, 0.01, 0.01), FAR))
+    write_obj(workdir / "huge.obj", *box((1e39, 1e39, 1e39), (0.0, 0.0, 0.0)))
+    (workdir / "shape.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    os.mkfifo(workdir / "pipe.blend")
     (workdir / "lock-only").mkdir()
     (workdir / "lock-only" / LOCK_NAME).write_bytes(b"")
     broken = workdir / "broken-python"

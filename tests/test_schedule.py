@@ -96,6 +96,9 @@ def test_resolved_dict_round_trip():
     ("[training]\neasy = 'sideways'\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] easy"),
     ("[sampling]\nnear_std = [0.1, -1]\n[[stages]]\nsteps = 1\nlayers = 8\n",
      "[sampling] near_std"),
+    # Shown as the TOML list it was given, not a Python tuple.
+    ("[sampling]\nnear_std = []\n[[stages]]\nsteps = 1\nlayers = 8\n",
+     "[sampling] near_std: must be 1+ numbers in (0, 1] (got [])"),
     ("stages = []\n", "needs at least one [[stages]]"),
     ("[[stages]\n", "not valid TOML"),
     ("colour = 'red'\n[[stages]]\nsteps = 1\nlayers = 8\n", "unknown key 'colour'"),
