@@ -1052,6 +1052,76 @@ def _turn(x, y, a, b, c):
     return (x[b] - x[a]) * (y[c] - y[a]) - (y[b] - y[a]) * (x[c] - x[a])
 
 
+@numba.experimental.jitclass([("cut", numba.boolean[:]), ("members", numba.int64[:]),
+                               ("starts", numba.int64[:]), ("side", numba.int64),
+                               ("x0", numba.float64), ("y0", numba.float64),
+                               ("width", numba.float64), ("height", numba.float64)])
+class _CornerGrid:
+    """A polygon's corners (in its plane, ``x``, ``y``) in a grid of about one cell per
+    corner, and which of them are cut off: an ear is tested against the corners near it
+    only, not every corner left (a 100 000-corner star took 41 s)."""
+
+    def __init__(self, x, y, n):
+        self.side = max(1, int(math.sqrt(n)))
+        self.x0, self.y0 = x[:n].min(), y[:n].min()
+        self.width = max(x[:n].max() - self.x0, 1e-300) / self.side
+        self.height = max(y[:n].max() - self.y0, 1e-300) / self.side
+        self.cut = np.zeros(n, np.bool_)
+        cell = np.empty(n, np.int64)
+        for k in range(n):
+            cell[k] = self.row(y[k]) * self.side + self.column(x[k])
+        self.starts = np.zeros(self.side * self.side + 1, np.int64)
+        for k in range(n):
+            self.starts[cell[k] + 1] += 1
+        for j in range(self.side * self.side):
+            self.starts[j + 1] += self.starts[j]
+        filled = self.starts[:-1].copy()
+        self.members = np.empty(n, np.int64)
+        for k in range(n):
+            self.members[filled[cell[k]]] = k
+            filled[cell[k]] += 1
+
+    def column(self, value):
+        return min(self.side - 1, max(0, int((value - self.x0) / self.width)))
+
+    def row(self, value):
+        return min(self.side - 1, max(0, int((value - self.y0) / self.height)))
+
+
+@numba.njit(cache=True)
+def _no_corner_in(grid, x, y, a, at, c, grow, tolerance, size):
+    """Whether no corner left but ``a``, ``at`` and ``c`` (other than at their places) lies
+    in the ear ``a``, ``at``, ``c`` or on its edges, within ``tolerance`` (twice an area).
+
+    A corner passes within the tolerance where each barycentric coordinate is at least
+    ``-grow`` (the tolerance over twice the ear's area): in the ear grown to the corners
+    A + grow (2A - B - C) and their like, whose box (with a margin for rounding, a share of
+    the polygon's ``size``) holds every corner tested.
+    """
+    low_x, high_x, low_y, high_y = np.inf, -np.inf, np.inf, -np.inf
+    for p, q, r in ((a, at, c), (at, c, a), (c, a, at)):
+        gx = x[p] + grow * (2.0 * x[p] - x[q] - x[r])
+        gy = y[p] + grow * (2.0 * y[p] - y[q] - y[r])
+        low_x, high_x = min(low_x, gx), max(high_x, gx)
+        low_y, high_y = min(low_y, gy), max(high_y, gy)
+    margin = 1e-12 * size
+    for row in range(grid.row(low_y - margin), grid.row(high_y + margin) + 1):
+        for column in range(grid.column(low_x - margin), grid.column(high_x + margin) + 1):
+            cell = row * grid.side + column
+            for m in range(grid.starts[cell], grid.starts[cell + 1]):
+                k = grid.members[m]
+                if grid.cut[k] or k == a or k == at or k == c:
+                    continue
+                if ((x[k] == x[a] and y[k] == y[a]) or (x[k] == x[c] and y[k] == y[c])
+                        or (x[k] == x[at] and y[k] == y[at])):
+                    continue
+                # A corner inside the ear, or on its edge, is cut by its new side.
+                if (_turn(x, y, a, at, k) >= -tolerance and _turn(x, y, at, c, k) >= -tolerance
+                        and _turn(x, y, c, a, k) >= -tolerance):
+                    return False
+    return True
+
+
 @numba.njit(cache=True)
 def _clip_ears(vertices, polygons):
     # Each polygon's triangles, cut ear by ear in its plane: through its first corner, square
@@ -1084,6 +1154,7 @@ def _clip_ears(vertices, polygons):
             reach = max(reach, x[k] * x[k] + y[k] * y[k])
             before[k], after[k] = (k - 1) % n, (k + 1) % n
         tolerance = _FOLD * reach
+        grid = _CornerGrid(x, y, n)
         made, left, at, tried = 0, n, 0, 0
         while left > 3 and tried < left:
             a, c = before[at], after[at]
@@ -1092,21 +1163,14 @@ def _clip_ears(vertices, polygons):
             # area, which leaves the outline as it was.
             ear = abs(turn) <= tolerance
             if turn > tolerance:
-                ear = True
-                k = after[c]
-                while k != a and ear:
-                    same = ((x[k] == x[a] and y[k] == y[a]) or (x[k] == x[c] and y[k] == y[c])
-                            or (x[k] == x[at] and y[k] == y[at]))
-                    # A corner inside the ear, or on its edge, is cut by its new side.
-                    ear = same or not (_turn(x, y, a, at, k) >= -tolerance
-                                       and _turn(x, y, at, c, k) >= -tolerance
-                                       and _turn(x, y, c, a, k) >= -tolerance)
-                    k = after[k]
+                ear = _no_corner_in(grid, x, y, a, at, c, tolerance / turn, tolerance,
+                                    math.sqrt(reach))
             if ear:
                 out[q, made, 0], out[q, made, 1] = corners[a], corners[at]
                 out[q, made, 2] = corners[c]
                 made += 1
                 after[a], before[c] = c, a
+                grid.cut[at] = True
                 left -= 1
                 at, tried = a, 0
             else:

@@ -186,6 +186,29 @@ def test_a_star_of_ten_corners_is_split_inside_it():
         split_outline(STAR[turn:] + STAR[:turn])
 
 
+def test_stars_of_thousands_of_corners_in_any_spread_are_split_inside_them():
+    # Each ear is tested against the corners near it (a grid of them): uneven spreads put
+    # many in a cell, or leave most cells empty; quantised radii put corners on the lines
+    # of others.
+    rng = np.random.default_rng(0)
+    even = 2 * np.pi * np.arange(3000) / 3000
+    bunched = np.sort(np.concatenate([rng.uniform(0, 0.3, 2500), rng.uniform(0.3, 6.2, 500)]))
+    for angles, radii in ((even, rng.uniform(0.05, 1.0, 3000)),
+                          (bunched, rng.uniform(0.05, 1.0, 3000)),
+                          (even, np.round(rng.uniform(0.2, 1.0, 3000), 1))):
+        corners = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
+        faces = triangulate(plane_points(corners.tolist()), np.arange(len(corners)),
+                            [len(corners)])
+        flat = corners[faces]
+        turns = cross2(flat[:, 1] - flat[:, 0], flat[:, 2] - flat[:, 0])
+        shoelace = cross2(corners, np.roll(corners, -1, axis=0)).sum()
+        # No triangle over a corner: one would reach outside the star (by a notch's area,
+        # 1e-4 of it), and the rest overlap. Corners nearly in line with their neighbours
+        # are cut off as they are, slivers of no area either way, 1e-9 of the star's.
+        assert np.abs(turns).sum() == pytest.approx(shoelace, rel=1e-7)
+        assert turns.sum() == pytest.approx(shoelace, rel=1e-12)
+
+
 def test_corners_on_a_straight_side_and_convex_polygons_are_halved():
     # Midpoints on the L's sides: a fan from (2, 0) still leaves it, so it is clipped; the
     # triangles of no area along the sides are dropped later by check_mesh.
