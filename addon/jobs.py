@@ -8,6 +8,7 @@ is the shape of Blender's own extension manager (bl_pkg), which runs its jobs th
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import signal
 import subprocess
@@ -229,6 +230,8 @@ def tick() -> float | None:
         except Exception:  # Blender drops a timer that raises: every other job would stall
             traceback.print_exc()
             _running.pop(job.key, None)
+            with contextlib.suppress(OSError):  # no worker left running unseen
+                job.process.kill()
     redraw()
     return TICK_SECONDS if _running else None
 

@@ -504,6 +504,8 @@ def _moved_since_delivered(obj: bpy.types.Object) -> np.ndarray | None:
         before = np.array(record["at"], dtype=np.float64).reshape(len(index), 3)
         now = _vertices(obj.data)[index]
     except (KeyError, TypeError, ValueError, IndexError):
+        before = np.empty((0, 3))
+    if len(before) < 4 or not np.isfinite(before).all():
         # Edited in Custom Properties: no record of where the mesh was, as if deleted.
         return None
     homogeneous = np.c_[before, np.ones(len(before))]
@@ -730,13 +732,18 @@ class FitRun:
             self.outcome = Outcome.NO_SURFACE
         else:
             self.outcome = Outcome.FINISHED
+        self.take_step()
+        self._show_end()
+        if self.job_folder is not None and not (self.imported or self.finished):
+            discard_job_folder(self.job_folder)
+
+    def take_step(self) -> None:
+        """Make what the fit did an undo step, or have it wait for one (see close): objects
+        added from a timer belong to no step, and the next undo would take them."""
         if redo_available() and (self.changed or self.imported):
             _unstepped[self.key] = self
         elif self.changed and not self.absent:
             push_undo(f"fit of {self.ref[0]}")
-        self._show_end()
-        if self.job_folder is not None and not (self.imported or self.finished):
-            discard_job_folder(self.job_folder)
 
     def _show_end(self) -> None:
         """The progress entry of the ended run: its outcome and what happened on the way."""
@@ -829,7 +836,12 @@ class FitRun:
         None removes it (the fit is over: a saved file does not keep it)."""
         scene = self._scene()
         record = scene.get(DELIVERED_KEY)
-        before = list(record.get(self.run_id, ())) if record is not None else []
+        try:
+            before = list(record.get(self.run_id, ())) if record is not None else []
+        except (AttributeError, TypeError):  # edited in Custom Properties: no record left
+            record, before = None, []
+            if scene.library is None:
+                del scene[DELIVERED_KEY]
         if scene.library is not None:  # linked: not written from here
             return before
         if delivered is None:
@@ -838,7 +850,7 @@ class FitRun:
                 if not record:
                     del scene[DELIVERED_KEY]
         elif delivered:
-            if record is None:
+            if record is None:  # or a damaged one, replaced
                 scene[DELIVERED_KEY] = {}
                 record = scene[DELIVERED_KEY]
             record[self.run_id] = [*before, *delivered]
@@ -1011,6 +1023,9 @@ def abandon(run: FitRun | ExtractRun, message: str) -> None:
     run.outcome = Outcome.FAILED
     item = properties.progress(run.key, create=True)
     item.running, item.status, item.error = False, "Failed", message
+    if isinstance(run, FitRun):
+        with suppress(Exception):  # what close did not get to; nothing more to try after it
+            run.take_step()
 
 
 def push_undo(what: str) -> None:

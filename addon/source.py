@@ -186,8 +186,8 @@ def _surfaceless_metaball(context: bpy.types.Context, source: bpy.types.Object) 
     into the one of them with the lowest number, no number lowest of all: the others have
     none of their own.
     """
-    family, number = _family_of(source.name)
-    members = [o for o in context.view_layer.objects
+    family = _family_of(source.name)[0]
+    members = [o for o in context.scene.objects  # in every view layer, as Blender finds them
                if o.type == "META" and _family_of(o.name)[0] == family]
     basis = min(members, key=lambda o: _family_of(o.name)[1], default=source)
     if basis != source:

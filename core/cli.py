@@ -509,29 +509,44 @@ def add_schedule_options(parser: argparse.ArgumentParser, what: str) -> None:
                              "default: 1)")
 
 
-def _stop_on_signals() -> None:
-    """SIGTERM (the add-on's second request to stop, or a system shutdown) stops like Ctrl+C,
-    and both are kept in errors.stop_signalled, for where a library swallowed them.
+@contextlib.contextmanager
+def _signals_stop() -> Iterator[None]:
+    """While the block runs, SIGTERM (the add-on's second request to stop, or a system
+    shutdown) stops like Ctrl+C, and both are kept in errors.stop_signalled, for where a
+    library swallowed them; afterwards the handlers are as they were and the flag is down.
 
     Unwinding instead of dying removes half-written temporary files and marks
-    report.json cancelled, as a cancel between steps does.
+    report.json cancelled, as a cancel between steps does. A signal ignored (a job started
+    in the background by a shell) or handled outside Python stays so.
     """
     def stop(_signum: int, _frame: object) -> None:
         stop_signalled.set()
         raise KeyboardInterrupt
 
-    stop_signalled.clear()  # a stop of an earlier run in this process (a test's) is over
+    earlier: dict[int, object] = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, stop)
+            if signal.getsignal(signum) not in (signal.SIG_IGN, None):
+                earlier[signum] = signal.signal(signum, stop)
+    try:
+        yield
+    finally:
+        for signum, handler in earlier.items():
+            signal.signal(signum, handler)
+        stop_signalled.clear()
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    _stop_on_signals()
+    with _signals_stop():
+        return _main(sys.argv[1:] if argv is None else argv)
+
+
+def _main(argv: list[str]) -> int:
     try:
         args = build_parser().parse_args(argv)
     except KeyboardInterrupt:  # while the parser's imports load numpy
+        if "--events" in argv:
+            print(json.dumps({"event": "cancelled"}), flush=True)
         print("cancelled", file=sys.stderr)
         return EXIT_CANCELLED
     except (_UsageError, ModuleNotFoundError) as exc:

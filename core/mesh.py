@@ -54,8 +54,9 @@ _OWN_FACES = 1024
 # A facing-in shell beside a retried cavity (_cavities_beside_crossing) of at most this many
 # faces is summed face by face at the cavity's probes; a larger one gets a tree.
 _SUMMED_FACES = 64
-# Cavities are retried in batches of about this many winding-number queries (40 bytes each).
-_BATCH_QUERIES = 1 << 22
+# Cavities are retried in batches of about this many winding-number queries (about 130 bytes
+# each, measured: 140 MB a batch; a single shell's may be larger).
+_BATCH_QUERIES = 1 << 20
 # The directions along which a shell's farthest vertices are among those probes.
 _DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1],
                         [1, 0, -1], [0, 1, 1], [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1],

@@ -100,7 +100,12 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
             raise UserError(f"{path}: damaged Curriculum SDF model "
                             f"(its stored schedule is invalid: {reason})") from None
         net = SDFNetwork(schedule.network)
-        net.load_state_dict(payload["state_dict"])
+        try:
+            net.load_state_dict(payload["state_dict"])
+        except RuntimeError as exc:  # torch's list of the weights that do not fit
+            lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+            raise ValueError("weights, not of its stored network: "
+                             f"{_shortened((lines[1:] or lines or ['?'])[0])}") from None
         if not all(torch.isfinite(t).all() for t in net.state_dict().values()):
             raise ValueError("weights: NaN or infinite values")
         normalization = Normalization(center=payload["center"].cpu().numpy(),
@@ -119,10 +124,6 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu") -> S
             raise ValueError(f"precision {precision!r}")
     except (KeyError, TypeError, AttributeError, ValueError, RuntimeError) as exc:
         detail = f"bad {exc}" if isinstance(exc, ValueError) else type(exc).__name__
-        lines = str(exc).splitlines()
-        if isinstance(exc, RuntimeError) and len(lines) > 1:  # load_state_dict's list
-            detail = ("its weights do not fit its stored network: "
-                      f"{_shortened(lines[1].strip())}")
         raise UserError(f"{path}: damaged Curriculum SDF model ({detail})") from None
     net.to(device).eval()
     return SavedModel(net=net, schedule=schedule, normalization=normalization,

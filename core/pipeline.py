@@ -253,13 +253,14 @@ def _loss_rose_warning(first: float, last: float, schedule: Schedule, scale_opti
                        ) -> str | None:
     """What a fit of ``schedule`` whose final field has no surface says when its loss ended
     no lower than its first step's: the likelier cause then is a learning rate that pushed
-    the field off the shape, not a part thinner than a cell; or, where a stage had too few
-    steps to train (which the fit warned of), that. (Alone, a rise says little: a fit of a
-    few dozen steps can end above its first loss and still find the surface.)"""
+    the field off the shape, not a part thinner than a cell; or, where the whole schedule is
+    too short to train (fewer than FEW_STEPS steps a stage), that. (Alone, a rise says
+    little: a fit of a few dozen steps can end above its first loss and still find the
+    surface.)"""
     if last < first:
         return None
     rose = f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the end)"
-    if any(stage.steps < FEW_STEPS for stage in schedule.stages):
+    if schedule.total_steps < FEW_STEPS * len(schedule.stages):
         return (f"{rose} in {schedule.total_steps} steps, too few to train; train longer (a "
                 f"larger {scale_option})")
     return (f"{rose}: a learning rate too high does this, and leaves no surface at any "

@@ -17,10 +17,10 @@ __all__ = ["Normalization", "SampleSet", "check_encloses_volume", "sample_sdf", 
            "surface_points"]
 
 
-# The volume a mesh encloses in the unit frame (about 2 across) below which it encloses
-# nothing: a surface doubled back to back cancels to rounding, about 1e-16; a cube a
-# thousandth of the frame across is 8e-9.
-_NOTHING_ENCLOSED = 1e-9
+# The volume a mesh encloses, as a share of the sum of its faces' terms' sizes, below which
+# it encloses nothing: a surface doubled back to back cancels to rounding (1e-16 of it a
+# face, in any order); two cubes 5000 times their size apart enclose 1e-8 of it.
+_NOTHING_ENCLOSED = 1e-11
 
 
 @dataclass(frozen=True)
@@ -38,11 +38,11 @@ def check_encloses_volume(samples: SampleSet, mesh: Mesh, mesh_name: str) -> Non
     if (samples.sdf < 0).any():
         return
     corners = samples.normalization.to_unit(mesh.vertices)[mesh.faces]
-    volume = float(np.einsum("ij,ij->", corners[:, 0],
-                             np.cross(corners[:, 1], corners[:, 2]))) / 6.0
+    terms = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])) / 6.0
+    volume = float(terms.sum())
     cube = float(np.ptp(corners.reshape(-1, 3), axis=0).max()) ** 3  # the one it fits in
     none_inside = f"none of its {len(samples.sdf):,} samples is inside"
-    if volume > _NOTHING_ENCLOSED:
+    if volume > _NOTHING_ENCLOSED * float(np.abs(terms).sum()):
         raise UserError(f"{mesh_name}: {none_inside}: what the mesh encloses is small or thin "
                         f"beside its size ({volume / cube:.2g} of the cube around it: parts far "
                         "apart?); take more samples ([sampling] points), or fit its parts one "

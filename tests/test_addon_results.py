@@ -309,6 +309,27 @@ def test_undo_during_a_refit_leaves_one_set_of_results(addon, blank_scene, tmp_p
         "A · final", "A · stage 1", "A · stage 2"]
 
 
+def test_a_damaged_record_of_deliveries_is_replaced_and_the_fit_is_still_a_step(
+        addon, blank_scene, tmp_path):
+    # Edited in the scene's Custom Properties into a number: the fit's end neither fails on
+    # it nor leaves its objects outside any undo step, where the next undo would take them.
+    results = addon.addon.results
+    ply = tetra(tmp_path / "tetra.ply")
+    source, other = monkey("Rock"), monkey("Other")
+    bpy.ops.ed.undo_push(message="set-up")
+    run = results.FitRun(source, bpy.context.scene, "OVERLAY")
+    feed(run, ply, 1, 2, final=True)
+    bpy.context.scene[results.DELIVERED_KEY] = 5
+    run.close("", cancelled=False)
+    assert results.DELIVERED_KEY not in bpy.context.scene
+    assert progress("Rock").status == "Finished"
+    other.location.x = 3.0
+    bpy.ops.ed.undo_push(message="move Other")
+    bpy.ops.ed.undo()
+    assert sorted(o.name for o in bpy.data.objects if results.is_result(o)) == [
+        "Rock · final", "Rock · stage 1", "Rock · stage 2"]
+
+
 def test_a_worker_that_dies_of_a_requested_stop_is_cancelled(addon, tmp_path):
     jobs = addon.addon.jobs
     ended = []

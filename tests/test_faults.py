@@ -551,7 +551,7 @@ def test_a_fit_with_no_final_surface_says_so_in_its_exit_status(tmp_path):
      "bad weights: NaN or infinite values"),
     # Weights of another network: torch's own list, its first line named.
     (lambda p: p["state_dict"].update({k: torch.zeros(3, 3) for k in list(p["state_dict"])[:1]}),
-     "its weights do not fit its stored network: size mismatch for "),
+     "bad weights, not of its stored network: size mismatch for "),
 ], ids=["nan center", "2-d center", "zero scale", "unknown precision", "nan weights",
         "weights of another width"])
 def test_a_damaged_model_file_is_named_damaged(tmp_path, awkward_fit, damage, message):

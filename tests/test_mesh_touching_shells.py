@@ -113,10 +113,11 @@ def test_a_box_doubled_by_a_copy_of_itself_inside_out_encloses_nothing(tmp_path,
         check_encloses_volume(samples, mesh, "doubled.obj")
 
 
+@pytest.mark.parametrize("apart", [1000, 100_000])
 def test_parts_too_small_for_the_samples_are_told_apart_from_a_mesh_enclosing_nothing(
-        tmp_path):
-    # Two boxes 1000 apart: each is a 500th of the frame, and 2000 samples all miss them.
-    mesh = load_mesh(write_obj(tmp_path / "apart.obj", *combine([CUBE, (CUBE[0] + 1000,
+        tmp_path, apart):
+    # Two boxes far apart: each a sliver of the frame, and 2000 samples all miss them.
+    mesh = load_mesh(write_obj(tmp_path / "apart.obj", *combine([CUBE, (CUBE[0] + apart,
                                                                          CUBE[1])])))
     samples = sample_sdf(mesh, SamplingSettings(points=2000), seed=0)
     with pytest.raises(UserError, match=r"apart.obj: none of its 2,000 samples is inside: what "
@@ -124,7 +125,8 @@ def test_parts_too_small_for_the_samples_are_told_apart_from_a_mesh_enclosing_no
                                         r"\(.* of the cube around it: parts far apart\?\); "
                                         r"take more samples"):
         check_encloses_volume(samples, mesh, "apart.obj")
-    check_encloses_volume(sample_sdf(mesh, SamplingSettings(), seed=0), mesh, "apart.obj")
+    if apart == 1000:  # 500 000 samples find them
+        check_encloses_volume(sample_sdf(mesh, SamplingSettings(), seed=0), mesh, "apart.obj")
 
 
 @pytest.mark.parametrize("layout", [lambda p: p, welded], ids=["separate vertices", "welded"])

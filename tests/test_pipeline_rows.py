@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from core import fileutil, pipeline
+from core import cli, fileutil, pipeline
 from core.cli import READER_GONE, build_parser
 from core.schedule import load_preset
 from core.shapes import builtin_mesh
@@ -61,13 +61,9 @@ def assert_true_to_the_folder(out: Path) -> None:
 
 @pytest.fixture
 def sigterm_stops():
-    """SIGTERM raises KeyboardInterrupt, as the command line makes it (cli._stop_on_sigterm)."""
-    def stop(_signum, _frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, stop)
-    yield
-    signal.signal(signal.SIGTERM, previous)
+    """SIGTERM raises KeyboardInterrupt, as the command line makes it."""
+    with cli._signals_stop():
+        yield
 
 
 @pytest.mark.parametrize("mesh", ["stage_1.ply", "final.ply"])
@@ -218,8 +214,11 @@ def test_a_loss_that_rose_in_stages_too_short_to_train_blames_them_not_the_learn
     rose = pipeline._loss_rose_warning(0.01, 0.02, preview, "Steps ×")
     assert rose.endswith("a learning rate too high does this, and leaves no surface at any "
                          "resolution (training.lr is 0.001; the presets use 5e-4 to 1e-3)")
+    # A preset's own short stage (a warm-up) in a long schedule is no reason.
+    warmed = apply_overrides(preview, ["stages.1.steps=5"])
+    assert "a learning rate too high" in pipeline._loss_rose_warning(0.01, 0.02, warmed, "x")
     short = apply_overrides(preview, [], scale_steps=0.005)
-    assert min(stage.steps for stage in short.stages) < 10
+    assert short.total_steps < 10 * len(short.stages)
     assert pipeline._loss_rose_warning(0.01, 0.02, short, "Steps ×") == (
         "the training loss rose (from 0.01 at the first step to 0.02 at the end) in "
         f"{short.total_steps} steps, too few to train; train longer (a larger Steps ×)")
