@@ -141,8 +141,7 @@ class Log:
         try:
             self.say(text)
         except StdoutClosed:
-            with contextlib.suppress(OSError):
-                print(text, file=sys.stderr, flush=True)
+            to_stderr(text)
 
     def lost(self) -> None:
         """stdout's reader went away: from now on it writes to the null device."""
@@ -152,6 +151,19 @@ class Log:
 
 
 LOG = Log()
+
+
+def to_stderr(text: str) -> None:
+    """One line on stderr, where it can go: a closed stderr (``2>&-``), or one whose reader
+    went away with stdout's (``2>&1 | head``), must not turn the run's end into a traceback
+    or another exit status. (With no stderr, Python's print would write to stdout.)"""
+    if sys.stderr is None:
+        return
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        with contextlib.suppress(OSError, ValueError):  # nor at Python's flush at exit
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -464,9 +476,9 @@ def check_precision(path: str, moved: float, size: float, far: float) -> None:
     if share > FLOAT32_REFUSE:
         raise ScriptError(f"{cause} it would move them by up to {moved:.2g} "
                           f"({100 * share:.2g}% of its size); {way_out}")
-    print(f"warning: {cause} it moves them by up to {moved:.2g} ({100 * share:.2g}% of "
-          f"its size), and the fit and its figures follow the moved mesh; for the exact one, "
-          f"{way_out}", file=sys.stderr, flush=True)
+    to_stderr(f"warning: {cause} it moves them by up to {moved:.2g} ({100 * share:.2g}% of "
+              f"its size), and the fit and its figures follow the moved mesh; for the exact "
+              f"one, {way_out}")
 
 
 def import_meshes(path: str) -> list[str]:
@@ -489,6 +501,13 @@ def import_meshes(path: str) -> list[str]:
     return new
 
 
+def flush_streams() -> None:
+    """Out with what Python holds for stdout and stderr, where they are there to take it."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            stream.flush()
+
+
 @contextmanager
 def native_output() -> Iterator[io.StringIO]:
     """Collect what is written to file descriptors 1 and 2 meanwhile; filled on exit.
@@ -497,12 +516,14 @@ def native_output() -> Iterator[io.StringIO]:
     they skip and a timing, which would bury run_fit's one-line error under dozens.
     """
     said = io.StringIO()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(fd) for fd in (1, 2)]
+    flush_streams()
+    saved = {}
+    for fd in (1, 2):
+        with contextlib.suppress(OSError):  # one closed (2>&-) is left so
+            saved[fd] = os.dup(fd)
     with tempfile.TemporaryFile() as sink:
         try:
-            for fd in (1, 2):
+            for fd in saved:
                 os.dup2(sink.fileno(), fd)
             yield said
         finally:
@@ -510,9 +531,8 @@ def native_output() -> Iterator[io.StringIO]:
             # descriptor points back at the terminal.
             with contextlib.suppress(OSError, AttributeError, TypeError):
                 ctypes.CDLL(None).fflush(None)
-            sys.stdout.flush()
-            sys.stderr.flush()
-            for fd, copy in zip((1, 2), saved, strict=True):
+            flush_streams()
+            for fd, copy in saved.items():
                 os.dup2(copy, fd)
                 os.close(copy)
             sink.seek(0)
@@ -819,7 +839,7 @@ class Session:
                     if bar.live:  # off the line of the progress bar, on the same terminal
                         sys.stdout.write("\r\033[K")
                         sys.stdout.flush()
-                    print(f"warning: {event['message']}", file=sys.stderr, flush=True)
+                    to_stderr(f"warning: {event['message']}")
                 else:
                     bar.show(event)
             except BrokenPipeError:  # in the operator: stopped as Ctrl+C stops it
@@ -1030,7 +1050,14 @@ def open_scene(args: argparse.Namespace) -> None:
     # The first import of bpy (the module) runs Blender's start-up Python: an interrupt
     # raised in there is printed as screens of tracebacks, or crashes it.
     with INTERRUPT.deferred():
-        import bpy
+        try:
+            import bpy
+        except ModuleNotFoundError as exc:
+            if exc.name != "bpy":
+                raise
+            raise ScriptError("this Python has no Blender (no bpy module): run it as "
+                              "`blender -b [scene.blend] --python run_fit.py -- …`, or with a "
+                              "Python that has bpy (the project's .venv/bin/python)") from None
 
     if args.blend:
         blend = Path(args.blend)
@@ -1046,11 +1073,17 @@ def open_scene(args: argparse.Namespace) -> None:
             # A named pipe or a device would wait for a writer or never end.
             raise ScriptError(f"{args.blend}: " + ("is not a regular file" if blend.exists()
                                                    else "no such file"))
+        said = io.StringIO()
         try:
-            with INTERRUPT.deferred():
+            # Blender's own lines ("Read blend: …", a missing library's warning) to stderr:
+            # stdout is the run's lines alone, for whoever parses them.
+            with INTERRUPT.deferred(), native_output() as said:
                 bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
         except RuntimeError as exc:
             raise ScriptError(f"{args.blend}: cannot open it ({_one_line(exc)})") from None
+        finally:
+            for line in said.getvalue().splitlines():
+                to_stderr(line)
     elif (args.demo or args.mesh) and not args.object and not bpy.data.filepath:
         # The startup scene's Cube, Camera and Light are nobody's to fit or save: the scene
         # holds what was fitted (unless --object names one of them). Before the add-on is
@@ -1264,19 +1297,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run(argv)
     except (StdoutClosed, BrokenPipeError):
         LOG.lost()
-        print("cancelled: stdout was closed (broken pipe)", file=sys.stderr, flush=True)
+        to_stderr("cancelled: stdout was closed (broken pipe)")
         return EXIT_BROKEN_PIPE
     except (KeyboardInterrupt, FitCancelled):
-        print("cancelled", file=sys.stderr, flush=True)
+        to_stderr("cancelled")
         return EXIT_CANCELLED
     except FitFailed as exc:
-        print(f"error: {exc}", file=sys.stderr, flush=True)
+        to_stderr(f"error: {exc}")
         return EXIT_FAILED
     except ScriptError as exc:
-        print(f"error: {exc}", file=sys.stderr, flush=True)
+        to_stderr(f"error: {exc}")
         return EXIT_USER
     except Exception:
-        traceback.print_exc()  # a bug: the whole story, and still a failing exit status
+        # A bug: the whole story, and still a failing exit status.
+        to_stderr(traceback.format_exc().rstrip("\n"))
         return EXIT_FAILED
 
 

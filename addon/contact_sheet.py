@@ -18,7 +18,7 @@ import os
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -253,7 +253,8 @@ def _label(scene: bpy.types.Scene, text: str, top: Vector, view: Matrix, size: f
 def _without_lines(prefix: bytes) -> Iterator[None]:
     """Pass on what this process writes to its stderr (fd 2, which Blender's C code writes
     to) during the block, less the lines that start with ``prefix``."""
-    sys.stderr.flush()
+    with suppress(AttributeError, OSError, ValueError):  # none (2>&-), or its reader gone
+        sys.stderr.flush()
     try:
         stderr = os.dup(2)
     except OSError:  # no stderr at all: nothing to filter
@@ -264,10 +265,14 @@ def _without_lines(prefix: bytes) -> Iterator[None]:
     os.close(write)
 
     def pass_on() -> None:
+        gone = False
         with open(read, "rb") as lines:
             for line in lines:
-                if not line.startswith(prefix):
-                    os.write(stderr, line)
+                if not (gone or line.startswith(prefix)):
+                    try:
+                        os.write(stderr, line)
+                    except OSError:  # stderr's reader went away: read on, or writers wait
+                        gone = True
 
     # A daemon: should a child of the render hold the pipe open, this process still ends.
     passer = threading.Thread(target=pass_on, daemon=True)
@@ -275,7 +280,8 @@ def _without_lines(prefix: bytes) -> Iterator[None]:
     try:
         yield
     finally:
-        sys.stderr.flush()
+        with suppress(AttributeError, OSError, ValueError):
+            sys.stderr.flush()
         os.dup2(stderr, 2)  # the pipe's last writer closed: pass_on reads to its end
         passer.join(timeout=5)
         os.close(stderr)

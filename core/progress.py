@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import sys
+import time
 from typing import TextIO
+
+# Where the stream is no terminal (a log file, a farm's collector), the bar is a line of
+# progress this often instead: a log silent for the minutes a stage can take on a CPU trips
+# "no output" watchdogs, and tells nobody how far it got.
+LOG_EVERY_SECONDS = 60.0
 
 
 def format_seconds(seconds: float) -> str:
@@ -19,6 +25,7 @@ class ProgressBar:
         self.stream, self.width = stream or sys.stderr, width
         self.live = self.stream.isatty()
         self._open = False
+        self._said = time.monotonic()  # when the last line was written
 
     def _line(self, text: str) -> None:
         if self._open:
@@ -26,6 +33,7 @@ class ProgressBar:
         self.stream.write(text + "\n")
         self._open = False
         self.stream.flush()
+        self._said = time.monotonic()
 
     def show(self, event: dict) -> None:
         kind = event["event"]
@@ -33,15 +41,18 @@ class ProgressBar:
             self._line(f"warning: {event['message']}")
         elif kind == "sampled":
             self._line(f"sampled {event['samples']:,} points in {event['seconds']:.1f}s")
-        elif kind == "progress" and self.live:
-            done = event["done_steps"] / max(1, event["total_steps"])
-            filled = int(done * self.width)
-            bar = "#" * filled + "-" * (self.width - filled)
-            self.stream.write(
-                f"\r[{bar}] stage {event['stage']} step {event['step']}/{event['steps']} "
-                f"loss {event['loss']:.5f} {format_seconds(event['eta_seconds'])} left\033[K")
-            self.stream.flush()
-            self._open = True
+        elif kind == "progress":
+            where = (f"stage {event['stage']} step {event['step']}/{event['steps']} "
+                     f"loss {event['loss']:.5f} {format_seconds(event['eta_seconds'])} left")
+            if self.live:
+                done = event["done_steps"] / max(1, event["total_steps"])
+                filled = int(done * self.width)
+                bar = "#" * filled + "-" * (self.width - filled)
+                self.stream.write(f"\r[{bar}] {where}\033[K")
+                self.stream.flush()
+                self._open = True
+            elif time.monotonic() - self._said >= LOG_EVERY_SECONDS:
+                self._line(where)
         elif kind == "stage_finished":
             at = f"at {event['resolution']}^3"
             quality = (f"no surface {at}" if event["chamfer_x1e3"] is None

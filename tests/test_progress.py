@@ -54,3 +54,18 @@ def test_it_writes_to_the_stderr_of_when_it_is_made(monkeypatch):
     monkeypatch.setattr("sys.stderr", stream)  # as a host (or a test's capture) swaps it
     ProgressBar().show({"event": "warning", "message": "mind the gap"})
     assert stream.getvalue() == "warning: mind the gap\n"
+
+
+def test_a_log_gets_a_line_of_progress_a_minute_where_a_terminal_gets_the_bar(monkeypatch):
+    from core import progress
+
+    clock = iter([1000.0, 1030.0, 1061.0, 1062.0, 1100.0])
+    monkeypatch.setattr(progress.time, "monotonic", lambda: next(clock))
+    stream = io.StringIO()  # no terminal: a log file, a farm's collector
+    bar = ProgressBar(stream)
+    for step in (10, 20, 30):
+        bar.show({"event": "progress", "stage": 7, "step": step, "steps": 800,
+                  "done_steps": 1200 + step, "total_steps": 2000, "loss": 0.0123,
+                  "eta_seconds": 600.0})
+    # Silent for its first minute, then a line, and the next only a minute after that one.
+    assert stream.getvalue().splitlines() == ["stage 7 step 20/800 loss 0.01230 10m00s left"]

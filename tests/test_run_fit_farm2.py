@@ -153,12 +153,25 @@ def runs(tmp_path_factory: pytest.TempPathFactory, slow_preset: Path) -> tuple[d
     piped = start("--demo", "--preset", slow_preset, "--out", folder / "piped")
     seen = [piped.stdout.readline() for _ in range(2)]
     piped.stdout.close()
+    # As `run_fit.py … 2>&1 | head -2`: stderr goes to the same reader, gone too.
+    joined = subprocess.Popen([sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out",
+                               folder / "joined"], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
+    joined_seen = [joined.stdout.readline() for _ in range(2)]
+    joined.stdout.close()
+    # As `run_fit.py … 2>&-`: no stderr at all, and a contact sheet to render.
+    started["no stderr"] = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", folder / "one.toml", "--out",
+         folder / "no stderr"], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+        env=os.environ.copy(), preexec_fn=lambda: os.close(2))
     stopped = demo_at_first_stage(folder / "stopped", slow_preset)
     stopped.send_signal(signal.SIGTERM)  # a farm's stop, as Ctrl+C
     results = {name: done(process) for name, process in started.items()}
     results["stopped"] = done(stopped)
     results["piped"] = subprocess.CompletedProcess(
         piped.args, piped.wait(timeout=TIMEOUT), "".join(seen), piped.stderr.read())
+    results["joined"] = subprocess.CompletedProcess(
+        joined.args, joined.wait(timeout=TIMEOUT), "".join(joined_seen), "")
     return results, folder
 
 
@@ -278,6 +291,22 @@ def test_a_closed_stdout_stops_the_run_as_a_cancel(runs) -> None:
         f"Suzanne: cancelled with {len(report['stages'])} of 2 stages done; job folder "
         f"{meshes} keeps {'their meshes and ' if report['stages'] else ''}report.json")
     assert [p.name for p in meshes.parent.iterdir()] == ["meshes"]  # nothing saved
+
+
+def test_a_reader_gone_from_stdout_and_stderr_at_once_is_a_cancel_too(runs) -> None:
+    # Before, the last line to stderr broke too: a traceback nobody saw, and exit 1.
+    result, meshes = runs[0]["joined"], runs[1] / "joined" / "meshes"
+    assert result.returncode == 141, result.stdout
+    assert json.loads((meshes / "report.json").read_text(encoding="utf-8"))["status"] == (
+        "cancelled")
+
+
+def test_a_run_without_stderr_writes_every_output(runs) -> None:
+    # Before, the contact sheet's render failed on flushing a stderr that is not there.
+    result, out = runs[0]["no stderr"], runs[1] / "no stderr"
+    assert result.returncode == 0, result.stdout
+    assert (out / "scene.blend").is_file() and (out / "contact_sheet.png").is_file()
+    assert "Traceback" not in result.stdout
 
 
 def test_a_cancel_names_the_folder_that_keeps_the_stages(runs) -> None:

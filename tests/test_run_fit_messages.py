@@ -130,3 +130,17 @@ def test_sigterm_while_rendering_the_sheet_is_a_cancel_that_writes_no_sheet(runs
     # The fit itself had ended: its folder is kept as it finished.
     report = json.loads((out / "meshes" / "report.json").read_text(encoding="utf-8"))
     assert report["status"] == "complete" and (out / "meshes" / "final.ply").is_file()
+
+
+def test_a_python_without_blender_is_told_how_to_run_it(tmp_path: Path) -> None:
+    # `python3 run_fit.py scene.blend` with a Python that has no bpy: one line, not a trace.
+    without = ("import runpy, sys\nsys.modules['bpy'] = None\n"
+               "sys.argv = ['run_fit.py', sys.argv[1]]\n"
+               f"runpy.run_path({str(SCRIPT)!r}, run_name='__main__')\n")
+    result = subprocess.run([sys.executable, "-c", without, str(tmp_path / "scene.blend")],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=TIMEOUT)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.splitlines() == [
+        "error: this Python has no Blender (no bpy module): run it as `blender -b "
+        "[scene.blend] --python run_fit.py -- …`, or with a Python that has bpy (the "
+        "project's .venv/bin/python)"]
