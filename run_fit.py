@@ -804,6 +804,8 @@ class Session:
         self.operators.steps_scale_option = "--scale-steps"
         self.contact_sheet = module("addon.contact_sheet")
         self.job_folder: Path | None = None  # of the fit running, or that ran last
+        # Fitting several objects, each warning names its own: stderr is often logged apart.
+        self.warnings_named = False
 
     def fit(self, obj: bpy.types.Object, options: dict[str, object],
             output_dir: Path | None, option: str = "--out", replacing: str = "") -> None:
@@ -839,7 +841,8 @@ class Session:
                     if bar.live:  # off the line of the progress bar, on the same terminal
                         sys.stdout.write("\r\033[K")
                         sys.stdout.flush()
-                    to_stderr(f"warning: {event['message']}")
+                    named = f"{label}: " if self.warnings_named else ""
+                    to_stderr(f"warning: {named}{event['message']}")
                 else:
                     bar.show(event)
             except BrokenPipeError:  # in the operator: stopped as Ctrl+C stops it
@@ -1162,8 +1165,10 @@ def preset_options(session: Session, args: argparse.Namespace) -> dict[str, obje
     import bpy
 
     preset = str(Path(session.presets.load(args.preset).source).absolute()) if args.preset else ""
-    # 0 is the operator's "the scene's"; a 0 the user typed was refused before.
-    steps_scale = args.scale_steps if args.scale_steps is not None else 0.0
+    # 0 is the operator's "the scene's"; a 0 the user typed was refused before. Its float32
+    # property holds nothing below 1e-38 (1e-300 became 0, and the scene's factor ran):
+    # from far above that, every stage is one step.
+    steps_scale = max(args.scale_steps, 1e-30) if args.scale_steps is not None else 0.0
     overrides = schedule_overrides(args)
     # A preset that is not found, or a --set it refuses, fails before anything is imported.
     session.operators.fit_schedule(bpy.context, preset, steps_scale, overrides)
@@ -1247,6 +1252,7 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
                                                outputs.folder_option)) from None
     view_layer = bpy.context.view_layer
     active = view_layer.objects.active
+    session.warnings_named = len(targets) > 1
     for obj, folder in zip(targets, folders, strict=True):
         made = folder is not None and not folder.exists()
         try:

@@ -85,6 +85,11 @@ def runs(workdir: Path) -> dict[str, subprocess.CompletedProcess]:
         "scene": blender_style(workdir / "scene.blend", "--object", "Ball", "--object", "Box",
                                "--set", "network.width=16", "--precision", "fp32",
                                "--out", workdir / "scene"),
+        # A factor below what the operator's float32 property holds (it read as 0, "the
+        # scene's", and the whole schedule ran): one step a stage.
+        "tiny scale": [SCRIPT, "--demo", "--preset", micro, "--scale-steps", "1e-300",
+                       "--stage-resolution", "12", "--resolution", "16",
+                       "--export-dir", workdir / "tiny scale"],
         # A built-in preset made as small as the micro one.
         "builtin": [SCRIPT, "--demo", "--preset", "preview", *BUILTIN_SETS,
                     "--stage-resolution", "16", "--resolution", "16",
@@ -144,6 +149,13 @@ def test_set_runs_the_schedule_the_command_line_runs(runs: dict, workdir: Path) 
     assert model.schedule.extraction.resolution == 12
 
 
+def test_a_scale_too_small_for_blender_still_scales_every_stage_to_one_step(
+        runs: dict, workdir: Path) -> None:
+    assert_ok(runs["tiny scale"])
+    stages = report_of(workdir / "tiny scale")["schedule"]["stages"]
+    assert [stage["steps"] for stage in stages] == [1] * len(stages)
+
+
 def test_set_keeps_the_scenes_settings_it_does_not_change(runs: dict, workdir: Path) -> None:
     result = runs["scene"]
     assert_ok(result)
@@ -160,9 +172,9 @@ def test_set_keeps_the_scenes_settings_it_does_not_change(runs: dict, workdir: P
         assert report["preset"] == "micro"
         assert report["preset_file"] == str((workdir / "micro.toml").resolve())
     # The scene's Steps × leaves its last stage 2 of 5 steps: said for each fit, as without
-    # --set, in the panel's name.
-    said = result.stdout + result.stderr
-    assert said.count("warning: Steps × 0.5 leaves 1 of 3 stages") == 2
+    # --set, in the panel's name; naming its object, as two are fitted.
+    for name in ("Ball", "Box"):
+        assert result.stderr.count(f"warning: {name}: Steps × 0.5 leaves 1 of 3 stages") == 1
 
 
 def test_set_on_a_built_in_preset_records_no_preset_file(runs: dict, workdir: Path) -> None:
@@ -284,7 +296,9 @@ def test_objects_sharing_a_fits_folder_subfolder_are_refused_before_any_fit(
                                    "a_b", "--preset", "preview"))
     assert result.returncode == 2, result.stdout + result.stderr
     assert "Traceback" not in result.stderr and "stage" not in result.stdout
-    # One line (besides Blender's own "Read blend" when it opens the file).
-    [line] = result.stderr.strip().splitlines()
+    # One line, besides Blender's own "Read blend" as it opens the file (on stderr: stdout
+    # is the run's lines alone).
+    assert "Read blend" not in result.stdout
+    [line] = [said for said in result.stderr.strip().splitlines() if "Read blend" not in said]
     assert line.startswith(f"error: a b and a_b: both would fit into {fits / 'a_b'}")
     assert not fits.exists()  # nothing trained, nothing made
