@@ -9,7 +9,7 @@ mesh objects, else the active one), every mesh of --mesh FILE, or Suzanne (--dem
 One line per stage goes to stdout, a step progress bar too when it is a terminal; warnings
 and errors go to stderr. User errors print one line ``error: ...`` and exit 2, before any
 folder is made or any training starts; a fit that fails, or a result that cannot be written
-where asked, exits 1; Ctrl+C or SIGTERM prints ``cancelled`` and exits 130; a reader of
+where asked, exits 1; Ctrl+C, SIGTERM or SIGHUP prints ``cancelled`` and exits 130; a reader of
 stdout that goes away (``| head``) stops the run as a cancel, exit 141.
 """
 
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="In Blender: blender -b [FILE.blend] --python run_fit.py -- [options]. "
                "Exit status: 0 all done; 1 a fit failed, or a result could not be written "
                "where asked; 2 a mistake, found before anything was made; 130 cancelled "
-               "(Ctrl+C, SIGTERM); 141 stdout was closed (| head), a cancel too.",
+               "(Ctrl+C, SIGTERM, SIGHUP); 141 stdout was closed (| head), a cancel too.",
     )
     parser.add_argument("blend", nargs="?", help=".blend file to open first")
     parser.add_argument("--scene", metavar="NAME",
@@ -565,7 +565,8 @@ class Interrupt:
     background Blender, which has handlers of its own, behave the same.
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    # SIGHUP too, where there is one: the terminal of an ssh session closed.
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, *filter(None, [getattr(signal, "SIGHUP", None)]))
 
     def __init__(self) -> None:
         self.requested = False
@@ -574,7 +575,9 @@ class Interrupt:
 
     def install(self) -> None:
         for signum in self.SIGNALS:
-            signal.signal(signum, self._handle)
+            # One the caller ignores (nohup's SIGHUP, a background job's SIGINT) stays so.
+            if signal.getsignal(signum) is not signal.SIG_IGN:
+                signal.signal(signum, self._handle)
 
     def _handle(self, _signum: int, _frame: object) -> None:
         for signum in self.SIGNALS:

@@ -166,8 +166,11 @@ def runs(tmp_path_factory: pytest.TempPathFactory, slow_preset: Path) -> tuple[d
         env=os.environ.copy(), preexec_fn=lambda: os.close(2))
     stopped = demo_at_first_stage(folder / "stopped", slow_preset)
     stopped.send_signal(signal.SIGTERM)  # a farm's stop, as Ctrl+C
+    hung_up = demo_at_first_stage(folder / "hung up", slow_preset)
+    hung_up.send_signal(signal.SIGHUP)  # its ssh session's terminal closed
     results = {name: done(process) for name, process in started.items()}
     results["stopped"] = done(stopped)
+    results["hung up"] = done(hung_up)
     results["piped"] = subprocess.CompletedProcess(
         piped.args, piped.wait(timeout=TIMEOUT), "".join(seen), piped.stderr.read())
     results["joined"] = subprocess.CompletedProcess(
@@ -307,6 +310,16 @@ def test_a_run_without_stderr_writes_every_output(runs) -> None:
     assert result.returncode == 0, result.stdout
     assert (out / "scene.blend").is_file() and (out / "contact_sheet.png").is_file()
     assert "Traceback" not in result.stdout
+
+
+def test_a_hang_up_stops_the_run_as_a_cancel(runs) -> None:
+    # Before, exit 129 with no word, and report.json said failed ("the reader of the events
+    # went away").
+    result, meshes = runs[0]["hung up"], runs[1] / "hung up" / "meshes"
+    assert result.returncode == 130, result.stdout + result.stderr
+    assert result.stderr.splitlines() == ["cancelled"]
+    assert json.loads((meshes / "report.json").read_text(encoding="utf-8"))["status"] == (
+        "cancelled")
 
 
 def test_a_cancel_names_the_folder_that_keeps_the_stages(runs) -> None:
