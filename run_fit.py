@@ -1281,11 +1281,17 @@ def fit_and_write(session: Session, args: argparse.Namespace, outputs: Outputs) 
     elif outputs.export_dir is not None:
         for obj, folder in zip(targets, folders, strict=True):
             LOG.say(f"meshes and report.json of {obj.name_full}: {folder}")
+    folders = "job folder" if len(targets) == 1 else "job folders"
     if not (outputs.files or outputs.folders):
         # The add-on's user folder is no place anyone looks for a run's results.
-        folders = "job folder" if len(targets) == 1 else "job folders"
         LOG.say(f"no --out: the scene is not saved, and the meshes are only in the {folders} "
                 "above; pass --out DIR for scene.blend, meshes/ and contact_sheet.png")
+    elif (outputs.save is not None and outputs.export_dir is None
+          and not bpy.context.scene.curriculum_sdf.fits_folder):
+        # A farm's node keeps them; the .blend on the share does not.
+        LOG.say(f"the saved scene's results read their models from the {folders} above, in "
+                "this machine's user folder; pass --export-dir DIR (or --out DIR) to keep "
+                "them beside it")
     return EXIT_OK
 
 

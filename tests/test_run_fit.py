@@ -341,6 +341,11 @@ def test_mesh_without_a_blend_saves_only_what_was_fitted(mesh_runs: dict, workdi
     assert set(scene["objects"]) == {"offset", "offset · final",
                                      *(f"offset · stage {k}" for k in range(1, STAGES + 1))}
     assert scene["cameras"] == 0
+    # Its results read their model from this machine's user folder: said, for a farm whose
+    # .blend goes to a share.
+    assert mesh_runs["no blend"].stdout.splitlines()[-1] == (
+        "the saved scene's results read their models from the job folder above, in this "
+        "machine's user folder; pass --export-dir DIR (or --out DIR) to keep them beside it")
 
 
 def test_mesh_far_from_the_origin_is_fitted_with_a_warning(mesh_runs: dict, workdir: Path
