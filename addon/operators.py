@@ -552,15 +552,17 @@ def _spawn(key: str, argv: list[str], python: deps.TrainingPython, log_path: Pat
                      f"reporting a result; its log: {log_path}")
             if isinstance(run, results.FitRun):
                 run.job_folder = None  # kept, with the log it names
-        if ("report.json" in writes
-                and file_stamp(log_path.parent / "report.json") != earlier_report):
+        if "report.json" in writes and (
+                earlier_report is None
+                or file_stamp(log_path.parent / "report.json") != earlier_report):
             # A worker that ended without recording it (it died, or ignored a cancel until
-            # jobs.Job.stop killed it) left its report running: it gets the end the panel
-            # shows, in the status the worker writes itself.
+            # jobs.Job.stop killed it) left its report running, or, one that died while
+            # sampling, none yet: it gets the end the panel shows, in the status the worker
+            # writes itself. (A fit cancelled before its report leaves nothing to keep.)
             if job.cancelled:
                 mark_ended(log_path.parent, "cancelled")
             elif error:
-                mark_ended(log_path.parent, "failed", error)
+                mark_ended(log_path.parent, "failed", error, unreported=True)
         if (isinstance(run, results.FitRun) and job.error and not job.cancelled
                 and not run.error and job.process.returncode != EXIT_USER):
             # It crashed or was killed rather than refusing the input (its error event,

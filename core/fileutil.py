@@ -299,12 +299,14 @@ EndStatus = Literal["failed", "cancelled"]
 ENDS: tuple[EndStatus, ...] = ("failed", "cancelled")
 
 
-def mark_ended(folder: str | os.PathLike, status: EndStatus, error: str | None = None) -> None:
+def mark_ended(folder: str | os.PathLike, status: EndStatus, error: str | None = None, *,
+               unreported: bool = False) -> None:
     """Record in ``folder``'s report.json that its fit ended with ``status``, as the fit
     itself would have: "failed" with ``error``, or "cancelled"; where the report still says
-    running. For the caller that saw the fit's process end without writing its end (kill -9,
-    the out-of-memory killer, a crash, or a cancel it ignored until it was killed), so that
-    whoever reads the file (a farm, a script) does not wait for it.
+    running, or, with ``unreported``, where the fit wrote none (it ended while sampling). For
+    the caller that saw the fit's process end without writing its end (kill -9, the
+    out-of-memory killer, a crash, or a cancel it ignored until it was killed), so that
+    whoever reads the file (a farm, a script) does not wait for it, or find nothing.
 
     Only while holding the folder, and only over a report still running: a fit that took
     the folder meanwhile writes there now, and a report the fit ended itself is its own word.
@@ -318,6 +320,8 @@ def mark_ended(folder: str | os.PathLike, status: EndStatus, error: str | None =
             report = read_report(folder)
             if report is not None and report.get("status") == "running":
                 write_report_end(folder, report | end)
+            elif unreported and not (folder / "report.json").exists():
+                write_json(folder / "report.json", end)
     except (UserError, OSError):
         pass  # held by another fit, or gone: not the caller's to mark
 

@@ -105,9 +105,10 @@ def test_a_crashed_worker_keeps_its_job_folder_a_refusing_one_does_not(addon, su
     wrapped_python.write_text('echo "Traceback (most recent call last):" >&2\n'
                               'echo "RuntimeError: CUDA error: an illegal memory access" >&2\n'
                               "exit 1\n", encoding="utf-8")
-    # Before, it went with the traceback its log held.
+    # Before, it went with the traceback its log held. It ended before any report of its
+    # own: the folder gets one that says how (before, it had none).
     [kept] = new_job_folders(addon, fit)
-    assert kept == ("input.ply", "worker.log")
+    assert kept == ("input.ply", "report.json", "worker.log")
     assert progress("Suzanne").error == ("the worker stopped with exit status 1: RuntimeError: "
                                          "CUDA error: an illegal memory access")
     # The command line's own refusal of the input (its exit status for a user's mistake).

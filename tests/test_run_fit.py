@@ -14,6 +14,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -748,6 +749,27 @@ def test_a_killed_worker_leaves_a_failed_report(workdir: Path, slow_preset: Path
     assert report["error"].startswith("the worker was killed (signal 9)")
     assert len(report["stages"]) == 1 and (out / "meshes" / "stage_1.ply").is_file()
     assert [p.name for p in out.iterdir()] == ["meshes"]  # no scene, no contact sheet
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux's /proc")
+def test_a_worker_killed_before_its_first_report_leaves_a_failed_one(workdir: Path,
+                                                                     slow_preset: Path) -> None:
+    # Killed while it starts (imports, sampling): before, the folder kept its input and log
+    # and no report.json, so a farm polling it saw nothing at all.
+    out = workdir / "killed-early"
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out", out], cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+    deadline = time.monotonic() + TIMEOUT
+    while not (out / "meshes" / "worker.log").exists():
+        assert time.monotonic() < deadline and process.poll() is None
+        time.sleep(0.02)
+    os.kill(worker_of(process.pid), signal.SIGKILL)
+    stdout, stderr = process.communicate(timeout=TIMEOUT)
+    assert process.returncode == 1, stdout + stderr
+    report = json.loads((out / "meshes" / "report.json").read_text(encoding="utf-8"))
+    assert report["status"] == "failed"
+    assert report["error"].startswith("the worker was killed (signal 9)")
 
 
 def test_a_fit_without_a_final_surface_fails_and_saves_nothing(workdir: Path) -> None:
