@@ -133,7 +133,18 @@ class Log:
                 return
             except BrokenPipeError:
                 self.lost()
+            except OSError as exc:
+                self.unwritable(exc)
+                return
         raise StdoutClosed
+
+    def unwritable(self, exc: OSError) -> None:
+        """stdout is a file that takes no more (a full disk): the run goes on without it,
+        saying so once on stderr, as its outputs are what it is for."""
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        to_stderr(f"warning: stdout cannot be written ({exc.strerror or exc}); the run goes "
+                  "on without it")
 
     def tell(self, text: str) -> None:
         """One line on stdout, or where that has no reader, on stderr: for what must reach
@@ -851,6 +862,8 @@ class Session:
             except BrokenPipeError:  # in the operator: stopped as Ctrl+C stops it
                 LOG.lost()
                 self.jobs.request_stop()
+            except OSError as exc:
+                LOG.unwritable(exc)
 
         with (watching_events(self.results, show),
               INTERRUPT.deferred(on_request=self.jobs.request_stop), quiet_reports()):

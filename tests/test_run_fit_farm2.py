@@ -164,12 +164,22 @@ def runs(tmp_path_factory: pytest.TempPathFactory, slow_preset: Path) -> tuple[d
         [sys.executable, SCRIPT, "--demo", "--preset", folder / "one.toml", "--out",
          folder / "no stderr"], cwd=ROOT, stdout=subprocess.PIPE, text=True,
         env=os.environ.copy(), preexec_fn=lambda: os.close(2))
+    # As `run_fit.py … > log` on a full disk.
+    full = None
+    if Path("/dev/full").exists():
+        with open("/dev/full", "w") as log:
+            full = subprocess.Popen(
+                [sys.executable, SCRIPT, "--demo", "--preset", folder / "one.toml", "--out",
+                 folder / "full log"], cwd=ROOT, stdout=log, stderr=subprocess.PIPE, text=True,
+                env=os.environ.copy())
     stopped = demo_at_first_stage(folder / "stopped", slow_preset)
     stopped.send_signal(signal.SIGTERM)  # a farm's stop, as Ctrl+C
     hung_up = demo_at_first_stage(folder / "hung up", slow_preset)
     hung_up.send_signal(signal.SIGHUP)  # its ssh session's terminal closed
     results = {name: done(process) for name, process in started.items()}
     results["stopped"] = done(stopped)
+    if full is not None:
+        results["full log"] = done(full)
     results["hung up"] = done(hung_up)
     results["piped"] = subprocess.CompletedProcess(
         piped.args, piped.wait(timeout=TIMEOUT), "".join(seen), piped.stderr.read())
@@ -310,6 +320,18 @@ def test_a_run_without_stderr_writes_every_output(runs) -> None:
     assert result.returncode == 0, result.stdout
     assert (out / "scene.blend").is_file() and (out / "contact_sheet.png").is_file()
     assert "Traceback" not in result.stdout
+
+
+def test_a_log_on_a_full_disk_costs_the_log_not_the_run(runs) -> None:
+    if "full log" not in runs[0]:
+        pytest.skip("no /dev/full")
+    # Before, a traceback at the first line and exit 1.
+    result, out = runs[0]["full log"], runs[1] / "full log"
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.splitlines() == [
+        "warning: stdout cannot be written (No space left on device); the run goes on "
+        "without it"]
+    assert (out / "scene.blend").is_file() and (out / "contact_sheet.png").is_file()
 
 
 def test_a_hang_up_stops_the_run_as_a_cancel(runs) -> None:
