@@ -139,10 +139,10 @@ class Log:
         raise StdoutClosed
 
     def unwritable(self, exc: OSError) -> None:
-        """stdout is a file that takes no more (a full disk): the run goes on without it,
-        saying so once on stderr, as its outputs are what it is for."""
-        with contextlib.suppress(AttributeError, OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        """stdout is a file that takes no more (a full disk), or a terminal gone (a hang-up):
+        the run goes on without it, saying so once on stderr, as its outputs are what it is
+        for."""
+        to_null(1)
         to_stderr(f"warning: stdout cannot be written ({exc.strerror or exc}); the run goes "
                   "on without it")
 
@@ -157,8 +157,7 @@ class Log:
     def lost(self) -> None:
         """stdout's reader went away: from now on it writes to the null device."""
         self.closed = True
-        with contextlib.suppress(AttributeError, OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        to_null(1)
 
 
 LOG = Log()
@@ -173,8 +172,28 @@ def to_stderr(text: str) -> None:
     try:
         print(text, file=sys.stderr, flush=True)
     except (OSError, ValueError):
-        with contextlib.suppress(OSError, ValueError):  # nor at Python's flush at exit
-            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+        to_null(2)  # nor at Python's flush at exit
+
+
+def to_null(fd: int) -> None:
+    """Point the descriptor ``fd`` at the null device: what is written there goes nowhere,
+    and fails no more."""
+    with contextlib.suppress(OSError):
+        null = os.open(os.devnull, os.O_RDWR)
+        if null != fd:
+            os.dup2(null, fd)
+            os.close(null)
+
+
+def open_standard_descriptors() -> None:
+    """Give a closed stdin, stdout or stderr (``2>&-``) the null device: else the next file
+    opened takes its number, and a copy made of another for a while (os.dup) lands there,
+    sending stdout into a temporary file, or Blender's messages into a report."""
+    for fd in (0, 1, 2):
+        try:
+            os.fstat(fd)
+        except OSError:
+            to_null(fd)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -512,6 +531,23 @@ def import_meshes(path: str) -> list[str]:
     return new
 
 
+@contextmanager
+def stdout_to_stderr() -> Iterator[None]:
+    """What this process writes to its stdout meanwhile (Blender's C code too) goes to its
+    stderr, as it comes."""
+    flush_streams()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError, AttributeError, TypeError):
+            ctypes.CDLL(None).fflush(None)  # C's stdout is block-buffered in a pipe
+        flush_streams()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def flush_streams() -> None:
     """Out with what Python holds for stdout and stderr, where they are there to take it."""
     for stream in (sys.stdout, sys.stderr):
@@ -528,10 +564,7 @@ def native_output() -> Iterator[io.StringIO]:
     """
     said = io.StringIO()
     flush_streams()
-    saved = {}
-    for fd in (1, 2):
-        with contextlib.suppress(OSError):  # one closed (2>&-) is left so
-            saved[fd] = os.dup(fd)
+    saved = {fd: os.dup(fd) for fd in (1, 2)}  # both open: see open_standard_descriptors
     with tempfile.TemporaryFile() as sink:
         try:
             for fd in saved:
@@ -1092,17 +1125,13 @@ def open_scene(args: argparse.Namespace) -> None:
             # A named pipe or a device would wait for a writer or never end.
             raise ScriptError(f"{args.blend}: " + ("is not a regular file" if blend.exists()
                                                    else "no such file"))
-        said = io.StringIO()
         try:
             # Blender's own lines ("Read blend: …", a missing library's warning) to stderr:
             # stdout is the run's lines alone, for whoever parses them.
-            with INTERRUPT.deferred(), native_output() as said:
+            with INTERRUPT.deferred(), stdout_to_stderr():
                 bpy.ops.wm.open_mainfile(filepath=str(blend.resolve()))
         except RuntimeError as exc:
             raise ScriptError(f"{args.blend}: cannot open it ({_one_line(exc)})") from None
-        finally:
-            for line in said.getvalue().splitlines():
-                to_stderr(line)
     elif (args.demo or args.mesh) and not args.object and not bpy.data.filepath:
         # The startup scene's Cube, Camera and Light are nobody's to fit or save: the scene
         # holds what was fitted (unless --object names one of them). Before the add-on is
@@ -1320,6 +1349,7 @@ def other_fit(session: Session, obj: bpy.types.Object, folder: Path | None) -> s
 def main(argv: Sequence[str] | None = None) -> int:
     inside_blender = "bpy" in sys.modules  # Blender imports it before running a script
     argv = script_args(sys.argv if argv is None else argv, inside_blender)
+    open_standard_descriptors()
     INTERRUPT.install()
     try:
         return run(argv)

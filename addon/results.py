@@ -503,6 +503,8 @@ def _moved_since_delivered(obj: bpy.types.Object) -> np.ndarray | None:
         index = np.array(record["index"], dtype=np.int64)
         before = np.array(record["at"], dtype=np.float64).reshape(len(index), 3)
         now = _vertices(obj.data)[index]
+        if index.ndim != 1 or (index < 0).any():
+            raise ValueError(index)
     except (KeyError, TypeError, ValueError, IndexError):
         before = np.empty((0, 3))
     if len(before) < 4 or not np.isfinite(before).all():
@@ -605,6 +607,7 @@ class FitRun:
                                  if vertices is None else vertices)
         self.job_folder = job_folder
         self.stages: dict[int, dict[str, Any]] = {}
+        self.stepped = False  # whether take_step has run
         self.run_id = uuid.uuid4().hex  # unique also against runs saved in a .blend
         self.error = self.warning = ""
         # The objects this run made, in order: (stage or None, mesh file, stage info, what
@@ -738,8 +741,11 @@ class FitRun:
             discard_job_folder(self.job_folder)
 
     def take_step(self) -> None:
-        """Make what the fit did an undo step, or have it wait for one (see close): objects
-        added from a timer belong to no step, and the next undo would take them."""
+        """Make what the fit did an undo step, or have it wait for one (see close), once:
+        objects added from a timer belong to no step, and the next undo would take them."""
+        if self.stepped:
+            return
+        self.stepped = True
         if redo_available() and (self.changed or self.imported):
             _unstepped[self.key] = self
         elif self.changed and not self.absent:
@@ -836,12 +842,18 @@ class FitRun:
         None removes it (the fit is over: a saved file does not keep it)."""
         scene = self._scene()
         record = scene.get(DELIVERED_KEY)
-        try:
-            before = list(record.get(self.run_id, ())) if record is not None else []
-        except (AttributeError, TypeError):  # edited in Custom Properties: no record left
-            record, before = None, []
+        # Edited in Custom Properties: a record that no longer reads is no record (another
+        # run's entries stay where only this one's is damaged).
+        if record is not None and not (hasattr(record, "get") and hasattr(record, "pop")):
+            record = None
             if scene.library is None:
                 del scene[DELIVERED_KEY]
+        try:
+            before = list(record.get(self.run_id, ())) if record is not None else []
+        except TypeError:
+            before = []
+            if scene.library is None:
+                record.pop(self.run_id)
         if scene.library is not None:  # linked: not written from here
             return before
         if delivered is None:

@@ -1053,39 +1053,56 @@ def _turn(x, y, a, b, c):
 
 
 @numba.experimental.jitclass([("cut", numba.boolean[:]), ("members", numba.int64[:]),
-                               ("starts", numba.int64[:]), ("side", numba.int64),
-                               ("x0", numba.float64), ("y0", numba.float64),
-                               ("width", numba.float64), ("height", numba.float64)])
+                               ("starts", numba.int64[:]), ("cell", numba.int64[:]),
+                               ("side", numba.int64), ("x0", numba.float64),
+                               ("y0", numba.float64), ("width", numba.float64),
+                               ("height", numba.float64)])
 class _CornerGrid:
     """A polygon's corners (in its plane, ``x``, ``y``) in a grid of about one cell per
     corner, and which of them are cut off: an ear is tested against the corners near it
-    only, not every corner left (a 100 000-corner star took 41 s)."""
+    only, not every corner left (a 100 000-corner star took 26 s). Made once for all the
+    polygons of ``n`` corners, and filled for each in turn."""
 
-    def __init__(self, x, y, n):
+    def __init__(self, n):
         self.side = max(1, int(math.sqrt(n)))
+        self.cut = np.zeros(n, np.bool_)
+        self.cell = np.empty(n, np.int64)
+        self.starts = np.zeros(self.side * self.side + 1, np.int64)
+        self.members = np.empty(n, np.int64)
+        self.x0, self.y0, self.width, self.height = 0.0, 0.0, 1.0, 1.0
+
+    def fill(self, x, y):
+        n = len(self.cut)
         self.x0, self.y0 = x[:n].min(), y[:n].min()
         self.width = max(x[:n].max() - self.x0, 1e-300) / self.side
         self.height = max(y[:n].max() - self.y0, 1e-300) / self.side
-        self.cut = np.zeros(n, np.bool_)
-        cell = np.empty(n, np.int64)
+        self.cut[:] = False
+        self.starts[:] = 0
         for k in range(n):
-            cell[k] = self.row(y[k]) * self.side + self.column(x[k])
-        self.starts = np.zeros(self.side * self.side + 1, np.int64)
-        for k in range(n):
-            self.starts[cell[k] + 1] += 1
+            self.cell[k] = self.row(y[k]) * self.side + self.column(x[k])
+            self.starts[self.cell[k] + 1] += 1
         for j in range(self.side * self.side):
             self.starts[j + 1] += self.starts[j]
-        filled = self.starts[:-1].copy()
-        self.members = np.empty(n, np.int64)
-        for k in range(n):
-            self.members[filled[cell[k]]] = k
-            filled[cell[k]] += 1
+        for k in range(n):  # each cell's corners in order, its start moved along meanwhile
+            self.members[self.starts[self.cell[k]]] = k
+            self.starts[self.cell[k]] += 1
+        for j in range(self.side * self.side, 0, -1):  # and back
+            self.starts[j] = self.starts[j - 1]
+        self.starts[0] = 0
 
     def column(self, value):
-        return min(self.side - 1, max(0, int((value - self.x0) / self.width)))
+        return _clamped((value - self.x0) / self.width, self.side)
 
     def row(self, value):
-        return min(self.side - 1, max(0, int((value - self.y0) / self.height)))
+        return _clamped((value - self.y0) / self.height, self.side)
+
+
+@numba.njit(cache=True, inline="always")
+def _clamped(place, side):
+    # In floating point first: int() of NaN or of a huge number is undefined.
+    if not place > 0.0:
+        return 0
+    return side - 1 if place >= side - 1 else int(place)
 
 
 @numba.njit(cache=True)
@@ -1095,10 +1112,13 @@ def _no_corner_in(grid, x, y, a, at, c, grow, tolerance, size):
 
     A corner passes within the tolerance where each barycentric coordinate is at least
     ``-grow`` (the tolerance over twice the ear's area): in the ear grown to the corners
-    A + grow (2A - B - C) and their like, whose box (with a margin for rounding, a share of
-    the polygon's ``size``) holds every corner tested.
+    A + grow (2A - B - C) and their like, whose box (grown a little more, and with a margin,
+    for rounding) holds every corner the test could find.
     """
     low_x, high_x, low_y, high_y = np.inf, -np.inf, np.inf, -np.inf
+    # Grown a little more: the turns tested round off by about 1e-16 of the size squared,
+    # 1e-7 of the tolerance.
+    grow *= 1.0 + 1e-5
     for p, q, r in ((a, at, c), (at, c, a), (c, a, at)):
         gx = x[p] + grow * (2.0 * x[p] - x[q] - x[r])
         gy = y[p] + grow * (2.0 * y[p] - y[q] - y[r])
@@ -1129,6 +1149,7 @@ def _clip_ears(vertices, polygons):
     count, n = polygons.shape
     out = np.empty((count, n - 2, 3), np.int64)
     x, y = np.empty(n), np.empty(n)
+    grid = _CornerGrid(n)
     before, after = np.empty(n, np.int64), np.empty(n, np.int64)
     for q in range(count):
         corners = polygons[q]
@@ -1154,7 +1175,7 @@ def _clip_ears(vertices, polygons):
             reach = max(reach, x[k] * x[k] + y[k] * y[k])
             before[k], after[k] = (k - 1) % n, (k + 1) % n
         tolerance = _FOLD * reach
-        grid = _CornerGrid(x, y, n)
+        grid.fill(x, y)
         made, left, at, tried = 0, n, 0, 0
         while left > 3 and tried < left:
             a, c = before[at], after[at]

@@ -52,7 +52,7 @@ class ProgressBar:
                 self.stream.flush()
                 self._open = True
             elif time.monotonic() - self._said >= LOG_EVERY_SECONDS:
-                self._line(where)
+                self._line(f"progress: {where}")  # not "stage …", a stage's own line
         elif kind == "stage_finished":
             at = f"at {event['resolution']}^3"
             quality = (f"no surface {at}" if event["chamfer_x1e3"] is None

@@ -18,8 +18,8 @@ __all__ = ["Normalization", "SampleSet", "check_encloses_volume", "sample_sdf", 
 
 
 # The volume a mesh encloses, as a share of the sum of its faces' terms' sizes, below which
-# it encloses nothing: a surface doubled back to back cancels to rounding (1e-16 of it a
-# face, in any order); two cubes 5000 times their size apart enclose 1e-8 of it.
+# it encloses nothing: a surface doubled back to back cancels to rounding (7e-18 of it,
+# measured); two cubes 5000 times their size apart enclose 6e-4 of it.
 _NOTHING_ENCLOSED = 1e-11
 
 

@@ -68,4 +68,5 @@ def test_a_log_gets_a_line_of_progress_a_minute_where_a_terminal_gets_the_bar(mo
                   "done_steps": 1200 + step, "total_steps": 2000, "loss": 0.0123,
                   "eta_seconds": 600.0})
     # Silent for its first minute, then a line, and the next only a minute after that one.
-    assert stream.getvalue().splitlines() == ["stage 7 step 20/800 loss 0.01230 10m00s left"]
+    assert stream.getvalue().splitlines() == [
+        "progress: stage 7 step 20/800 loss 0.01230 10m00s left"]

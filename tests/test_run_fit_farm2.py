@@ -159,10 +159,11 @@ def runs(tmp_path_factory: pytest.TempPathFactory, slow_preset: Path) -> tuple[d
                               stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
     joined_seen = [joined.stdout.readline() for _ in range(2)]
     joined.stdout.close()
-    # As `run_fit.py … 2>&-`: no stderr at all, and a contact sheet to render.
+    # As `run_fit.py … 2>&-`: no stderr at all, a .blend to open (Blender's lines, which
+    # go to stderr) and a contact sheet to render.
     started["no stderr"] = subprocess.Popen(
-        [sys.executable, SCRIPT, "--demo", "--preset", folder / "one.toml", "--out",
-         folder / "no stderr"], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+        [sys.executable, SCRIPT, blend, "--object", "Box", "--preset", folder / "one.toml",
+         "--out", folder / "no stderr"], cwd=ROOT, stdout=subprocess.PIPE, text=True,
         env=os.environ.copy(), preexec_fn=lambda: os.close(2))
     # As `run_fit.py … > log` on a full disk.
     full = None
@@ -320,6 +321,12 @@ def test_a_run_without_stderr_writes_every_output(runs) -> None:
     assert result.returncode == 0, result.stdout
     assert (out / "scene.blend").is_file() and (out / "contact_sheet.png").is_file()
     assert "Traceback" not in result.stdout
+    # Every line of the run on stdout (before, once the .blend was open, none: a copy of
+    # stdout had landed on the closed descriptor 2), and none of Blender's.
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("Box: fitting with preset one")
+    assert f"scene: {out / 'scene.blend'}" in lines
+    assert not [line for line in lines if "Read blend" in line]
 
 
 def test_a_log_on_a_full_disk_costs_the_log_not_the_run(runs) -> None:
@@ -352,3 +359,25 @@ def test_a_cancel_names_the_folder_that_keeps_the_stages(runs) -> None:
     assert result.stdout.splitlines()[-1:] == [
         f"Suzanne: cancelled with 1 of 2 stages done; job folder {meshes} keeps their meshes "
         "and report.json"]
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs a pseudo-terminal")
+def test_a_terminal_that_closes_stops_the_run_as_a_cancel(tmp_path: Path,
+                                                          slow_preset: Path) -> None:
+    import pty
+
+    # Its terminal gone, writes to it fail (EIO), not only its SIGHUP comes: before, the
+    # cancel's last line raised, and the run ended as a bug, exit 1.
+    out = tmp_path / "hung up"
+    pid, terminal = pty.fork()
+    if pid == 0:  # the child: run_fit at a terminal
+        os.execv(sys.executable, [sys.executable, str(SCRIPT), "--demo", "--preset",
+                                  str(slow_preset), "--out", str(out)])
+    seen = b""
+    while b"sampled" not in seen:
+        seen += os.read(terminal, 1024)
+    os.close(terminal)  # the kernel hangs the session up
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 130
+    report = json.loads((out / "meshes" / "report.json").read_text(encoding="utf-8"))
+    assert report["status"] == "cancelled"
