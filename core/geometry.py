@@ -1060,8 +1060,8 @@ def _turn(x, y, a, b, c):
 class _CornerGrid:
     """A polygon's corners (in its plane, ``x``, ``y``) in a grid of about one cell per
     corner, and which of them are cut off: an ear is tested against the corners near it
-    only, not every corner left (a 100 000-corner star took 20 s, 3.1 s so). Made once for all the
-    polygons of ``n`` corners, and filled for each in turn."""
+    only, not every corner left (a 100 000-corner star took 20 s; 3.1 s with the grid).
+    Made once for all the polygons of ``n`` corners, and filled for each in turn."""
 
     def __init__(self, n):
         self.side = max(1, int(math.sqrt(n)))
