@@ -365,7 +365,11 @@ class Outputs:
             return Path(given).resolve() if given else (out / default if out else None)
 
         export_dir = pick(args.export_dir, "meshes")
-        new_folders = tuple(f for f in (export_dir, out) if f is not None and not f.exists())
+        # With the folders above them that are not there either (--out a/b in an empty
+        # folder makes a too), deepest first.
+        missing = {f for folder in (export_dir, out) if folder is not None
+                   for f in (folder, *folder.parents) if not f.exists()}
+        new_folders = tuple(sorted(missing, key=lambda f: len(f.parts), reverse=True))
         save = pick(args.save, "scene.blend")
         outputs = cls(save, export_dir, pick(args.render, "contact_sheet.png"), new_folders,
                       out, "--export-dir" if args.export_dir else "--out",

@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -381,3 +382,20 @@ def test_a_terminal_that_closes_stops_the_run_as_a_cancel(tmp_path: Path,
     assert os.waitstatus_to_exitcode(status) == 130
     report = json.loads((out / "meshes" / "report.json").read_text(encoding="utf-8"))
     assert report["status"] == "cancelled"
+
+
+def test_a_stop_before_the_worker_began_leaves_no_folder_it_made(tmp_path: Path,
+                                                                  slow_preset: Path) -> None:
+    # --out a/b in an empty folder makes a too: before, a stayed, empty.
+    process = subprocess.Popen(
+        [sys.executable, SCRIPT, "--demo", "--preset", slow_preset, "--out",
+         tmp_path / "a" / "b"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, env=os.environ.copy())
+    deadline = time.monotonic() + TIMEOUT
+    while not (tmp_path / "a" / "b" / "meshes" / "worker.log").exists():
+        assert time.monotonic() < deadline and process.poll() is None
+        time.sleep(0.02)
+    process.send_signal(signal.SIGTERM)  # its worker is still starting: no report yet
+    _, stderr = process.communicate(timeout=TIMEOUT)
+    assert process.returncode == 130, stderr
+    assert list(tmp_path.iterdir()) == []
