@@ -16,6 +16,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
@@ -49,6 +50,7 @@ from ..core.schedule import (
     check_resolution,
     check_scale_steps,
     replace_settings,
+    same_folder,
     scaled_schedule,
     scaled_settings,
 )
@@ -284,10 +286,32 @@ def threads_argv(threads: int) -> list[str]:
 
 def _ensure_idle(key: str, name: str) -> None:
     """A source runs one job at a time, a fit or a Re-extract of its final: say which."""
-    if jobs.get(key) is not None:
-        item = properties.progress(key)
-        doing = "re-extracting" if item is not None and item.kind == "extract" else "fitting"
-        raise UserError(f"{name}: already {doing} (cancel it first)")
+    busy = busy_with(key, name)
+    if busy:
+        raise UserError(busy)
+
+
+def busy_with(key: str, name: str) -> str:
+    """Why the source ``name`` (its job ``key``) can start no job now: "" where it can."""
+    if jobs.get(key) is None:
+        return ""
+    item = properties.progress(key)
+    doing = "re-extracting" if item is not None and item.kind == "extract" else "fitting"
+    return f"{name}: already {doing} (cancel it first)"
+
+
+def preset_in_use(preset: dict[str, Any]) -> str:
+    """Why ``preset`` (one of presets.available()) is not to be deleted or replaced now: a
+    running fit reads its file (its worker, a second or so after Fit, would find it gone or
+    changed); "" where none does."""
+    for job in jobs.running():
+        given = [a.removeprefix("--preset=") for a in job.process.args
+                 if isinstance(a, str) and a.startswith("--preset=")]
+        # same_folder compares any two paths, however spelled (links, case).
+        if given and same_folder(given[0], preset["path"]):
+            return (f"a running fit reads preset {preset['name']}; let it start training or "
+                    "cancel it first")
+    return ""
 
 
 @dataclass(frozen=True)
@@ -757,6 +781,10 @@ class OBJECT_OT_curriculum_sdf_fit(_JobOperator, bpy.types.Operator):
             cls.poll_message_set(f"Fit of {active.name} is waiting for the check of the Python "
                                  "for training and starts once it answers (Esc cancels it)")
             return False
+        busy = busy_with(results.job_key(active), active.name)
+        if busy:
+            cls.poll_message_set(busy)
+            return False
         return True
 
     def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
@@ -855,6 +883,10 @@ class OBJECT_OT_curriculum_sdf_reextract(_JobOperator, bpy.types.Operator):
         if final.mode == "EDIT":
             cls.poll_message_set(reextract_in_edit_mode(final))
             return False
+        busy = busy_with(results.job_key(final), results.source_of(final)[0])
+        if busy:
+            cls.poll_message_set(busy)
+            return False
         return True
 
     def execute(self, context: bpy.types.Context) -> set[str]:
@@ -911,6 +943,10 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
                 schedule, "extraction", resolution=settings.stage_resolution,
                 final_resolution=settings.resolution,
             )
+            taken = presets.find(self.name)
+            busy = preset_in_use(taken) if taken is not None else ""
+            if busy:
+                raise UserError(busy)
             path, replaced = presets.save(schedule, self.name)
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
@@ -938,7 +974,7 @@ class SCENE_OT_curriculum_sdf_preset_delete(bpy.types.Operator):
         if preset is None:
             cls.poll_message_set("The chosen preset is not there")
             return False
-        problem = presets.undeletable(preset)
+        problem = presets.undeletable(preset) or preset_in_use(preset)
         if problem:
             cls.poll_message_set(problem)
             return False
@@ -952,7 +988,10 @@ class SCENE_OT_curriculum_sdf_preset_delete(bpy.types.Operator):
         except UserError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        # Choosing a preset sets its resolutions; the user's stay.
+        resolutions = settings.stage_resolution, settings.resolution
         settings.preset = presets.DEFAULT
+        settings.stage_resolution, settings.resolution = resolutions
         self.report({"INFO"}, f"Deleted preset {name}")
         return {"FINISHED"}
 

@@ -83,8 +83,34 @@ def test_presets_save_load_delete(addon, blank_scene):
     assert schedule.stages == load_preset("preview").stages
     with pytest.raises(RuntimeError, match="built-in"):
         bpy.ops.scene.curriculum_sdf_preset_save(name="paper")
+    settings.stage_resolution, settings.resolution = 16, 20
     assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
     assert not path.exists() and settings.preset == "preview"
+    # Back to the default preset, not to its resolutions: the user's stay.
+    assert (settings.stage_resolution, settings.resolution) == (16, 20)
+
+
+def test_a_preset_a_starting_fit_reads_is_neither_deleted_nor_replaced(addon, blank_scene,
+                                                                       slow_preset):
+    from .addon_helpers import activate, cube
+
+    jobs, operators = addon.addon.jobs, addon.addon.operators
+    settings = bpy.context.scene.curriculum_sdf
+    settings.preset = str(slow_preset)
+    assert bpy.ops.scene.curriculum_sdf_preset_save(name="racey") == {"FINISHED"}
+    box = cube("Box", size=1.0)
+    activate(box)
+    job = jobs.start(operators.start_fit(bpy.context, box, device="CPU"))  # as Fit does
+    try:
+        # Its worker reads the file a second or so later: before, it found it gone.
+        assert not bpy.ops.scene.curriculum_sdf_preset_delete.poll()
+        assert save_preset("racey").startswith("Error: a running fit reads preset racey")
+        # And Fit itself says why it cannot run again meanwhile.
+        with pytest.raises(RuntimeError, match="Box: already fitting"):
+            bpy.ops.object.curriculum_sdf_fit()
+    finally:
+        job.cancel()
+    assert bpy.ops.scene.curriculum_sdf_preset_delete() == {"FINISHED"}
 
 
 def test_delete_leaves_the_presets_of_the_variables_folder_alone(addon, blank_scene,
