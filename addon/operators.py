@@ -309,8 +309,8 @@ def preset_in_use(preset: dict[str, Any]) -> str:
                  if isinstance(a, str) and a.startswith("--preset=")]
         # same_folder compares any two paths, however spelled (links, case).
         if given and same_folder(given[0], preset["path"]):
-            return (f"a running fit reads preset {preset['name']}; let it start training or "
-                    "cancel it first")
+            return (f"a running fit reads preset {preset['name']}; let it end or cancel it "
+                    "first")
     return ""
 
 
