@@ -14,7 +14,7 @@ import tempfile
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -938,11 +938,16 @@ class SCENE_OT_curriculum_sdf_preset_save(bpy.types.Operator):
         try:
             presets.check_save_name(self.name)  # before a chosen preset that does not load
             # The steps as a fit would train them: choosing the preset gives what ran.
-            schedule = apply_overrides(presets.load(settings.preset), [], scale)
+            base = presets.load(settings.preset)
+            schedule = apply_overrides(base, [], scale)
             schedule = replace_settings(
                 schedule, "extraction", resolution=settings.stage_resolution,
                 final_resolution=settings.resolution,
             )
+            if scale != 1.0:  # the base's words would tell of steps it no longer has
+                schedule = replace(
+                    schedule, description=f"{base.name} with its steps × {scale:g} "
+                                          f"({schedule.total_steps:,} steps)")
             taken = presets.find(self.name)
             busy = preset_in_use(taken) if taken is not None else ""
             if busy:

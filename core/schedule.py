@@ -364,6 +364,17 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
         else:
             raise UserError(f"override {text!r}: unknown section {section!r}")
     unscaled_steps = [stage["steps"] for stage in data["stages"]]
+    # What changed the preset, for a refusal to name: a Steps × that made a stage too long
+    # is no override.
+    changes = [*(["+ overrides"] if overrides else []),
+               *([f"steps × {scale_steps:g}"] if scale_steps != 1.0 else [])]
+    source = schedule.source or schedule.name
+    source += f" ({', '.join(changes)})" if changes else ""
+    for k, steps in enumerate(unscaled_steps, 1):
+        # Before scaling, which makes any number of steps at least 1: a stage of none is a
+        # mistake at every Steps ×, not only at 1.
+        _check(not _is_number(steps) or steps >= 1, f"{source}: stage {k}: steps",
+               f"must be 1..{MAX_STEPS} (got {steps})")
     if scale_steps != 1.0:  # what this changes, scaled_settings lists
         for stage in data["stages"]:
             if _is_number(stage["steps"]):
@@ -378,8 +389,7 @@ def _overridden(schedule: Schedule, overrides: list[str], scale_steps: float,
             training["lr_decay_every"] = round(training["lr_decay_every"] * max(1.0, scale_steps))
     if label:
         data["name"] = label
-    scaled = schedule_from_dict(data, source=f"{schedule.source or schedule.name} (+ overrides)",
-                                file=schedule.file)
+    scaled = schedule_from_dict(data, source=source, file=schedule.file)
     return scaled, unscaled_steps
 
 

@@ -83,6 +83,8 @@ def test_save_preset_holds_the_scaled_steps_and_steps_scale_goes_back_to_1(addon
         preview = presets.load("preview")
         saved = presets.load("short")
         assert [s.steps for s in saved.stages] == [round(s.steps / 2) for s in preview.stages]
+        # Its description tells of its own steps, not of preview's 600.
+        assert saved.description == f"preview with its steps × 0.5 ({saved.total_steps} steps)"
         # Choosing it gives what ran: the panel shows the same schedule, scaled once.
         assert settings.preset == "short" and settings.steps_scale == 1.0
         total = f"{saved.total_steps} steps"

@@ -228,6 +228,14 @@ def test_steps_past_the_limit_are_judged_only_once_scaled():
                               "(stage 1: 1 of 20000000, ")
     with pytest.raises(UserError, match=r"steps: must be 1..10000000 \(got 15000000\)"):
         scaled_schedule(preview, ["stages.steps=15000000"], 1.0, "--scale-steps")
+    # A stage of no steps is a mistake at every scale: before, any but 1 made it one step.
+    for scale in (1.0, 0.05, 3.0):
+        with pytest.raises(UserError, match=r"stage 2: steps: must be 1..10000000 \(got 0\)"):
+            scaled_schedule(preview, ["stages.2.steps=0"], scale, "--scale-steps")
+    # A stage too long once scaled is the scale's doing too, and named as such.
+    with pytest.raises(UserError, match=r"preview.toml \(\+ overrides, steps × 50\): stage 1: "
+                                        r"steps: must be 1..10000000 \(got 450000000\)"):
+        scaled_schedule(preview, ["stages.steps=9000000"], 50.0, "--scale-steps")
     # A steps value that is no number is refused by name, not multiplied.
     with pytest.raises(UserError, match=r"stage 1: steps: must be a whole number \(got 'abc'\)"):
         scaled_schedule(preview, ["stages.steps=abc"], 0.5, "--scale-steps")
