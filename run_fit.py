@@ -614,7 +614,8 @@ class Interrupt:
     """
 
     # SIGHUP too, where there is one: the terminal of an ssh session closed.
-    SIGNALS = (signal.SIGINT, signal.SIGTERM, *filter(None, [getattr(signal, "SIGHUP", None)]))
+    SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                    if hasattr(signal, name))
 
     def __init__(self) -> None:
         self.requested = False
