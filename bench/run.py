@@ -165,13 +165,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
 
-    from bench.sampling import bench_sampling
+    from bench.sampling import bench_sampling, sliver_cylinder
     from core.fileutil import write_json
 
     results: dict = {"environment": environment(args.device)}
     print("## Environment\n" + table([results["environment"]]), flush=True)
     if "sampling" in plan.sections:
-        results["sampling"] = bench_sampling(plan.meshes)
+        results["sampling"] = bench_sampling([*plan.meshes, sliver_cylinder()])
         print("\n## Sampling (500k samples, exact distance + winding-number sign)\n"
               + table(results["sampling"]), flush=True)
     if "training" in plan.sections:

@@ -1,10 +1,11 @@
 """Sample generation speed and correctness against libigl, in the same process.
 
-Per mesh: the project's ``sample_sdf`` (DeepSDF's 500k samples, exact distance and
-winding-number sign) against libigl's ``point_mesh_squared_distance`` + ``fast_winding_number``
-on the same points; signs checked against libigl's exact ``winding_number`` and distances
-against ``point_mesh_squared_distance`` on a subset. The first call in a process loads the numba
-cache; ``cold_compile_seconds`` measures the compile a fresh install pays once.
+Per mesh (and a cylinder of slivers, as CAD tools export one): the project's ``sample_sdf``
+(DeepSDF's 500k samples, exact distance and winding-number sign) against libigl's
+``point_mesh_squared_distance`` + ``fast_winding_number`` on the same points; signs checked
+against libigl's exact ``winding_number`` and distances against ``point_mesh_squared_distance``
+on a subset. The first call in a process loads the numba cache; ``cold_compile_seconds``
+measures the compile a fresh install pays once.
 Run alone with ``python -m bench.sampling`` from the repository root.
 """
 
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import ROOT, child_env
-from core.mesh import Mesh, load_mesh
+from core.mesh import Mesh, check_mesh, load_mesh
 from core.samples import sample_sdf
 from core.schedule import SamplingSettings
 
@@ -82,6 +83,16 @@ def cold_compile_seconds(mesh_path: str) -> float:
     return float(out.strip().splitlines()[-1])
 
 
+def sliver_cylinder() -> tuple[str, Mesh]:
+    """A cylinder as CAD tools export one: 5000 sides as long as it is tall and caps fanned from
+    their centres (20k faces), slivers that leave no node of a winding-number tree far from a
+    query unless they are cut."""
+    import trimesh.creation as tc
+
+    shape = tc.cylinder(radius=0.5, height=1.5, sections=5000)
+    return "cylinder of 5000 slivers", check_mesh(shape.vertices, shape.faces, "cylinder")
+
+
 def default_meshes() -> list[str]:
     """The two scanned meshes beside the repository, where they are."""
     names = ("stanford-bunny.obj", "spot.obj")
@@ -93,7 +104,7 @@ if __name__ == "__main__":
     if not paths:
         sys.exit(f"no meshes in {MESHES}")
     meshes = [(Path(p).name, load_mesh(p)) for p in paths]
-    rows = bench_sampling(meshes)
+    rows = bench_sampling([*meshes, sliver_cylinder()])
     columns = list(rows[0])
     print(" | ".join(f"{c:>18}" for c in columns))
     for row in rows:

@@ -45,11 +45,11 @@ MARGIN = 0.3
 # triangle area) is cut into pieces for the winding number, which is the same for the pieces.
 # Many long triangles side by side (a cylinder's sides, a round cap cut as a fan) make every
 # node of the tree as large as they are long, so no node is far from a query and each one
-# sums every triangle: 500 000 samples of an 8k-face cylinder took 17.4 s, against 1.4 s for
-# the 69k-face bunny (4.9 s cut).
-LONG_TRIANGLE = 8.0
-# At most this many pieces per triangle of the mesh, over all (the rest stays long): cutting
-# costs memory and a bigger tree, and gains less the finer it goes.
+# sums every triangle. Slivers are cut in strips across their length (see _cut_plan): 200 000
+# samples of a 60k-face cylinder took 62.5 s with halving of the longest edges, 14.2 s so.
+LONG_TRIANGLE = 4.0
+# At most this many pieces per triangle of the mesh, over all (the pieces are made longer to
+# stay within it): cutting costs memory and a bigger tree, and gains less the finer it goes.
 MAX_PIECES = 32
 # A kernel holds the interpreter for as long as it runs, so that Ctrl+C and SIGTERM wait for
 # it (minutes, on a mesh of long triangles): queries go in chunks of about this many seconds.
@@ -161,20 +161,24 @@ class TriangleTree:
         return w
 
     def _cut_where_long(self) -> TriangleTree:
-        """This tree, or one over its triangles cut by halving their longest edges until no
-        edge is longer than LONG_TRIANGLE typical sizes."""
+        """This tree, or one over its triangles cut into pieces no longer than LONG_TRIANGLE
+        typical sizes (longer where that would make more than MAX_PIECES per triangle)."""
         a = self._tri[:, :3]
-        b, c = a + self._tri[:, 3:6], a + self._tri[:, 6:9]
-        typical = math.sqrt(float(np.linalg.norm(np.cross(b - a, c - a), axis=1).mean()) / 2)
+        corners = np.stack([a, a + self._tri[:, 3:6], a + self._tri[:, 6:9]], axis=1)
+        area = np.linalg.norm(np.cross(corners[:, 1] - a, corners[:, 2] - a), axis=1) / 2
+        typical = math.sqrt(float(area.mean()))
         limit = LONG_TRIANGLE * typical
-        longest = np.sqrt(np.maximum.reduce([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1),
-                                             ((a - c) ** 2).sum(1)]))
-        if not typical or not (longest > limit).any():
+        if not typical or _piece_counts(corners, limit).sum() == self.faces:
             return self
-        vertices = np.stack([a, b, c], axis=1).reshape(-1, 3)
-        faces = np.arange(len(vertices), dtype=np.int64).reshape(-1, 3)
-        pieces = _cut_long_edges(vertices, faces, limit, MAX_PIECES * self.faces)
-        return TriangleTree(*pieces, cut_long=False)
+        most = MAX_PIECES * self.faces
+        if _piece_counts(corners, limit).sum() > most:
+            limit = _limit_within(corners, limit, most)
+        counts = _piece_counts(corners, limit).astype(np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        pieces = _cut_into_pieces(corners, limit, starts)
+        return TriangleTree(pieces.reshape(-1, 3),
+                            np.arange(3 * len(pieces), dtype=np.int64).reshape(-1, 3),
+                            cut_long=False)
 
     def _winding(self, p: np.ndarray, beta: float) -> np.ndarray:
         def query(chunk: np.ndarray) -> tuple[np.ndarray]:
@@ -205,26 +209,18 @@ def _in_chunks(points: np.ndarray, query: Callable[[np.ndarray], tuple[np.ndarra
     return results
 
 
-def _cut_long_edges(vertices: np.ndarray, faces: np.ndarray, limit: float, most: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """``faces`` halved at the midpoint of their longest edge, and the halves again, until no
-    edge is longer than ``limit`` or another round would make more than ``most`` faces; the
-    midpoints are appended to ``vertices``."""
-    done = []
-    while len(faces) and sum(map(len, done)) + 2 * len(faces) <= most:
-        corner = vertices[faces]  # (F, 3 corners, 3)
-        opposite = np.stack([((corner[:, (k + 1) % 3] - corner[:, (k + 2) % 3]) ** 2).sum(1)
-                             for k in range(3)], axis=1)
-        long = opposite.max(1) > limit * limit
-        done.append(faces[~long])
-        faces, apex = faces[long], opposite[long].argmax(1)
-        # Turned so that corner 0 faces the longest edge, which keeps the winding.
-        faces = np.take_along_axis(faces, (apex[:, None] + np.arange(3)) % 3, axis=1)
-        middle = np.arange(len(vertices), len(vertices) + len(faces))
-        vertices = np.concatenate([vertices, 0.5 * (vertices[faces[:, 1]] + vertices[faces[:, 2]])])
-        faces = np.concatenate([np.stack([faces[:, 0], faces[:, 1], middle], 1),
-                                np.stack([faces[:, 0], middle, faces[:, 2]], 1)])
-    return vertices, np.concatenate([*done, faces])
+def _limit_within(corners: np.ndarray, limit: float, most: int) -> float:
+    """The least piece length from ``limit`` up (to 1%) that cuts ``corners`` into no more
+    than ``most`` pieces; at the longest edge nothing is cut."""
+    low = limit
+    high = float(np.sqrt(((corners - np.roll(corners, 1, axis=1)) ** 2).sum(2)).max())
+    while high > 1.01 * low:
+        middle = math.sqrt(low * high)
+        if _piece_counts(corners, middle).sum() > most:
+            low = middle
+        else:
+            high = middle
+    return high
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
@@ -537,24 +533,32 @@ _A, _AB, _AC, _N, _IAB, _IAC, _IBC, _IGRAM, _TRI_WIDTH = 0, 3, 6, 9, 12, 13, 14,
 @numba.njit(cache=True)
 def _triangle_table(vertices, faces, order):
     tri = np.empty((order.shape[0], _TRI_WIDTH))
+    # Scalars throughout: small numpy temporaries per row cost more than the arithmetic.
     for row in range(order.shape[0]):
         f = order[row]
-        a, b, c = vertices[faces[f, 0]], vertices[faces[f, 1]], vertices[faces[f, 2]]
-        ab, ac, bc = b - a, c - a, c - b
-        nrm = np.cross(ab, ac)
-        nn = np.dot(nrm, nrm)
-        aa, cc, bb = np.dot(ab, ab), np.dot(ac, ac), np.dot(bc, bc)
+        ia, ib, ic = faces[f, 0], faces[f, 1], faces[f, 2]
+        aa = cc = bb = 0.0
+        for ax in range(3):
+            a = vertices[ia, ax]
+            ab, ac = vertices[ib, ax] - a, vertices[ic, ax] - a
+            tri[row, _A + ax], tri[row, _AB + ax], tri[row, _AC + ax] = a, ab, ac
+            aa += ab * ab
+            cc += ac * ac
+            bb += (vertices[ic, ax] - vertices[ib, ax]) ** 2
+        ab, ac = tri[row, _AB:_AB + 3], tri[row, _AC:_AC + 3]
+        nx = ab[1] * ac[2] - ab[2] * ac[1]
+        ny = ab[2] * ac[0] - ab[0] * ac[2]
+        nz = ab[0] * ac[1] - ab[1] * ac[0]
+        nn = nx * nx + ny * ny + nz * nz
         # The Gram determinant aa * cc - (ab . ac)^2 is |ab x ac|^2: taken from the cross
         # product, since the difference cancels to 0 or below on slivers (a many-cornered
         # cap's rim, nearly straight), which divided by zero.
         gram = nn
-        tri[row, _A:_A + 3] = a
-        tri[row, _AB:_AB + 3] = ab
-        tri[row, _AC:_AC + 3] = ac
         # A (nearly) zero-area triangle has no face region: its normal is zero and NaN in the
         # Gram reciprocal makes the inside test false, so it is measured by its edges alone.
         flat = not nn > 1e-24 * aa * cc
-        tri[row, _N:_N + 3] = nrm * (0.0 if flat else 1.0 / math.sqrt(nn))
+        unit = 0.0 if flat else 1.0 / math.sqrt(nn)
+        tri[row, _N], tri[row, _N + 1], tri[row, _N + 2] = nx * unit, ny * unit, nz * unit
         tri[row, _IGRAM] = np.nan if flat else 1.0 / gram
         tri[row, _IAB] = 1.0 / aa if aa > 0.0 else 0.0
         tri[row, _IAC] = 1.0 / cc if cc > 0.0 else 0.0
@@ -829,6 +833,106 @@ def _winding(points, query_order, leaf_tri, first, count, table, beta, block, st
                     stack[top + 1] = first[node] + 1
                     top += 2
             out[i] = w / (4.0 * math.pi)
+    return out
+
+
+# Strips of this many limits along a right triangle no wider than half a limit are no longer
+# than a limit across.
+_STRIP = math.sqrt(3.0) / 2.0
+
+
+@numba.njit(cache=True)
+def _cut_plan(corners, t, limit):
+    # How triangle t is cut, the same when counting and when cutting: into j x j triangles
+    # similar to it (corner `apex` facing its longest edge), each kept whole (n1 == 0) or
+    # halved at the foot of the apex's altitude, B + s (C - B), into two right triangles cut
+    # in n1 and n2 strips across their long legs. Strips cut a sliver in pieces in proportion
+    # to its length; halving it again and again makes them in proportion to its length squared.
+    # Returns (apex, j, n1, n2, s, pieces); j = 0 for a long triangle of no area (no solid
+    # angle, so no pieces). Counts are floats: a huge triangle against a small limit would
+    # overflow integers.
+    longest, apex = -1.0, 0
+    for k in range(3):
+        e = 0.0
+        for ax in range(3):
+            e += (corners[t, (k + 2) % 3, ax] - corners[t, (k + 1) % 3, ax]) ** 2
+        if e > longest:
+            longest, apex = e, k
+    length = math.sqrt(longest)
+    if length <= limit:
+        return apex, 1.0, 0.0, 0.0, 0.0, 1.0
+    a, b, c = corners[t, apex], corners[t, (apex + 1) % 3], corners[t, (apex + 2) % 3]
+    ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    vx, vy, vz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    area2 = math.sqrt((uy * vz - uz * vy) ** 2 + (uz * vx - ux * vz) ** 2
+                      + (ux * vy - uy * vx) ** 2)
+    if area2 == 0.0:
+        return apex, 0.0, 0.0, 0.0, 0.0, 0.0
+    s = min(1.0, max(0.0, ((a[0] - b[0]) * (c[0] - b[0]) + (a[1] - b[1]) * (c[1] - b[1])
+                           + (a[2] - b[2]) * (c[2] - b[2])) / longest))
+    whole = math.ceil(length / limit)
+    thin = math.ceil(area2 / length / (0.5 * limit))
+    n1 = max(1.0, math.ceil(s * length / thin / (_STRIP * limit)))
+    n2 = max(1.0, math.ceil((1.0 - s) * length / thin / (_STRIP * limit)))
+    if whole * whole <= thin * thin * (2.0 * n1 + 2.0 * n2 - 2.0):
+        return apex, whole, 0.0, 0.0, s, whole * whole
+    return apex, thin, n1, n2, s, thin * thin * (2.0 * n1 + 2.0 * n2 - 2.0)
+
+
+@numba.njit(cache=True, parallel=True)
+def _piece_counts(corners, limit):
+    counts = np.empty(corners.shape[0])
+    for t in numba.prange(corners.shape[0]):
+        counts[t] = _cut_plan(corners, t, limit)[5]
+    return counts
+
+
+@numba.njit(cache=True, inline="always")
+def _strips(out, o, tip, q, r, n):
+    # Right triangle (tip, q, r), its short leg q-r, in n strips parallel to that leg; each
+    # piece winds as the triangle does.
+    for i in range(n):
+        f0, f1 = i / n, (i + 1) / n
+        k = o + max(0, 2 * i - 1)
+        for ax in range(3):
+            dq, dr = q[ax] - tip[ax], r[ax] - tip[ax]
+            x0, x1 = tip[ax] + f0 * dq, tip[ax] + f1 * dq
+            y0, y1 = tip[ax] + f0 * dr, tip[ax] + f1 * dr
+            out[k, 0, ax], out[k, 1, ax], out[k, 2, ax] = x0, x1, y1
+            if i > 0:
+                out[k + 1, 0, ax], out[k + 1, 1, ax], out[k + 1, 2, ax] = x0, y1, y0
+    return o + 2 * n - 1
+
+
+@numba.njit(cache=True, parallel=True)
+def _cut_into_pieces(corners, limit, starts):
+    out = np.empty((starts[-1], 3, 3))
+    for t in numba.prange(corners.shape[0]):
+        apex, jf, n1f, n2f, s, _ = _cut_plan(corners, t, limit)
+        j, n1, n2 = int(jf), int(n1f), int(n2f)
+        a, b, c = corners[t, apex], corners[t, (apex + 1) % 3], corners[t, (apex + 2) % 3]
+        # Rows: one small triangle's apex and the two ends of its long edge, then the foot.
+        small = np.empty((4, 3))
+        o = starts[t]
+        for u in range(j):
+            for v in range(j - u):
+                for flip in range(2 if u + v <= j - 2 else 1):
+                    # Upright (u, v), (u+1, v), (u, v+1); turned: (u+1, v+1), (u, v+1),
+                    # (u+1, v), the upright one turned half round, so its apex is first too.
+                    sign = -1.0 if flip else 1.0
+                    for ax in range(3):
+                        step_b, step_c = (b[ax] - a[ax]) / j, (c[ax] - a[ax]) / j
+                        small[0, ax] = a[ax] + (u + flip) * step_b + (v + flip) * step_c
+                        small[1, ax] = small[0, ax] + sign * step_b
+                        small[2, ax] = small[0, ax] + sign * step_c
+                    if n1 == 0:
+                        out[o] = small[:3]
+                        o += 1
+                        continue
+                    for ax in range(3):
+                        small[3, ax] = small[1, ax] + s * (small[2, ax] - small[1, ax])
+                    o = _strips(out, o, small[1], small[3], small[0], n1)
+                    o = _strips(out, o, small[2], small[0], small[3], n2)
     return out
 
 

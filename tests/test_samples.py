@@ -166,6 +166,80 @@ def test_long_triangles_are_cut_for_the_winding_number_with_the_same_signs():
     assert round_tree._winder is round_tree
 
 
+def _solid_angles(corners: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Van Oosterom and Strackee's solid angle of each triangle seen from each point, (P, T)."""
+    a, b, c = (corners[None, :, k] - p[:, None] for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+    det = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
+    dot = lambda x, y: np.einsum("ptk,ptk->pt", x, y)  # noqa: E731
+    return 2 * np.arctan2(det, la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la)
+
+
+def test_long_triangles_are_cut_into_pieces_that_tile_them():
+    # Needles, flat triangles with the apex near the middle of the long edge, fat ones and
+    # ones of no area: each triangle's pieces wind as it does, add up to its area, lie in it,
+    # are no longer than the limit, and subtend its solid angle from anywhere.
+    from core.geometry import _cut_into_pieces, _piece_counts
+
+    rng = np.random.default_rng(11)
+    corners = rng.normal(size=(400, 3, 3)) * rng.uniform(0.05, 3.0, (400, 1, 1))
+    corners[:150, 2] = corners[:150, 1] + rng.normal(size=(150, 3)) * 1e-4
+    corners[150:250, 2] = (0.5 * (corners[150:250, 0] + corners[150:250, 1])
+                           + rng.normal(size=(100, 3)) * 1e-4)
+    corners[250:255, 2] = corners[250:255, 1]
+    limit = 0.25
+    counts = _piece_counts(corners, limit).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    pieces = _cut_into_pieces(corners, limit, starts)
+    assert len(pieces) > 10 * len(corners)
+    probes = rng.uniform(-3, 3, (40, 3))
+    for t, (a, b, c) in enumerate(corners):
+        own = pieces[starts[t]:starts[t + 1]]
+        normal = np.cross(b - a, c - a)
+        if not np.linalg.norm(normal):
+            assert len(own) == 0
+            continue
+        edges = np.linalg.norm(own - np.roll(own, 1, axis=1), axis=2)
+        assert edges.max() <= limit * (1 + 1e-9)
+        crosses = np.cross(own[:, 1] - own[:, 0], own[:, 2] - own[:, 0])
+        assert (crosses @ normal > 0).all()
+        np.testing.assert_allclose(np.linalg.norm(crosses, axis=1).sum(),
+                                   np.linalg.norm(normal), rtol=1e-9)
+        weights = np.linalg.lstsq(np.c_[b - a, c - a], (own - a).reshape(-1, 3).T,
+                                  rcond=None)[0]
+        assert (weights >= -1e-6).all() and (weights.sum(0) <= 1 + 1e-6).all()
+        np.testing.assert_allclose(_solid_angles(own, probes).sum(1),
+                                   _solid_angles(corners[t:t + 1], probes)[:, 0], atol=1e-9)
+
+
+def test_a_cylinder_of_slivers_with_fanned_caps_has_the_right_sign_everywhere():
+    # 3000 sides as long as the cylinder and caps fanned from their centres, where the tips of
+    # all the fan's pieces meet: a cylinder as CAD tools export it.
+    from core.geometry import TriangleTree
+
+    segments = 3000
+    angle = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.c_[np.cos(angle), np.sin(angle)]
+    vertices = np.r_[np.c_[ring, -np.ones(segments)], np.c_[ring, np.ones(segments)],
+                     [[0, 0, -1], [0, 0, 1]]]
+    k, nxt = np.arange(segments), (np.arange(segments) + 1) % segments
+    faces = np.r_[np.c_[k, nxt, nxt + segments], np.c_[k, nxt + segments, k + segments],
+                  np.c_[np.full(segments, 2 * segments), nxt, k],
+                  np.c_[np.full(segments, 2 * segments + 1), k + segments, nxt + segments]]
+    rng = np.random.default_rng(2)
+    near_centres = np.c_[rng.normal(0, 0.01, (2000, 2)), rng.choice([-1, 1], 2000)
+                         + rng.normal(0, 0.01, 2000)]
+    p = np.r_[_points(6000, -1.3, 1.3, seed=4), near_centres]
+    tree = TriangleTree(vertices, faces)
+    w = tree.winding_number(p)
+    assert tree._winder.faces > 4 * len(faces)
+    radius, height = np.hypot(p[:, 0], p[:, 1]), np.abs(p[:, 2])
+    inside = (radius < 0.999) & (height < 0.999)
+    outside = (radius > 1.001) | (height > 1.001)
+    assert inside.sum() > 1500 and outside.sum() > 3000
+    assert (w[inside] > 0.5).all() and (w[outside] < 0.5).all()
+
+
 def test_a_many_cornered_caps_nearly_straight_rim_is_measured():
     # The rim triangles of a 50 000-gon, its corners rounded to 6 decimals: nearly straight,
     # their Gram determinant cancelled to zero and the tree's build divided by it.
