@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
+import numpy as np
 from mathutils import Euler, Matrix, Vector
 
 from ..core.errors import UserError
@@ -117,14 +118,23 @@ def panels_of(source: bpy.types.Object | str) -> list[Panel]:
     return panels
 
 
-def _extent(obj: bpy.types.Object, right: Vector, up: Vector) -> tuple[Vector, float, float]:
-    """Bounding-box centre (object space) and its width and height as the camera sees them."""
-    basis = obj.matrix_world.to_3x3()
-    corners = [basis @ Vector(c) for c in obj.bound_box]
+def _extent(mesh: bpy.types.Mesh, basis: Matrix, right: Vector, up: Vector
+            ) -> tuple[Vector, float, float]:
+    """Centre (object space) of the box around the vertices faces use, and its width and
+    height as the camera sees them. A loose vertex is no part of what was fitted (Blender's
+    STL import leaves one for each zero-area triangle it drops), and one far off made every
+    panel a dot."""
+    index = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", index)
+    positions = np.empty(3 * len(mesh.vertices))
+    mesh.vertices.foreach_get("co", positions)
+    used = positions.reshape(-1, 3)[np.unique(index)]
+    lo, hi = used.min(axis=0), used.max(axis=0)
+    corners = [basis @ Vector((x, y, z)) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+               for z in (lo[2], hi[2])]
     xs = [c.dot(right) for c in corners]
     ys = [c.dot(up) for c in corners]
-    centre = sum((Vector(c) for c in obj.bound_box), Vector()) / 8.0
-    return centre, max(xs) - min(xs), max(ys) - min(ys)
+    return Vector((lo + hi) / 2.0), max(xs) - min(xs), max(ys) - min(ys)
 
 
 def render(sources: Sequence[bpy.types.Object | str], path: str | Path,
@@ -173,21 +183,25 @@ def _build(scene: bpy.types.Scene, rows: list[list[Panel]], columns: int, aspect
     """Copies laid out on a grid in the camera's image plane, labels below, the camera."""
     view = VIEW.to_matrix()
     right, up, back = view.col[0], view.col[1], view.col[2]
+    copies = [[_copy(p) if p.obj else None for p in row] for row in rows]
+    made += [id_ for row in copies for copy in row if copy for id_ in (copy, copy.data)]
     # Every copy keeps its object's rotation, scale and shear, so it looks as in the scene.
-    extents = [[_extent(p.obj, right, up) if p.obj else None for p in row] for row in rows]
+    extents = [[_extent(copy.data, p.obj.matrix_world.to_3x3(), right, up) if copy else None
+                for p, copy in zip(row, row_copies, strict=True)]
+               for row, row_copies in zip(rows, copies, strict=True)]
     sizes = [e for row in extents for e in row if e]
     panel_w = MARGIN * max(max(w, h / PANEL_ASPECT) for _, w, h in sizes)
     mesh_h = max(h for _, _, h in sizes)
     text_size = LABEL_SIZE * panel_w
     gap = 0.15 * text_size * LABEL_LINES
     row_h = mesh_h + gap + 1.25 * text_size * LABEL_LINES + gap
-    for r, (row, row_extents) in enumerate(zip(rows, extents, strict=True)):
-        for c, (panel, extent) in enumerate(zip(row, row_extents, strict=True)):
+    for r, (row, row_copies, row_extents) in enumerate(zip(rows, copies, extents,
+                                                           strict=True)):
+        for c, (panel, copy, extent) in enumerate(zip(row, row_copies, row_extents,
+                                                      strict=True)):
             # Mesh centres on a line per row; labels hang below the tallest mesh's bottom.
             centre = right * (c * panel_w) - up * (r * row_h)
-            if panel.obj is not None:
-                copy = _copy(panel)
-                made += [copy, copy.data]
+            if copy is not None:
                 copy.color = panel.color
                 basis = panel.obj.matrix_world.to_3x3()
                 # A mesh of its own: a sheared source's shear, which an unparented object

@@ -42,15 +42,17 @@ lambda = 0.5
 """
 STAGES = 3
 
-# A saved scene: a moved, scaled, render-hidden mesh "Blob", a camera, an empty, a mesh of
-# three points "Points", a mesh "InExcluded" in an excluded collection, and the selected
-# final object "Gone · final" of an earlier fit (a result, so no source by default).
+# A saved scene: a moved, scaled, render-hidden mesh "Blob" (and a loose vertex far off), a
+# camera, an empty, a mesh of three points "Points", a mesh "InExcluded" in an excluded
+# collection, and the selected final object "Gone · final" of an earlier fit (a result, so
+# no source by default).
 MAKE_SCENE = """\
 import sys, bpy, bmesh
 bpy.ops.wm.read_homefile(use_empty=True)
 mesh = bpy.data.meshes.new("Blob")
 bm = bmesh.new()
 bmesh.ops.create_icosphere(bm, subdivisions=2, radius=1.0)
+bm.verts.new((60.0, 0.0, 0.0))  # loose, as Blender's STL import leaves zero-area triangles
 bm.to_mesh(mesh)
 blob = bpy.data.objects.new("Blob", mesh)
 bpy.context.scene.collection.objects.link(blob)
@@ -293,6 +295,11 @@ def test_blender_style_run(blender_run: tuple, workdir: Path) -> None:
     pixels = sheet_pixels(out / "sheet.png")
     assert pixels.shape == (1040, 1600, 3)  # two rows (two sources) of four panels
     assert_not_blank(pixels)
+    # Framed on what was fitted: the loose vertex far off made every panel a dot.
+    for row in np.split(pixels, 2, axis=0):
+        for panel in np.split(row, 4, axis=1):
+            drawn = np.abs(panel.astype(int) - panel[0, 0]).sum(axis=2) > 30
+            assert drawn.mean() > 0.06  # labels and a dot: 1.5-3.4%; the meshes: 11-19%
     # The last lines name each object's own folder, where its report.json is.
     assert result.stdout.splitlines()[-2:] == [
         f"meshes and report.json of {source}: {out / 'meshes' / source}"
