@@ -11,7 +11,7 @@ import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, BinaryIO
+from typing import TYPE_CHECKING, BinaryIO, NamedTuple
 
 import numpy as np
 
@@ -1457,10 +1457,20 @@ def is_flat(points: np.ndarray) -> bool:
     return _thinnest_extent(points) <= FLAT_RATIO * size
 
 
-def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> tuple[list[float], int]:
+class ThinParts(NamedTuple):
+    """What :func:`thin_parts` finds: the thinnest extents of the parts narrower than asked,
+    thinnest first; how many parts count (hold at least their share of the area); and the
+    box around those parts."""
+
+    thin: list[float]
+    parts: int
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> ThinParts:
     """How thin, at their thinnest, the separate parts of ``mesh`` narrower than ``width``
-    are, thinnest first, and how many parts there are; only parts holding at least
-    ``share`` of its area count.
+    are; only parts holding at least ``share`` of its area count.
 
     A fit cannot show a part thinner than a grid cell (it comes out holed, or not at all),
     and learning that after the training is an hour too late. Specks, the loose fragments
@@ -1477,9 +1487,14 @@ def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> tuple[list[floa
                             minlength=count)
     parts, _, shell, _ = _separated(mesh, merged, face_shell, count)
     order, starts = _grouped(shell, count)
-    extents = [_thinnest_extent(parts.vertices[order[starts[k]:starts[k + 1]]])
-               for k in np.flatnonzero(area >= share * area.sum())]
-    return sorted(e for e in extents if e < width), len(extents)
+    counted = np.flatnonzero(area >= share * area.sum())
+    # Many parts of one size each under the share (a scan's fragments): all of them count.
+    points = [parts.vertices[order[starts[k]:starts[k + 1]]] for k in counted] or [
+        parts.vertices]
+    extents = [_thinnest_extent(p) for p in points[:len(counted)]]
+    return ThinParts(sorted(e for e in extents if e < width), len(extents),
+                     np.min([p.min(axis=0) for p in points], axis=0),
+                     np.max([p.max(axis=0) for p in points], axis=0))
 
 
 def _thinnest_extent(points: np.ndarray) -> float:

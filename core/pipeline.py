@@ -49,6 +49,8 @@ LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small fo
 # Parts thinner than this many cells of the final grid are warned about before training:
 # between one and two cells marching cubes still closes a surface, below it often cannot.
 THIN_CELLS = 1.0
+# A mesh this many times as wide as the parts that hold its area is spread by stray parts.
+STRAY_SPAN = 4.0
 
 
 def open_at_bounds_warning(scale_option: str) -> str:
@@ -282,16 +284,26 @@ def _abs(out_dir: Path, name: str | None) -> str | None:
 def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
     """A warning when separate parts of ``mesh`` are thinner than a cell of the final grid."""
     cell = 2.0 / (resolution - 1) / normalization_for(mesh.vertices).scale  # in mesh units
-    thin, parts = thin_parts(mesh, THIN_CELLS * cell)
-    if not thin:
+    found = thin_parts(mesh, THIN_CELLS * cell)
+    if not found.thin:
         return None
+    thin = found.thin
     what = "a part of the mesh is" if len(thin) == 1 else f"{len(thin)} parts of the mesh are"
     size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
-    if thin[0] <= FLAT_RATIO * size:  # as flat as check_mesh refuses a whole mesh for being
+    main = float(np.linalg.norm(found.hi - found.lo))
+    if size > STRAY_SPAN * main:
+        # The grid spans the whole mesh: a stray speck far off makes every cell as much larger,
+        # which no resolution a fit can afford makes up for.
+        centre = (found.lo + found.hi) / 2
+        far = mesh.vertices[np.argmax(np.linalg.norm(mesh.vertices - centre, axis=1))]
+        advice = (f"small parts far off (one near ({', '.join(f'{x:.4g}' for x in far)})) "
+                  f"make the mesh {size / main:.3g} times as wide as the rest, and every cell "
+                  "as much larger: delete them, or fit the rest alone")
+    elif thin[0] <= FLAT_RATIO * size:  # as flat as check_mesh refuses a whole mesh for being
         advice = "no resolution shows a part without thickness: give it some"
     else:
         advice = "a larger resolution helps"
-        if parts > 1:
+        if found.parts > 1:
             advice += ", and parts far apart fit better one by one"
     return (f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} of a cell "
             f"of the {resolution}³ grid ({cell:.3g}): it may come out holed, or not at all; "

@@ -436,10 +436,12 @@ def test_thin_parts_are_found_by_their_thinnest_extent_and_specks_are_not():
     cube = ((0, 0, 0), (1, 1, 1))
     plate = ((3, 0, 0), (4, 1, 0.01))  # 0.01 thick
     speck = ((9, 9, 9), (9.001, 9.001, 9.001))  # well under 1% of the area
-    assert thin_parts(parts(cube), 0.05) == ([], 1)
-    found, count = thin_parts(parts(cube, plate, speck), 0.05)
-    assert len(found) == 1 and found[0] == pytest.approx(0.01) and count == 2
-    assert thin_parts(parts(cube, plate), 0.005) == ([], 2)  # wider than the plate is thin
+    assert thin_parts(parts(cube), 0.05)[:2] == ([], 1)
+    found = thin_parts(parts(cube, plate, speck), 0.05)
+    assert len(found.thin) == 1 and found.thin[0] == pytest.approx(0.01) and found.parts == 2
+    # The box around the parts that count: the speck is not in it.
+    np.testing.assert_allclose([found.lo, found.hi], [(0, 0, 0), (4, 1, 1)])
+    assert thin_parts(parts(cube, plate), 0.005)[:2] == ([], 2)  # wider than the plate is thin
 
 
 def test_a_fit_warns_of_thin_parts_before_it_samples():
@@ -463,3 +465,11 @@ def test_a_fit_warns_of_thin_parts_before_it_samples():
                 np.concatenate([cube.faces, quad.faces + len(cube.vertices)]))
     assert _thin_part_warning(leaf, 256).endswith(
         "no resolution shows a part without thickness: give it some")
+    # A plate 0.02 thick, a speck 50 away (a CAD file's stray triangle): the speck spreads the
+    # grid over 50, and no resolution helps.
+    stray = parts(((0, 0, 0), (1, 1, 0.02)), ((50, 0, 0), (50.001, 0.001, 0.001)))
+    message = _thin_part_warning(stray, 256)
+    assert message.startswith("a part of the mesh is only 0.02 thick")
+    assert message.endswith("small parts far off (one near (50, 0, 0)) make the mesh 35.4 times as "
+                            "wide as the rest, and every cell as much larger: delete them, or fit "
+                            "the rest alone")
