@@ -49,6 +49,8 @@ from .schedule import (
 )
 
 if TYPE_CHECKING:
+    import torch
+
     from .mesh import Mesh
 
 DEFAULT_PRESETS = "paper,deepsdf,sur,sur_wo,sam"
@@ -249,11 +251,22 @@ def _mesh_digest(mesh: Mesh) -> str:
     return digest.hexdigest()
 
 
-def _fit_key(mesh_digest: str, schedule: Schedule, seed: int) -> dict:
-    """What a fit's result depends on: a finished fit is reused only when all of it matches."""
+def _fit_key(mesh_digest: str, schedule: Schedule, seed: int, device: torch.device) -> dict:
+    """What a fit's result depends on: a finished fit is reused only when all of it matches.
+
+    That is the machine's part too: the device, the precision ``auto`` becomes on it, and on a
+    CPU the number of threads, which splits torch's sums differently (the same seed on 1 and
+    2 threads gives another fit)."""
+    import torch
+
+    from .device import resolve_precision
+
+    runs_on = {"device": device.type,
+               "precision": resolve_precision(schedule.training.precision, device),
+               "threads": torch.get_num_threads() if device.type == "cpu" else None}
     # Through JSON, so that it compares equal to what was read back (tuples become lists).
     return json.loads(json.dumps({"mesh_sha256": mesh_digest, "seed": seed,
-                                  "schedule": schedule_to_dict(schedule)}))
+                                  "schedule": schedule_to_dict(schedule), "runs_on": runs_on}))
 
 
 def _reusable_report(folder: Path, key: dict) -> dict | None:
@@ -312,14 +325,14 @@ def run_evaluation(mesh_specs: list[str], variants: list[Variant], seeds: int, o
     # is held before its fits are read or anything is sampled, so that one is refused at
     # once; a new one once it is made.
     with hold_folder_when_made(out_dir) as make_and_hold:
-        resolve_device(device)
+        torch_device = resolve_device(device)
         plan = []  # (mesh label, seed, variant, folder, key, report of a reusable earlier fit)
         for label, mesh in meshes.items():
             digest = _mesh_digest(mesh)  # once per mesh: hashing a big one takes a while
             for seed in range(seeds):
                 for variant in variants:
                     folder = out_dir / "fits" / label / variant.label / f"seed-{seed}"
-                    key = _fit_key(digest, variant.schedule, seed)
+                    key = _fit_key(digest, variant.schedule, seed, torch_device)
                     plan.append((label, seed, variant, folder, key, _reusable_report(folder, key)))
         samples: dict = {}  # same mesh, seed and sampling settings → same samples
 

@@ -21,9 +21,10 @@ from .samples import SampleSet
 from .schedule import Schedule
 
 PROGRESS_INTERVAL_S = 0.2
-# A latent code (latent_size > 0) trains as the official code's specs train it: its own
-# learning rate (decayed as the network's), a penalty on its size that ramps in over the
-# first steps, and a projection back into the ball of radius CODE_BOUND after each step.
+# A latent code (latent_size > 0) trains as the paper's official code trains it (DeepSDF's own
+# differs): its own learning rate (decayed as the network's), a penalty on its size that
+# ramps in over the first steps, and a projection back into the ball of radius CODE_BOUND
+# after each step.
 LATENT_LR = 1e-3
 CODE_REG = 1e-4
 CODE_REG_RAMP_STEPS = 100

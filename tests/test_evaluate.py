@@ -6,7 +6,9 @@ import re
 import warnings
 
 import pytest
+import torch
 
+from core.device import resolve_precision
 from core.errors import UserError
 from core.evaluate import (
     _MARK,
@@ -66,6 +68,10 @@ def test_outputs(evaluation):
     assert (victim / "seed-0" / "thesis.txt").read_text() == "precious"
     assert sorted(p.name for p in victim.rglob("*")) == ["seed-0", "thesis.txt"]
     assert (out / "fits" / "sphere" / "tiny" / "seed-0" / "report.json").is_file()
+    # The same seed on another thread count or precision is another fit: not reused.
+    key = json.loads((out / "fits" / "sphere" / "tiny" / "seed-0" / FIT_KEY).read_text())
+    assert key["runs_on"] == {"device": "cpu", "threads": torch.get_num_threads(),
+                              "precision": resolve_precision("auto", torch.device("cpu"))}
     assert len(results["fits"]) == 2
     for fit in results["fits"]:
         assert fit["final"]["chamfer_x1e3"] is not None
