@@ -550,8 +550,9 @@ def _validate(s: Schedule, where: str) -> None:
     below = f" or 1..{net.depth - 1}, below depth {net.depth}" if net.depth > 1 else " at depth 1"
     _check(0 <= net.skip_layer < net.depth, f"{where}: [network] skip_layer",
            f"must be 0 (off){below} (got {net.skip_layer})")
-    _check(net.width > 3 + net.latent_size, f"{where}: [network] width",
-           "must be larger than 3 + latent_size (the skip layer concatenates the input)")
+    _check(not net.skip_layer or net.width > 3 + net.latent_size, f"{where}: [network] width",
+           f"must be larger than 3 + latent_size = {3 + net.latent_size} with a skip layer, "
+           f"which concatenates the input (got {net.width})")
     _check(0.0 <= net.dropout < 1.0, f"{where}: [network] dropout",
            f"must be in [0, 1) (got {net.dropout})")
     _check(0 <= net.latent_size <= 1024, f"{where}: [network] latent_size",
@@ -563,7 +564,10 @@ def _validate(s: Schedule, where: str) -> None:
            f"must be in (0, 1] (got {train.lr_decay})")
     _check(train.lr_decay_every >= 1, f"{where}: [training] lr_decay_every",
            f"must be >= 1 (got {train.lr_decay_every})")
-    _check(train.delta > 0, f"{where}: [training] delta", f"must be > 0 (got {train.delta})")
+    # The network's output is a tanh, within (-1, 1): beyond that no clamp means anything,
+    # and an epsilon below such a delta can exceed every error the network can make.
+    _check(0 < train.delta <= 1, f"{where}: [training] delta",
+           f"must be in (0, 1], the network's output being a tanh (got {train.delta:g})")
     for key in ("hard", "semi_hard", "easy"):
         value = getattr(train, key)
         _check(value in WEIGHT_DIRECTIONS, f"{where}: [training] {key}",

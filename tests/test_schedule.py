@@ -94,6 +94,12 @@ def test_resolved_dict_round_trip():
     ("[network]\nwidht = 3\n[[stages]]\nsteps = 1\nlayers = 8\n", "[network]: unknown key 'widht'"),
     ("[training]\nbatch = 0\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] batch: must be"),
     ("[training]\neasy = 'sideways'\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] easy"),
+    # The output is a tanh: under a delta of 5, an epsilon of 2 exceeds every error it makes.
+    ("[training]\ndelta = 5\n[[stages]]\nsteps = 1\nlayers = 8\nepsilon = 2\n",
+     "[training] delta: must be in (0, 1], the network's output being a tanh (got 5)"),
+    ("[network]\nwidth = 64\nlatent_size = 61\n[[stages]]\nsteps = 1\nlayers = 8\n",
+     "[network] width: must be larger than 3 + latent_size = 64 with a skip layer, which "
+     "concatenates the input (got 64)"),
     ("[sampling]\nnear_std = [0.1, -1]\n[[stages]]\nsteps = 1\nlayers = 8\n",
      "[sampling] near_std"),
     # Shown as the TOML list it was given, not a Python tuple.
@@ -110,6 +116,13 @@ def test_malformed_presets_name_file_stage_and_field(tmp_path, body, message):
         load_preset(path)
     assert str(path) in str(err.value)
     assert message in str(err.value)
+
+
+def test_without_a_skip_layer_the_latent_code_may_be_as_wide_as_the_network(tmp_path):
+    path = tmp_path / "wide_code.toml"
+    path.write_text("[network]\nwidth = 64\nlatent_size = 61\nskip_layer = 0\n"
+                    "[[stages]]\nsteps = 1\nlayers = 8\n")
+    assert load_preset(path).network.latent_size == 61
 
 
 def test_unknown_preset_name_lists_choices():
