@@ -995,8 +995,10 @@ def no_surface_message(name: str, finished: dict[str, Any], option: str = "Final
     """What a fit that completed without a final surface (event ``finished``) says.
     ``option`` is the setting to raise."""
     resolution = finished.get("final", {}).get("resolution", "?")
-    return (f"{name}: {no_surface(resolution)}, so there is no final object; fit again with "
-            f"a larger {option} (the model and report are in {finished.get('out_dir', '?')})")
+    remedy = finished.get("remedy")
+    return (f"{name}: {no_surface(resolution, bool(remedy))}, so there is no final object; fit "
+            f"again with {remedy or f'a larger {option}'} (the model and report are in "
+            f"{finished.get('out_dir', '?')})")
 
 
 # The runs whose worker is running, by job key: a result whose source was deleted still

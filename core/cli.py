@@ -240,11 +240,15 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         # must not take a folder without final.ply for a result.
         resolution = finished["final"]["resolution"]
         larger = min(2 * resolution, MAX_RESOLUTION)
-        advice = ("a finer grid is not possible" if larger == resolution else
-                  f"try a larger resolution: "
-                  f"`{_extract_command(Path(finished['model']), larger)}`")
-        print(f"error: {no_surface(resolution)}, so there is no final.ply; {advice}",
-              file=sys.stderr)
+        if finished["remedy"]:
+            advice = f"fit again with {finished['remedy']}"
+        elif larger == resolution:
+            advice = "a finer grid is not possible"
+        else:
+            advice = (f"try a larger resolution: "
+                      f"`{_extract_command(Path(finished['model']), larger)}`")
+        print(f"error: {no_surface(resolution, bool(finished['remedy']))}, so there is no "
+              f"final.ply; {advice}", file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
 

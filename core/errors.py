@@ -49,11 +49,14 @@ def one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def no_surface(resolution: int | str) -> str:
+def no_surface(resolution: int | str, loss_rose: bool = False) -> str:
     """How a fit whose final field has no zero level at ``resolution`` says so, with the
-    likely causes; each caller adds what its user can do about it."""
-    return (f"the fitted field has no surface at {resolution}³ (a part thinner than a grid "
-            "cell, or tiny beside the whole mesh, or a fit too short to form one?)")
+    likely causes (the one its warning gave, where its loss rose); each caller adds what its
+    user can do about it."""
+    why = ("its training loss rose, as the warning said" if loss_rose else
+           "a part thinner than a grid cell, or tiny beside the whole mesh, or a fit too short "
+           "to form one?")
+    return f"the fitted field has no surface at {resolution}³ ({why})"
 
 
 def learning_rate_note(lr: float) -> str:

@@ -49,6 +49,9 @@ LOSS_CURVE_POINTS = 100  # per stage in report.json: enough for a plot, small fo
 # Parts thinner than this many cells of the final grid are warned about before training:
 # between one and two cells marching cubes still closes a surface, below it often cannot.
 THIN_CELLS = 1.0
+# A learning rate this high is the likelier cause of a loss that rose, however short the fit:
+# ten times the presets' highest.
+FAR_LR = 1e-2
 # A mesh this many times as wide as the parts that hold its area is spread by stray parts.
 STRAY_SPAN = 4.0
 
@@ -105,7 +108,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     # it samples (its input was read already: a caller that writes it there, as the add-on
     # does, holds the folder for it and hands the lock over); a new one once it is made.
     with hold_folder_when_made(out_dir) as make_and_hold:
-        for warning in (*mesh.notes, _thin_part_warning(mesh, final_res)):
+        thin = _thin_part_warning(mesh, final_res)
+        for warning in (*mesh.notes, thin):
             if warning:
                 yield {"event": "warning", "message": warning}
         # A new folder is made only after sampling, so a mesh that turns out to enclose
@@ -170,11 +174,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        **row, "mesh": _abs(out_dir, row["mesh"])}
 
             final, surface = _extract(trainer, final_res, reference, FINAL_MESH)
+            # What to fit again with, where that is not a finer grid.
+            remedy = None
             if surface is None:  # told after the mesh: a short fit's loss can rise too
-                rose = _loss_rose_warning(first_loss, report["stages"][-1]["loss"],
-                                          schedule, scale_option)
+                rose = _loss_rose(first_loss, report["stages"][-1]["loss"], schedule,
+                                  scale_option, thin_part=thin is not None)
                 if rose:
-                    yield {"event": "warning", "message": rose}
+                    warning, remedy = rose
+                    yield {"event": "warning", "message": warning}
             if final["open_at_grid_bounds"]:
                 yield {"event": "warning", "message": open_at_bounds_warning(scale_option)}
             with _recorded() as written:
@@ -193,7 +200,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             yield {"event": "finished", "out_dir": str(out_dir),
                    "report": str(out_dir / "report.json"), "model": str(out_dir / "model.pt"),
                    "final_mesh": _abs(out_dir, final["mesh"]),
-                   "no_surface": final["mesh"] is None,
+                   "no_surface": final["mesh"] is None, "remedy": remedy,
                    "total_seconds": report["total_seconds"], "final": final}
         except BaseException as exc:
             # GeneratorExit: the caller stopped reading without saying why (a Ctrl+C that
@@ -251,22 +258,26 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
     return {name for name in names if isinstance(name, str) and is_fit_output(name, FIT_MESHES)}
 
 
-def _loss_rose_warning(first: float, last: float, schedule: Schedule, scale_option: str
-                       ) -> str | None:
-    """What a fit of ``schedule`` whose final field has no surface says when its loss ended
-    no lower than its first step's: the likelier cause then is a learning rate that pushed
-    the field off the shape, not a part thinner than a cell; or, where the whole schedule is
-    too short to train (fewer than FEW_STEPS steps a stage), that. (Alone, a rise says
-    little: a fit of a few dozen steps can end above its first loss and still find the
-    surface.)"""
-    if last < first:
+def _loss_rose(first: float, last: float, schedule: Schedule, scale_option: str, *,
+               thin_part: bool = False) -> tuple[str, str] | None:
+    """The warning, and what to fit again with, of a fit of ``schedule`` whose final field
+    has no surface and whose loss ended no lower than its first step's: the likelier cause
+    then is a learning rate that pushed the field off the shape; or, where the whole
+    schedule is too short to train (fewer than FEW_STEPS steps a stage), that. A learning
+    rate far above the presets' (over FAR_LR) is blamed in any case; short of that, a part
+    thinner than a cell that the fit warned of (``thin_part``) is the likelier cause, as
+    its warning says, and nothing is added. (Alone, a rise says little: a fit of a few
+    dozen steps can end above its first loss and still find the surface.)"""
+    lr = schedule.training.lr
+    if last < first or (thin_part and lr <= FAR_LR):
         return None
     rose = f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the end)"
-    if schedule.total_steps < FEW_STEPS * len(schedule.stages):
+    if schedule.total_steps < FEW_STEPS * len(schedule.stages) and lr <= FAR_LR:
         return (f"{rose} in {schedule.total_steps} steps, too few to train; train longer (a "
-                f"larger {scale_option})")
+                f"larger {scale_option})", f"more steps (a larger {scale_option})")
+    note = learning_rate_note(lr)
     return (f"{rose}: a learning rate too high does this, and leaves no surface at any "
-            f"resolution {learning_rate_note(schedule.training.lr)}")
+            f"resolution {note}", f"a lower learning rate {note}")
 
 
 def _downsample(values: list[float], n: int) -> list[float]:

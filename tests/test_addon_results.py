@@ -241,6 +241,12 @@ def test_a_fit_without_a_final_surface_is_a_warning_that_says_what_to_do(
     shown = draw_panel(addon)
     assert "Finished without a final surface" in shown
     assert "no surface at 8³" in " ".join(shown)
+    # Where the worker knows a likelier cause (its loss rose), that is what to change.
+    rose = results.no_surface_message("Thin", {"final": {"resolution": 8}, "out_dir": "/job",
+                                               "remedy": "a lower learning rate (lr 1)"})
+    assert rose == ("Thin: the fitted field has no surface at 8³ (its training loss rose, as the "
+                    "warning said), so there is no final object; fit again with a lower learning "
+                    "rate (lr 1) (the model and report are in /job)")
 
 
 def test_a_part_doubled_back_to_back_is_a_warning_of_the_fit(addon, blank_scene, tiny_preset,

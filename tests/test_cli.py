@@ -240,9 +240,12 @@ def test_a_fit_without_a_surface_whose_loss_rose_says_so_and_one_that_learned_do
     warnings = [line for line in result.stderr.splitlines() if line.startswith("warning: ")]
     assert len(warnings) == 1, result.stderr
     assert warnings[0].startswith("warning: the training loss rose (from ")
-    assert result.stderr.strip().splitlines()[-1].startswith("error: the fitted field has no "
-                                                             "surface")
-    assert "(training.lr is 0.1; the presets use 5e-4 to 1e-3)" in warnings[0]
+    note = "(training.lr is 0.1; the presets use 5e-4 to 1e-3)"
+    assert note in warnings[0]
+    # The error names the same cause, not a finer grid that cannot help.
+    assert result.stderr.strip().splitlines()[-1] == (
+        "error: the fitted field has no surface at 40³ (its training loss rose, as the warning "
+        f"said), so there is no final.ply; fit again with a lower learning rate {note}")
     report = json.loads((tmp_path / "fit" / "report.json").read_text())
     assert report["stages"][-1]["loss"] >= report["stages"][0]["loss_curve"][0]
     events = [json.loads(line) for line in fitted[1].stdout.splitlines()]  # the default lr
