@@ -71,6 +71,9 @@ _SAME_PLACE = 1e-9
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
 _OBJ_REFERENCES = (b"f", b"l", b"p")
+# What an OBJ file's first statement can be, which tells OBJ text in a file named otherwise.
+_OBJ_STATEMENTS = {b"v", b"vt", b"vn", b"vp", b"f", b"l", b"p", b"o", b"g", b"s", b"mtllib",
+                   b"usemtl"}
 # What those references count, in the order of the parts of a "v/vt/vn" reference.
 _OBJ_COUNTED = {b"v": "vertex", b"vt": "texture coordinate", b"vn": "normal"}
 # The fewest values of each OBJ statement a mesh is read from.
@@ -81,6 +84,9 @@ _NEWLINE = ord("\n")
 # The OFF headers whose vertices begin with x, y and z (colours, normals and texture
 # coordinates follow them); 4OFF and nOFF are other dimensions.
 _OFF_HEADER = re.compile(rb"(ST)?C?N?OFF")
+# A number as an STL writes one (C's %f and %e, nan and inf), not Python's: no '1_0'.
+_STL_NUMBER = re.compile(rb"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf(inity)?)",
+                         re.IGNORECASE)
 # A backslash that continues an OBJ statement on the next line (tabs made spaces).
 _OBJ_CONTINUED = re.compile(rb"\\ *\r?\n")
 # A vertex statement of no values after a line of OBJ text (tabs made spaces).
@@ -354,7 +360,21 @@ def _format_of(head: bytes, size: int) -> str | None:
         return ".stl"
     if re.match(rb'\{\s*["}]', text):  # a JSON object: its first key, or nothing
         return ".gltf"
+    if _looks_like_obj(head):
+        return ".obj"
     return None
+
+
+def _looks_like_obj(head: bytes) -> bool:
+    """Whether a file's first bytes are OBJ text: its first statement (past blank lines and
+    comments) is an OBJ one, and nothing in them is binary."""
+    if re.search(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]", head):
+        return False
+    for line in head.removeprefix(codecs.BOM_UTF8).splitlines():
+        words = line.split(None, 1)
+        if words and not words[0].startswith(b"#"):
+            return len(words) == 2 and words[0] in _OBJ_STATEMENTS
+    return False
 
 
 def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
@@ -367,6 +387,8 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
         file.seek(max(0, size - 1024))
         if b"endsolid" not in file.read():
             return "the file seems cut short (an ASCII STL that does not end in 'endsolid')"
+        file.seek(0)
+        return _ascii_stl_damage(file.read())
     elif suffix == ".stl":
         if size < 84:
             return f"the file seems cut short ({size} bytes, less than an STL header's 84)"
@@ -396,6 +418,27 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
     elif suffix == ".off":
         file.seek(0)
         return _off_damage(file.read())
+    return None
+
+
+def _ascii_stl_damage(data: bytes) -> str | None:
+    """Where an ASCII STL that its readers fail on is damaged: a vertex that is not three
+    numbers (a decimal comma, a word), a facet of other than three vertices; None where it
+    is neither."""
+    facet = corners = start = 0
+    for number, line in enumerate(data.splitlines(), 1):
+        words = line.split()
+        key = words[0].lower() if words else b""
+        if key == b"facet":
+            facet, corners, start = facet + 1, 0, number
+        elif key == b"vertex":
+            corners += 1
+            if len(words) != 4 or not all(_STL_NUMBER.fullmatch(w) for w in words[1:]):
+                shown = line.decode("utf-8", "replace").strip()[:60]
+                return f"the file seems damaged (line {number:,}: {shown!r} is not 3 numbers)"
+        elif key == b"endloop" and corners != 3:
+            return (f"the file seems damaged (facet {facet:,}, from line {start:,}, has "
+                    f"{corners} vertices, not 3)")
     return None
 
 

@@ -48,7 +48,10 @@ def same_ball(path: Path) -> bool:
     ("ball.obj", "glb", "a GLB (binary glTF) file, not an OBJ one; rename it to .glb"),
     ("ball.stl", "off", "an OFF file, not an STL one; rename it to .off"),
     ("ball.ply", "stl_ascii", "an STL file, not a PLY one; rename it to .stl"),
-], ids=["binary stl as obj", "ply as stl", "glb as obj", "off as stl", "ascii stl as ply"])
+    # OBJ has no signature, but its first statement shows it: before, a binary STL cut short.
+    ("ball.stl", "obj", "an OBJ file, not an STL one; rename it to .obj"),
+], ids=["binary stl as obj", "ply as stl", "glb as obj", "off as stl", "ascii stl as ply",
+        "obj as stl"])
 def test_a_file_of_another_format_is_named_for_what_it_is(tmp_path, name, kind, looks):
     path = tmp_path / name
     path.write_bytes(exported(kind))
@@ -73,6 +76,33 @@ def test_an_obj_whose_first_line_is_a_brace_is_read_and_gltf_json_is_not(tmp_pat
     path.write_text('{\n  "asset": {"version": "2.0"}\n}\n')
     assert refusal(path) == (f"{path}: cannot read mesh: it looks like a glTF file, not an OBJ "
                              "one; rename it to .gltf")
+
+
+def ascii_stl_lines() -> list[str]:
+    return exported("stl_ascii").decode().splitlines()
+
+
+def damaged(lines: list[str], number: int, line: str | None) -> str:
+    """The STL text of ``lines`` with line ``number`` (from 1) replaced, or dropped."""
+    return "\n".join([*lines[:number - 1], *([] if line is None else [line]), *lines[number:]])
+
+
+@pytest.mark.parametrize("change, reason", [
+    ((4, "vertex 0,525731 0,850651 0,000000"),
+     "line 4: 'vertex 0,525731 0,850651 0,000000' is not 3 numbers"),
+    ((5, "vertex 1.0 2.0 abc"), "line 5: 'vertex 1.0 2.0 abc' is not 3 numbers"),
+    ((5, "vertex 1_0 2.0 3.0"), "line 5: 'vertex 1_0 2.0 3.0' is not 3 numbers"),
+    ((5, "vertex 1.0 2.0"), "line 5: 'vertex 1.0 2.0' is not 3 numbers"),
+    ((6, None), "facet 1, from line 2, has 2 vertices, not 3"),
+    ((6, "vertex 0 0 0\nvertex 1 1 1"), "facet 1, from line 2, has 4 vertices, not 3"),
+], ids=["decimal comma", "word", "underscore", "two numbers", "two vertices", "four vertices"])
+def test_a_damaged_ascii_stl_is_refused_naming_the_line(tmp_path, change, reason):
+    # Before: "the mesh has no faces", or numpy's "cannot reshape array of size 37".
+    lines = ascii_stl_lines()
+    assert lines[1].lstrip().startswith("facet") and lines[3].lstrip().startswith("vertex")
+    path = tmp_path / "part.stl"
+    path.write_text(damaged(lines, *change))
+    assert refusal(path) == f"{path}: cannot read mesh: the file seems damaged ({reason})"
 
 
 # --- files cut short ----------------------------------------------------------------------
