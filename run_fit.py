@@ -527,12 +527,23 @@ def import_meshes(path: str) -> list[str]:
             getattr(getattr(bpy.ops, importer[0]), importer[1])(filepath=str(file.resolve()))
     except RuntimeError as exc:
         raise ScriptError(f"--mesh {path}: cannot read it ({_one_line(exc)})") from None
-    new = [o.name for o in bpy.data.objects if o not in before and o.type == "MESH"]
+    new = [o for o in bpy.data.objects if o not in before and o.type == "MESH"]
+    said_so = complaints(said.getvalue())
     if not new:
-        complaint = first_complaint(said.getvalue())
         raise ScriptError(f"--mesh {path}: no mesh could be read from it"
-                          + (f" ({complaint})" if complaint else ""))
-    return new
+                          + (f" ({said_so[0]})" if said_so else ""))
+    if not any(o.data.polygons for o in new):
+        # The engine read faces (check_mesh_files): Blender's importer is the one that fails
+        # (its STL reader takes keywords in lower case only).
+        raise ScriptError(f"--mesh {path}: Blender's importer read no faces from it, though "
+                          f"the engine reads it; fit it with `python -m core fit "
+                          f"{shlex.quote(path)}`")
+    if said_so:
+        # What it changed on the way (repeated triangles it removed): the fit is of what is
+        # left, which `python -m core fit` of the same file would not be.
+        more = f" (and {len(said_so) - 1} more)" if len(said_so) > 1 else ""
+        to_stderr(f"warning: --mesh {path}: Blender's importer: {said_so[0]}{more}")
+    return [o.name for o in new]
 
 
 @contextmanager
@@ -587,14 +598,15 @@ def native_output() -> Iterator[io.StringIO]:
             said.write(sink.read().decode("utf-8", "replace"))
 
 
-def first_complaint(log: str) -> str:
-    """The first warning or error in Blender's log lines ("… io.obj | WARNING text")."""
+def complaints(log: str) -> list[str]:
+    """The warnings and errors in Blender's log lines ("… io.obj | WARNING text")."""
+    found = []
     for line in log.splitlines():
         _, bar, message = line.partition(" | ")
         level, _, text = message.strip().partition(" ")
         if bar and level in ("WARNING", "ERROR") and text.strip():
-            return text.strip()
-    return ""
+            found.append(text.strip())
+    return found
 
 
 class Interrupt:

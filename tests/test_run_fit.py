@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 from core.fileutil import LOCK_NAME
 from core.ply import read_ply
@@ -503,10 +504,23 @@ ERRORS = {
     "second object has no faces": (["{blend}", "--object", "Blob", "--object", "Points",
                                     "--out", "{dir}/refused/points"], True,
                                    "error: Points: the mesh has no faces", 2),
+    # Blender's STL importer reads keywords in lower case only; the engine reads the file.
+    "upper-case ascii stl": (["--mesh", "{dir}/upper.stl"], False,
+                             "error: --mesh {dir}/upper.stl: Blender's importer read no faces "
+                             "from it, though the engine reads it; fit it with `python -m core "
+                             "fit {dir}/upper.stl`", 2),
+    # What the importer changed is passed on (EXPECTED_WARNINGS), before a later refusal.
+    "importer removed repeats": (["{blend}", "--mesh", "{dir}/twice.stl", "--object", "Points",
+                                  "--out", "{dir}/refused/twice"], True,
+                                 "error: Points: the mesh has no faces", 2),
     # The worker fails (its Python refuses to fit): no .blend may appear.
     "failed fit": (["--demo", "--preset", "{dir}/micro.toml", "--python", "{dir}/broken-python",
                     "--save", "{dir}/failed/never.blend"], False,
                    "error: Suzanne: the worker stopped with exit status 1: the worker broke", 1),
+}
+EXPECTED_WARNINGS = {
+    "importer removed repeats": ["warning: --mesh {dir}/twice.stl: Blender's importer: Removed "
+                                 "12 duplicate triangles during import"],
 }
 # A "Python for training" that answers the add-on's probes but fails to fit.
 BROKEN_PYTHON = f"""\
@@ -573,6 +587,9 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
     write_obj(workdir / "far-box.obj", *box((0.01, 0.01, 0.01), FAR))
     write_obj(workdir / "huge.obj", *box((1e39, 1e39, 1e39), (0.0, 0.0, 0.0)))
     (workdir / "shape.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    cube = trimesh.creation.box()
+    (workdir / "upper.stl").write_text(cube.export(file_type="stl_ascii").upper())
+    trimesh.util.concatenate([cube, cube.copy()]).export(workdir / "twice.stl")
     os.mkfifo(workdir / "pipe.blend")
     (workdir / "lock-only").mkdir()
     (workdir / "lock-only" / LOCK_NAME).write_bytes(b"")
@@ -610,7 +627,7 @@ def test_errors_are_one_line(case: str, error_runs: dict, workdir: Path,
         # (Blender's own "Read blend:" when a .blend is opened is all there may be).
         other = [line for line in (result.stdout + result.stderr).splitlines()
                  if line.strip() and line != errors[0] and "Read blend:" not in line]
-        assert not other, other
+        assert other == [fill(w, workdir) for w in EXPECTED_WARNINGS.get(case, [])], other
     if case == "failed fit":
         assert not (workdir / "failed" / "never.blend").exists()
         assert not [p for p in (workdir / "failed").glob("*") if p.suffix == ".blend"]
