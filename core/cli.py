@@ -347,6 +347,14 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     return EXIT_OK
 
 
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return f"[{', '.join(_toml_value(v) for v in value)}]"
+    return json.dumps(value) if isinstance(value, str | int) else f"{value:g}"
+
+
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .schedule import builtin_preset_names, list_presets, schedule_to_dict, user_preset_dir
 
@@ -363,16 +371,21 @@ def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
             if schedule.file is not None and named in builtin_preset_names():
                 # A file is named by its stem: a copy of paper.toml is "paper" too.
                 named += f" ({schedule.file})"
-            print(f"{named}: {data['description']}")
+            print(f"{named}: {data['description']}" if data["description"] else named)
             print("stage  steps  layers  fade-in  epsilon  lambda")
             for k, stage in enumerate(data["stages"], 1):
                 print(f"{k:>5}  {stage['steps']:>5}  {stage['layers']:>6}  "
                       f"{'yes' if stage['fade_in'] else '':>7}  {stage['epsilon']:>7g}  "
                       f"{stage['lambda']:>6g}")
+            # The rest of what a fit would run, --set values included, as TOML writes it.
+            for section in ("network", "training", "sampling", "extraction"):
+                values = ", ".join(f"{key} = {_toml_value(value)}"
+                                   for key, value in data[section].items())
+                print(f"[{section}] {values}")
         return EXIT_OK
     for preset in list_presets():
         kind = "" if preset["builtin"] else " (user)"
-        print(f"{preset['name']:<10}{kind} {preset['description']}")
+        print(f"{preset['name']:<10}{kind} {preset['description']}".rstrip())
     user = user_preset_dir()
     if user is not None and not user.is_dir():
         print(f"(no user presets: CURRICULUM_SDF_USER_PRESETS names {user}, not a folder)")

@@ -119,8 +119,10 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         out.append(Variant(label, *scaled_schedule(schedule, own, scale_steps, "--scale-steps",
                                                    label)))
 
-    entries = [(entry, load_preset(entry))
-               for entry in filter(None, (p.strip() for p in presets.split(",")))]
+    names = [p.strip() for p in presets.split(",")] if presets.strip() else []
+    if "" in names:
+        raise UserError(f"--presets {presets!r}: an empty name between commas")
+    entries = [(entry, load_preset(entry)) for entry in names]
     check_distinct_preset_files(entries)
     # The labels the user gave (--variant) are theirs: a number is never one of them.
     taken = {folder_key(name) for name in builtin_preset_names()} | {
@@ -150,7 +152,10 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
         preset = ":".join(parts[:first])
         if first > 1 and not Path(preset).is_file() and not preset.lower().endswith(".toml"):
             first, preset = 1, parts[0]
-        add(label, load_preset(preset), [*overrides, *parts[first:]])
+        try:
+            add(label, load_preset(preset), [*overrides, *parts[first:]])
+        except UserError as exc:  # several variants of one preset: which one it is
+            raise UserError(f"--variant {label}: {exc}") from None
     seen: dict[str, str] = {}
     for label in (v.label for v in out):
         earlier = seen.get(folder_key(label))
@@ -428,7 +433,8 @@ def _mean(values: list[float]) -> float | None:
 
 def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: int,
               baseline: str | None) -> dict:
-    """Per mesh: each metric as mean and spread over seeds; per variant: over meshes.
+    """Per mesh: each metric as mean and spread (the sample standard deviation) over seeds;
+    per variant: over meshes.
 
     A mesh counts for a variant only where every seed gave a surface: a mean over the seeds
     that did would favour a variant that fails on the hard seeds. A spread needs two values
@@ -446,7 +452,7 @@ def summarize(fits: list[dict], variants: list[str], meshes: list[str], seeds: i
             for metric in METRICS:
                 values = [r["final"][metric] for r in runs if r["final"][metric] is not None]
                 entry[metric] = _mean(values)
-                entry[f"{metric}_spread"] = statistics.pstdev(values) if len(values) > 1 else None
+                entry[f"{metric}_spread"] = statistics.stdev(values) if len(values) > 1 else None
             entry["no_surface"] = sum(r["final"]["mesh"] is None for r in runs)
             per_mesh[mesh][variant] = entry
 
@@ -546,7 +552,8 @@ def markdown_table(results: dict) -> str:
         lines += ["", f"{FLOOR}: each input against itself, sampled twice at the metrics' point "
                       "counts; what a perfect fit would score, the mean over the seeds' draws."]
     several = results["seeds"] > 1
-    lines += ["", "Per mesh" + (" (mean ± spread over seeds):" if several else ":"), "",
+    per_mesh = " (mean ± sample standard deviation over seeds):" if several else ":"
+    lines += ["", f"Per mesh{per_mesh}", "",
               "| Mesh | Variant | CD | EMD | Accuracy |", "|---|---|---:|---:|---:|"]
     for mesh, by_variant in results["per_mesh"].items():
         if mesh in floor:

@@ -493,7 +493,8 @@ def _coerce(value: Any, default: Any, where: str) -> Any:
     else:  # pragma: no cover - every default above has one of those types
         ok = False
     if not ok:
-        raise UserError(f"{where}: must be {_KIND_NAMES[type(default)]} (got {value!r})")
+        shown = str(value).lower() if isinstance(value, bool) else repr(value)  # as TOML has it
+        raise UserError(f"{where}: must be {_KIND_NAMES[type(default)]} (got {shown})")
     return value
 
 

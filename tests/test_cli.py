@@ -37,6 +37,14 @@ def test_presets_list_and_show():
     assert set(data["stages"][0]) >= {"steps", "layers", "fade_in", "epsilon", "lambda"}
     assert data["network"]["width"] == 512
     assert "epsilon" in run_cli("presets", "show", str(TINY)).stdout
+    # The plain table shows what --set changed beyond the stages, as TOML writes it.
+    plain = run_here("presets", "show", "paper", "--set", "network.width=64",
+                     "--set", "training.easy=keep").stdout.splitlines()
+    assert plain[-4].startswith("[network] width = 64, depth = 8, skip_layer = 4, dropout = 0.2")
+    assert 'hard = "up", semi_hard = "up", easy = "keep"' in plain[-3]
+    assert plain[-1] == "[extraction] resolution = 128, final_resolution = 256"
+    # A listed preset without a description ends with its name, no space after it.
+    assert all(line == line.rstrip() for line in listing.stdout.splitlines())
 
 
 @pytest.fixture(scope="module")

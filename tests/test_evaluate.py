@@ -116,9 +116,10 @@ def test_reduction_is_against_the_baseline_mean():
             fit("paper", "a", 0.5, seed=1), fit("paper", "b", 0.1, seed=1),
             fit("deepsdf", "a", 0.4, seed=1), fit("deepsdf", "b", 0.2, seed=1)]
     s = summarize(fits, ["paper", "deepsdf"], ["a", "b"], 2, "deepsdf")
-    # paper: mesh a mean 0.4 (spread 0.1), mesh b 0.1 → mean 0.25; deepsdf mean 0.3.
+    # paper: mesh a mean 0.4 (sample standard deviation 0.1 √2), mesh b 0.1 → mean 0.25;
+    # deepsdf mean 0.3.
     assert s["per_mesh"]["a"]["paper"]["chamfer_x1e3"] == pytest.approx(0.4)
-    assert s["per_mesh"]["a"]["paper"]["chamfer_x1e3_spread"] == pytest.approx(0.1)
+    assert s["per_mesh"]["a"]["paper"]["chamfer_x1e3_spread"] == pytest.approx(0.1 * 2 ** 0.5)
     assert s["per_variant"]["paper"]["chamfer_mean"] == pytest.approx(0.25)
     assert s["per_variant"]["paper"]["chamfer_median"] == pytest.approx(0.25)
     assert s["per_variant"]["paper"]["reduction_vs_baseline"] == pytest.approx(1 / 6)
@@ -210,6 +211,12 @@ def test_overrides_and_sweeps(tmp_path):
         apply_overrides(paper, ["optimizer.lr=1"])
     with pytest.raises(UserError, match="named twice"):
         build_variants("paper,paper", [], [], 1.0)
+    with pytest.raises(UserError, match=r"--presets 'paper,,deepsdf': an empty name between"):
+        build_variants("paper,,deepsdf", [], [], 1.0)
+    # Of several variants of one preset, the refusal names the one at fault.
+    with pytest.raises(UserError, match=r"^--variant b: .*paper.toml \(\+ overrides\): "
+                                        r"\[training\] hard: must be one of"):
+        build_variants("", ["a=paper:stages.lambda=0.2", "b=paper:training.hard=upp"], [], 1.0)
     # Each variant whose stages a scaling cuts under 10 steps, by its own steps.
     scaled = build_variants("paper", ["short=paper:stages.1.steps=40"], [], 0.1)
     assert [v.warning for v in scaled] == [

@@ -95,7 +95,7 @@ def test_a_mesh_counts_only_where_every_seed_gave_a_surface_and_one_value_has_no
     a, b = s["per_mesh"]["a"]["v"], s["per_mesh"]["b"]["v"]
     assert a["chamfer_x1e3"] == pytest.approx(0.3) and a["no_surface"] == 1
     assert a["chamfer_x1e3_spread"] is None and a["emd_spread"] is None
-    assert b["chamfer_x1e3_spread"] == pytest.approx(0.1)
+    assert b["chamfer_x1e3_spread"] == pytest.approx(0.1 * 2 ** 0.5)  # n - 1
     v = s["per_variant"]["v"]
     assert v["meshes_with_surface"] == 1 and v["fits_without_surface"] == 1
     assert v["chamfer_mean"] == pytest.approx(0.3)  # mesh b's mean only
@@ -106,7 +106,7 @@ def test_a_mesh_counts_only_where_every_seed_gave_a_surface_and_one_value_has_no
     table = markdown_table(s)
     assert "| v | 1/2 | 0.300 |" in table and "-50.0% on 1/2 |" in table
     assert "| a | v (1 of 2 without surface) | 0.300 | 0.0300 | 0.030 |" in table
-    assert "| b | v | 0.300 ± 0.100 |" in table
+    assert "| b | v | 0.300 ± 0.141 |" in table
     assert "a surface in every seed" in table
 
 

@@ -91,6 +91,8 @@ def test_resolved_dict_round_trip():
     ("[[stages]]\nsteps = 10\nlayers = 3\n", "stage 1: layers: must be above [network] skip"),
     ("[[stages]]\nsteps = 10\n", "stage 1: missing 'layers'"),
     ("[[stages]]\nsteps = 'ten'\nlayers = 8\n", "stage 1: steps: must be a whole number"),
+    ("[training]\nbatch = true\n[[stages]]\nsteps = 1\nlayers = 8\n",
+     "[training] batch: must be a whole number (got true)"),
     ("[network]\nwidht = 3\n[[stages]]\nsteps = 1\nlayers = 8\n", "[network]: unknown key 'widht'"),
     ("[training]\nbatch = 0\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] batch: must be"),
     ("[training]\neasy = 'sideways'\n[[stages]]\nsteps = 1\nlayers = 8\n", "[training] easy"),
