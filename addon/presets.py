@@ -238,8 +238,13 @@ def _menu(current: str) -> list[tuple[str, str, str, str, int]]:
         presets = []
     items = [_item(p) for p in presets]
     if current not in [item[0] for item in items]:
-        items.insert(0, (MISSING, f"{current or '(none)'} (not found)",
-                         "The chosen preset's file is gone; pick another", "ERROR"))
+        if core_schedule.is_preset_path(current) and Path(current).is_file():
+            # Given by path from a script (the operator's preset=, run_fit's --preset): it
+            # fits, and is no entry of the menu's folders.
+            items.insert(0, (MISSING, f"{Path(current).name} (file)", current, "FILE"))
+        else:
+            items.insert(0, (MISSING, f"{current or '(none)'} (not found)",
+                             "The chosen preset's file is gone; pick another", "ERROR"))
     # An item with an icon needs its number too: its place, which the menu's get returns.
     return [(*item, k) for k, item in enumerate(items)]
 

@@ -31,6 +31,14 @@ def test_preset_is_kept_by_name_and_a_missing_one_is_named(addon, suzanne):
         bpy.ops.object.curriculum_sdf_fit()
     assert settings.preset_menu == addon.addon.presets.MISSING
     assert any(t.startswith("preset 'beta' not found: no beta.toml in ") for t in draw_panel(addon))
+    def labels():
+        return {item[0]: item[1] for item in addon.addon.presets.enum_items(settings.preset)}
+
+    assert labels()[addon.addon.presets.MISSING] == "beta (not found)"
+    # A preset file given by path (as a script or run_fit gives it) fits: it is shown as
+    # the file it is, not as missing.
+    settings.preset = str(addon.addon.presets.user_dir() / "gamma.toml")
+    assert labels()[addon.addon.presets.MISSING] == "gamma.toml (file)"
 
     # A typed ".toml" is not part of the name: the preset saved loads, and saves again.
     settings.preset = "preview"
