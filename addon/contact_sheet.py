@@ -128,8 +128,10 @@ def _extent(mesh: bpy.types.Mesh, basis: Matrix, right: Vector, up: Vector
     mesh.loops.foreach_get("vertex_index", index)
     positions = np.empty(3 * len(mesh.vertices))
     mesh.vertices.foreach_get("co", positions)
-    used = positions.reshape(-1, 3)[np.unique(index)]
-    lo, hi = used.min(axis=0), used.max(axis=0)
+    positions = positions.reshape(-1, 3)
+    # A mesh with no faces (a source edited since its fit) is framed on what it has.
+    used = positions[np.unique(index)] if len(index) else positions
+    lo, hi = (used.min(axis=0), used.max(axis=0)) if len(used) else (np.zeros(3), np.zeros(3))
     corners = [basis @ Vector((x, y, z)) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                for z in (lo[2], hi[2])]
     xs = [c.dot(right) for c in corners]

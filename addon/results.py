@@ -995,10 +995,9 @@ def no_surface_message(name: str, finished: dict[str, Any], option: str = "Final
     """What a fit that completed without a final surface (event ``finished``) says.
     ``option`` is the setting to raise."""
     resolution = finished.get("final", {}).get("resolution", "?")
-    remedy = finished.get("remedy")
-    return (f"{name}: {no_surface(resolution, bool(remedy))}, so there is no final object; fit "
-            f"again with {remedy or f'a larger {option}'} (the model and report are in "
-            f"{finished.get('out_dir', '?')})")
+    remedy = finished.get("remedy") or f"fit again with a larger {option}"
+    return (f"{name}: {no_surface(resolution, finished.get('cause'))}, so there is no final "
+            f"object; {remedy} (the model and report are in {finished.get('out_dir', '?')})")
 
 
 # The runs whose worker is running, by job key: a result whose source was deleted still

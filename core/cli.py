@@ -241,14 +241,14 @@ def cmd_fit(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
         resolution = finished["final"]["resolution"]
         larger = min(2 * resolution, MAX_RESOLUTION)
         if finished["remedy"]:
-            advice = f"fit again with {finished['remedy']}"
+            advice = finished["remedy"]
         elif larger == resolution:
             advice = "a finer grid is not possible"
         else:
             advice = (f"try a larger resolution: "
                       f"`{_extract_command(Path(finished['model']), larger)}`")
-        print(f"error: {no_surface(resolution, bool(finished['remedy']))}, so there is no "
-              f"final.ply; {advice}", file=sys.stderr)
+        print(f"error: {no_surface(resolution, finished['cause'])}, so there is no final.ply; "
+              f"{advice}", file=sys.stderr)
         return EXIT_INTERNAL
     return EXIT_OK
 

@@ -49,13 +49,12 @@ def one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def no_surface(resolution: int | str, loss_rose: bool = False) -> str:
+def no_surface(resolution: int | str, cause: str | None = None) -> str:
     """How a fit whose final field has no zero level at ``resolution`` says so, with the
-    likely causes (the one its warning gave, where its loss rose); each caller adds what its
+    likely causes (``cause``: the one a warning of the fit gave); each caller adds what its
     user can do about it."""
-    why = ("its training loss rose, as the warning said" if loss_rose else
-           "a part thinner than a grid cell, or tiny beside the whole mesh, or a fit too short "
-           "to form one?")
+    why = cause or ("a part thinner than a grid cell, or tiny beside the whole mesh, or a fit "
+                    "too short to form one?")
     return f"the fitted field has no surface at {resolution}³ ({why})"
 
 

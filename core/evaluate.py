@@ -121,7 +121,8 @@ def build_variants(presets: str, variants: list[str], overrides: list[str],
 
     names = [p.strip() for p in presets.split(",")] if presets.strip() else []
     if "" in names:
-        raise UserError(f"--presets {presets!r}: an empty name between commas")
+        raise UserError(f"--presets {presets!r}: an empty name (two commas together, or one at "
+                        "an end)")
     entries = [(entry, load_preset(entry)) for entry in names]
     check_distinct_preset_files(entries)
     # The labels the user gave (--variant) are theirs: a number is never one of them.

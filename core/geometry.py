@@ -168,13 +168,16 @@ class TriangleTree:
         area = np.linalg.norm(np.cross(corners[:, 1] - a, corners[:, 2] - a), axis=1) / 2
         typical = math.sqrt(float(area.mean()))
         limit = LONG_TRIANGLE * typical
-        if not typical or _piece_counts(corners, limit).sum() == self.faces:
+        counts = _piece_counts(corners, limit)
+        if not typical or (counts == 1).all():
             return self
         most = MAX_PIECES * self.faces
-        if _piece_counts(corners, limit).sum() > most:
+        if not counts.sum() <= most:
             limit = _limit_within(corners, limit, most)
-        counts = _piece_counts(corners, limit).astype(np.int64)
-        starts = np.concatenate([[0], np.cumsum(counts)])
+            counts = _piece_counts(corners, limit)
+        if not counts.sum() <= most:  # edges too long for float arithmetic (1e154 and more)
+            return self
+        starts = np.concatenate([[0], np.cumsum(counts.astype(np.int64))])
         pieces = _cut_into_pieces(corners, limit, starts)
         return TriangleTree(pieces.reshape(-1, 3),
                             np.arange(3 * len(pieces), dtype=np.int64).reshape(-1, 3),
@@ -213,8 +216,9 @@ def _limit_within(corners: np.ndarray, limit: float, most: int) -> float:
     """The least piece length from ``limit`` up (to 1%) that cuts ``corners`` into no more
     than ``most`` pieces; at the longest edge nothing is cut."""
     low = limit
-    high = float(np.sqrt(((corners - np.roll(corners, 1, axis=1)) ** 2).sum(2)).max())
-    while high > 1.01 * low:
+    with np.errstate(over="ignore"):  # an edge of 1e154 or more: its square is inf
+        high = float(np.sqrt(((corners - np.roll(corners, 1, axis=1)) ** 2).sum(2)).max())
+    while math.isfinite(high) and high > 1.01 * low:
         middle = math.sqrt(low * high)
         if _piece_counts(corners, middle).sum() > most:
             low = middle
@@ -836,8 +840,8 @@ def _winding(points, query_order, leaf_tri, first, count, table, beta, block, st
     return out
 
 
-# Strips of this many limits along a right triangle no wider than half a limit are no longer
-# than a limit across.
+# Strips at most this many limits long across a right triangle at most half a limit high
+# have diagonals of at most one limit.
 _STRIP = math.sqrt(3.0) / 2.0
 
 
@@ -849,8 +853,8 @@ def _cut_plan(corners, t, limit):
     # in n1 and n2 strips across their long legs. Strips cut a sliver in pieces in proportion
     # to its length; halving it again and again makes them in proportion to its length squared.
     # Returns (apex, j, n1, n2, s, pieces); j = 0 for a long triangle of no area (no solid
-    # angle, so no pieces). Counts are floats: a huge triangle against a small limit would
-    # overflow integers.
+    # angle, so no pieces). Counts are floats (np.ceil, not math.ceil, which gives integers):
+    # a huge triangle against a small limit would overflow integers.
     longest, apex = -1.0, 0
     for k in range(3):
         e = 0.0
@@ -870,10 +874,10 @@ def _cut_plan(corners, t, limit):
         return apex, 0.0, 0.0, 0.0, 0.0, 0.0
     s = min(1.0, max(0.0, ((a[0] - b[0]) * (c[0] - b[0]) + (a[1] - b[1]) * (c[1] - b[1])
                            + (a[2] - b[2]) * (c[2] - b[2])) / longest))
-    whole = math.ceil(length / limit)
-    thin = math.ceil(area2 / length / (0.5 * limit))
-    n1 = max(1.0, math.ceil(s * length / thin / (_STRIP * limit)))
-    n2 = max(1.0, math.ceil((1.0 - s) * length / thin / (_STRIP * limit)))
+    whole = np.ceil(length / limit)
+    thin = max(1.0, np.ceil(area2 / length / (0.5 * limit)))
+    n1 = max(1.0, np.ceil(s * length / thin / (_STRIP * limit)))
+    n2 = max(1.0, np.ceil((1.0 - s) * length / thin / (_STRIP * limit)))
     if whole * whole <= thin * thin * (2.0 * n1 + 2.0 * n2 - 2.0):
         return apex, whole, 0.0, 0.0, s, whole * whole
     return apex, thin, n1, n2, s, thin * thin * (2.0 * n1 + 2.0 * n2 - 2.0)

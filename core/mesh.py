@@ -71,6 +71,8 @@ _SAME_PLACE = 1e-9
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
 _OBJ_REFERENCES = (b"f", b"l", b"p")
+# Bytes no text holds (tab, line feed and carriage return aside): a binary file's.
+_BINARY = re.compile(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 # What an OBJ file's first statement can be, which tells OBJ text in a file named otherwise.
 _OBJ_STATEMENTS = {b"v", b"vt", b"vn", b"vp", b"f", b"l", b"p", b"o", b"g", b"s", b"mtllib",
                    b"usemtl"}
@@ -368,12 +370,13 @@ def _format_of(head: bytes, size: int) -> str | None:
 def _looks_like_obj(head: bytes) -> bool:
     """Whether a file's first bytes are OBJ text: its first statement (past blank lines and
     comments) is an OBJ one, and nothing in them is binary."""
-    if re.search(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]", head):
+    if _BINARY.search(head):
         return False
     for line in head.removeprefix(codecs.BOM_UTF8).splitlines():
         words = line.split(None, 1)
         if words and not words[0].startswith(b"#"):
-            return len(words) == 2 and words[0] in _OBJ_STATEMENTS
+            # A group or smoothing statement may stand alone ("g"); the others take values.
+            return words[0] in _OBJ_STATEMENTS and (len(words) == 2 or words[0] in (b"g", b"s"))
     return False
 
 
@@ -522,8 +525,7 @@ def _is_ascii_stl(head: bytes) -> bool:
     """Whether an STL file is text: it starts with "solid", as binary headers may too, and
     its first bytes hold no control characters, as a binary one's count and coordinates do
     (a solid's name may be UTF-8 or Latin-1: bytes past ASCII say nothing)."""
-    return (head.lstrip().startswith(b"solid")
-            and not re.search(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]", head))
+    return head.lstrip().startswith(b"solid") and not _BINARY.search(head)
 
 
 def _assets(path: Path) -> FilePathResolver:
@@ -1503,7 +1505,7 @@ def is_flat(points: np.ndarray) -> bool:
 class ThinParts(NamedTuple):
     """What :func:`thin_parts` finds: the thinnest extents of the parts narrower than asked,
     thinnest first; how many parts count (hold at least their share of the area); and the
-    box around those parts."""
+    box around those parts (around the whole mesh where none counts)."""
 
     thin: list[float]
     parts: int
@@ -1531,10 +1533,10 @@ def thin_parts(mesh: Mesh, width: float, share: float = 0.01) -> ThinParts:
     parts, _, shell, _ = _separated(mesh, merged, face_shell, count)
     order, starts = _grouped(shell, count)
     counted = np.flatnonzero(area >= share * area.sum())
-    # Many parts of one size each under the share (a scan's fragments): all of them count.
-    points = [parts.vertices[order[starts[k]:starts[k + 1]]] for k in counted] or [
-        parts.vertices]
-    extents = [_thinnest_extent(p) for p in points[:len(counted)]]
+    if not len(counted):  # many fragments, each under the share: none counts
+        return ThinParts([], 0, mesh.vertices.min(axis=0), mesh.vertices.max(axis=0))
+    points = [parts.vertices[order[starts[k]:starts[k + 1]]] for k in counted]
+    extents = [_thinnest_extent(p) for p in points]
     return ThinParts(sorted(e for e in extents if e < width), len(extents),
                      np.min([p.min(axis=0) for p in points], axis=0),
                      np.max([p.max(axis=0) for p in points], axis=0))

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -109,7 +110,7 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
     # does, holds the folder for it and hands the lock over); a new one once it is made.
     with hold_folder_when_made(out_dir) as make_and_hold:
         thin = _thin_part_warning(mesh, final_res)
-        for warning in (*mesh.notes, thin):
+        for warning in (*mesh.notes, thin and thin.warning):
             if warning:
                 yield {"event": "warning", "message": warning}
         # A new folder is made only after sampling, so a mesh that turns out to enclose
@@ -174,14 +175,14 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
                        **row, "mesh": _abs(out_dir, row["mesh"])}
 
             final, surface = _extract(trainer, final_res, reference, FINAL_MESH)
-            # What to fit again with, where that is not a finer grid.
-            remedy = None
+            # Why there is no surface and what to do, where that is not a finer grid.
+            diagnosis = None
             if surface is None:  # told after the mesh: a short fit's loss can rise too
                 rose = _loss_rose(first_loss, report["stages"][-1]["loss"], schedule,
                                   scale_option, thin_part=thin is not None)
                 if rose:
-                    warning, remedy = rose
-                    yield {"event": "warning", "message": warning}
+                    yield {"event": "warning", "message": rose.warning}
+                diagnosis = rose or (thin if thin and thin.remedy else None)
             if final["open_at_grid_bounds"]:
                 yield {"event": "warning", "message": open_at_bounds_warning(scale_option)}
             with _recorded() as written:
@@ -200,7 +201,8 @@ def run_fit(mesh: Mesh, schedule: Schedule, out_dir: str | Path, *, device: str 
             yield {"event": "finished", "out_dir": str(out_dir),
                    "report": str(out_dir / "report.json"), "model": str(out_dir / "model.pt"),
                    "final_mesh": _abs(out_dir, final["mesh"]),
-                   "no_surface": final["mesh"] is None, "remedy": remedy,
+                   "no_surface": final["mesh"] is None,
+                   "cause": diagnosis and diagnosis.cause, "remedy": diagnosis and diagnosis.remedy,
                    "total_seconds": report["total_seconds"], "final": final}
         except BaseException as exc:
             # GeneratorExit: the caller stopped reading without saying why (a Ctrl+C that
@@ -258,26 +260,37 @@ def _earlier_meshes(out_dir: Path) -> set[str]:
     return {name for name in names if isinstance(name, str) and is_fit_output(name, FIT_MESHES)}
 
 
+class Diagnosis(NamedTuple):
+    """A warning, and where a fit then has no surface, why (``cause``, for the no-surface
+    message) and what to do instead of a finer grid (``remedy``, a clause of its own)."""
+
+    warning: str
+    cause: str | None = None
+    remedy: str | None = None
+
+
 def _loss_rose(first: float, last: float, schedule: Schedule, scale_option: str, *,
-               thin_part: bool = False) -> tuple[str, str] | None:
-    """The warning, and what to fit again with, of a fit of ``schedule`` whose final field
-    has no surface and whose loss ended no lower than its first step's: the likelier cause
-    then is a learning rate that pushed the field off the shape; or, where the whole
-    schedule is too short to train (fewer than FEW_STEPS steps a stage), that. A learning
-    rate far above the presets' (over FAR_LR) is blamed in any case; short of that, a part
-    thinner than a cell that the fit warned of (``thin_part``) is the likelier cause, as
-    its warning says, and nothing is added. (Alone, a rise says little: a fit of a few
-    dozen steps can end above its first loss and still find the surface.)"""
+               thin_part: bool = False) -> Diagnosis | None:
+    """What a fit of ``schedule`` whose final field has no surface says when its loss ended
+    no lower than its first step's: the likelier cause then is a learning rate that pushed
+    the field off the shape; or, where the whole schedule is too short to train (fewer than
+    FEW_STEPS steps a stage), that. A learning rate far above the presets' (over FAR_LR) is
+    blamed in any case; short of that, a part thinner than a cell that the fit warned of
+    (``thin_part``) is the likelier cause, as its warning says, and nothing is added.
+    (Alone, a rise says little: a fit of a few dozen steps can end above its first loss and
+    still find the surface.)"""
     lr = schedule.training.lr
     if last < first or (thin_part and lr <= FAR_LR):
         return None
     rose = f"the training loss rose (from {first:.3g} at the first step to {last:.3g} at the end)"
+    cause = "its training loss rose, as the warning said"
     if schedule.total_steps < FEW_STEPS * len(schedule.stages) and lr <= FAR_LR:
-        return (f"{rose} in {schedule.total_steps} steps, too few to train; train longer (a "
-                f"larger {scale_option})", f"more steps (a larger {scale_option})")
+        return Diagnosis(f"{rose} in {schedule.total_steps} steps, too few to train; train "
+                         f"longer (a larger {scale_option})", cause,
+                         f"fit again with more steps (a larger {scale_option})")
     note = learning_rate_note(lr)
-    return (f"{rose}: a learning rate too high does this, and leaves no surface at any "
-            f"resolution {note}", f"a lower learning rate {note}")
+    return Diagnosis(f"{rose}: a learning rate too high does this, and leaves no surface at any "
+                     f"resolution {note}", cause, f"fit again with a lower learning rate {note}")
 
 
 def _downsample(values: list[float], n: int) -> list[float]:
@@ -292,8 +305,9 @@ def _abs(out_dir: Path, name: str | None) -> str | None:
     return str(out_dir / name) if name else None
 
 
-def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
-    """A warning when separate parts of ``mesh`` are thinner than a cell of the final grid."""
+def _thin_part_warning(mesh: Mesh, resolution: int) -> Diagnosis | None:
+    """A warning when separate parts of ``mesh`` are thinner than a cell of the final grid;
+    with a cause and remedy where a finer grid cannot help."""
     cell = 2.0 / (resolution - 1) / normalization_for(mesh.vertices).scale  # in mesh units
     found = thin_parts(mesh, THIN_CELLS * cell)
     if not found.thin:
@@ -302,6 +316,7 @@ def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
     what = "a part of the mesh is" if len(thin) == 1 else f"{len(thin)} parts of the mesh are"
     size = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     main = float(np.linalg.norm(found.hi - found.lo))
+    cause = remedy = None
     if size > STRAY_SPAN * main:
         # The grid spans the whole mesh: a stray speck far off makes every cell as much larger,
         # which no resolution a fit can afford makes up for.
@@ -310,15 +325,19 @@ def _thin_part_warning(mesh: Mesh, resolution: int) -> str | None:
         advice = (f"small parts far off (one near ({', '.join(f'{x:.4g}' for x in far)})) "
                   f"make the mesh {size / main:.3g} times as wide as the rest, and every cell "
                   "as much larger: delete them, or fit the rest alone")
+        cause = "small parts far off make every cell too large, as the warning said"
+        remedy = "delete the small parts far off, or fit the rest alone"
     elif thin[0] <= FLAT_RATIO * size:  # as flat as check_mesh refuses a whole mesh for being
         advice = "no resolution shows a part without thickness: give it some"
+        cause = "a part has no thickness, as the warning said"
+        remedy = "give the part without thickness some (a Solidify modifier, say)"
     else:
         advice = "a larger resolution helps"
         if found.parts > 1:
             advice += ", and parts far apart fit better one by one"
-    return (f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} of a cell "
-            f"of the {resolution}³ grid ({cell:.3g}): it may come out holed, or not at all; "
-            f"{advice}")
+    return Diagnosis(f"{what} only {thin[0]:.3g} thick at the thinnest, {thin[0] / cell:.2g} of "
+                     f"a cell of the {resolution}³ grid ({cell:.3g}): it may come out holed, or "
+                     f"not at all; {advice}", cause, remedy)
 
 
 def _extract(trainer: Trainer, resolution: int, reference: Reference, name: str

@@ -242,8 +242,9 @@ def test_a_fit_without_a_final_surface_is_a_warning_that_says_what_to_do(
     assert "Finished without a final surface" in shown
     assert "no surface at 8³" in " ".join(shown)
     # Where the worker knows a likelier cause (its loss rose), that is what to change.
-    rose = results.no_surface_message("Thin", {"final": {"resolution": 8}, "out_dir": "/job",
-                                               "remedy": "a lower learning rate (lr 1)"})
+    rose = results.no_surface_message("Thin", {
+        "final": {"resolution": 8}, "out_dir": "/job", "remedy": "fit again with a lower "
+        "learning rate (lr 1)", "cause": "its training loss rose, as the warning said"})
     assert rose == ("Thin: the fitted field has no surface at 8³ (its training loss rose, as the "
                     "warning said), so there is no final object; fit again with a lower learning "
                     "rate (lr 1) (the model and report are in /job)")
@@ -901,3 +902,19 @@ def test_a_kept_copy_stays_when_its_source_is_renamed_during_a_refit(addon, blan
     assert keeper.name in bpy.data.objects and not results.is_result(keeper)
     assert [o.name for o in results.result_objects("Stone")] == ["Stone · stage 1"]
     refit.close("", cancelled=True)  # a run left open would act on later tests' undo
+
+
+def test_the_contact_sheet_frames_a_mesh_without_faces_on_its_vertices(addon):
+    # A source edited since its fit to loose points and edges: framed, not a numpy error.
+    from curriculum_sdf.addon import contact_sheet  # run_fit.py's, not registered
+    from mathutils import Matrix, Vector
+
+    extent = contact_sheet._extent
+    mesh = bpy.data.meshes.new("Edges")
+    mesh.from_pydata([(0, 0, 0), (2, 0, 0), (0, 4, 0)], [(0, 1)], [])
+    centre, width, height = extent(mesh, Matrix.Identity(3), Vector((1, 0, 0)), Vector((0, 1, 0)))
+    assert tuple(centre) == (1, 2, 0) and (width, height) == (2, 4)
+    empty = bpy.data.meshes.new("Empty")
+    assert extent(empty, Matrix.Identity(3), Vector((1, 0, 0)), Vector((0, 1, 0)))[1:] == (0, 0)
+    bpy.data.meshes.remove(mesh)
+    bpy.data.meshes.remove(empty)

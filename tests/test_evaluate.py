@@ -211,7 +211,7 @@ def test_overrides_and_sweeps(tmp_path):
         apply_overrides(paper, ["optimizer.lr=1"])
     with pytest.raises(UserError, match="named twice"):
         build_variants("paper,paper", [], [], 1.0)
-    with pytest.raises(UserError, match=r"--presets 'paper,,deepsdf': an empty name between"):
+    with pytest.raises(UserError, match=r"--presets 'paper,,deepsdf': an empty name \(two"):
         build_variants("paper,,deepsdf", [], [], 1.0)
     # Of several variants of one preset, the refusal names the one at fault.
     with pytest.raises(UserError, match=r"^--variant b: .*paper.toml \(\+ overrides\): "

@@ -448,13 +448,13 @@ def test_a_fit_warns_of_thin_parts_before_it_samples():
     from core.pipeline import _thin_part_warning
 
     plate = parts(((-1, -1, -0.01), (1, 1, 0.01)))
-    message = _thin_part_warning(plate, 64)
+    message = _thin_part_warning(plate, 64).warning
     assert message.startswith("a part of the mesh is only 0.02 thick at the thinnest")
     assert "of the 64³ grid" in message
     assert _thin_part_warning(plate, 1024) is None  # 0.02 is 7 cells of that grid
     assert "parts far apart" not in message  # it is one part
     far_apart = parts(((0, 0, 0), (1, 1, 1)), ((1000, 0, 0), (1001, 1, 1)))
-    message = _thin_part_warning(far_apart, 256)
+    message = _thin_part_warning(far_apart, 256).warning
     assert message.startswith("2 parts of the mesh are only 1 thick")
     assert message.endswith("a larger resolution helps, and parts far apart fit better one by one")
     # A part with no thickness at all (a single quad beside a solid): no grid shows it.
@@ -463,12 +463,16 @@ def test_a_fit_warns_of_thin_parts_before_it_samples():
     cube = parts(((0, 0, 0), (1, 1, 1)))
     leaf = Mesh(np.concatenate([cube.vertices, quad.vertices]),
                 np.concatenate([cube.faces, quad.faces + len(cube.vertices)]))
-    assert _thin_part_warning(leaf, 256).endswith(
+    assert _thin_part_warning(leaf, 256).warning.endswith(
         "no resolution shows a part without thickness: give it some")
     # A plate 0.02 thick, a speck 50 away (a CAD file's stray triangle): the speck spreads the
     # grid over 50, and no resolution helps.
     stray = parts(((0, 0, 0), (1, 1, 0.02)), ((50, 0, 0), (50.001, 0.001, 0.001)))
-    message = _thin_part_warning(stray, 256)
+    diagnosis = _thin_part_warning(stray, 256)
+    message = diagnosis.warning
+    # A fit without a surface then says so, not to try a finer grid.
+    assert diagnosis.remedy == "delete the small parts far off, or fit the rest alone"
+    assert _thin_part_warning(plate, 64).remedy is None  # there a finer grid does help
     assert message.startswith("a part of the mesh is only 0.02 thick")
     assert message.endswith("small parts far off (one near (50, 0, 0)) make the mesh 35.4 times as "
                             "wide as the rest, and every cell as much larger: delete them, or fit "

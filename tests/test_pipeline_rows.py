@@ -211,11 +211,12 @@ def test_a_loss_that_rose_in_stages_too_short_to_train_blames_them_not_the_learn
     from core.schedule import apply_overrides
 
     preview = load_preset("preview")
-    rose, remedy = pipeline._loss_rose(0.01, 0.02, preview, "Steps ×")
+    rose, cause, remedy = pipeline._loss_rose(0.01, 0.02, preview, "Steps ×")
     note = "(training.lr is 0.001; the presets use 5e-4 to 1e-3)"
     assert rose.endswith(f"a learning rate too high does this, and leaves no surface at any "
                          f"resolution {note}")
-    assert remedy == f"a lower learning rate {note}"
+    assert cause == "its training loss rose, as the warning said"
+    assert remedy == f"fit again with a lower learning rate {note}"
     # A preset's own short stage (a warm-up) in a long schedule is no reason.
     warmed = apply_overrides(preview, ["stages.1.steps=5"])
     assert "a learning rate too high" in pipeline._loss_rose(0.01, 0.02, warmed, "x")[0]
@@ -224,12 +225,14 @@ def test_a_loss_that_rose_in_stages_too_short_to_train_blames_them_not_the_learn
     assert pipeline._loss_rose(0.01, 0.02, short, "Steps ×") == (
         "the training loss rose (from 0.01 at the first step to 0.02 at the end) in "
         f"{short.total_steps} steps, too few to train; train longer (a larger Steps ×)",
-        "more steps (a larger Steps ×)")
+        "its training loss rose, as the warning said",
+        "fit again with more steps (a larger Steps ×)")
     assert pipeline._loss_rose(0.02, 0.01, short, "Steps ×") is None
     # A learning rate far above the presets' is blamed however short the fit.
     wild = apply_overrides(preview, ["training.lr=1e30"], scale_steps=0.005)
-    assert pipeline._loss_rose(0.01, 0.02, wild, "Steps ×")[1] == (
-        "a lower learning rate (training.lr is 1e+30; the presets use 5e-4 to 1e-3)")
+    assert pipeline._loss_rose(0.01, 0.02, wild, "Steps ×").remedy == (
+        "fit again with a lower learning rate (training.lr is 1e+30; the presets use 5e-4 to "
+        "1e-3)")
     # A part thinner than a cell, warned of before training, is the likelier cause at a
     # learning rate near the presets': its warning says what to do, and nothing is added.
     assert pipeline._loss_rose(0.01, 0.02, preview, "Steps ×", thin_part=True) is None

@@ -212,6 +212,32 @@ def test_long_triangles_are_cut_into_pieces_that_tile_them():
                                    _solid_angles(corners[t:t + 1], probes)[:, 0], atol=1e-9)
 
 
+def test_a_sliver_billions_of_limits_long_is_counted_without_overflow():
+    # One stray vertex 1e17 away makes a sliver 1e9 and more limits long: an integer count of
+    # its pieces wrapped round (negative, or 0 while the cut wrote 2^64 pieces past its array).
+    from core.geometry import TriangleTree, _cut_plan
+
+    long = 2.0 ** 32 - 0.5
+    pieces = _cut_plan(np.array([[[0, 0, 0], [long, 0, 0], [long / 2, 0.1, 0]]]), 0, 1.0)[5]
+    assert pieces > 1e9 and np.isfinite(pieces)
+    sphere = tc.icosphere(3)
+    for far in (1e17, 1e30):
+        vertices = np.concatenate([sphere.vertices, [[2, 0, 0], [far, 0, 0], [2, 1, 0]]])
+        faces = np.concatenate([sphere.faces, [[len(vertices) - 3, len(vertices) - 2,
+                                                len(vertices) - 1]]])
+        w = TriangleTree(vertices, faces).winding_number(np.array([[0.0, 0, 0], [0, 0, 3]]))
+        assert w[0] > 0.5 > w[1]
+    # Edges too long to square in floats (the source frame of a mesh 1e155 across): no cut.
+    slivers = [[[0, y, 0], [1e6, y, 0], [5e5, y + 1e-6, 0]] for y in range(0, 10_000, 10)]
+    corners = np.array([[[0, 0, 0], [1e155, 0, 0], [0, 1e-150, 0]], *slivers])
+    tree = TriangleTree(corners.reshape(-1, 3), np.arange(3 * len(corners)).reshape(-1, 3))
+    assert abs(tree.winding_number(np.array([[0.0, 0, 1]]))[0]) < 0.5
+    # A long triangle is cut beside a long one of no area (which is no piece at all).
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0.4, 0.2, 0], [0, 5, 0], [3, 5, 0], [1.5, 5, 0.0]])
+    beside = TriangleTree(vertices, np.array([[0, 1, 2], [3, 4, 5]]))
+    assert beside._cut_where_long() is not beside
+
+
 def test_a_cylinder_of_slivers_with_fanned_caps_has_the_right_sign_everywhere():
     # 3000 sides as long as the cylinder and caps fanned from their centres, where the tips of
     # all the fan's pieces meet: a cylinder as CAD tools export it.
