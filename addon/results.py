@@ -520,6 +520,11 @@ def _moved_since_delivered(obj: bpy.types.Object) -> np.ndarray | None:
     return None if np.allclose(moved, np.eye(4), atol=1e-6) else moved
 
 
+# Side by Side leaves this share of the fitted mesh's width between stages: a stage as wide
+# as the mesh touched the next, and a coarse one that bulges out overlapped it.
+SIDE_BY_SIDE_GAP = 0.25
+
+
 def world_width(matrix: Matrix, points: np.ndarray) -> float:
     """Extent along the world's X of ``points`` (N x 3, in the source's frame) placed by
     ``matrix``: the Side by Side spacing."""
@@ -931,7 +936,12 @@ class FitRun:
         if self.layout != "SIDE_BY_SIDE":
             return self.matrix
         k = stage if stage is not None else max(self.stages, default=0) + 1
-        return Matrix.Translation((self.width * k, 0.0, 0.0)) @ self.matrix
+        return Matrix.Translation((self.spacing * k, 0.0, 0.0)) @ self.matrix
+
+    @property
+    def spacing(self) -> float:
+        """Side by Side: each stage this far along world X from the one before."""
+        return self.width * (1.0 + SIDE_BY_SIDE_GAP)
 
     def _forget_replaced_model(self, model: str) -> None:
         """Earlier results that this run left (it made no object) lose their model and

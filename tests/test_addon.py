@@ -192,7 +192,7 @@ def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny
     bpy.context.scene.curriculum_sdf.layout = "SIDE_BY_SIDE"
     job = jobs.start(operators.start_fit(bpy.context, suzanne, preset=str(tiny_preset),
                                          output_dir=str(tmp_path / "job")))
-    width = addon.addon.results._runs[job.key].width  # see test_addon_results_refit
+    spacing = addon.addon.results._runs[job.key].spacing  # see test_addon_results_refit
     assert bpy.app.timers.is_registered(jobs.tick)
     seen_while_running: set[str] = set()
     progress_texts: list[str] = []
@@ -211,10 +211,10 @@ def test_interactive_fit_shows_stages_while_the_worker_runs(addon, suzanne, tiny
     assert progress_texts and " · step " in progress_texts[0]
     item = progress("Suzanne")
     assert item.status == "Finished" and not item.error and item.total_steps == 2 * TINY_STEPS
-    # Side by side: stage k one bounding-box width along +X, the final one after them.
+    # Side by side: stage k k spacings along +X, the final one after them.
     for k, name in ((1, "stage 1"), (2, "stage 2"), (3, "final")):
         offset = result(f"Suzanne · {name}").matrix_world.translation - suzanne.location
-        assert offset.x == pytest.approx(width * k, rel=1e-5)
+        assert offset.x == pytest.approx(spacing * k, rel=1e-5)
     assert jobs.tick() is None  # nothing left: the timer unregisters itself
 
 

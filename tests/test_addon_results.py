@@ -834,7 +834,7 @@ def test_results_line_up_under_a_sheared_parent_also_after_reextract(addon, blan
     run = results.FitRun(source, bpy.context.scene, layout)
     feed(run, ply, 1, 2, final=True)
     run.close("", cancelled=False)
-    width = run.width if layout == "SIDE_BY_SIDE" else 0.0
+    width = run.spacing if layout == "SIDE_BY_SIDE" else 0.0
     placed = [*results.result_objects("Src"), results.final_object("Src")]
 
     def expected(k: int, path) -> np.ndarray:

@@ -80,7 +80,8 @@ def test_side_by_side_spaces_stages_by_the_fitted_mesh_with_its_instances(addon,
     assert fitted_width > 4.5 > 2.0 * (box.max() - box.min())
     assert run.width == pytest.approx(fitted_width, rel=1e-5)
     for (_, right), (left, _) in zip(ranges[:-1], ranges[1:], strict=True):
-        assert left == pytest.approx(right, abs=1e-4)  # side by side, none overlapping
+        # Side by side with a gap of a quarter of the width: none touching.
+        assert left - right == pytest.approx(results.SIDE_BY_SIDE_GAP * fitted_width, rel=1e-4)
 
 
 def test_fit_spaces_a_real_side_by_side_fit_by_the_mesh_it_sends(addon, blank_scene,
