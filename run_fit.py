@@ -86,13 +86,14 @@ from core.mesh import load_mesh
 answers = []
 for path in sys.argv[2:]:
     try:
-        v = load_mesh(path).vertices
+        mesh = load_mesh(path)
+        v = mesh.vertices
     except UserError as exc:
         answers.append({"error": one_line(exc)})
         break
     answers.append({"moved": float(np.linalg.norm(v - v.astype(np.float32), axis=1).max()),
                     "size": float(np.linalg.norm(np.ptp(v, axis=0))),
-                    "far": float(np.abs(v).max())})
+                    "far": float(np.abs(v).max()), "faces": len(mesh.faces)})
 print(json.dumps(answers))
 """
 
@@ -455,9 +456,10 @@ def extension_package() -> str:
     return PACKAGE
 
 
-def check_mesh_files(session: Session, paths: Sequence[str]) -> None:
+def check_mesh_files(session: Session, paths: Sequence[str]) -> dict[str, int]:
     """Refuse what ``python -m core fit`` refuses of each --mesh file, in its words, before
     Blender imports any: Blender's importers take a NaN for 0 and keep single precision.
+    The triangles the engine reads in each file, by path.
 
     One subprocess for all of them: its start and the engine's imports are most of the cost.
     """
@@ -470,7 +472,7 @@ def check_mesh_files(session: Session, paths: Sequence[str]) -> None:
                               f"(use {', '.join(sorted(IMPORTERS))})")
         session.fileutil.check_input_file(path, "--mesh")
     if not paths:
-        return
+        return {}
     python = session.deps.training_python()
     # From our working folder, so that a relative path is named as the user gave it.
     result = subprocess.run(
@@ -486,6 +488,7 @@ def check_mesh_files(session: Session, paths: Sequence[str]) -> None:
             raise ScriptError(answer["error"])
         if Path(path).suffix.lower() not in SINGLE_PRECISION_FILES:
             check_precision(path, answer["moved"], answer["size"], answer["far"])
+    return {path: answer["faces"] for path, answer in zip(paths, answers, strict=True)}
 
 
 def check_precision(path: str, moved: float, size: float, far: float) -> None:
@@ -515,9 +518,11 @@ def check_precision(path: str, moved: float, size: float, far: float) -> None:
               f"one, {way_out}")
 
 
-def import_meshes(path: str) -> list[str]:
-    """Import ``path`` with Blender's own importer; the names of the new mesh objects."""
+def import_meshes(path: str, engine_faces: int) -> list[str]:
+    """Import ``path`` with Blender's own importer; the names of the new mesh objects.
+    ``engine_faces``: the triangles the engine reads in it, which the import is held to."""
     import bpy
+    import numpy as np
 
     file = Path(path)
     importer = IMPORTERS[file.suffix.lower()]
@@ -528,21 +533,28 @@ def import_meshes(path: str) -> list[str]:
     except RuntimeError as exc:
         raise ScriptError(f"--mesh {path}: cannot read it ({_one_line(exc)})") from None
     new = [o for o in bpy.data.objects if o not in before and o.type == "MESH"]
-    said_so = complaints(said.getvalue())
     if not new:
+        complaint = first_complaint(said.getvalue())
         raise ScriptError(f"--mesh {path}: no mesh could be read from it"
-                          + (f" ({said_so[0]})" if said_so else ""))
-    if not any(o.data.polygons for o in new):
-        # The engine read faces (check_mesh_files): Blender's importer is the one that fails
-        # (its STL reader takes keywords in lower case only).
+                          + (f" ({complaint})" if complaint else ""))
+    triangles = 0
+    for obj in new:
+        corners = np.empty(len(obj.data.polygons), dtype=np.int64)
+        obj.data.polygons.foreach_get("loop_total", corners)
+        triangles += int((corners - 2).sum())
+    if not triangles:
+        # Blender's importer is the one that fails (its STL reader takes keywords in lower
+        # case only): the engine read faces.
         raise ScriptError(f"--mesh {path}: Blender's importer read no faces from it, though "
                           f"the engine reads it; fit it with `python -m core fit "
                           f"{shlex.quote(path)}`")
-    if said_so:
-        # What it changed on the way (repeated triangles it removed): the fit is of what is
-        # left, which `python -m core fit` of the same file would not be.
-        more = f" (and {len(said_so) - 1} more)" if len(said_so) > 1 else ""
-        to_stderr(f"warning: --mesh {path}: Blender's importer: {said_so[0]}{more}")
+    if triangles < engine_faces:
+        # It removes a triangle that repeats another, also the other way round: a part
+        # doubled back to back, which the engine leaves out as enclosing nothing, is fitted.
+        to_stderr(f"warning: --mesh {path}: Blender's importer read {triangles:,} of the "
+                  f"{engine_faces:,} triangles the engine reads (it leaves out those that "
+                  "repeat others, either way round), and the fit is of what it read; "
+                  f"`python -m core fit {shlex.quote(path)}` fits the file as it is")
     return [o.name for o in new]
 
 
@@ -598,15 +610,14 @@ def native_output() -> Iterator[io.StringIO]:
             said.write(sink.read().decode("utf-8", "replace"))
 
 
-def complaints(log: str) -> list[str]:
-    """The warnings and errors in Blender's log lines ("… io.obj | WARNING text")."""
-    found = []
+def first_complaint(log: str) -> str:
+    """The first warning or error in Blender's log lines ("… io.obj | WARNING text")."""
     for line in log.splitlines():
         _, bar, message = line.partition(" | ")
         level, _, text = message.strip().partition(" ")
         if bar and level in ("WARNING", "ERROR") and text.strip():
-            found.append(text.strip())
-    return found
+            return text.strip()
+    return ""
 
 
 class Interrupt:
@@ -685,9 +696,9 @@ def fit_targets(session: Session, args: argparse.Namespace) -> list[bpy.types.Ob
     named = [named_object(session, name, in_view_layer) for name in args.object]
     # Each once, in the order given, also where two names lead to it (Rock, Rock [lib.blend]).
     targets = list({obj.session_uid: obj for obj in named}.values())
-    check_mesh_files(session, args.mesh)
+    engine_faces = check_mesh_files(session, args.mesh)
     for path in args.mesh:
-        targets += [bpy.data.objects[name] for name in import_meshes(path)]
+        targets += [bpy.data.objects[name] for name in import_meshes(path, engine_faces[path])]
     if args.demo:
         with INTERRUPT.deferred():
             bpy.ops.mesh.primitive_monkey_add()

@@ -509,9 +509,9 @@ ERRORS = {
                              "error: --mesh {dir}/upper.stl: Blender's importer read no faces "
                              "from it, though the engine reads it; fit it with `python -m core "
                              "fit {dir}/upper.stl`", 2),
-    # What the importer changed is passed on (EXPECTED_WARNINGS), before a later refusal.
-    "importer removed repeats": (["{blend}", "--mesh", "{dir}/twice.stl", "--object", "Points",
-                                  "--out", "{dir}/refused/twice"], True,
+    # Triangles the importer left out are told of (EXPECTED_WARNINGS), before a later refusal.
+    "importer removed repeats": (["{blend}", "--mesh", "{dir}/doubled.stl", "--object", "Points",
+                                  "--out", "{dir}/refused/doubled"], True,
                                  "error: Points: the mesh has no faces", 2),
     # The worker fails (its Python refuses to fit): no .blend may appear.
     "failed fit": (["--demo", "--preset", "{dir}/micro.toml", "--python", "{dir}/broken-python",
@@ -519,8 +519,11 @@ ERRORS = {
                    "error: Suzanne: the worker stopped with exit status 1: the worker broke", 1),
 }
 EXPECTED_WARNINGS = {
-    "importer removed repeats": ["warning: --mesh {dir}/twice.stl: Blender's importer: Removed "
-                                 "12 duplicate triangles during import"],
+    "importer removed repeats": ["warning: --mesh {dir}/doubled.stl: Blender's importer read 12 "
+                                 "of the 24 triangles the engine reads (it leaves out those that "
+                                 "repeat others, either way round), and the fit is of what it "
+                                 "read; `python -m core fit {dir}/doubled.stl` fits the file as "
+                                 "it is"],
 }
 # A "Python for training" that answers the add-on's probes but fails to fit.
 BROKEN_PYTHON = f"""\
@@ -589,7 +592,10 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
     (workdir / "shape.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     cube = trimesh.creation.box()
     (workdir / "upper.stl").write_text(cube.export(file_type="stl_ascii").upper())
-    trimesh.util.concatenate([cube, cube.copy()]).export(workdir / "twice.stl")
+    # Back to back with a copy of itself: the engine reads both, Blender's importer one.
+    turned = cube.copy()
+    turned.invert()
+    trimesh.util.concatenate([cube, turned]).export(workdir / "doubled.stl")
     os.mkfifo(workdir / "pipe.blend")
     (workdir / "lock-only").mkdir()
     (workdir / "lock-only" / LOCK_NAME).write_bytes(b"")
