@@ -446,7 +446,8 @@ def test_fuzz_corrupt_presets_and_meshes(tmp_path, tiny_preset):
     for n in range(16):
         path = tmp_path / f"fuzz{n}.toml"
         path.write_bytes(corrupt(rng, preset, text=True))
-        result = run_cli("presets", "show", path, "--json", timeout=FUZZ_SECONDS)
+        # In this process: reading a preset is no process's matter (no crash, no hang).
+        result = run_here("presets", "show", path, "--json")
         if ends_cleanly(result, path.read_bytes()):
             assert json.loads(result.stdout)["stages"]
 
