@@ -617,10 +617,12 @@ def _main(argv: list[str]) -> int:
     try:
         if getattr(args, "out", None) is not None and not str(args.out).strip():
             raise UserError("--out is empty; give a folder or file name")
-        if getattr(args, "threads", None) is not None:
-            from .device import limit_threads
+        from .device import check_thread_environment, limit_threads
 
+        if getattr(args, "threads", None) is not None:
             limit_threads(args.threads)
+        if args.run is not cmd_presets:  # the others run numba, which would fail on them
+            check_thread_environment()
         return args.run(args, emit)
     except (Cancelled, KeyboardInterrupt):
         return stopped()

@@ -139,6 +139,24 @@ def limit_threads(threads: int) -> None:
         sys.modules["torch"].set_num_threads(threads)
 
 
+# numba's threading layers, as NUMBA_THREADING_LAYER names them.
+THREADING_LAYERS = ("default", "safe", "forksafe", "threadsafe", "workqueue", "omp", "tbb")
+
+
+def check_thread_environment(environ: dict[str, str] | None = None) -> None:
+    """Refuse the numba variables that numba itself would fail on mid-run, with a traceback
+    of its own: a pool of no threads, a threading layer that does not exist."""
+    environ = os.environ if environ is None else environ
+    count = environ.get("NUMBA_NUM_THREADS")
+    if count is not None and not (count.strip().isdigit() and int(count) >= 1):
+        raise UserError(f"the environment's NUMBA_NUM_THREADS={count!r} must be a whole number "
+                        "from 1; unset it, or give --threads")
+    layer = environ.get("NUMBA_THREADING_LAYER")
+    if layer is not None and layer.strip().lower() not in THREADING_LAYERS:
+        raise UserError(f"the environment's NUMBA_THREADING_LAYER={layer!r} is none of "
+                        f"{', '.join(THREADING_LAYERS)}; unset it")
+
+
 def keep_freed_memory() -> bool:
     """Keep memory that torch frees in this process for its next tensors (glibc only; False
     elsewhere, where nothing changes).

@@ -12,6 +12,7 @@ import torch
 
 from core import cli
 from core.device import limit_threads, usable_cpus
+from core.errors import UserError
 from core.fileutil import hold_folder
 from core.ply import read_ply
 
@@ -586,3 +587,28 @@ def test_a_mesh_name_that_starts_with_a_dash(tmp_path, capsys):
     assert cli.main(["fit", "--preset", str(TINY), "--out", str(tmp_path / "out"), "--",
                      "-missing.obj"]) == 2
     assert "error: -missing.obj: no such file" in capsys.readouterr().err
+
+
+def test_numba_variables_numba_would_fail_on_are_refused_in_one_line():
+    from core.device import check_thread_environment
+
+    for bad, said in [({"NUMBA_NUM_THREADS": "0"}, "NUMBA_NUM_THREADS='0' must be a whole"),
+                      ({"NUMBA_NUM_THREADS": "two"}, "NUMBA_NUM_THREADS='two' must be a whole"),
+                      ({"NUMBA_THREADING_LAYER": "bogus"}, "NUMBA_THREADING_LAYER='bogus' is "
+                                                           "none of default, safe,")]:
+        with pytest.raises(UserError, match=said):
+            check_thread_environment(bad)
+    check_thread_environment({"NUMBA_NUM_THREADS": "2", "NUMBA_THREADING_LAYER": "OMP"})
+    # Before: "internal error: Number of threads specified must be > 0", exit 1; --threads
+    # replaces the variable, and presets need no numba.
+    env = {**cli_env(), "NUMBA_NUM_THREADS": "0"}
+    refused = subprocess.run(cli_argv("sample", "builtin:sphere", "--points", "100", "--out",
+                                      ROOT / "never.npz"), env=env, capture_output=True,
+                             text=True, timeout=300)
+    assert (refused.returncode, refused.stderr) == (
+        2, "error: the environment's NUMBA_NUM_THREADS='0' must be a whole number from 1; unset "
+           "it, or give --threads\n")
+    assert not (ROOT / "never.npz").exists()
+    shown = subprocess.run(cli_argv("presets", "show", "preview"), env=env, capture_output=True,
+                           text=True, timeout=300)
+    assert shown.returncode == 0
