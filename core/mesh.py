@@ -71,6 +71,8 @@ _SAME_PLACE = 1e-9
 _CHUNK_FACES = 1 << 20
 # OBJ statements whose vertex references may count back from the current position.
 _OBJ_REFERENCES = (b"f", b"l", b"p")
+# A number with an underscore in a statement of numbers or indices (its word, group 2).
+_OBJ_UNDERSCORED = re.compile(rb"(?m)^(v|vt|vn|vp|f|l|p) (?:[^\n]* )?([^ \n]*\d_\d[^ \n]*)")
 # Bytes no text holds (tab, line feed and carriage return aside): a binary file's.
 _BINARY = re.compile(rb"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")
 # What an OBJ file's first statement can be, which tells OBJ text in a file named otherwise.
@@ -566,6 +568,15 @@ def _obj_text(data: bytes, name: str) -> bytes:
         text = re.sub(rb"\n +", b"\n", b"\n" + text)[1:]
     if _has_bare_vertex(text):
         raise UserError(f"{name}: cannot read mesh: {_obj_damage(text)}")
+    # The plain searches first: the statement's takes a second per 40 MB.
+    underscored = (b"_" in text and re.search(rb"\d_\d", text)
+                   and _OBJ_UNDERSCORED.search(text))
+    if underscored:
+        # Python's float() and int() take "1_0" for 10, where Blender reads 1.
+        line = text.count(b"\n", 0, underscored.start()) + 1
+        word = underscored.group(2).decode("utf-8", "replace")
+        raise UserError(f"{name}: cannot read mesh: the file seems damaged (line {line:,}: "
+                        f"{word!r} is not a number)")
     if not _has_unusual_index(text):
         return text  # the common file is read exactly as it is
     return _absolute_obj_indices(text, name)

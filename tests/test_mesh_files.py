@@ -105,6 +105,19 @@ def test_a_damaged_ascii_stl_is_refused_naming_the_line(tmp_path, change, reason
     assert refusal(path) == f"{path}: cannot read mesh: the file seems damaged ({reason})"
 
 
+def test_an_obj_number_with_an_underscore_is_refused_and_a_name_with_one_is_read(tmp_path):
+    # Python reads "1_0" as 10, Blender as 1: neither is what the file meant.
+    tetrahedron = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+    path = tmp_path / "part.obj"
+    path.write_text(tetrahedron.replace("v 1 0 0", "v 1_0 0 0"))
+    assert refusal(path) == (f"{path}: cannot read mesh: the file seems damaged (line 2: '1_0' "
+                             "is not a number)")
+    path.write_text(tetrahedron.replace("f 2 3 4", "f 2 3 1_0"))
+    assert refusal(path).endswith("(line 8: '1_0' is not a number)")
+    path.write_text("o part1_0\nusemtl steel_2_1\n" + tetrahedron)
+    assert len(load_mesh(path).faces) == 4
+
+
 # --- files cut short ----------------------------------------------------------------------
 
 
