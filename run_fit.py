@@ -548,13 +548,16 @@ def import_meshes(path: str, engine_faces: int) -> list[str]:
         raise ScriptError(f"--mesh {path}: Blender's importer read no faces from it, though "
                           f"the engine reads it; fit it with `python -m core fit "
                           f"{shlex.quote(path)}`")
-    if triangles < engine_faces:
-        # It removes a triangle that repeats another, also the other way round: a part
-        # doubled back to back, which the engine leaves out as enclosing nothing, is fitted.
-        to_stderr(f"warning: --mesh {path}: Blender's importer read {triangles:,} of the "
-                  f"{engine_faces:,} triangles the engine reads (it leaves out those that "
-                  "repeat others, either way round), and the fit is of what it read; "
-                  f"`python -m core fit {shlex.quote(path)}` fits the file as it is")
+    if file.suffix.lower() == ".stl" and triangles != engine_faces:
+        # Blender's STL importer keeps one of each set of triangles on the same corners,
+        # either way round, where the engine keeps repeats facing each way and leaves out a
+        # part doubled back to back: the two meshes differ, and the fit is of Blender's.
+        to_stderr(f"warning: --mesh {path}: Blender's importer read {triangles:,} triangles "
+                  f"where the engine reads {engine_faces:,} (it keeps one of the triangles "
+                  "that repeat others, either way round, which the engine keeps facing each "
+                  "way, or leaves out as a part doubled back to back), and the fit is of what "
+                  f"Blender read; `python -m core fit {shlex.quote(path)}` reads it as the "
+                  "engine does")
     return [o.name for o in new]
 
 

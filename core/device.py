@@ -7,6 +7,7 @@ import os
 import platform
 import re
 import sys
+from importlib.util import find_spec
 from typing import TYPE_CHECKING
 
 from .errors import UserError
@@ -147,14 +148,18 @@ def check_thread_environment(environ: dict[str, str] | None = None) -> None:
     """Refuse the numba variables that numba itself would fail on mid-run, with a traceback
     of its own: a pool of no threads, a threading layer that does not exist."""
     environ = os.environ if environ is None else environ
-    count = environ.get("NUMBA_NUM_THREADS")
-    if count is not None and not (count.strip().isdigit() and int(count) >= 1):
+    count, cpus = environ.get("NUMBA_NUM_THREADS"), usable_cpus()
+    # More threads than CPUs oversubscribes them; tens of thousands crashed numba.
+    if count is not None and not (count.strip().isdigit() and 1 <= int(count) <= cpus):
         raise UserError(f"the environment's NUMBA_NUM_THREADS={count!r} must be a whole number "
-                        "from 1; unset it, or give --threads")
+                        f"1..{cpus}, the CPUs this process may use; unset it, or give --threads")
     layer = environ.get("NUMBA_THREADING_LAYER")
-    if layer is not None and layer.strip().lower() not in THREADING_LAYERS:
+    if layer is not None and layer.lower() not in THREADING_LAYERS:
         raise UserError(f"the environment's NUMBA_THREADING_LAYER={layer!r} is none of "
                         f"{', '.join(THREADING_LAYERS)}; unset it")
+    if layer is not None and layer.lower() in ("tbb", "safe") and not find_spec("tbb"):
+        raise UserError(f"the environment's NUMBA_THREADING_LAYER={layer!r} needs Intel TBB "
+                        "(the tbb package), which this Python does not have; unset it")
 
 
 def keep_freed_memory() -> bool:

@@ -390,7 +390,7 @@ def _damage(suffix: str, file: BinaryIO, head: bytes, size: int) -> str | None:
         return None
     if suffix == ".stl" and _is_ascii_stl(head):
         file.seek(max(0, size - 1024))
-        if b"endsolid" not in file.read():
+        if b"endsolid" not in file.read().lower():
             return "the file seems cut short (an ASCII STL that does not end in 'endsolid')"
         file.seek(0)
         return _ascii_stl_damage(file.read())
@@ -431,19 +431,25 @@ def _ascii_stl_damage(data: bytes) -> str | None:
     numbers (a decimal comma, a word), a facet of other than three vertices; None where it
     is neither."""
     facet = corners = start = 0
-    for number, line in enumerate(data.splitlines(), 1):
+    for number, line in enumerate([*data.splitlines(), b"facet"], 1):
         words = line.split()
         key = words[0].lower() if words else b""
         if key == b"facet":
+            # The facet before: checked here too, where its loop has no 'endloop'.
+            if facet and corners not in (0, 3):
+                return (f"the file seems damaged (facet {facet:,}, from line {start:,}, has "
+                        f"{corners} vertices, not 3)")
             facet, corners, start = facet + 1, 0, number
         elif key == b"vertex":
             corners += 1
             if len(words) != 4 or not all(_STL_NUMBER.fullmatch(w) for w in words[1:]):
                 shown = line.decode("utf-8", "replace").strip()[:60]
                 return f"the file seems damaged (line {number:,}: {shown!r} is not 3 numbers)"
-        elif key == b"endloop" and corners != 3:
-            return (f"the file seems damaged (facet {facet:,}, from line {start:,}, has "
-                    f"{corners} vertices, not 3)")
+        elif key == b"endloop":
+            if corners != 3:
+                return (f"the file seems damaged (facet {facet:,}, from line {start:,}, has "
+                        f"{corners} vertices, not 3)")
+            corners = 0  # checked
     return None
 
 
@@ -527,7 +533,8 @@ def _is_ascii_stl(head: bytes) -> bool:
     """Whether an STL file is text: it starts with "solid", as binary headers may too, and
     its first bytes hold no control characters, as a binary one's count and coordinates do
     (a solid's name may be UTF-8 or Latin-1: bytes past ASCII say nothing)."""
-    return head.lstrip().startswith(b"solid") and not _BINARY.search(head)
+    text = head.removeprefix(codecs.BOM_UTF8).lstrip()
+    return text[:5].lower() == b"solid" and not _BINARY.search(head)
 
 
 def _assets(path: Path) -> FilePathResolver:

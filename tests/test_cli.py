@@ -1,5 +1,6 @@
 """The command line as a user meets it: outputs, the event stream, and every error path."""
 
+import importlib.util
 import json
 import os
 import shutil
@@ -598,7 +599,15 @@ def test_numba_variables_numba_would_fail_on_are_refused_in_one_line():
                                                            "none of default, safe,")]:
         with pytest.raises(UserError, match=said):
             check_thread_environment(bad)
-    check_thread_environment({"NUMBA_NUM_THREADS": "2", "NUMBA_THREADING_LAYER": "OMP"})
+    with pytest.raises(UserError, match=r"NUMBA_NUM_THREADS='99999' must be a whole number "
+                                        r"1\.\.\d+, the CPUs"):
+        check_thread_environment({"NUMBA_NUM_THREADS": "99999"})  # numba crashed on it
+    with pytest.raises(UserError, match="' omp' is none of"):
+        check_thread_environment({"NUMBA_THREADING_LAYER": " omp"})
+    if importlib.util.find_spec("tbb") is None:
+        with pytest.raises(UserError, match="'safe' needs Intel TBB"):
+            check_thread_environment({"NUMBA_THREADING_LAYER": "safe"})
+    check_thread_environment({"NUMBA_NUM_THREADS": "1", "NUMBA_THREADING_LAYER": "OMP"})
     # Before: "internal error: Number of threads specified must be > 0", exit 1; --threads
     # replaces the variable, and presets need no numba.
     env = {**cli_env(), "NUMBA_NUM_THREADS": "0"}
@@ -606,8 +615,8 @@ def test_numba_variables_numba_would_fail_on_are_refused_in_one_line():
                                       ROOT / "never.npz"), env=env, capture_output=True,
                              text=True, timeout=300)
     assert (refused.returncode, refused.stderr) == (
-        2, "error: the environment's NUMBA_NUM_THREADS='0' must be a whole number from 1; unset "
-           "it, or give --threads\n")
+        2, f"error: the environment's NUMBA_NUM_THREADS='0' must be a whole number "
+           f"1..{usable_cpus()}, the CPUs this process may use; unset it, or give --threads\n")
     assert not (ROOT / "never.npz").exists()
     shown = subprocess.run(cli_argv("presets", "show", "preview"), env=env, capture_output=True,
                            text=True, timeout=300)

@@ -101,8 +101,15 @@ def test_a_damaged_ascii_stl_is_refused_naming_the_line(tmp_path, change, reason
     lines = ascii_stl_lines()
     assert lines[1].lstrip().startswith("facet") and lines[3].lstrip().startswith("vertex")
     path = tmp_path / "part.stl"
-    path.write_text(damaged(lines, *change))
-    assert refusal(path) == f"{path}: cannot read mesh: the file seems damaged ({reason})"
+    text = damaged(lines, *change)
+    # Also in upper case, after a byte-order mark, and without its loops' ends: before, a
+    # binary STL cut short (its "header" said 808 million triangles), or numpy's message.
+    for variant in (text, text.upper(), "\ufeff" + text,
+                    "\n".join(line for line in text.splitlines() if "endloop" not in line)):
+        path.write_text(variant, encoding="utf-8")
+        # (The quoted line in the case the file has it.)
+        assert refusal(path).lower() == (f"{path}: cannot read mesh: the file seems damaged "
+                                         f"({reason})").lower()
 
 
 def test_an_obj_number_with_an_underscore_is_refused_and_a_name_with_one_is_read(tmp_path):

@@ -513,6 +513,10 @@ ERRORS = {
     "importer removed repeats": (["{blend}", "--mesh", "{dir}/doubled.stl", "--object", "Points",
                                   "--out", "{dir}/refused/doubled"], True,
                                  "error: Points: the mesh has no faces", 2),
+    # A part doubled back to back beside another: the engine leaves it out, Blender keeps one.
+    "importer kept a doubled part": (["{blend}", "--mesh", "{dir}/doubled-part.stl", "--object",
+                                      "Points", "--out", "{dir}/refused/doubled-part"], True,
+                                     "error: Points: the mesh has no faces", 2),
     # The worker fails (its Python refuses to fit): no .blend may appear.
     "failed fit": (["--demo", "--preset", "{dir}/micro.toml", "--python", "{dir}/broken-python",
                     "--save", "{dir}/failed/never.blend"], False,
@@ -520,10 +524,18 @@ ERRORS = {
 }
 EXPECTED_WARNINGS = {
     "importer removed repeats": ["warning: --mesh {dir}/doubled.stl: Blender's importer read 12 "
-                                 "of the 24 triangles the engine reads (it leaves out those that "
-                                 "repeat others, either way round), and the fit is of what it "
-                                 "read; `python -m core fit {dir}/doubled.stl` fits the file as "
-                                 "it is"],
+                                 "triangles where the engine reads 24 (it keeps one of the "
+                                 "triangles that repeat others, either way round, which the "
+                                 "engine keeps facing each way, or leaves out as a part doubled "
+                                 "back to back), and the fit is of what Blender read; `python -m "
+                                 "core fit {dir}/doubled.stl` reads it as the engine does"],
+    "importer kept a doubled part": ["warning: --mesh {dir}/doubled-part.stl: Blender's importer "
+                                     "read 24 triangles where the engine reads 12 (it keeps one "
+                                     "of the triangles that repeat others, either way round, "
+                                     "which the engine keeps facing each way, or leaves out as a "
+                                     "part doubled back to back), and the fit is of what Blender "
+                                     "read; `python -m core fit {dir}/doubled-part.stl` reads it "
+                                     "as the engine does"],
 }
 # A "Python for training" that answers the add-on's probes but fails to fit.
 BROKEN_PYTHON = f"""\
@@ -596,6 +608,9 @@ def error_runs(workdir: Path, scene_written: int) -> dict[str, subprocess.Comple
     turned = cube.copy()
     turned.invert()
     trimesh.util.concatenate([cube, turned]).export(workdir / "doubled.stl")
+    beside = trimesh.creation.box(extents=(3, 3, 3))
+    beside.apply_translation((4, 0, 0))
+    trimesh.util.concatenate([beside, cube, turned]).export(workdir / "doubled-part.stl")
     os.mkfifo(workdir / "pipe.blend")
     (workdir / "lock-only").mkdir()
     (workdir / "lock-only" / LOCK_NAME).write_bytes(b"")
