@@ -42,7 +42,13 @@ from .metrics import Reference, surface_metrics
 from .modelfile import save_model
 from .ply import write_ply
 from .samples import Normalization, SampleSet, check_encloses_volume, sample_sdf
-from .schedule import FEW_STEPS, Schedule, check_resolution, schedule_to_dict
+from .schedule import (
+    FEW_STEPS,
+    MAX_RESOLUTION,
+    Schedule,
+    check_resolution,
+    schedule_to_dict,
+)
 from .trainer import Trainer
 from .version import version
 
@@ -331,6 +337,12 @@ def _thin_part_warning(mesh: Mesh, resolution: int) -> Diagnosis | None:
         advice = "no resolution shows a part without thickness: give it some"
         cause = "a part has no thickness, as the warning said"
         remedy = "give the part without thickness some (a Solidify modifier, say)"
+    elif thin[0] / cell * (MAX_RESOLUTION - 1) / (resolution - 1) < THIN_CELLS:
+        # Thinner than a cell of the finest grid there is: no resolution helps either.
+        alone = ", or fit the parts one by one" if found.parts > 1 else ""
+        advice = f"no resolution up to {MAX_RESOLUTION}³ gives it a cell: make it thicker{alone}"
+        cause = "a part thinner than a cell of any grid, as the warning said"
+        remedy = f"make the thin part thicker{alone}"
     else:
         advice = "a larger resolution helps"
         if found.parts > 1:

@@ -456,7 +456,12 @@ def test_a_fit_warns_of_thin_parts_before_it_samples():
     far_apart = parts(((0, 0, 0), (1, 1, 1)), ((1000, 0, 0), (1001, 1, 1)))
     message = _thin_part_warning(far_apart, 256).warning
     assert message.startswith("2 parts of the mesh are only 1 thick")
-    assert message.endswith("a larger resolution helps, and parts far apart fit better one by one")
+    # 1 thick, a cell of 4 at 256³ and still of 1 at 1024³, the finest grid there is.
+    assert message.endswith("no resolution up to 1024³ gives it a cell: make it thicker, or fit "
+                            "the parts one by one")
+    closer = parts(((0, 0, 0), (1, 1, 1)), ((100, 0, 0), (101, 1, 1)))
+    assert _thin_part_warning(closer, 64).warning.endswith(
+        "a larger resolution helps, and parts far apart fit better one by one")
     # A part with no thickness at all (a single quad beside a solid): no grid shows it.
     quad = Mesh(np.array([[3.0, 0, 0], [4, 0, 0], [4, 1, 0], [3, 1, 0]]),
                 np.array([[0, 1, 2], [0, 2, 3]]))
@@ -473,6 +478,11 @@ def test_a_fit_warns_of_thin_parts_before_it_samples():
     # A fit without a surface then says so, not to try a finer grid.
     assert diagnosis.remedy == "delete the small parts far off, or fit the rest alone"
     assert _thin_part_warning(plate, 64).remedy is None  # there a finer grid does help
+    # A plate too thin for a cell of the finest grid (1024³): no resolution helps.
+    foil = parts(((-1, -1, -0.0005), (1, 1, 0.0005)))
+    told = _thin_part_warning(foil, 32)
+    assert told.warning.endswith("no resolution up to 1024³ gives it a cell: make it thicker")
+    assert told.remedy == "make the thin part thicker"
     assert message.startswith("a part of the mesh is only 0.02 thick")
     assert message.endswith("small parts far off (one near (50, 0, 0)) make the mesh 35.4 times as "
                             "wide as the rest, and every cell as much larger: delete them, or fit "
