@@ -347,14 +347,6 @@ def cmd_extract(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     return EXIT_OK
 
 
-def _toml_value(value: object) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, list | tuple):
-        return f"[{', '.join(_toml_value(v) for v in value)}]"
-    return json.dumps(value) if isinstance(value, str | int) else f"{value:g}"
-
-
 def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
     from .schedule import builtin_preset_names, list_presets, schedule_to_dict, user_preset_dir
 
@@ -377,9 +369,10 @@ def cmd_presets(args: argparse.Namespace, emit: Callable[[dict], None]) -> int:
                 print(f"{k:>5}  {stage['steps']:>5}  {stage['layers']:>6}  "
                       f"{'yes' if stage['fade_in'] else '':>7}  {stage['epsilon']:>7g}  "
                       f"{stage['lambda']:>6g}")
-            # The rest of what a fit would run, --set values included, as TOML writes it.
+            # The rest of what a fit would run, --set values included, as TOML writes it
+            # (every value's JSON spelling is TOML's, as Save Preset writes its files).
             for section in ("network", "training", "sampling", "extraction"):
-                values = ", ".join(f"{key} = {_toml_value(value)}"
+                values = ", ".join(f"{key} = {json.dumps(value, ensure_ascii=False)}"
                                    for key, value in data[section].items())
                 print(f"[{section}] {values}")
         return EXIT_OK

@@ -7,6 +7,7 @@ import os
 import platform
 import re
 import sys
+from collections.abc import Mapping
 from importlib.util import find_spec
 from typing import TYPE_CHECKING
 
@@ -144,7 +145,7 @@ def limit_threads(threads: int) -> None:
 THREADING_LAYERS = ("default", "safe", "forksafe", "threadsafe", "workqueue", "omp", "tbb")
 
 
-def check_thread_environment(environ: dict[str, str] | None = None) -> None:
+def check_thread_environment(environ: Mapping[str, str] | None = None) -> None:
     """Refuse the numba variables that numba itself would fail on mid-run, with a traceback
     of its own: a pool of no threads, a threading layer that does not exist."""
     environ = os.environ if environ is None else environ

@@ -435,8 +435,9 @@ def _ascii_stl_damage(data: bytes) -> str | None:
         words = line.split()
         key = words[0].lower() if words else b""
         if key == b"facet":
-            # The facet before: checked here too, where its loop has no 'endloop'.
-            if facet and corners not in (0, 3):
+            # The facet before is counted where the next begins (or the file ends, the last
+            # line added above), whether or not its loop has an 'endloop'.
+            if facet and corners != 3:
                 return (f"the file seems damaged (facet {facet:,}, from line {start:,}, has "
                         f"{corners} vertices, not 3)")
             facet, corners, start = facet + 1, 0, number
@@ -445,11 +446,6 @@ def _ascii_stl_damage(data: bytes) -> str | None:
             if len(words) != 4 or not all(_STL_NUMBER.fullmatch(w) for w in words[1:]):
                 shown = line.decode("utf-8", "replace").strip()[:60]
                 return f"the file seems damaged (line {number:,}: {shown!r} is not 3 numbers)"
-        elif key == b"endloop":
-            if corners != 3:
-                return (f"the file seems damaged (facet {facet:,}, from line {start:,}, has "
-                        f"{corners} vertices, not 3)")
-            corners = 0  # checked
     return None
 
 
